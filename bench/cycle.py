@@ -1,0 +1,76 @@
+"""``sher-teleop bench cycle``: one follower cycle against one bare Clarabel solve.
+
+Runs the adaptive teleoperation scenario of ``simulate`` in virtual time and, for every
+cycle, times ``FollowerCore.step`` (sensor checks, kinematics, operator input, control law,
+adaptive controller, QP build, solve and clamp). The baseline is a bare Clarabel solver fed
+the very same QP data in the same run (update + solve, the cheapest way to solve it), timed
+right after each cycle. Printed: both medians and p99s; last line JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from common.config import Config
+from common.modes import Mode
+from follower.core import CycleInput
+from follower.qp import build_problem, new_clarabel_solver, problem_data
+from sher_teleop.inprocess import InProcessRig
+from sher_teleop.simulate import _triangle
+from sim.scripted import ScriptedLeader
+
+
+def main(config: Config, cycles: int) -> dict:
+    rig = InProcessRig(config, Mode.ADAPTIVE_TELEOPERATION)
+    leader = ScriptedLeader(lambda t: np.array([_triangle(t), 0.0, 0.0]), engage_at=0.0)
+    world, core = rig.world, rig.core
+    bare = None
+    ours, base = [], []
+    newest = None
+    for _ in range(cycles):
+        t = world.t
+        newest = leader.sample(t) or newest
+        inp = CycleInput(
+            t=t,
+            joints=world.read_joints(),
+            fbg=world.read_fbg(),
+            handle=world.read_wrench(),
+            servo=((newest, t),) if newest else (),
+        )
+        t0 = time.perf_counter()
+        out = core.step(inp)
+        world.command_joint_velocity(out.q_dot)
+        t1 = time.perf_counter()
+        if out.qp is not None:
+            problem = build_problem(out.kin, out.v_des_body, rig.model.limits, config.qp, rig.dt)
+            P, q, A, b = problem_data(problem)
+            if bare is None:
+                bare = new_clarabel_solver(problem)
+            t2 = time.perf_counter()
+            bare.update(P=P, q=q, A=A, b=b)
+            bare.solve()
+            t3 = time.perf_counter()
+            ours.append(t1 - t0)
+            base.append(t3 - t2)
+        world.advance(rig.dt)
+    ours_us, base_us = 1e6 * np.array(ours), 1e6 * np.array(base)
+    result = {
+        "bench": "cycle",
+        "cycles": len(ours),
+        "ours_p50_us": float(np.median(ours_us)),
+        "ours_p99_us": float(np.percentile(ours_us, 99)),
+        "baseline_p50_us": float(np.median(base_us)),
+        "baseline_p99_us": float(np.percentile(base_us, 99)),
+    }
+    result["ratio"] = result["ours_p50_us"] / result["baseline_p50_us"]
+    print(
+        f"follower cycle   p50 {result['ours_p50_us']:7.1f} us   p99 {result['ours_p99_us']:7.1f} us"
+        f"   ({len(ours)} cycles)"
+    )
+    print(f"bare Clarabel    p50 {result['baseline_p50_us']:7.1f} us   p99 {result['baseline_p99_us']:7.1f} us")
+    print(f"ratio (p50)      {result['ratio']:.2f}  (target <= 2.5)")
+    print(json.dumps(result))
+    return result

@@ -1,0 +1,1 @@
+"""Vocabulary both sides share: messages, configuration, units and frames, the SHER model."""

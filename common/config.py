@@ -1,0 +1,288 @@
+"""Typed configuration: ``defaults.toml`` plus ``--set dotted.key=value`` overrides.
+
+Every nominal number lives in ``common/defaults.toml`` with its source; the dataclasses
+here only give them types and check them. Unknown or missing keys are errors that name the
+key, so a typo in ``--set`` never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+DEFAULTS_PATH = Path(__file__).resolve().parent / "defaults.toml"
+
+
+def _positive(owner: object, *names: str) -> None:
+    for name in names:
+        value = getattr(owner, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ConfigError(f"{type(owner).__name__}.{name} must be a positive finite number, got {value!r}.")
+
+
+def _non_negative(owner: object, *names: str) -> None:
+    for name in names:
+        value = getattr(owner, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ConfigError(f"{type(owner).__name__}.{name} must be a finite number >= 0, got {value!r}.")
+
+
+@dataclass(frozen=True)
+class AdmittanceConfig:
+    gain_linear_m_s_per_N: float
+    gain_angular_rad_s_per_Nm: float
+    deadband_force_N: float
+    deadband_torque_Nm: float
+    filter_hz: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "gain_linear_m_s_per_N", "gain_angular_rad_s_per_Nm", "filter_hz")
+        _non_negative(self, "deadband_force_N", "deadband_torque_Nm")
+
+
+@dataclass(frozen=True)
+class TeleoperationConfig:
+    position_gain_per_s: float
+    orientation_gain_per_s: float
+    max_linear_m_s: float
+    max_angular_rad_s: float
+    feedforward_timeout_ms: float
+    engage_window_ms: float
+
+    def __post_init__(self) -> None:
+        _positive(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig:
+    activation_N: float
+    safety_N: float
+    tau_s: float
+    force_gain_m_s_per_N: float
+    adaptation_gain: float
+    compliance_initial_m_per_N: float
+    compliance_min_m_per_N: float
+    compliance_max_m_per_N: float
+    release_N: float
+    release_intent_m_s: float
+    min_active_s: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "activation_N", "safety_N", "tau_s", "force_gain_m_s_per_N")
+        _positive(self, "compliance_initial_m_per_N", "compliance_min_m_per_N")
+        _positive(self, "compliance_max_m_per_N", "release_N", "release_intent_m_s")
+        _non_negative(self, "adaptation_gain", "min_active_s")
+        if not self.compliance_min_m_per_N <= self.compliance_initial_m_per_N <= self.compliance_max_m_per_N:
+            raise ConfigError(
+                "control.adaptive: compliance_initial_m_per_N must lie between "
+                "compliance_min_m_per_N and compliance_max_m_per_N."
+            )
+        if not self.release_N < self.activation_N / 2:
+            raise ConfigError(
+                "control.adaptive.release_N must be below activation_N / 2 (the force the "
+                "controller brings the sclera down to), or it would release at once."
+            )
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float
+    watchdog_ms: float
+    sensor_fault_cycles: int
+    qp_fault_cycles: int
+    fbg_stale_ms: float
+    admittance: AdmittanceConfig
+    teleoperation: TeleoperationConfig
+    adaptive: AdaptiveConfig
+
+    def __post_init__(self) -> None:
+        _positive(self, "rate_hz", "watchdog_ms", "sensor_fault_cycles", "qp_fault_cycles")
+        _positive(self, "fbg_stale_ms")
+
+    @property
+    def dt(self) -> float:
+        """Cycle period, s."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class QpConfig:
+    weight_linear: float
+    weight_angular: float
+    weight_roll: float
+    damping: float
+    tip_speed_max_m_s: float
+    lag_allowance_s: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "weight_linear", "weight_angular", "damping", "tip_speed_max_m_s")
+        _non_negative(self, "weight_roll", "lag_allowance_s")
+
+
+@dataclass(frozen=True)
+class SimRobotConfig:
+    velocity_time_constant_s: float
+    accel_limit_m_s2: float
+    accel_limit_rad_s2: float
+    encoder_resolution_m: float
+    encoder_resolution_rad: float
+    hard_stop_margin_m: float
+    hard_stop_margin_rad: float
+    command_timeout_s: float
+
+    def __post_init__(self) -> None:
+        _positive(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
+class SimEyeConfig:
+    radius_m: float
+    trocar_polar_deg: float
+    trocar_azimuth_deg: float
+    sclera_stiffness_N_m: float
+    retina_depth_m: float
+    retina_stiffness_N_m: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "radius_m", "sclera_stiffness_N_m", "retina_stiffness_N_m")
+        _non_negative(self, "retina_depth_m")
+        if not 0.0 < self.trocar_polar_deg < 90.0:
+            raise ConfigError("sim.eye.trocar_polar_deg must lie in (0, 90) degrees.")
+
+
+@dataclass(frozen=True)
+class SimStartConfig:
+    depth_m: float
+    stages_m: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        _positive(self, "depth_m")
+        if len(self.stages_m) != 3:
+            raise ConfigError("sim.start.stages_m must hold 3 stage positions (m).")
+
+
+@dataclass(frozen=True)
+class SimFbgConfig:
+    force_noise_N: float
+    tip_force_noise_N: float
+    depth_noise_m: float
+
+    def __post_init__(self) -> None:
+        _non_negative(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
+class SimHandleConfig:
+    force_noise_N: float
+    torque_noise_Nm: float
+
+    def __post_init__(self) -> None:
+        _non_negative(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int
+    robot: SimRobotConfig
+    eye: SimEyeConfig
+    start: SimStartConfig
+    fbg: SimFbgConfig
+    handle: SimHandleConfig
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration of one sher-teleop process."""
+
+    control: ControlConfig
+    qp: QpConfig
+    sim: SimConfig
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"a.b.c=value"`` -> ``("a.b.c", value)``; the value is read as TOML, else as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set expects dotted.key=value, got {text!r}.")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def _apply(tree: dict[str, Any], key: str, value: Any) -> None:
+    node = tree
+    parts = key.split(".")
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if not isinstance(child, dict):
+            raise ConfigError(f"unknown configuration key {key!r}: {'.'.join(parts[: i + 1])!r} is not a section.")
+        node = child
+    if parts[-1] not in node:
+        known = ", ".join(sorted(node))
+        raise ConfigError(f"unknown configuration key {key!r}; known keys here: {known}.")
+    if isinstance(node[parts[-1]], dict):
+        raise ConfigError(f"{key!r} is a section, not a value; set one of its keys.")
+    node[parts[-1]] = value
+
+
+def _build(cls: type, tree: dict[str, Any], path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    extra = set(tree) - names
+    if extra:
+        raise ConfigError(f"unknown configuration key(s) in [{path}]: {', '.join(sorted(extra))}.")
+    kwargs = {}
+    for name in names:
+        where = f"{path}.{name}" if path else name
+        if name not in tree:
+            raise ConfigError(f"configuration key {where!r} is missing.")
+        kwargs[name] = _coerce(hints[name], tree[name], where)
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, where: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where!r} must be a section.")
+        return _build(hint, value, where)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}.")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}.")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}.")
+        return value
+    if hint is str:
+        return str(value)
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}.")
+        return tuple(_coerce(typing.get_args(hint)[0], v, where) for v in value)
+    raise ConfigError(f"{where}: unsupported configuration type {hint!r}.")  # pragma: no cover
+
+
+def load_config(overrides: Iterable[str] = (), path: str | Path = DEFAULTS_PATH) -> Config:
+    """Read the defaults file, apply ``dotted.key=value`` overrides, check and type it."""
+    try:
+        tree = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"could not read the configuration {path}: {exc}") from exc
+    for text in overrides:
+        _apply(tree, *parse_override(text))
+    return _build(Config, tree, "")

@@ -1,0 +1,110 @@
+"""Messages on the wire as frozen, validated dataclasses.
+
+A message object that exists is valid: construction checks types, shapes, finiteness and
+physical bounds and raises ``InvalidInput`` with the reason otherwise. The msgpack codec
+(``common.codec``) builds these objects, so a decoded sample is checked by the same code.
+Units are SI (m, rad, s); times are sender monotonic nanoseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.errors import InvalidInput
+
+SCHEMA_VERSION = 1
+SCALE_MIN, SCALE_MAX = 0.01, 1.0
+MAX_INCREMENT_M = 0.01  # one sample never carries more than 10 mm of motion
+MAX_CUMULATIVE_M = 0.5  # far beyond the robot's workspace
+MAX_ROTATION_RAD = math.pi + 1e-6  # rotation vectors from a logarithm have norm <= pi
+MAX_INT = 2**63 - 1
+MAX_ID_LENGTH = 64
+
+
+def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> tuple[float, ...]:
+    """A tuple of ``n`` finite floats whose Euclidean norm is at most ``bound``."""
+    if not isinstance(value, (tuple, list)) or len(value) != n:
+        raise InvalidInput(kind, f"'{name}' must be a list of {n} numbers, got {value!r:.80}.")
+    out = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise InvalidInput(kind, f"'{name}' must hold numbers, got {x!r:.40}.")
+        x = float(x)
+        if not math.isfinite(x):
+            raise InvalidInput(kind, f"'{name}' holds a non-finite value ({x}).")
+        out.append(x)
+    norm = math.sqrt(sum(x * x for x in out))
+    if norm > bound:
+        raise InvalidInput(kind, f"'{name}' has norm {norm:.6g}, above the bound {bound:.6g}.")
+    return tuple(out)
+
+
+def check_int(kind: str, name: str, value: object, low: int = 0, high: int = MAX_INT) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidInput(kind, f"'{name}' must be an integer, got {value!r:.40}.")
+    if not low <= value <= high:
+        raise InvalidInput(kind, f"'{name}' = {value} is outside [{low}, {high}].")
+    return value
+
+
+def check_float(kind: str, name: str, value: object, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidInput(kind, f"'{name}' must be a number, got {value!r:.40}.")
+    value = float(value)
+    if not (math.isfinite(value) and low <= value <= high):
+        raise InvalidInput(kind, f"'{name}' = {value} is outside [{low}, {high}].")
+    return value
+
+
+def check_bool(kind: str, name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise InvalidInput(kind, f"'{name}' must be true or false, got {value!r:.40}.")
+    return value
+
+
+def check_id(kind: str, name: str, value: object) -> str:
+    if not isinstance(value, str) or not 0 < len(value) <= MAX_ID_LENGTH or not value.isprintable():
+        raise InvalidInput(kind, f"'{name}' must be a printable string of 1-{MAX_ID_LENGTH} characters.")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class ServoCr:
+    """``sher/<robot>/servo_cr``: one scaled pose increment from the leader (CRTK servo_cr).
+
+    ``dp``/``dr`` are this sample's translation (m) and rotation vector (rad) in the
+    follower's spatial frame {S}; ``cp``/``cr`` are the cumulative increment since the epoch
+    began (``cr`` the rotation vector of the composed rotation). The follower tracks the
+    cumulative value, so a lost sample loses no motion and a duplicate adds none. ``t0`` is
+    the sender time at which this epoch was engaged.
+    """
+
+    leader: str
+    epoch: int
+    seq: int
+    t: int  # ns, sender monotonic clock
+    t0: int  # ns, sender time of the engage that began this epoch
+    engaged: bool
+    scale: float
+    dp: tuple[float, float, float]
+    dr: tuple[float, float, float]
+    cp: tuple[float, float, float]
+    cr: tuple[float, float, float]
+    v: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        k = "servo_cr"
+        if self.v != SCHEMA_VERSION:
+            raise InvalidInput(k, f"schema version {self.v!r} is not the supported {SCHEMA_VERSION}.")
+        check_id(k, "leader", self.leader)
+        check_int(k, "epoch", self.epoch)
+        check_int(k, "seq", self.seq)
+        check_int(k, "t", self.t)
+        check_int(k, "t0", self.t0, high=self.t if isinstance(self.t, int) else MAX_INT)
+        check_bool(k, "engaged", self.engaged)
+        object.__setattr__(self, "scale", check_float(k, "scale", self.scale, SCALE_MIN, SCALE_MAX))
+        object.__setattr__(self, "dp", check_vector(k, "dp", self.dp, 3, MAX_INCREMENT_M))
+        object.__setattr__(self, "dr", check_vector(k, "dr", self.dr, 3, MAX_ROTATION_RAD))
+        object.__setattr__(self, "cp", check_vector(k, "cp", self.cp, 3, MAX_CUMULATIVE_M))
+        object.__setattr__(self, "cr", check_vector(k, "cr", self.cr, 3, MAX_ROTATION_RAD))

@@ -1,0 +1,24 @@
+"""Tiny 3-vector helpers for the 1 kHz loop.
+
+Written here on purpose: ``numpy.cross`` and ``numpy.linalg.norm`` handle arbitrary shapes
+and axes and cost about 10 us and 2 us on a 3-vector, several times the whole kinematics
+(measured with ``sher-teleop bench cycle``); these do the same in well under 1 us.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for two 3-vectors."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def norm(v: np.ndarray) -> float:
+    """Euclidean norm of a 1-D array."""
+    return math.sqrt(float(v @ v))

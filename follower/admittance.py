@@ -1,0 +1,38 @@
+"""Cooperative control: admittance V^b = K F_h^b (paper eq. 6), with noise filtering.
+
+The handle wrench is low-pass filtered (first order) and passed through a soft deadband
+(``deadband``), so sensor noise at rest gives no motion and the response is continuous
+above it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import AdmittanceConfig
+
+
+def soft_deadband(x: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """sign(x) max(|x| - width, 0), elementwise: zero inside the band, continuous outside."""
+    return np.sign(x) * np.maximum(np.abs(x) - width, 0.0)
+
+
+class Admittance:
+    """Filtered wrench -> desired body twist of {B}."""
+
+    def __init__(self, cfg: AdmittanceConfig, dt: float) -> None:
+        self.gain = np.array([cfg.gain_linear_m_s_per_N] * 3 + [cfg.gain_angular_rad_s_per_Nm] * 3)
+        self.deadband = np.array([cfg.deadband_force_N] * 3 + [cfg.deadband_torque_Nm] * 3)
+        self._blend = 1.0 - math.exp(-2.0 * math.pi * cfg.filter_hz * dt)
+        self.filtered = np.zeros(6)  # N and Nm, at and in {B}
+
+    def update(self, wrench_body: np.ndarray) -> np.ndarray:
+        """Feed one wrench sample into the filter (every cycle, so it is current at engage)."""
+        self.filtered += self._blend * (wrench_body - self.filtered)
+        return self.filtered
+
+    def twist(self) -> np.ndarray:
+        """V^b = K deadband(F_filtered): (v m/s, w rad/s) in {B}."""
+        return self.gain * soft_deadband(self.filtered, self.deadband)

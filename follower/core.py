@@ -1,0 +1,333 @@
+"""The follower's pure control core: one ``step`` per cycle, no I/O, no clock, no sleeping.
+
+Per cycle: check the sensor readings, compute the kinematics, turn the operator's input
+(leader samples in the teleoperation modes, the pedal and handle wrench in the cooperative
+modes) into state-machine events, compute the user's twist, let the adaptive sclera force
+controller take x and y of the body frame where it is active, and solve the QP. The joint
+velocity command in the returned ``CycleOutput`` is the only thing that goes to the robot;
+it is zero unless the core is following (or relieving the sclera in an adaptive mode), and it
+is always within the joint, velocity and tip speed limits.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.config import Config
+from common.errors import InvalidInput
+from common.kinematics import JOINT_NAMES, Kinematics, SherModel
+from common.messages import ServoCr
+from common.modes import Mode
+from common.vec import cross3
+from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
+from follower.admittance import Admittance
+from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
+from follower.qp import ClarabelQp, QpBuilder, QpResult
+from follower.state_machine import Event, State, accepts_mode_change, transition
+from follower.teleoperation import TeleopTracker
+
+MAX_LEADERS_TRACKED = 16
+ZERO5 = np.zeros(5)
+ZERO5.setflags(write=False)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleInput:
+    """Everything one cycle sees.
+
+    ``servo`` holds, per leader, the newest sample received and the follower time (s) it was
+    received at: a ring of one per leader, so that another leader's stream can never push
+    the engaged leader's samples out.
+    """
+
+    t: float  # s, follower monotonic clock
+    joints: JointReading
+    fbg: FbgReading
+    handle: WrenchReading
+    servo: tuple[tuple[ServoCr, float], ...] = ()
+    pedal: bool = False  # operator-present pedal of the cooperative modes
+
+
+@dataclass(frozen=True, slots=True)
+class CycleOutput:
+    """What the cycle decided: the command, and everything worth publishing about it."""
+
+    t: float
+    q_dot: np.ndarray  # (5,) joint velocity command sent to the robot
+    state: State
+    mode: Mode
+    v_user_body: np.ndarray  # (6,) the operator's twist of {B}
+    v_des_body: np.ndarray  # (6,) after the adaptive controller took x/y
+    kin: Kinematics | None  # None when the joint reading was rejected
+    fbg: FbgReading | None  # None when rejected
+    handle: WrenchReading | None
+    adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
+    qp: QpResult | None  # None when nothing was asked (zero twist)
+    events: tuple[str, ...] = field(default=())
+
+
+class FollowerCore:
+    """State of the follower controller between cycles, and its step function."""
+
+    def __init__(self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION) -> None:
+        self.model = model
+        self.config = config
+        self.dt = config.control.dt
+        self.mode = mode
+        self.state = State.IDLE
+        self.rejected: Counter[str] = Counter()
+        self.fault_reason: str | None = None
+        self.leader: str | None = None  # leader holding the engagement
+        self._tracker = TeleopTracker(config.control.teleoperation)
+        self._admittance = Admittance(config.control.admittance, self.dt)
+        self._adaptive = AdaptiveScleraForce(config.control.adaptive)
+        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
+        self._qp_builder = QpBuilder(model.limits, config.qp, self.dt)
+        self._checks = ReadingChecks(model.limits)
+        self._v_max_tol = model.limits.velocity * (1 + 1e-9)
+        self._last_epoch = -1  # newest epoch ever engaged: a new engage needs a newer one
+        self._last_seen: dict[str, tuple[int, int]] = {}  # leader -> (epoch, seq) of its newest sample
+        self._refused: str | None = None  # the leader last told it is refused
+        self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
+        self._pedal = False
+        self._bad_cycles = 0
+        self._qp_failures = 0
+
+    # ----------------------------------------------------------------- requests
+    def request_mode(self, mode: Mode) -> tuple[bool, str]:
+        """Switch the control mode; refused (with the reason) while engaged or faulted."""
+        if mode == self.mode:
+            return True, f"already in {mode}"
+        if not accepts_mode_change(self.state):
+            if self.state == State.FAULT:
+                return False, f"refused: the follower is in fault ({self.fault_reason}); reset it first"
+            return False, "refused: the operator is engaged; release (clutch) before changing mode"
+        self.state = transition(self.state, Event.MODE_CHANGE)
+        self.mode = mode
+        self._adaptive.deactivate()
+        self._admittance.filtered[:] = 0.0
+        self.leader = None
+        return True, f"mode is now {mode}"
+
+    def reset_fault(self) -> bool:
+        """Clear a fault: back to idle, a new engage is needed."""
+        if self.state != State.FAULT:
+            return False
+        self.state = transition(self.state, Event.RESET)
+        self.fault_reason = None
+        self._bad_cycles = self._qp_failures = 0
+        self._adaptive.deactivate()
+        return True
+
+    # ----------------------------------------------------------------- the cycle
+    def step(self, inp: CycleInput) -> CycleOutput:
+        events: list[str] = []
+        mode = self.mode
+        t = inp.t
+
+        joints, fbg, handle, bad = self._checked_readings(inp, events)
+        if bad:
+            self._bad_cycles += 1
+            if self._bad_cycles >= self.config.control.sensor_fault_cycles:
+                self._fault(f"{self._bad_cycles} consecutive cycles with rejected sensor readings", events)
+            return self._idle_output(inp, joints, fbg, handle, events)
+        self._bad_cycles = 0
+
+        kin = self.model.kinematics(joints.q)
+        if handle is not None and not mode.is_teleoperation:
+            self._admittance.update(handle.wrench_body)
+        if mode.is_teleoperation:
+            self._leader_events(inp, kin, events)
+        else:
+            self._pedal_events(inp, handle, events)
+
+        v_user = np.zeros(6)
+        if self.state == State.FOLLOWING:
+            v_user = self._tracker.twist(kin, t) if mode.is_teleoperation else self._admittance.twist()
+        v_des = v_user
+        adaptive = None
+        if mode.is_adaptive and self.state in (State.FOLLOWING, State.HOLD):
+            # The adaptive law acts on the lateral velocity of the shaft where it meets the
+            # sclera (body axes), which is what changes F_s; the user's rotation is kept.
+            lever = self._sclera_lever(fbg.depth)
+            v_sclera = v_user[:3] + cross3(v_user[3:], lever)
+            was_active = tuple(self._adaptive.active)
+            adaptive = self._adaptive.step(t, self.dt, fbg.fs_body, v_sclera[:2])
+            for i, axis in enumerate("xy"):
+                if adaptive.active[i] != was_active[i]:
+                    word = "on" if adaptive.active[i] else "off"
+                    events.append(f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN")
+            if adaptive.active[0] or adaptive.active[1]:
+                for i in (0, 1):
+                    if adaptive.active[i]:
+                        v_sclera[i] = adaptive.velocity_body_xy[i]
+                v_des = v_user.copy()
+                v_des[:3] = v_sclera - cross3(v_user[3:], lever)
+                if mode.is_teleoperation and self.state == State.FOLLOWING:
+                    self._tracker.reanchor_body_axes(kin, adaptive.active)
+
+        qp = None
+        q_dot = ZERO5
+        if v_des.any():
+            problem = self._qp_builder.build(kin, v_des)
+            qp = self._qp.solve(problem)
+            if qp.ok:
+                self._qp_failures = 0
+                q_dot = qp.q_dot
+            else:
+                self._qp_failures += 1
+                events.append(f"QP failed ({qp.status}); commanding zero joint velocity")
+                if self._qp_failures >= self.config.control.qp_fault_cycles:
+                    self._fault(f"{self._qp_failures} consecutive QP failures ({qp.status})", events)
+        if not self._command_is_safe(q_dot):
+            self._fault(f"computed joint velocity {q_dot} is not within the limits", events)
+            q_dot = ZERO5
+        if self.state == State.FAULT:
+            q_dot = ZERO5
+        return CycleOutput(
+            t=t,
+            q_dot=q_dot,
+            state=self.state,
+            mode=mode,
+            v_user_body=v_user,
+            v_des_body=v_des,
+            kin=kin,
+            fbg=fbg,
+            handle=handle,
+            adaptive=adaptive,
+            qp=qp,
+            events=tuple(events),
+        )
+
+    # ----------------------------------------------------------------- helpers
+    def _checked_readings(
+        self, inp: CycleInput, events: list[str]
+    ) -> tuple[JointReading | None, FbgReading | None, WrenchReading | None, bool]:
+        """Validated readings (None where rejected) and whether a needed one was rejected."""
+        mode = self.mode
+        checks = self._checks
+        joints, fbg, handle = inp.joints, inp.fbg, inp.handle
+        bad = False
+        try:
+            checks.joints(joints)
+        except InvalidInput as exc:
+            joints, bad = None, self._reject(exc, events, True)
+        try:
+            checks.fbg(fbg)
+        except InvalidInput as exc:
+            fbg, bad = None, self._reject(exc, events, mode.is_adaptive) or bad
+        try:
+            checks.wrench(handle)
+        except InvalidInput as exc:
+            handle, bad = None, self._reject(exc, events, not mode.is_teleoperation) or bad
+        stale_s = self.config.control.fbg_stale_ms * 1e-3
+        if mode.is_adaptive and fbg is not None and inp.t - fbg.t > stale_s:
+            self.rejected["fbg_stale"] += 1
+            events.append(
+                f"rejected fbg: reading is {1e3 * (inp.t - fbg.t):.1f} ms old; adaptive control needs fresh forces"
+            )
+            bad = True
+        return joints, fbg, handle, bad
+
+    def _reject(self, exc: InvalidInput, events: list[str], needed: bool) -> bool:
+        """Count and report a rejected reading; returns whether the cycle needed it."""
+        self.rejected[exc.kind] += 1
+        events.append(str(exc))
+        return needed
+
+    def _apply(self, event: Event, events: list[str], note: str) -> None:
+        before = self.state
+        self.state = transition(self.state, event)
+        events.append(f"{event}: {note} ({before} -> {self.state})")
+        if self.state != State.FOLLOWING:
+            self.leader = None
+
+    def _fault(self, reason: str, events: list[str]) -> None:
+        if self.state != State.FAULT:
+            self.fault_reason = reason
+            self._apply(Event.FAULT, events, reason)
+            self._adaptive.deactivate()
+
+    def _leader_events(self, inp: CycleInput, kin: Kinematics, events: list[str]) -> None:
+        """Engage / release / refuse / watchdog from the newest sample of each leader."""
+        for sample, t_rx in inp.servo:
+            self._leader_sample(sample, t_rx, kin, events)
+        if self.state == State.FOLLOWING:
+            age = inp.t - self._tracker.last_rx
+            if age > self.config.control.watchdog_ms * 1e-3:
+                self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
+
+    def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+        window_s = self.config.control.teleoperation.engage_window_ms * 1e-3
+        new = self._last_seen.get(s.leader) != (s.epoch, s.seq)
+        if new:
+            if len(self._last_seen) >= MAX_LEADERS_TRACKED:
+                self._last_seen.clear()
+            self._last_seen[s.leader] = (s.epoch, s.seq)
+        if self.state == State.FOLLOWING and s.leader != self.leader:
+            if new:
+                self.rejected["foreign_leader"] += 1
+                if self._refused != s.leader:
+                    self._refused = s.leader
+                    events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
+        elif s.epoch > self._last_epoch and s.engaged and self.state != State.FAULT:
+            if (s.t - s.t0) * 1e-9 <= window_s:
+                self._tracker.engage(s, kin, t_rx)
+                self._last_epoch = s.epoch
+                self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
+                self.leader = s.leader
+                self._refused = None
+            elif (s.leader, s.epoch) != self._ignored_epoch:
+                self._ignored_epoch = (s.leader, s.epoch)
+                self.rejected["stale_engage"] += 1
+                events.append(
+                    f"ignored epoch {s.epoch} of leader {s.leader!r}: it began "
+                    f"{(s.t - s.t0) * 1e-6:.0f} ms before its first sample seen here; re-engage"
+                )
+        elif s.epoch < self._last_epoch:
+            if new and s.leader == self.leader:
+                self.rejected["old_epoch"] += 1
+        elif self.state == State.FOLLOWING and self._tracker.update(s, t_rx) and not s.engaged:
+            self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
+
+    def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[str]) -> None:
+        """Cooperative modes: the pedal engages and releases; a stale wrench is a timeout."""
+        if inp.pedal and not self._pedal and self.state != State.FAULT:
+            self._apply(Event.ENGAGE, events, "pedal pressed")
+        elif not inp.pedal and self._pedal:
+            self._apply(Event.RELEASE, events, "pedal released")
+        self._pedal = inp.pedal
+        if self.state == State.FOLLOWING:
+            age = math.inf if handle is None else inp.t - handle.t
+            if age > self.config.control.watchdog_ms * 1e-3:
+                self._apply(Event.TIMEOUT, events, "no valid handle wrench within the watchdog timeout")
+
+    def _sclera_lever(self, depth: float) -> np.ndarray:
+        """From the handle frame origin to the shaft point at the sclera, in {B} (m)."""
+        length = self.model.tool_length
+        return np.array([0.0, 0.0, -(length - min(max(depth, 0.0), length))])
+
+    def _command_is_safe(self, q_dot: np.ndarray) -> bool:
+        """Last line of defence: finite and within the velocity limits (NaN fails the test)."""
+        return bool((np.abs(q_dot) <= self._v_max_tol).all())
+
+    def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
+        zero6 = np.zeros(6)
+        return CycleOutput(
+            t=inp.t,
+            q_dot=ZERO5,
+            state=self.state,
+            mode=self.mode,
+            v_user_body=zero6,
+            v_des_body=zero6,
+            kin=None,
+            fbg=fbg,
+            handle=handle,
+            adaptive=None,
+            qp=None,
+            events=tuple(events),
+        )

@@ -1,0 +1,311 @@
+"""Mid-level optimizer: joint rates from a desired body twist, with Clarabel.
+
+The paper's J^+ = J^T (J J^T)^-1 (eq. 8) is the right inverse of a wide matrix; J_SB is 6x5
+and J J^T is singular. Instead, every cycle:
+
+    min_qd  (J qd - V)^T W (J qd - V) + lambda |qd|^2
+    s.t.    l <= qd <= u                      joint velocity limits, and joint position limits
+                                              over the next cycle: q + qd h within [q_min, q_max]
+            |J_tip qd| <= v_tip_max           tip speed limit (second-order cone)
+
+W = diag(w_lin, w_lin, w_lin, w_ang, w_ang, w_roll) with w_roll = 0: SHER has no roll.
+Building the problem (``build_problem``, an inspectable ``QpProblem``) is separate from
+solving it (``ClarabelQp.solve``), so the QP of any cycle can be logged and replayed.
+Without an active limit the solution is (J^T W J + lambda I)^-1 J^T W V.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+from scipy import sparse
+
+from common.config import QpConfig
+from common.kinematics import JointLimits, Kinematics
+from common.vec import norm
+
+N = 5
+_P_ROWS, _P_COLS = np.triu_indices(N)
+_P_ORDER = np.lexsort((_P_ROWS, _P_COLS))  # CSC order: by column, then row
+_P_ROWS, _P_COLS = _P_ROWS[_P_ORDER], _P_COLS[_P_ORDER]
+PRESCALE_JOINT_SPEED = 100.0  # twists asking for more than 100x the joint limits are scaled down first
+
+
+@dataclass(frozen=True, slots=True)
+class QpProblem:
+    """One cycle's QP in the form: min 1/2 qd^T H qd - g^T qd, box and tip-speed cone."""
+
+    H: np.ndarray  # 5x5, J^T W J + lambda I
+    g: np.ndarray  # (5,), J^T W V (times ``prescale``)
+    box: np.ndarray  # 2x5: row 0 lower, row 1 upper bound of qd (m/s or rad/s)
+    reach: np.ndarray  # 2x5: (q_min - q) / h and (q_max - q) / h, the position-limit rates
+    v_max: np.ndarray  # (5,) joint velocity limits
+    J_tip: np.ndarray  # 3x5, tip linear velocity in {S}
+    tip_speed_max: float  # m/s
+    prescale: float  # factor applied to V before the solve (1 unless V was absurd)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.box[0]
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.box[1]
+
+    def bound_kind(self, joint: int, side: int) -> str:
+        """Which limit sets bound ``side`` (0 lower, 1 upper) of ``joint``: position or velocity."""
+        return "position" if abs(self.reach[side, joint]) < self.v_max[joint] else "velocity"
+
+    def unconstrained_solution(self) -> np.ndarray:
+        """(J^T W J + lambda I)^-1 J^T W V, the answer when no limit is active."""
+        return np.linalg.solve(self.H, self.g)
+
+
+@dataclass(frozen=True, slots=True)
+class QpResult:
+    """What the optimizer applied, and why."""
+
+    q_dot: np.ndarray  # (5,) applied joint rates, after the final safety clamp
+    ok: bool  # the solver converged
+    status: str  # Clarabel's status
+    active: tuple[str, ...]  # e.g. ("rotation.upper.position", "tip_speed")
+    iterations: int
+    solve_time_s: float
+    tip_speed: float  # m/s of the applied joint rates
+
+
+def twist_weights(cfg: QpConfig) -> np.ndarray:
+    return np.array([cfg.weight_linear] * 3 + [cfg.weight_angular] * 2 + [cfg.weight_roll])
+
+
+class QpBuilder:
+    """Builds each cycle's ``QpProblem``; the constant parts are computed once."""
+
+    def __init__(self, limits: JointLimits, cfg: QpConfig, dt: float) -> None:
+        self.limits = limits
+        self.cfg = cfg
+        self._w = twist_weights(cfg)[:, None]
+        self._damping = cfg.damping * np.eye(N)
+        self._inv_horizon = 1.0 / (dt + cfg.lag_allowance_s)
+        self._v_max = limits.velocity
+        self._limits = np.vstack([limits.lower, limits.upper])
+        zero = np.zeros(N)
+        self._box_low = np.vstack([-limits.velocity, zero])  # lower in [-v_max, 0], upper in [0, v_max]
+        self._box_high = np.vstack([zero, limits.velocity])
+        self._tip_speed_max = cfg.tip_speed_max_m_s
+        self._prescale_speed = PRESCALE_JOINT_SPEED * float(limits.velocity.max())
+
+    def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(box, reach): joint-rate bounds from velocity limits and position limits over dt + lag.
+
+        A joint at or beyond a position limit may stop or move back inside, never further
+        out: zero is always inside the box, so the QP is always feasible.
+        """
+        reach = (self._limits - q) * self._inv_horizon
+        return np.minimum(np.maximum(reach, self._box_low), self._box_high), reach
+
+    def build(self, kin: Kinematics, v_des_body: np.ndarray) -> QpProblem:
+        """The QP at configuration ``kin.q`` for the desired body twist of {B}."""
+        J = kin.J_body
+        WJ = self._w * J
+        H = J.T @ WJ + self._damping
+        g = WJ.T @ v_des_body
+        # Keep Clarabel's data in a sane range: a twist asking for far more than any joint can
+        # do is scaled down first. Since ||H^-1 g|| >= ||g|| / trace(H), such a twist makes a
+        # velocity limit active anyway, so the no-limit solution is never affected.
+        bound = float(H.trace()) * self._prescale_speed
+        size = norm(g)
+        prescale = 1.0
+        if size > bound:
+            prescale = bound / size
+            g = g * prescale
+        box, reach = self.bounds(kin.q)
+        return QpProblem(
+            H=H,
+            g=g,
+            box=box,
+            reach=reach,
+            v_max=self._v_max,
+            J_tip=kin.J_tip_linear_spatial,
+            tip_speed_max=self._tip_speed_max,
+            prescale=prescale,
+        )
+
+
+def build_problem(kin: Kinematics, v_des_body: np.ndarray, limits: JointLimits, cfg: QpConfig, dt: float) -> QpProblem:
+    """One-off ``QpBuilder(limits, cfg, dt).build(kin, v_des_body)``."""
+    return QpBuilder(limits, cfg, dt).build(kin, v_des_body)
+
+
+class ClarabelData:
+    """Clarabel's (P values, q, A values, b) of a ``QpProblem`` in the fixed sparsity pattern.
+
+    The solver works on scaled variables y = qd / v_max (so every joint's box is about
+    [-1, 1]) and an objective divided by trace(H_y), which keeps its value of order one:
+    with the raw numbers (m/s, weights ~1e-3) the objective is ~1e-9 and Clarabel's absolute
+    gap tolerance would stop it far from the optimum.
+
+    Rows of A: 0-4 upper bounds (y <= u / v_max), 5-9 lower bounds (-y <= -l / v_max), 10-13
+    the cone (v_tip_max, J_tip diag(v_max) y). For column j the stored entries are rows j,
+    5+j, 11, 12, 13. The arrays are reused from cycle to cycle.
+    """
+
+    def __init__(self, v_max: np.ndarray) -> None:
+        self.v_max = np.asarray(v_max, dtype=float)
+        self._outer = np.outer(self.v_max, self.v_max)
+        self.A = np.empty((N, 5))
+        self.A[:, 0] = 1.0
+        self.A[:, 1] = -1.0
+        self.b = np.zeros(14)
+
+    def fill(self, problem: QpProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        H_y = problem.H * self._outer
+        scale = 1.0 / float(H_y.trace())
+        np.multiply(problem.J_tip, -self.v_max, out=self.A[:, 2:].T)
+        np.divide(problem.box[1], self.v_max, out=self.b[:5])
+        np.divide(problem.box[0], -self.v_max, out=self.b[5:10])
+        self.b[10] = problem.tip_speed_max
+        return H_y[_P_ROWS, _P_COLS] * scale, (problem.g * self.v_max) * -scale, self.A.ravel(), self.b
+
+    def joint_rates(self, y: list[float]) -> np.ndarray:
+        """Back from the solver's scaled variables to joint rates."""
+        return np.array(y) * self.v_max
+
+
+def problem_data(problem: QpProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Clarabel's (P values, q, A values, b) for ``problem`` (fresh arrays)."""
+    P, q, A, b = ClarabelData(problem.v_max).fill(problem)
+    return P, q, A.copy(), b.copy()
+
+
+def _pattern() -> tuple[sparse.csc_matrix, sparse.csc_matrix]:
+    P = sparse.csc_matrix((np.ones(len(_P_ROWS)), (_P_ROWS, _P_COLS)), shape=(N, N))
+    rows = np.concatenate([[j, N + j, 11, 12, 13] for j in range(N)])
+    cols = np.repeat(np.arange(N), 5)
+    A = sparse.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(14, N))
+    A.sort_indices()
+    return P, A
+
+
+def clarabel_settings() -> clarabel.DefaultSettings:
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False  # data updates are refused with presolve on
+    settings.input_sparse_dropzeros = False
+    settings.max_iter = 50
+    settings.tol_gap_abs = 1e-10  # the objective is scaled to order one (see ClarabelData)
+    settings.tol_gap_rel = 1e-10
+    settings.tol_feas = 1e-10
+    return settings
+
+
+def new_clarabel_solver(problem: QpProblem) -> clarabel.DefaultSolver:
+    """A Clarabel solver built for ``problem`` (and any later one of the same shape)."""
+    P, A = _pattern()
+    P_values, q, A_values, b = problem_data(problem)
+    P.data[:] = P_values
+    A.data[:] = A_values
+    cones = [clarabel.NonnegativeConeT(10), clarabel.SecondOrderConeT(4)]
+    return clarabel.DefaultSolver(P, q, A, b, cones, clarabel_settings())
+
+
+POLISH_SLACK = 1e-4  # scaled slack below which a bound is tried as active when polishing
+
+
+def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
+    lower, upper = problem.box
+    return bool((x >= lower).all() and (x <= upper).all()) and norm(problem.J_tip @ x) <= problem.tip_speed_max
+
+
+def polish(problem: QpProblem, q_dot: np.ndarray) -> np.ndarray:
+    """Refine an interior-point solution to the exact optimum of its active set.
+
+    An interior-point method stops a little inside the feasible set (about the square root
+    of its tolerance when the optimum touches a bound with a zero multiplier). As OSQP's
+    ``polish`` does, take the bounds the solution (nearly) sits on as equalities, solve the
+    reduced KKT system exactly, and keep the result if it is feasible and every multiplier
+    has the right sign; first try no bound at all, the unconstrained optimum, which is exact
+    when feasible (the problem is convex). Otherwise, or when the tip speed cone binds, the
+    solver's answer stands. Only solutions near a bound are polished.
+    """
+    v_max = problem.v_max
+    lower, upper = problem.box
+    H, g = problem.H, problem.g
+    at_upper = (upper - q_dot) <= POLISH_SLACK * v_max
+    at_lower = ~at_upper & ((q_dot - lower) <= POLISH_SLACK * v_max)
+    if not (at_upper.any() or at_lower.any()):
+        return q_dot  # far from every bound: the interior-point answer is already exact enough
+    candidates = (np.zeros(N, dtype=bool), at_upper | at_lower)
+    tol = 1e-12 * (1.0 + float(np.abs(g).max()))
+    for fixed in candidates:
+        x = np.where(at_upper & fixed, upper, np.where(at_lower & fixed, lower, 0.0))
+        free = ~fixed
+        if free.any():
+            rhs = g[free] - H[np.ix_(free, fixed)] @ x[fixed]
+            x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+        gradient = H @ x - g  # of 1/2 x^T H x - g^T x: KKT wants <= 0 at an upper bound, >= 0 at a lower
+        signs = bool((gradient[at_upper & fixed] <= tol).all() and (gradient[at_lower & fixed] >= -tol).all())
+        if signs and _acceptable(problem, x):
+            return x
+    return q_dot
+
+
+class ClarabelQp:
+    """The follower's optimizer: one Clarabel solver built once, its data updated per cycle."""
+
+    _OK = ("Solved", "AlmostSolved")
+
+    def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray) -> None:
+        self.joint_names = joint_names
+        self._solver: clarabel.DefaultSolver | None = None
+        self._data = ClarabelData(v_max)
+        self._tol = 1e-5 * v_max  # a joint rate this close to a bound has the bound active
+
+    def solve(self, problem: QpProblem) -> QpResult:
+        t0 = time.perf_counter()
+        if self._solver is None:
+            self._solver = new_clarabel_solver(problem)
+        else:
+            P_values, q, A_values, b = self._data.fill(problem)
+            self._solver.update(P=P_values, q=q, A=A_values, b=b)
+        solution = self._solver.solve()
+        status = str(solution.status)
+        ok = status in self._OK
+        x = solution.x
+        if ok and not math.isfinite(sum(x)):
+            ok, status = False, f"{status} (non-finite solution)"
+        q_dot = polish(problem, self._data.joint_rates(x)) if ok else np.zeros(N)
+        # Remove the solver's tolerance-sized violations: the limits hold exactly.
+        box = problem.box
+        q_dot = np.minimum(np.maximum(q_dot, box[0]), box[1])
+        tip_speed = norm(problem.J_tip @ q_dot)
+        if tip_speed > problem.tip_speed_max:
+            q_dot = q_dot * (problem.tip_speed_max / tip_speed)  # zero is in the box: stays feasible
+            tip_speed = problem.tip_speed_max
+        elapsed = time.perf_counter() - t0
+        return QpResult(
+            q_dot=q_dot,
+            ok=ok,
+            status=status,
+            active=self._active(q_dot, problem, tip_speed),
+            iterations=solution.iterations,
+            solve_time_s=elapsed,
+            tip_speed=tip_speed,
+        )
+
+    def _active(self, q_dot: np.ndarray, problem: QpProblem, tip_speed: float) -> tuple[str, ...]:
+        near = np.abs(problem.box - q_dot) <= self._tol
+        active = []
+        if near.any():
+            for i, name in enumerate(self.joint_names):
+                if near[1, i]:
+                    active.append(f"{name}.upper.{problem.bound_kind(i, 1)}")
+                elif near[0, i]:
+                    active.append(f"{name}.lower.{problem.bound_kind(i, 0)}")
+        if tip_speed >= problem.tip_speed_max * (1.0 - 1e-5):
+            active.append("tip_speed")
+        return tuple(active)

@@ -1,0 +1,5 @@
+import sys
+
+from sher_teleop.cli import main
+
+sys.exit(main())

@@ -1,0 +1,94 @@
+"""``sher-teleop simulate``: the follower on the simulated SHER, in virtual time.
+
+A scripted operator sweeps the tool laterally, which loads the sclera (the pivot is not
+kept at the trocar): in the teleoperation modes it sends increments that move the tip back
+and forth along spatial x; in the cooperative modes its hand pushes the handle back and
+forth along body x. The summary shows what the adaptive controller does to the sclera force.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+
+from common.config import Config
+from common.modes import Mode
+from sher_teleop.inprocess import InProcessRig
+from sim.scripted import ScriptedLeader
+
+SWEEP_SPEED_M_S = 0.002  # teleoperation sweep speed of the tip
+SWEEP_AMPLITUDE_M = 0.003
+PUSH_N = 1.0  # cooperative hand force
+PUSH_PERIOD_S = 4.0
+
+
+def _triangle(t: float) -> float:
+    """0 -> +A -> 0 -> -A -> 0 ... at the sweep speed."""
+    period = 4.0 * SWEEP_AMPLITUDE_M / SWEEP_SPEED_M_S
+    phase = (t % period) / period
+    return SWEEP_AMPLITUDE_M * (4 * phase if phase < 0.25 else 2 - 4 * phase if phase < 0.75 else 4 * phase - 4)
+
+
+def _hand(t: float, world) -> np.ndarray:
+    sign = 1.0 if (t % PUSH_PERIOD_S) < PUSH_PERIOD_S / 2 else -1.0
+    return np.array([sign * PUSH_N, 0, 0, 0, 0, 0])
+
+
+def run(config: Config, mode: Mode, duration_s: float, progress: bool = True) -> dict:
+    """Run the scenario for ``duration_s`` simulated seconds and return the summary."""
+    rig = InProcessRig(config, mode, hand=None if mode.is_teleoperation else _hand)
+    leader = ScriptedLeader(lambda t: np.array([_triangle(t), 0.0, 0.0]), engage_at=0.01)
+    n = int(round(duration_s / rig.dt))
+    step = max(n // 20, 1)
+    for k in range(n):
+        t = rig.world.t
+        if mode.is_teleoperation:
+            rig.cycle(leader.sample(t))
+        else:
+            rig.cycle(pedal=t >= 0.01)
+        if progress and (k % step == 0 or k == n - 1):
+            print(f"\rsimulating {mode}: {100 * (k + 1) / n:5.1f} %", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    a = rig.trace.arrays()
+    fs = np.linalg.norm(a["fs_body"], axis=1)
+    activations = sum(1 for _, e in rig.trace.events if e.startswith("adaptive") and " on " in e)
+    active = np.array([x or y for x, y in a["adaptive_active"]])
+    tip_path = float(np.sum(np.linalg.norm(np.diff(a["tip"], axis=0), axis=1)))
+    solve = a["qp_solve_s"][np.isfinite(a["qp_solve_s"])]
+    return {
+        "mode": str(mode),
+        "duration_s": duration_s,
+        "cycles": n,
+        "final_state": a["state"][-1],
+        "max_fs_mN": 1e3 * float(fs.max()),
+        "mean_fs_mN": 1e3 * float(fs.mean()),
+        "pct_time_above_120mN": 100.0 * float((fs > config.control.adaptive.safety_N).mean()),
+        "pct_time_adaptive_active": 100.0 * float(active.mean()),
+        "tip_path_mm": 1e3 * tip_path,
+        "compliance_estimate_m_per_N": [float(x) for x in a["compliance"][-1]],
+        "true_compliance_m_per_N": 1.0 / config.sim.eye.sclera_stiffness_N_m,
+        "qp_solve_p50_us": 1e6 * float(np.median(solve)) if solve.size else math.nan,
+        "rejected": dict(rig.core.rejected),
+        "adaptive_activations": activations,
+    }
+
+
+def format_summary(summary: dict) -> str:
+    lines = [
+        f"mode                      {summary['mode']}",
+        f"simulated                 {summary['duration_s']:.1f} s ({summary['cycles']} cycles),"
+        f" final state {summary['final_state']}",
+        f"sclera force max / mean   {summary['max_fs_mN']:.1f} / {summary['mean_fs_mN']:.1f} mN",
+        f"time above 120 mN         {summary['pct_time_above_120mN']:.1f} %",
+        f"adaptive control active   {summary['pct_time_adaptive_active']:.1f} % of the time",
+        f"tip path length           {summary['tip_path_mm']:.2f} mm",
+        "compliance estimate x, y  "
+        + ", ".join(f"{1e3 * c:.2f}" for c in summary["compliance_estimate_m_per_N"])
+        + f" mm/N (true {1e3 * summary['true_compliance_m_per_N']:.2f})",
+        f"adaptive activations      {summary['adaptive_activations']}",
+        f"QP solve p50              {summary['qp_solve_p50_us']:.0f} us",
+    ]
+    return "\n".join(lines)

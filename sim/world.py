@@ -1,0 +1,80 @@
+"""The simulated world behind the follower's backend interfaces.
+
+One object plays the robot (``RobotBackend``), the FBG tool (``FbgBackend``) and the handle
+force sensor (``HandleSensorBackend``), on its own virtual clock advanced by ``advance``.
+It starts with the tool inserted through the trocar (``common.phantom.place_eye``): pivot at
+the trocar, zero sclera force. A ``hand`` callable gives the operator's wrench on the
+handle (cooperative modes); without one the hand is off the handle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from common.config import SimConfig
+from common.kinematics import Kinematics, SherModel
+from common.phantom import place_eye
+from follower.interfaces import FbgReading, JointReading, WrenchReading
+from sim.eye import Contact, tool_contact
+from sim.robot import SimRobot
+from sim.sensors import FbgTool, HandleSensor
+
+HandInput = Callable[[float, "SimWorld"], np.ndarray]  # (t, world) -> wrench (6,) at and in {B}
+
+
+class SimWorld:
+    def __init__(self, cfg: SimConfig, model: SherModel | None = None, hand: HandInput | None = None) -> None:
+        self.cfg = cfg
+        self.model = model if model is not None else SherModel()
+        self._data_model = SherModel(self.model.urdf_path)  # own Pinocchio data: never shares the core's
+        self.geometry, self.q_start = place_eye(self.model, cfg.eye, cfg.start)
+        rng = np.random.default_rng(cfg.seed)
+        self.robot = SimRobot(self.model.limits, cfg.robot, self.q_start)
+        self.fbg_tool = FbgTool(cfg.fbg, rng)
+        self.handle_sensor = HandleSensor(cfg.handle, rng)
+        self.hand = hand
+        self._cache: tuple[float, Kinematics, Contact] | None = None
+
+    @property
+    def t(self) -> float:
+        return self.robot.t
+
+    def truth(self) -> tuple[Kinematics, Contact]:
+        """True pose and contact forces now (cached per time step)."""
+        if self._cache is None or self._cache[0] != self.robot.t:
+            kin = self._data_model.kinematics(self.robot.q.copy())
+            eye = self.cfg.eye
+            contact = tool_contact(
+                self.geometry,
+                kin.p_spatial_tip,
+                kin.tool_axis_spatial,
+                eye.sclera_stiffness_N_m,
+                eye.retina_stiffness_N_m,
+            )
+            self._cache = (self.robot.t, kin, contact)
+        return self._cache[1], self._cache[2]
+
+    # RobotBackend
+    def read_joints(self) -> JointReading:
+        return self.robot.read_joints()
+
+    def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
+        return self.robot.command_joint_velocity(q_dot)
+
+    # FbgBackend
+    def read_fbg(self) -> FbgReading:
+        kin, contact = self.truth()
+        return self.fbg_tool.measure(self.t, contact, kin.R_spatial_body)
+
+    # HandleSensorBackend
+    def read_wrench(self) -> WrenchReading:
+        kin, contact = self.truth()
+        hand = np.zeros(6) if self.hand is None else np.asarray(self.hand(self.t, self), dtype=float)
+        return self.handle_sensor.measure(
+            self.t, contact, kin.R_spatial_body, kin.p_spatial_body, kin.p_spatial_tip, hand
+        )
+
+    def advance(self, dt: float) -> None:
+        self.robot.advance(dt)

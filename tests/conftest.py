@@ -1,0 +1,29 @@
+"""Shared fixtures. Everything runs in virtual time: no sleeps, no wall clock."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+settings.register_profile("ci", deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(scope="session")
+def model():
+    from common.kinematics import SherModel
+
+    return SherModel()
+
+
+@pytest.fixture(scope="session")
+def config():
+    from common.config import load_config
+
+    return load_config()

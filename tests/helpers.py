@@ -1,0 +1,41 @@
+"""Small builders shared by the tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import load_config
+from common.modes import Mode
+from sher_teleop.inprocess import InProcessRig
+from sim.scripted import ScriptedLeader
+
+
+def rig(mode: Mode, *overrides: str, hand=None, model=None) -> InProcessRig:
+    return InProcessRig(load_config(list(overrides)), mode, hand=hand, model=model)
+
+
+def line(total_m: np.ndarray, duration_s: float):
+    """Cumulative displacement growing linearly to ``total_m`` over ``duration_s``."""
+    total = np.asarray(total_m, dtype=float)
+    return lambda t: total * min(t / duration_s, 1.0)
+
+
+def run_leader(r: InProcessRig, leader: ScriptedLeader, seconds: float, deliver=None):
+    """Run ``seconds`` with the leader's samples; ``deliver(k, sample)`` may drop/alter them."""
+    outs = []
+    for k in range(int(round(seconds / r.dt))):
+        s = leader.sample(r.world.t)
+        if deliver is not None and s is not None:
+            s = deliver(k, s)
+        outs.append(r.cycle(s))
+    return outs
+
+
+def tip(r: InProcessRig) -> np.ndarray:
+    kin, _ = r.world.truth()
+    return kin.p_spatial_tip.copy()
+
+
+def sclera_force_norm(r: InProcessRig) -> float:
+    kin, contact = r.world.truth()
+    return float(np.linalg.norm(contact.fs_spatial))

@@ -1,0 +1,71 @@
+"""The command line: --help everywhere, overrides, clear errors, the simulate job."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sher_teleop.cli import build_parser, main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def subcommands(parser):
+    for action in parser._subparsers._group_actions:
+        yield from action.choices.items()
+
+
+def test_every_subcommand_has_help(capsys):
+    parser = build_parser()
+    names = []
+    for name, _ in subcommands(parser):
+        names.append(name)
+        with pytest.raises(SystemExit) as info:
+            main([name, "--help"] if name != "bench" else [name, "cycle", "--help"])
+        assert info.value.code == 0
+        out = capsys.readouterr().out
+        assert "--set" in out and "--config" in out
+    assert {"simulate", "config", "bench"} <= set(names)
+
+
+def test_simulate_prints_a_json_summary(capsys):
+    assert main(["simulate", "--mode", "adaptive-teleoperation", "--duration", "1.5", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["mode"] == "adaptive-teleoperation"
+    assert summary["cycles"] == 1500
+    assert summary["max_fs_mN"] > 0
+
+
+def test_config_applies_overrides(capsys):
+    assert main(["config", "--set", "sim.eye.sclera_stiffness_N_m=300"]) == 0
+    assert json.loads(capsys.readouterr().out)["sim"]["eye"]["sclera_stiffness_N_m"] == 300.0
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["config", "--set", "sim.eye.nope=1"], "unknown configuration key"),
+        (["config", "--config", "/nonexistent.json5"], "does not exist"),
+        (["simulate", "--duration", "-1"], "--duration"),
+    ],
+)
+def test_errors_are_one_clear_sentence_and_exit_2(capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_invalid_zenoh_config_is_reported(tmp_path, capsys):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 42 ")
+    assert main(["config", "--config", str(bad)]) == 2
+    assert "is not valid" in capsys.readouterr().err
+
+
+def test_console_script_runs_as_a_module():
+    out = subprocess.run([sys.executable, "-m", "sher_teleop", "--version"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "sher-teleop" in out.stdout

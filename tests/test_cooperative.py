@@ -1,0 +1,48 @@
+"""Cooperative modes: admittance with a noise deadband, engaged by the pedal."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.modes import Mode
+from follower.admittance import soft_deadband
+from sim.scripted import constant_push
+from tests.helpers import rig, tip
+
+
+def run(r, seconds, pedal=True):
+    for _ in range(int(seconds / r.dt)):
+        r.cycle(pedal=pedal)
+
+
+def test_zero_handle_force_gives_no_motion_beyond_one_micrometre_per_second():
+    for mode in (Mode.COOPERATIVE, Mode.ADAPTIVE_COOPERATIVE):
+        r = rig(mode)
+        run(r, 0.2)  # engaged, hand off the handle: only sensor noise
+        a = r.trace.arrays()
+        assert a["state"][-1] == "following"
+        speeds = np.linalg.norm(np.diff(a["tip"], axis=0), axis=1) / r.dt
+        assert speeds.max() < 1e-6, speeds.max()
+        assert np.abs(a["q_dot_cmd"]).max() == 0.0
+
+
+def test_a_push_moves_the_handle_along_the_push_and_the_pedal_is_needed():
+    r = rig(Mode.COOPERATIVE, hand=constant_push([0.2, 0, 0, 0, 0, 0]))
+    start = tip(r)
+    run(r, 0.5, pedal=False)
+    assert np.linalg.norm(tip(r) - start) < 1e-9  # nothing moves without the pedal
+    run(r, 0.5, pedal=True)
+    kin, _ = r.world.truth()
+    moved_body = kin.R_spatial_body.T @ (tip(r) - start)
+    assert moved_body[0] > 2e-4  # along +x_B
+    run(r, 0.3, pedal=False)
+    assert r.core.state.value == "hold"
+    before = tip(r)
+    run(r, 0.3, pedal=False)
+    assert np.linalg.norm(tip(r) - before) < 1e-7
+
+
+def test_soft_deadband_is_zero_inside_and_continuous_outside():
+    x = np.array([-0.5, -0.01, 0.0, 0.005, 0.02, 1.0])
+    out = soft_deadband(x, np.full(6, 0.01))
+    assert np.allclose(out, [-0.49, 0.0, 0.0, 0.0, 0.01, 0.99])

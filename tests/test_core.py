@@ -1,0 +1,184 @@
+"""The follower core's safety behaviour: bad inputs, watchdog, engage rules, modes, faults."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from common.modes import Mode
+from follower.core import CycleInput
+from follower.interfaces import FbgReading, JointReading, WrenchReading
+from sim.scripted import ScriptedLeader
+from tests.helpers import line, rig, run_leader, tip
+
+MOVING = line(np.array([5e-3, 0.0, 0.0]), 2.0)  # 2.5 mm/s along spatial x
+
+
+def engaged_rig(mode=Mode.TELEOPERATION, *overrides):
+    r = rig(mode, *overrides)
+    leader = ScriptedLeader(MOVING, engage_at=0.0)
+    run_leader(r, leader, 0.2)
+    assert r.core.state.value == "following"
+    return r, leader
+
+
+def readings(r):
+    w = r.world
+    return w.read_joints(), w.read_fbg(), w.read_wrench()
+
+
+BAD_INPUTS = {
+    "joints q NaN": lambda j, f, h: (replace(j, q=np.array([np.nan, 0, 0, 0, 0.0])), f, h),
+    "joints q inf": lambda j, f, h: (replace(j, q=np.array([0, np.inf, 0, 0, 0.0])), f, h),
+    "joints q beyond the stops": lambda j, f, h: (replace(j, q=np.array([0.2, 0, 0, 0, 0.0])), f, h),
+    "joints wrong shape": lambda j, f, h: (replace(j, q=np.zeros(4)), f, h),
+    "joints as a list": lambda j, f, h: (replace(j, q=[0.0] * 5), f, h),
+    "joints time NaN": lambda j, f, h: (replace(j, t=math.nan), f, h),
+    "fbg NaN": lambda j, f, h: (j, replace(f, fs_body=np.array([np.nan, 0.0])), h),
+    "fbg huge": lambda j, f, h: (j, replace(f, fs_body=np.array([1e9, 0.0])), h),
+    "fbg depth inf": lambda j, f, h: (j, replace(f, depth=math.inf), h),
+    "fbg tip force string": lambda j, f, h: (j, replace(f, ftip="0.1"), h),
+}
+
+
+@pytest.mark.parametrize("mode", [Mode.ADAPTIVE_TELEOPERATION, Mode.ADAPTIVE_COOPERATIVE])
+@pytest.mark.parametrize("name", sorted(BAD_INPUTS))
+def test_bad_sensor_input_is_refused_clearly_and_never_reaches_the_robot(mode, name):
+    r = rig(mode)
+    if mode.is_teleoperation:
+        r, _ = engaged_rig(mode)
+    else:
+        for _ in range(50):
+            r.cycle(pedal=True)
+    j, f, h = BAD_INPUTS[name](*readings(r))
+    out = r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=h, servo=tuple(r._newest.values()), pedal=True))
+    assert np.array_equal(out.q_dot, np.zeros(5))
+    assert any(e.startswith("rejected ") for e in out.events), out.events
+    reason = next(e for e in out.events if e.startswith("rejected "))
+    assert len(reason) > 25 and ("'" in reason or "timestamp" in reason)  # names the field
+    assert sum(r.core.rejected.values()) >= 1
+
+
+def test_bad_handle_wrench_stops_cooperative_motion_and_is_counted():
+    r = rig(Mode.COOPERATIVE)
+    for _ in range(10):
+        r.cycle(pedal=True)
+    j, f, h = readings(r)
+    bad = replace(h, wrench_body=np.array([np.nan, 0, 0, 0, 0, 0.0]))
+    out = r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=bad, pedal=True))
+    assert np.array_equal(out.q_dot, np.zeros(5)) and r.core.rejected["handle"] == 1
+
+
+def test_a_run_of_bad_readings_faults_and_only_a_reset_clears_it():
+    r, leader = engaged_rig()
+    n = r.config.control.sensor_fault_cycles
+    for _ in range(n):
+        j, f, h = readings(r)
+        out = r.core.step(CycleInput(t=r.world.t, joints=replace(j, q=np.full(5, np.nan)), fbg=f, handle=h))
+        r.world.advance(r.dt)
+    assert out.state.value == "fault"
+    # good data again, the leader re-engages: still faulted, nothing moves
+    leader.epoch += 1
+    leader.engage_at = r.world.t
+    outs = run_leader(r, leader, 0.1)
+    assert all(o.state.value == "fault" and not o.q_dot.any() for o in outs)
+    assert r.core.request_mode(Mode.COOPERATIVE)[0] is False
+    assert r.core.reset_fault() and r.core.state.value == "idle"
+
+
+def test_invalid_leader_samples_cannot_even_be_built():
+    from common.errors import InvalidInput
+    from common.messages import ServoCr
+
+    with pytest.raises(InvalidInput, match="non-finite"):
+        ServoCr("x", 1, 1, 10, 0, True, 1.0, (0, 0, 0), (0, 0, 0), (math.nan, 0, 0), (0, 0, 0))
+
+
+def test_watchdog_stops_user_motion_within_one_cycle_and_resume_needs_a_new_epoch():
+    r, leader = engaged_rig()
+    timeout = r.config.control.watchdog_ms * 1e-3
+    last_rx = r.world.t - r.dt  # the last cycle received a sample
+    outs = [r.cycle(None) for _ in range(int(1.5 * timeout / r.dt))]
+    first_hold = next(i for i, o in enumerate(outs) if o.state.value == "hold")
+    assert outs[first_hold].t - last_rx <= timeout + 2 * r.dt
+    assert not outs[first_hold].q_dot.any()
+    held = tip(r)
+    # the same epoch comes back (a frozen leader resuming): no motion
+    run_leader(r, leader, 0.3)
+    assert r.core.state.value == "hold"
+    assert np.linalg.norm(tip(r) - held) < 1e-8
+    # a new engage (new epoch) follows only what happens after it
+    fresh = ScriptedLeader(MOVING, engage_at=r.world.t, epoch=leader.epoch + 1)
+    start = tip(r)
+    run_leader(r, fresh, 0.4)
+    assert r.core.state.value == "following"
+    moved = tip(r) - start
+    # 0.4 s at 2.5 mm/s = 1 mm commanded; what moved is bounded by the tip speed limit
+    assert np.linalg.norm(moved) <= r.config.qp.tip_speed_max_m_s * 0.4 + 1e-6
+    assert moved[0] > 0.5e-3
+
+
+def test_an_epoch_already_running_when_first_seen_is_not_engaged():
+    r = rig(Mode.TELEOPERATION)
+    leader = ScriptedLeader(MOVING, engage_at=0.0)
+    for _ in range(200):  # the leader has been engaged for 200 ms before the follower hears it
+        r.cycle(None)
+    start = tip(r)
+    run_leader(r, leader, 0.2)
+    assert r.core.state.value == "idle"
+    assert r.core.rejected["stale_engage"] == 1
+    assert np.linalg.norm(tip(r) - start) < 1e-9
+
+
+def test_a_second_leader_is_refused_while_the_first_is_engaged():
+    r, first = engaged_rig()
+    intruder = ScriptedLeader(line(np.array([0.0, 5e-3, 0.0]), 1.0), engage_at=r.world.t, leader_id="other", epoch=99)
+    for _ in range(100):
+        t = r.world.t
+        s1, s2 = first.sample(t), intruder.sample(t)
+        r.receive(s1)
+        out = r.cycle(s2)  # the intruder's sample is the newest in the ring
+    assert r.core.leader == "scripted"
+    assert r.core.rejected["foreign_leader"] >= 50
+    refusals = [e for _, e in r.trace.events if "refused leader 'other'" in e]
+    assert len(refusals) == 1  # reported once, counted every time
+    assert out.state.value == "following"
+
+
+def test_mode_change_is_refused_while_engaged_and_taken_in_hold():
+    r, _ = engaged_rig()
+    ok, reason = r.core.request_mode(Mode.COOPERATIVE)
+    assert not ok and "release" in reason
+    for _ in range(100):
+        r.cycle(None)  # watchdog -> hold
+    ok, _ = r.core.request_mode(Mode.ADAPTIVE_TELEOPERATION)
+    assert ok and r.core.mode == Mode.ADAPTIVE_TELEOPERATION and r.core.state.value == "idle"
+
+
+def test_adaptive_relief_keeps_running_in_hold_and_nothing_moves_in_idle():
+    r = rig(Mode.ADAPTIVE_TELEOPERATION, "sim.eye.sclera_stiffness_N_m=200")
+    leader = ScriptedLeader(lambda t: np.array([4e-3 * t, 0.0, 0.0]), engage_at=0.0)
+    outs = run_leader(r, leader, 0.6)
+    assert any(o.adaptive and any(o.adaptive.active) for o in outs)
+    # the leader vanishes mid-push: hold, but the sclera is still relieved
+    outs = [r.cycle(None) for _ in range(1500)]
+    assert outs[-1].state.value == "hold"
+    assert any(o.q_dot.any() for o in outs if o.state.value == "hold")
+    fs = np.linalg.norm(r.trace.arrays()["fs_body"][-500:], axis=1)
+    assert fs.max() < 0.120
+    # a fresh core in idle never moves, whatever the sclera force
+    idle = rig(Mode.ADAPTIVE_COOPERATIVE)
+    idle.world.robot.q[0] += 1e-3  # push the shaft sideways: about 200 mN on the sclera
+    outs = [idle.cycle(pedal=False) for _ in range(200)]
+    assert all(o.state.value == "idle" and not o.q_dot.any() for o in outs)
+
+
+def test_clean_readings_are_passed_through_unchanged(model, config):
+    r = rig(Mode.TELEOPERATION)
+    j, f, h = readings(r)
+    out = r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=h))
+    assert out.fbg is f and out.handle is h and out.events == ()
+    assert isinstance(j, JointReading) and isinstance(f, FbgReading) and isinstance(h, WrenchReading)

@@ -1,0 +1,104 @@
+"""The mid-level optimizer: limits hold for any desired twist; without active limits it is
+the damped weighted least-squares solution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from common.kinematics import JOINT_NAMES
+from follower.qp import ClarabelQp, QpBuilder, twist_weights
+
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def qp(model):
+    return ClarabelQp(JOINT_NAMES, model.limits.velocity)
+
+
+@pytest.fixture(scope="module")
+def builder(model, config):
+    return QpBuilder(model.limits, config.qp, DT)
+
+
+def magnitude():
+    """Anything from 1e-12 to 1e6, either sign, or exactly zero."""
+    return st.one_of(
+        st.just(0.0),
+        st.builds(lambda s, e: s * 10.0**e, st.sampled_from([-1.0, 1.0]), st.floats(-12, 6)),
+    )
+
+
+twists = st.lists(magnitude(), min_size=6, max_size=6).map(np.array)
+fractions = st.lists(st.floats(-1.02, 1.02), min_size=5, max_size=5).map(np.array)
+
+
+def configuration(model, fraction):
+    """Joint positions across the range; |fraction| > 1 is slightly beyond a soft limit."""
+    mid = (model.limits.upper + model.limits.lower) / 2
+    half = (model.limits.upper - model.limits.lower) / 2
+    return mid + fraction * half
+
+
+@given(v=twists, fraction=fractions)
+def test_applied_joint_rates_respect_every_limit(model, config, qp, builder, v, fraction):
+    q = configuration(model, fraction)
+    kin = model.kinematics(q)
+    problem = builder.build(kin, v)
+    result = qp.solve(problem)
+    assert result.ok, result.status
+    lim = model.limits
+    qd = result.q_dot
+    assert np.isfinite(qd).all()
+    assert (np.abs(qd) <= lim.velocity * (1 + 1e-12)).all()
+    assert np.linalg.norm(kin.J_tip_linear_spatial @ qd) <= config.qp.tip_speed_max_m_s * (1 + 1e-9)
+    horizon = DT + config.qp.lag_allowance_s
+    after = q + qd * horizon
+    inside = (q >= lim.lower) & (q <= lim.upper)
+    # a joint inside its limits stays inside over the horizon ...
+    assert (after[inside] >= lim.lower[inside] - 1e-12).all() and (after[inside] <= lim.upper[inside] + 1e-12).all()
+    # ... and one beyond a limit never moves further out
+    assert (qd[q > lim.upper] <= 0).all() and (qd[q < lim.lower] >= 0).all()
+
+
+@given(v=twists, fraction=fractions)
+def test_without_active_limits_the_solution_is_damped_weighted_least_squares(model, config, qp, builder, v, fraction):
+    q = configuration(model, fraction)
+    kin = model.kinematics(q)
+    result = qp.solve(builder.build(kin, v))
+    if result.active:
+        return
+    J, w = kin.J_body, twist_weights(config.qp)
+    closed = np.linalg.solve(J.T @ np.diag(w) @ J + config.qp.damping * np.eye(5), J.T @ np.diag(w) @ v)
+    assert np.abs(result.q_dot - closed).max() <= 1e-6
+
+
+def test_roll_alone_asks_for_nothing(model, qp, builder):
+    kin = model.kinematics(np.zeros(5))
+    result = qp.solve(builder.build(kin, np.array([0, 0, 0, 0, 0, 1e3])))
+    assert np.abs(result.q_dot).max() < 1e-9 and result.active == ()
+
+
+def test_active_limits_are_reported_by_name(model, config, qp, builder):
+    kin = model.kinematics(np.zeros(5))
+    fast = qp.solve(builder.build(kin, np.array([1.0, 0, 0, 0, 0, 0])))  # 1 m/s along x_B
+    assert "tip_speed" in fast.active
+    assert fast.tip_speed == pytest.approx(config.qp.tip_speed_max_m_s)
+    q = model.limits.upper.copy()
+    q[3:] = 0.0  # stages at their upper limits
+    at_limit = qp.solve(builder.build(model.kinematics(q), np.array([1e-3, 0, 0, 0, 0, 0])))
+    assert "x.upper.position" in at_limit.active
+    assert at_limit.q_dot[0] <= 0.0
+
+
+def test_the_problem_of_a_cycle_can_be_inspected_and_replayed(model, qp, builder):
+    kin = model.kinematics(np.array([0.01, -0.02, 0.0, 0.3, -0.2]))
+    problem = builder.build(kin, np.array([1e-3, -5e-4, 2e-4, 0.01, 0.0, 0.0]))
+    first = qp.solve(problem)
+    again = ClarabelQp(JOINT_NAMES, model.limits.velocity).solve(problem)
+    assert np.allclose(first.q_dot, again.q_dot, atol=1e-10)
+    if not first.active:
+        assert np.allclose(first.q_dot, problem.unconstrained_solution(), atol=1e-6)
