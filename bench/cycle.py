@@ -17,7 +17,7 @@ import numpy as np
 from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
-from follower.qp import build_problem, new_clarabel_solver, problem_data
+from follower.qp import build_problem, new_clarabel_solver
 from sher_teleop.inprocess import InProcessRig
 from sher_teleop.simulate import _triangle
 from sim.scripted import ScriptedLeader
@@ -28,6 +28,7 @@ def main(config: Config, cycles: int) -> dict:
     leader = ScriptedLeader(lambda t: np.array([_triangle(t), 0.0, 0.0]), engage_at=0.0)
     world, core = rig.world, rig.core
     bare = None
+    data = None
     ours, base = [], []
     newest = None
     for _ in range(cycles):
@@ -46,9 +47,10 @@ def main(config: Config, cycles: int) -> dict:
         t1 = time.perf_counter()
         if out.qp is not None:
             problem = build_problem(out.kin, out.v_des_body, rig.model.limits, config.qp, rig.dt)
-            P, q, A, b = problem_data(problem)
+            data = data or core._qp._data
+            P, q, A, b = data.fill(problem)  # the very numbers our solver was given
             if bare is None:
-                bare = new_clarabel_solver(problem)
+                bare = new_clarabel_solver(P, q, A, b)
             t2 = time.perf_counter()
             bare.update(P=P, q=q, A=A, b=b)
             bare.solve()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -33,9 +34,8 @@ class JointLimits:
     prismatic: np.ndarray  # bool per joint
 
 
-@dataclass(frozen=True, slots=True)
-class Kinematics:
-    """What one control cycle needs from the model at a configuration q."""
+class Kinematics(NamedTuple):
+    """What one control cycle needs from the model at a configuration q (immutable)."""
 
     q: np.ndarray
     R_spatial_body: np.ndarray  # 3x3, orientation of {B} (and {T}) in {S}

@@ -18,22 +18,21 @@ cases only after ``min_active_s``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from common.config import AdaptiveConfig
 
 
-@dataclass(frozen=True, slots=True)
-class AdaptiveOutput:
+class AdaptiveOutput(NamedTuple):
     """One cycle of the adaptive controller, for both axes (x, y of {B})."""
 
     active: tuple[bool, bool]
-    velocity_body_xy: np.ndarray  # (2,) m/s, valid where active
-    f_des: np.ndarray  # (2,) N, desired sclera force (0 where inactive)
-    f_des_dot: np.ndarray  # (2,) N/s
-    compliance: np.ndarray  # (2,) m/N, current estimate alpha
+    velocity_body_xy: tuple[float, float]  # m/s, lateral velocity of the shaft at the sclera, where active
+    f_des: tuple[float, float]  # N, desired sclera force (0 where inactive)
+    f_des_dot: tuple[float, float]  # N/s
+    compliance: tuple[float, float]  # m/N, current estimate alpha
 
 
 def desired_force(t_since: float, sign: float, cfg: AdaptiveConfig) -> tuple[float, float]:
@@ -49,7 +48,7 @@ class AdaptiveScleraForce:
 
     def __init__(self, cfg: AdaptiveConfig) -> None:
         self.cfg = cfg
-        self.compliance = np.full(2, cfg.compliance_initial_m_per_N)
+        self.compliance = [cfg.compliance_initial_m_per_N] * 2
         self.active = [False, False]
         self._t_on = [0.0, 0.0]
         self._sign = [0.0, 0.0]
@@ -58,19 +57,21 @@ class AdaptiveScleraForce:
         """Forget activations (mode change); the compliance estimate is kept."""
         self.active = [False, False]
 
-    def step(self, t: float, dt: float, fs_body: np.ndarray, intent_body_xy: np.ndarray) -> AdaptiveOutput:
-        """Advance one cycle with the measured sclera force and the user's own x/y velocity."""
+    def step(self, t: float, dt: float, fs_body: np.ndarray, intent_body_xy: tuple[float, float]) -> AdaptiveOutput:
+        """Advance one cycle with the measured sclera force (N, x and y of {B}) and the user's
+        own lateral velocity of the shaft at the sclera (m/s)."""
         cfg = self.cfg
-        velocity = np.zeros(2)
-        f_des = np.zeros(2)
-        f_des_dot = np.zeros(2)
+        velocity = [0.0, 0.0]
+        f_des = [0.0, 0.0]
+        f_des_dot = [0.0, 0.0]
+        forces = fs_body.tolist()
         for i in (0, 1):
-            force = float(fs_body[i])
+            force = forces[i]
             if self.active[i]:
                 sign = self._sign[i]
                 settled = t - self._t_on[i] >= cfg.min_active_s
                 relaxed = abs(force) < cfg.release_N
-                leaving = sign * float(intent_body_xy[i]) < -cfg.release_intent_m_s and abs(force) < cfg.activation_N
+                leaving = sign * intent_body_xy[i] < -cfg.release_intent_m_s and abs(force) < cfg.activation_N
                 if settled and (relaxed or leaving):
                     self.active[i] = False
             elif abs(force) > cfg.activation_N:
@@ -82,14 +83,15 @@ class AdaptiveScleraForce:
             fd, fd_dot = desired_force(t - self._t_on[i], self._sign[i], cfg)
             error = force - fd
             alpha = self.compliance[i] - cfg.adaptation_gain * fd_dot * error * dt
-            self.compliance[i] = min(max(alpha, cfg.compliance_min_m_per_N), cfg.compliance_max_m_per_N)
-            velocity[i] = self.compliance[i] * fd_dot - cfg.force_gain_m_s_per_N * error
+            alpha = min(max(alpha, cfg.compliance_min_m_per_N), cfg.compliance_max_m_per_N)
+            self.compliance[i] = alpha
+            velocity[i] = alpha * fd_dot - cfg.force_gain_m_s_per_N * error
             f_des[i] = fd
             f_des_dot[i] = fd_dot
         return AdaptiveOutput(
             active=(self.active[0], self.active[1]),
-            velocity_body_xy=velocity,
-            f_des=f_des,
-            f_des_dot=f_des_dot,
-            compliance=self.compliance.copy(),
+            velocity_body_xy=(velocity[0], velocity[1]),
+            f_des=(f_des[0], f_des[1]),
+            f_des_dot=(f_des_dot[0], f_des_dot[1]),
+            compliance=(self.compliance[0], self.compliance[1]),
         )

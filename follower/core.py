@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,7 +23,6 @@ from common.errors import InvalidInput
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.messages import ServoCr
 from common.modes import Mode
-from common.vec import cross3
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
@@ -52,8 +52,7 @@ class CycleInput:
     pedal: bool = False  # operator-present pedal of the cooperative modes
 
 
-@dataclass(frozen=True, slots=True)
-class CycleOutput:
+class CycleOutput(NamedTuple):
     """What the cycle decided: the command, and everything worth publishing about it."""
 
     t: float
@@ -67,7 +66,7 @@ class CycleOutput:
     handle: WrenchReading | None
     adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
     qp: QpResult | None  # None when nothing was asked (zero twist)
-    events: tuple[str, ...] = field(default=())
+    events: tuple[str, ...] = ()
 
 
 class FollowerCore:
@@ -88,7 +87,11 @@ class FollowerCore:
         self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
         self._qp_builder = QpBuilder(model.limits, config.qp, self.dt)
         self._checks = ReadingChecks(model.limits)
-        self._v_max_tol = model.limits.velocity * (1 + 1e-9)
+        self._v_max_tol = (model.limits.velocity * (1 + 1e-9)).tolist()
+        control = config.control
+        self._watchdog_s = control.watchdog_ms * 1e-3
+        self._engage_window_s = control.teleoperation.engage_window_ms * 1e-3
+        self._fbg_stale_s = control.fbg_stale_ms * 1e-3
         self._last_epoch = -1  # newest epoch ever engaged: a new engage needs a newer one
         self._last_seen: dict[str, tuple[int, int]] = {}  # leader -> (epoch, seq) of its newest sample
         self._refused: str | None = None  # the leader last told it is refused
@@ -127,6 +130,7 @@ class FollowerCore:
     def step(self, inp: CycleInput) -> CycleOutput:
         events: list[str] = []
         mode = self.mode
+        tele = mode.is_teleoperation
         t = inp.t
 
         joints, fbg, handle, bad = self._checked_readings(inp, events)
@@ -138,36 +142,40 @@ class FollowerCore:
         self._bad_cycles = 0
 
         kin = self.model.kinematics(joints.q)
-        if handle is not None and not mode.is_teleoperation:
+        if handle is not None and not tele:
             self._admittance.update(handle.wrench_body)
-        if mode.is_teleoperation:
+        if tele:
             self._leader_events(inp, kin, events)
         else:
             self._pedal_events(inp, handle, events)
 
         v_user = np.zeros(6)
         if self.state == State.FOLLOWING:
-            v_user = self._tracker.twist(kin, t) if mode.is_teleoperation else self._admittance.twist()
+            v_user = self._tracker.twist(kin, t) if tele else self._admittance.twist()
         v_des = v_user
         adaptive = None
         if mode.is_adaptive and self.state in (State.FOLLOWING, State.HOLD):
             # The adaptive law acts on the lateral velocity of the shaft where it meets the
-            # sclera (body axes), which is what changes F_s; the user's rotation is kept.
-            lever = self._sclera_lever(fbg.depth)
-            v_sclera = v_user[:3] + cross3(v_user[3:], lever)
+            # sclera, which is what changes F_s; the user's rotation is kept. With the shaft
+            # point at (0, 0, -c) in {B}: v_sclera = v + w x (0, 0, -c), whose x, y parts are
+            # (v_x - c w_y, v_y + c w_x).
+            length = self.model.tool_length
+            c = length - min(max(fbg.depth, 0.0), length)
+            vx, vy, _, wx, wy, _ = v_user.tolist()
+            user_sclera_xy = (vx - c * wy, vy + c * wx)
             was_active = tuple(self._adaptive.active)
-            adaptive = self._adaptive.step(t, self.dt, fbg.fs_body, v_sclera[:2])
+            adaptive = self._adaptive.step(t, self.dt, fbg.fs_body, user_sclera_xy)
             for i, axis in enumerate("xy"):
                 if adaptive.active[i] != was_active[i]:
                     word = "on" if adaptive.active[i] else "off"
                     events.append(f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN")
             if adaptive.active[0] or adaptive.active[1]:
-                for i in (0, 1):
-                    if adaptive.active[i]:
-                        v_sclera[i] = adaptive.velocity_body_xy[i]
                 v_des = v_user.copy()
-                v_des[:3] = v_sclera - cross3(v_user[3:], lever)
-                if mode.is_teleoperation and self.state == State.FOLLOWING:
+                if adaptive.active[0]:
+                    v_des[0] = adaptive.velocity_body_xy[0] + c * wy
+                if adaptive.active[1]:
+                    v_des[1] = adaptive.velocity_body_xy[1] - c * wx
+                if tele and self.state == State.FOLLOWING:
                     self._tracker.reanchor_body_axes(kin, adaptive.active)
 
         qp = None
@@ -224,8 +232,7 @@ class FollowerCore:
             checks.wrench(handle)
         except InvalidInput as exc:
             handle, bad = None, self._reject(exc, events, not mode.is_teleoperation) or bad
-        stale_s = self.config.control.fbg_stale_ms * 1e-3
-        if mode.is_adaptive and fbg is not None and inp.t - fbg.t > stale_s:
+        if mode.is_adaptive and fbg is not None and inp.t - fbg.t > self._fbg_stale_s:
             self.rejected["fbg_stale"] += 1
             events.append(
                 f"rejected fbg: reading is {1e3 * (inp.t - fbg.t):.1f} ms old; adaptive control needs fresh forces"
@@ -258,11 +265,10 @@ class FollowerCore:
             self._leader_sample(sample, t_rx, kin, events)
         if self.state == State.FOLLOWING:
             age = inp.t - self._tracker.last_rx
-            if age > self.config.control.watchdog_ms * 1e-3:
+            if age > self._watchdog_s:
                 self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
 
     def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
-        window_s = self.config.control.teleoperation.engage_window_ms * 1e-3
         new = self._last_seen.get(s.leader) != (s.epoch, s.seq)
         if new:
             if len(self._last_seen) >= MAX_LEADERS_TRACKED:
@@ -275,7 +281,7 @@ class FollowerCore:
                     self._refused = s.leader
                     events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
         elif s.epoch > self._last_epoch and s.engaged and self.state != State.FAULT:
-            if (s.t - s.t0) * 1e-9 <= window_s:
+            if (s.t - s.t0) * 1e-9 <= self._engage_window_s:
                 self._tracker.engage(s, kin, t_rx)
                 self._last_epoch = s.epoch
                 self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
@@ -303,17 +309,12 @@ class FollowerCore:
         self._pedal = inp.pedal
         if self.state == State.FOLLOWING:
             age = math.inf if handle is None else inp.t - handle.t
-            if age > self.config.control.watchdog_ms * 1e-3:
+            if age > self._watchdog_s:
                 self._apply(Event.TIMEOUT, events, "no valid handle wrench within the watchdog timeout")
-
-    def _sclera_lever(self, depth: float) -> np.ndarray:
-        """From the handle frame origin to the shaft point at the sclera, in {B} (m)."""
-        length = self.model.tool_length
-        return np.array([0.0, 0.0, -(length - min(max(depth, 0.0), length))])
 
     def _command_is_safe(self, q_dot: np.ndarray) -> bool:
         """Last line of defence: finite and within the velocity limits (NaN fails the test)."""
-        return bool((np.abs(q_dot) <= self._v_max_tol).all())
+        return all(abs(x) <= v for x, v in zip(q_dot.tolist(), self._v_max_tol))
 
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
         zero6 = np.zeros(6)

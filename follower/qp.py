@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import clarabel
 import numpy as np
@@ -35,8 +35,7 @@ _P_ROWS, _P_COLS = _P_ROWS[_P_ORDER], _P_COLS[_P_ORDER]
 PRESCALE_JOINT_SPEED = 100.0  # twists asking for more than 100x the joint limits are scaled down first
 
 
-@dataclass(frozen=True, slots=True)
-class QpProblem:
+class QpProblem(NamedTuple):
     """One cycle's QP in the form: min 1/2 qd^T H qd - g^T qd, box and tip-speed cone."""
 
     H: np.ndarray  # 5x5, J^T W J + lambda I
@@ -65,8 +64,7 @@ class QpProblem:
         return np.linalg.solve(self.H, self.g)
 
 
-@dataclass(frozen=True, slots=True)
-class QpResult:
+class QpResult(NamedTuple):
     """What the optimizer applied, and why."""
 
     q_dot: np.ndarray  # (5,) applied joint rates, after the final safety clamp
@@ -145,41 +143,43 @@ class ClarabelData:
     """Clarabel's (P values, q, A values, b) of a ``QpProblem`` in the fixed sparsity pattern.
 
     The solver works on scaled variables y = qd / v_max (so every joint's box is about
-    [-1, 1]) and an objective divided by trace(H_y), which keeps its value of order one:
-    with the raw numbers (m/s, weights ~1e-3) the objective is ~1e-9 and Clarabel's absolute
-    gap tolerance would stop it far from the optimum.
+    [-1, 1]) and an objective multiplied by ``objective_scale`` (1 / trace of the scaled
+    Hessian at a nominal configuration), which keeps its value of order one: with the raw
+    numbers (m/s, weights ~1e-3) the objective is ~1e-9 and Clarabel's absolute gap
+    tolerance would stop it far from the optimum.
 
     Rows of A: 0-4 upper bounds (y <= u / v_max), 5-9 lower bounds (-y <= -l / v_max), 10-13
     the cone (v_tip_max, J_tip diag(v_max) y). For column j the stored entries are rows j,
     5+j, 11, 12, 13. The arrays are reused from cycle to cycle.
     """
 
-    def __init__(self, v_max: np.ndarray) -> None:
+    def __init__(self, v_max: np.ndarray, objective_scale: float) -> None:
         self.v_max = np.asarray(v_max, dtype=float)
-        self._outer = np.outer(self.v_max, self.v_max)
+        self._v_max_list = self.v_max.tolist()
+        self._triu = _P_ROWS * N + _P_COLS  # flat indices of the stored (upper) entries of H
+        self._P_factor = np.outer(self.v_max, self.v_max).ravel()[self._triu] * objective_scale
+        self._q_factor = -self.v_max * objective_scale
+        self._signed_v = np.vstack([self.v_max, -self.v_max])  # b[:5] = u / v, b[5:10] = -l / v
         self.A = np.empty((N, 5))
         self.A[:, 0] = 1.0
         self.A[:, 1] = -1.0
         self.b = np.zeros(14)
+        self._b_box = self.b[:10].reshape(2, N)
+
+    @staticmethod
+    def nominal_scale(H: np.ndarray, v_max: np.ndarray) -> float:
+        """1 / trace(diag(v) H diag(v)) for a representative H."""
+        return 1.0 / float(np.diag(H) @ (np.asarray(v_max) ** 2))
 
     def fill(self, problem: QpProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        H_y = problem.H * self._outer
-        scale = 1.0 / float(H_y.trace())
         np.multiply(problem.J_tip, -self.v_max, out=self.A[:, 2:].T)
-        np.divide(problem.box[1], self.v_max, out=self.b[:5])
-        np.divide(problem.box[0], -self.v_max, out=self.b[5:10])
+        np.divide(problem.box[::-1], self._signed_v, out=self._b_box)
         self.b[10] = problem.tip_speed_max
-        return H_y[_P_ROWS, _P_COLS] * scale, (problem.g * self.v_max) * -scale, self.A.ravel(), self.b
+        return problem.H.take(self._triu) * self._P_factor, problem.g * self._q_factor, self.A.ravel(), self.b
 
-    def joint_rates(self, y: list[float]) -> np.ndarray:
+    def joint_rates(self, y: list[float]) -> list[float]:
         """Back from the solver's scaled variables to joint rates."""
-        return np.array(y) * self.v_max
-
-
-def problem_data(problem: QpProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Clarabel's (P values, q, A values, b) for ``problem`` (fresh arrays)."""
-    P, q, A, b = ClarabelData(problem.v_max).fill(problem)
-    return P, q, A.copy(), b.copy()
+        return [a * b for a, b in zip(y, self._v_max_list)]
 
 
 def _pattern() -> tuple[sparse.csc_matrix, sparse.csc_matrix]:
@@ -203,17 +203,18 @@ def clarabel_settings() -> clarabel.DefaultSettings:
     return settings
 
 
-def new_clarabel_solver(problem: QpProblem) -> clarabel.DefaultSolver:
-    """A Clarabel solver built for ``problem`` (and any later one of the same shape)."""
+def new_clarabel_solver(
+    P_values: np.ndarray, q: np.ndarray, A_values: np.ndarray, b: np.ndarray
+) -> clarabel.DefaultSolver:
+    """A Clarabel solver for Clarabel data in the fixed pattern (later updated in place)."""
     P, A = _pattern()
-    P_values, q, A_values, b = problem_data(problem)
     P.data[:] = P_values
     A.data[:] = A_values
     cones = [clarabel.NonnegativeConeT(10), clarabel.SecondOrderConeT(4)]
     return clarabel.DefaultSolver(P, q, A, b, cones, clarabel_settings())
 
 
-POLISH_SLACK = 1e-4  # scaled slack below which a bound is tried as active when polishing
+AT_BOUND = 1e-4  # a joint rate within this fraction of v_max of a bound is at that bound
 
 
 def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
@@ -221,27 +222,22 @@ def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
     return bool((x >= lower).all() and (x <= upper).all()) and norm(problem.J_tip @ x) <= problem.tip_speed_max
 
 
-def polish(problem: QpProblem, q_dot: np.ndarray) -> np.ndarray:
-    """Refine an interior-point solution to the exact optimum of its active set.
+def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray) -> np.ndarray:
+    """Refine an interior-point solution near a bound to the exact optimum of its active set.
 
     An interior-point method stops a little inside the feasible set (about the square root
     of its tolerance when the optimum touches a bound with a zero multiplier). As OSQP's
-    ``polish`` does, take the bounds the solution (nearly) sits on as equalities, solve the
-    reduced KKT system exactly, and keep the result if it is feasible and every multiplier
-    has the right sign; first try no bound at all, the unconstrained optimum, which is exact
-    when feasible (the problem is convex). Otherwise, or when the tip speed cone binds, the
-    solver's answer stands. Only solutions near a bound are polished.
+    ``polish`` does, take the bounds the solution sits on (``at_bound``, 2x5: lower, upper)
+    as equalities, solve the reduced KKT system exactly, and keep the result if it is
+    feasible and every multiplier has the right sign; first try no bound at all, the
+    unconstrained optimum, which is exact when feasible (the problem is convex). Otherwise,
+    or when the tip speed cone binds, the solver's answer stands.
     """
-    v_max = problem.v_max
     lower, upper = problem.box
+    at_lower, at_upper = at_bound[0] & ~at_bound[1], at_bound[1]
     H, g = problem.H, problem.g
-    at_upper = (upper - q_dot) <= POLISH_SLACK * v_max
-    at_lower = ~at_upper & ((q_dot - lower) <= POLISH_SLACK * v_max)
-    if not (at_upper.any() or at_lower.any()):
-        return q_dot  # far from every bound: the interior-point answer is already exact enough
-    candidates = (np.zeros(N, dtype=bool), at_upper | at_lower)
     tol = 1e-12 * (1.0 + float(np.abs(g).max()))
-    for fixed in candidates:
+    for fixed in (np.zeros(N, dtype=bool), at_lower | at_upper):
         x = np.where(at_upper & fixed, upper, np.where(at_lower & fixed, lower, 0.0))
         free = ~fixed
         if free.any():
@@ -262,15 +258,19 @@ class ClarabelQp:
     def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray) -> None:
         self.joint_names = joint_names
         self._solver: clarabel.DefaultSolver | None = None
-        self._data = ClarabelData(v_max)
-        self._tol = 1e-5 * v_max  # a joint rate this close to a bound has the bound active
+        self._v_max = np.asarray(v_max, dtype=float)
+        self._data: ClarabelData | None = None
+        self._at_bound = AT_BOUND * np.asarray(v_max, dtype=float)
+        self._at_bound_list = self._at_bound.tolist()
 
     def solve(self, problem: QpProblem) -> QpResult:
         t0 = time.perf_counter()
+        if self._data is None:  # the first problem sets the objective's scale for good
+            self._data = ClarabelData(self._v_max, ClarabelData.nominal_scale(problem.H, self._v_max))
+        P_values, q, A_values, b = self._data.fill(problem)
         if self._solver is None:
-            self._solver = new_clarabel_solver(problem)
+            self._solver = new_clarabel_solver(P_values, q, A_values, b)
         else:
-            P_values, q, A_values, b = self._data.fill(problem)
             self._solver.update(P=P_values, q=q, A=A_values, b=b)
         solution = self._solver.solve()
         status = str(solution.status)
@@ -278,34 +278,45 @@ class ClarabelQp:
         x = solution.x
         if ok and not math.isfinite(sum(x)):
             ok, status = False, f"{status} (non-finite solution)"
-        q_dot = polish(problem, self._data.joint_rates(x)) if ok else np.zeros(N)
-        # Remove the solver's tolerance-sized violations: the limits hold exactly.
-        box = problem.box
-        q_dot = np.minimum(np.maximum(q_dot, box[0]), box[1])
+        if not ok:
+            return self._result(np.zeros(N), False, status, problem, solution.iterations, t0)
+        # Clamp away the solver's tolerance-sized violations (the limits hold exactly) and see
+        # which bounds the solution sits on. Plain floats: five elements, every cycle.
+        lower, upper = problem.box.tolist()
+        q_dot = []
+        near = False
+        for y, lo, hi, tol in zip(self._data.joint_rates(x), lower, upper, self._at_bound_list):
+            y = hi if y > hi else lo if y < lo else y
+            near = near or hi - y <= tol or y - lo <= tol
+            q_dot.append(y)
+        q_dot = np.array(q_dot)
+        at_bound = None
+        if near:
+            at_bound = np.abs(problem.box - q_dot) <= self._at_bound
+            q_dot = polish(problem, q_dot, at_bound)
+            at_bound = np.abs(problem.box - q_dot) <= self._at_bound
+        return self._result(q_dot, True, status, problem, solution.iterations, t0, at_bound)
+
+    def _result(self, q_dot, ok, status, problem, iterations, t0, at_bound=None) -> QpResult:
         tip_speed = norm(problem.J_tip @ q_dot)
         if tip_speed > problem.tip_speed_max:
             q_dot = q_dot * (problem.tip_speed_max / tip_speed)  # zero is in the box: stays feasible
             tip_speed = problem.tip_speed_max
-        elapsed = time.perf_counter() - t0
+        active = []
+        if at_bound is not None and at_bound.any():
+            for i, name in enumerate(self.joint_names):
+                if at_bound[1, i]:
+                    active.append(f"{name}.upper.{problem.bound_kind(i, 1)}")
+                elif at_bound[0, i]:
+                    active.append(f"{name}.lower.{problem.bound_kind(i, 0)}")
+        if tip_speed >= problem.tip_speed_max * (1.0 - 1e-5):
+            active.append("tip_speed")
         return QpResult(
             q_dot=q_dot,
             ok=ok,
             status=status,
-            active=self._active(q_dot, problem, tip_speed),
-            iterations=solution.iterations,
-            solve_time_s=elapsed,
+            active=tuple(active),
+            iterations=iterations,
+            solve_time_s=time.perf_counter() - t0,
             tip_speed=tip_speed,
         )
-
-    def _active(self, q_dot: np.ndarray, problem: QpProblem, tip_speed: float) -> tuple[str, ...]:
-        near = np.abs(problem.box - q_dot) <= self._tol
-        active = []
-        if near.any():
-            for i, name in enumerate(self.joint_names):
-                if near[1, i]:
-                    active.append(f"{name}.upper.{problem.bound_kind(i, 1)}")
-                elif near[0, i]:
-                    active.append(f"{name}.lower.{problem.bound_kind(i, 0)}")
-        if tip_speed >= problem.tip_speed_max * (1.0 - 1e-5):
-            active.append("tip_speed")
-        return tuple(active)

@@ -14,19 +14,17 @@ produce, is dropped.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
 from common.config import TeleoperationConfig
 from common.kinematics import Kinematics
 from common.messages import ServoCr
-from common.vec import cross3, norm
 
-
-def saturate(v: np.ndarray, limit: float) -> np.ndarray:
-    """``v`` scaled down to Euclidean norm ``limit`` if longer."""
-    size = norm(v)
-    return v * (limit / size) if size > limit else v
+ZERO3 = np.zeros(3)
+ZERO3.setflags(write=False)
 
 
 class TeleopTracker:
@@ -39,6 +37,8 @@ class TeleopTracker:
         self._anchor_p = np.zeros(3)  # m, tip position in {S} at engage (re-anchored per axis)
         self._anchor_R = np.eye(3)  # tip orientation in {S} at engage
         self._cp = np.zeros(3)
+        self._cp_tuple = (0.0, 0.0, 0.0)
+        self._cr_tuple = (0.0, 0.0, 0.0)
         self._R_cr = np.eye(3)  # rotation of the cumulative increment cr
         self._target_R = np.eye(3)
         self._t_last_ns = 0
@@ -53,6 +53,8 @@ class TeleopTracker:
         self._anchor_p = kin.p_spatial_tip.copy()
         self._anchor_R = kin.R_spatial_body.copy()
         self._cp = np.array(sample.cp)
+        self._cp_tuple = sample.cp
+        self._cr_tuple = sample.cr
         self._R_cr = pin.exp3(np.array(sample.cr))
         self._target_R = self._R_cr @ self._anchor_R
         self._t_last_ns = sample.t
@@ -64,14 +66,23 @@ class TeleopTracker:
         """Take a newer sample of the current epoch; returns False for stale or duplicate ones."""
         if sample.epoch != self.epoch or sample.seq <= self.last_seq:
             return False
-        cp, R_cr = np.array(sample.cp), pin.exp3(np.array(sample.cr))
+        cfg = self.cfg
         dt_s = (sample.t - self._t_last_ns) * 1e-9
-        if dt_s > 0.0:
-            self._ff_p = saturate((cp - self._cp) / dt_s, self.cfg.max_linear_m_s)
-            turn = pin.log3(R_cr @ self._R_cr.T)
-            self._ff_r = saturate(turn / dt_s, self.cfg.max_angular_rad_s)
-        self._cp, self._R_cr = cp, R_cr
-        self._target_R = R_cr @ self._anchor_R
+        if dt_s > 0.0:  # feed-forward: rate of the cumulative increment between samples
+            (x, y, z), (x0, y0, z0) = sample.cp, self._cp_tuple
+            self._ff_p = np.array(_saturated(1.0 / dt_s, x - x0, y - y0, z - z0, cfg.max_linear_m_s))
+        self._cp = np.array(sample.cp)
+        self._cp_tuple = sample.cp
+        if sample.cr != self._cr_tuple:  # exact equality: an unchanged rotation costs nothing
+            R_cr = pin.exp3(np.array(sample.cr))
+            if dt_s > 0.0:
+                x, y, z = pin.log3(R_cr @ self._R_cr.T).tolist()
+                self._ff_r = np.array(_saturated(1.0 / dt_s, x, y, z, cfg.max_angular_rad_s))
+            self._R_cr = R_cr
+            self._cr_tuple = sample.cr
+            self._target_R = R_cr @ self._anchor_R
+        elif dt_s > 0.0:
+            self._ff_r = ZERO3
         self.last_seq = sample.seq
         self._t_last_ns = sample.t
         self._rx_last = t_rx
@@ -88,25 +99,43 @@ class TeleopTracker:
 
     def reanchor_body_axes(self, kin: Kinematics, axes: tuple[bool, bool]) -> None:
         """Make the target agree with the tip along body x and/or y (adaptive owns them)."""
-        target_p, _ = self.target()
-        error_body = kin.R_spatial_body.T @ (target_p - kin.p_spatial_tip)
+        R = kin.R_spatial_body
+        error_body = (self._anchor_p + self._cp - kin.p_spatial_tip) @ R  # R^T (p* - p_tip)
         for i in (0, 1):
             if axes[i]:
-                self._anchor_p -= kin.R_spatial_body[:, i] * error_body[i]
+                self._anchor_p -= R[:, i] * float(error_body[i])
 
     def twist(self, kin: Kinematics, t: float) -> np.ndarray:
-        """Desired body twist of {B} (v m/s, w rad/s, in {B}) that tracks the target."""
+        """Desired body twist of {B} (v m/s, w rad/s, in {B}) that tracks the target.
+
+        Written with plain floats for the 3-vectors: this runs every cycle, and numpy's
+        per-call overhead on 3-element arrays would dominate its cost.
+        """
         cfg = self.cfg
-        target_p, target_R = self.target()
-        fresh = t - self._rx_last <= cfg.feedforward_timeout_ms * 1e-3
-        v_tip = saturate(cfg.position_gain_per_s * (target_p - kin.p_spatial_tip), cfg.max_linear_m_s)
-        w = saturate(cfg.orientation_gain_per_s * pin.log3(target_R @ kin.R_spatial_body.T), cfg.max_angular_rad_s)
-        if fresh:
-            v_tip = v_tip + self._ff_p
-            w = w + self._ff_r
-        R = kin.R_spatial_body
-        v_body_origin = v_tip + cross3(w, kin.p_spatial_body - kin.p_spatial_tip)
-        twist = np.concatenate((v_body_origin, w)).reshape(2, 3) @ R  # rows: R^T v, R^T w
-        twist = twist.ravel()
+        ex, ey, ez = (self._anchor_p + self._cp - kin.p_spatial_tip).tolist()
+        vx, vy, vz = _saturated(cfg.position_gain_per_s, ex, ey, ez, cfg.max_linear_m_s)
+        rx, ry, rz = pin.log3(self._target_R @ kin.R_spatial_body.T).tolist()
+        wx, wy, wz = _saturated(cfg.orientation_gain_per_s, rx, ry, rz, cfg.max_angular_rad_s)
+        if t - self._rx_last <= cfg.feedforward_timeout_ms * 1e-3:
+            fx, fy, fz = self._ff_p.tolist()
+            vx, vy, vz = vx + fx, vy + fy, vz + fz
+            fx, fy, fz = self._ff_r.tolist()
+            wx, wy, wz = wx + fx, wy + fy, wz + fz
+        # velocity of the handle origin: v_tip + w x (p_B - p_T), with p_B - p_T = L z_B
+        lx, ly, lz = kin.p_spatial_body.tolist()
+        tx, ty, tz = kin.p_spatial_tip.tolist()
+        lx, ly, lz = lx - tx, ly - ty, lz - tz
+        spatial = np.array([[vx + wy * lz - wz * ly, vy + wz * lx - wx * lz, vz + wx * ly - wy * lx], [wx, wy, wz]])
+        twist = (spatial @ kin.R_spatial_body).ravel()  # rows: R^T v, R^T w
         twist[5] = 0.0  # roll about the tool axis: not producible
         return twist
+
+
+def _saturated(gain: float, x: float, y: float, z: float, limit: float) -> tuple[float, float, float]:
+    """gain * (x, y, z), scaled down to Euclidean norm ``limit`` if longer."""
+    x, y, z = gain * x, gain * y, gain * z
+    size = math.sqrt(x * x + y * y + z * z)
+    if size > limit:
+        k = limit / size
+        return x * k, y * k, z * k
+    return x, y, z

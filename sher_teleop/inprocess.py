@@ -88,6 +88,6 @@ class InProcessRig:
         tr.q_dot_cmd.append(out.q_dot)
         tr.state.append(out.state.value)
         tr.adaptive_active.append(out.adaptive.active if out.adaptive else (False, False))
-        tr.compliance.append(self.core._adaptive.compliance.copy())
+        tr.compliance.append(np.array(self.core._adaptive.compliance))
         tr.qp_solve_s.append(out.qp.solve_time_s if out.qp else math.nan)
         tr.events.extend((out.t, e) for e in out.events)

@@ -49,8 +49,8 @@ def test_compliance_estimate_is_projected_onto_its_bounds(config):
     ctrl = AdaptiveScleraForce(cfg)
     for k in range(5000):  # an absurd force that never follows the trajectory
         out = ctrl.step(k * DT, DT, np.array([2.0, -2.0]), np.zeros(2))
-    assert (out.compliance >= cfg.compliance_min_m_per_N).all()
-    assert (out.compliance <= cfg.compliance_max_m_per_N).all()
+    assert (np.array(out.compliance) >= cfg.compliance_min_m_per_N).all()
+    assert (np.array(out.compliance) <= cfg.compliance_max_m_per_N).all()
 
 
 def test_releases_when_relaxed_or_when_the_user_moves_away(config):
