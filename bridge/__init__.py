@@ -1,4 +1,2 @@
-"""Everything that carries samples: Zenoh session, in-process link, monitor and recorder taps.
-
-Built by the distributed teleoperation issue; nothing here yet.
-"""
+"""Everything that carries samples: the Zenoh session and its QoS, the receivers that keep
+only the newest sample, and (with the monitoring issue) the rerun monitor and the recorder."""

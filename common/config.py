@@ -114,6 +114,29 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class LeaderConfig:
+    rate_hz: float
+    scale: float
+    rotation_scale: float
+    registration_rpy_deg: tuple[float, float, float]
+    haptic_gain: float
+    haptic_max_N: float
+    haptic_stale_ms: float
+    haptic_fade_ms: float
+    measured_rate_hz: float
+    latency_window: int
+
+    def __post_init__(self) -> None:
+        _positive(self, "rate_hz", "haptic_max_N", "haptic_stale_ms", "haptic_fade_ms", "measured_rate_hz")
+        _positive(self, "latency_window")
+        _non_negative(self, "rotation_scale", "haptic_gain")
+        if not 0.01 <= self.scale <= 1.0:
+            raise ConfigError(f"leader.scale must lie in [0.01, 1], got {self.scale}.")
+        if len(self.registration_rpy_deg) != 3:
+            raise ConfigError("leader.registration_rpy_deg must hold 3 angles (deg).")
+
+
+@dataclass(frozen=True)
 class QpConfig:
     weight_linear: float
     weight_angular: float
@@ -189,6 +212,42 @@ class SimHandleConfig:
 
 
 @dataclass(frozen=True)
+class SimOmniConfig:
+    workspace_m: tuple[float, float, float]
+    resolution_m: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "resolution_m")
+        if len(self.workspace_m) != 3 or min(self.workspace_m) <= 0:
+            raise ConfigError("sim.omni.workspace_m must hold 3 positive sizes (m).")
+
+
+@dataclass(frozen=True)
+class SimOperatorConfig:
+    vessel: str
+    follow_speed_m_s: float
+    hover_m: float
+    reaction_s: float
+    position_gain_per_s: float
+    orientation_gain_per_s: float
+    hand_speed_max_m_s: float
+    tip_speed_m_s: float
+    tremor_rms_m: float
+    tremor_band_hz: tuple[float, float]
+    pivot_error_m: float
+    clutch_margin_m: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "follow_speed_m_s", "position_gain_per_s", "orientation_gain_per_s", "hand_speed_max_m_s")
+        _positive(self, "tip_speed_m_s")
+        _non_negative(self, "hover_m", "reaction_s", "tremor_rms_m", "pivot_error_m", "clutch_margin_m")
+        if self.vessel not in ("red", "green", "blue", "yellow"):
+            raise ConfigError(f"sim.operator.vessel {self.vessel!r} must be red, green, blue or yellow.")
+        if len(self.tremor_band_hz) != 2 or not 0 < self.tremor_band_hz[0] < self.tremor_band_hz[1]:
+            raise ConfigError("sim.operator.tremor_band_hz must be [low, high] with 0 < low < high.")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int
     robot: SimRobotConfig
@@ -196,6 +255,8 @@ class SimConfig:
     start: SimStartConfig
     fbg: SimFbgConfig
     handle: SimHandleConfig
+    omni: SimOmniConfig
+    operator: SimOperatorConfig
 
 
 @dataclass(frozen=True)
@@ -203,6 +264,7 @@ class Config:
     """The whole configuration of one sher-teleop process."""
 
     control: ControlConfig
+    leader: LeaderConfig
     qp: QpConfig
     sim: SimConfig
 

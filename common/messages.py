@@ -108,3 +108,80 @@ class ServoCr:
         object.__setattr__(self, "dr", check_vector(k, "dr", self.dr, 3, MAX_ROTATION_RAD))
         object.__setattr__(self, "cp", check_vector(k, "cp", self.cp, 3, MAX_CUMULATIVE_M))
         object.__setattr__(self, "cr", check_vector(k, "cr", self.cr, 3, MAX_ROTATION_RAD))
+
+
+@dataclass(frozen=True, slots=True)
+class Echo:
+    """The receiver's echo of the newest sample it took from the other side.
+
+    ``t_origin`` is that sample's send time on the *sender's* clock, ``t_rx`` and ``t_tx``
+    the receiver's receive time and the send time of the message carrying the echo, on the
+    receiver's clock (all monotonic ns). With the time ``t_back`` at which the echo comes
+    back: rtt = (t_back - t_origin) - (t_tx - t_rx), offset = ((t_rx - t_origin) + (t_tx - t_back)) / 2.
+    """
+
+    seq: int
+    t_origin: int
+    t_rx: int
+    t_tx: int
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerMeasured:
+    """``sher/<robot>/measured``: the follower's state, published every cycle."""
+
+    seq: int
+    t: int  # ns, follower monotonic clock
+    mode: str
+    state: str
+    q: tuple[float, ...]  # 5 joint positions (m, m, m, rad, rad)
+    q_dot: tuple[float, ...]  # 5 commanded joint rates
+    tip: tuple[float, float, float]  # m, tip position in {S}
+    rot: tuple[float, float, float]  # rad, rotation vector of R_spatial_body
+    fs: tuple[float, float]  # N, sclera force x, y in {B}
+    fs_norm: float  # N
+    ftip: float  # N
+    depth: float  # m
+    wrench: tuple[float, ...]  # 6: handle force (N) and torque (Nm) in {B}
+    adaptive: tuple[bool, bool]
+    f_des: tuple[float, float]  # N, desired sclera force of the adaptive controller
+    alpha: tuple[float, float]  # m/N, compliance estimate
+    echo: Echo | None  # of the newest leader sample taken
+    leader: str | None  # leader holding the engagement
+    rejected: int  # all rejected inputs since start
+    rejects: dict[str, int]  # by kind
+    lost: int  # servo_cr samples lost on the way (sequence gaps)
+    cycle_us: float  # compute time of the last cycle
+    misses: int  # deadline misses of the loop since start
+    active: tuple[str, ...]  # QP limits active in the last cycle
+    fault: str | None
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderLatency:
+    """Sliding-window latency figures of one node, ms (NaN before any sample)."""
+
+    rtt_p50: float
+    rtt_p99: float
+    rtt_max: float
+    one_way_p50: float
+    offset: float  # remote clock minus local clock
+    loss_pct: float  # of the other side's samples, in the window
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderMeasured:
+    """``sher/<robot>/leader/measured``: the leader's device and link state (about 100 Hz)."""
+
+    seq: int
+    t: int  # ns, leader monotonic clock
+    leader: str
+    engaged: bool
+    clutch: bool
+    scale: float
+    p_device: tuple[float, float, float]  # m, stylus position in the device frame
+    rot_device: tuple[float, float, float]  # rad, stylus rotation vector in the device frame
+    buttons: tuple[bool, bool]
+    haptic: tuple[float, float, float]  # N, force sent to the device, device frame
+    latency: LeaderLatency
+    epoch: int

@@ -9,14 +9,19 @@ eye's centre: the simulated world starts there, and the monitor draws the same g
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from common.config import SimEyeConfig, SimStartConfig
 from common.errors import ConfigError
 from common.kinematics import TIP_FRAME, SherModel
+
+VESSELS_PATH = Path(__file__).resolve().parent / "vessels.json"
+VESSEL_COLORS = ("red", "green", "blue", "yellow")
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,3 +63,26 @@ def place_eye(model: SherModel, eye: SimEyeConfig, start: SimStartConfig) -> tup
         trocar_spatial=trocar,
     )
     return geometry, q_start
+
+
+def _unit(polar_deg: float, azimuth_deg: float) -> np.ndarray:
+    polar, azimuth = math.radians(polar_deg), math.radians(azimuth_deg)
+    return np.array([math.sin(polar) * math.cos(azimuth), math.sin(polar) * math.sin(azimuth), math.cos(polar)])
+
+
+def vessel_polylines(eye: EyeGeometry, spacing_m: float = 2e-4, path: Path = VESSELS_PATH) -> dict[str, np.ndarray]:
+    """Each vessel as an (n, 3) polyline on the retina, in {S}, points about ``spacing_m`` apart."""
+    data = json.loads(Path(path).read_text())["vessels"]
+    out = {}
+    for color, points in data.items():
+        units = [_unit(p, a) for p, a in points]
+        line = [units[0]]
+        for a, b in zip(units[:-1], units[1:]):
+            angle = math.acos(float(np.clip(a @ b, -1.0, 1.0)))
+            n = max(int(math.ceil(angle * eye.retina_radius / spacing_m)), 1)
+            for k in range(1, n + 1):  # spherical linear interpolation
+                s = k / n
+                v = (math.sin((1 - s) * angle) * a + math.sin(s * angle) * b) / math.sin(angle)
+                line.append(v)
+        out[color] = eye.center_spatial + eye.retina_radius * np.array(line)
+    return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pinocchio as pin
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -22,3 +23,9 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def norm(v: np.ndarray) -> float:
     """Euclidean norm of a 1-D array."""
     return math.sqrt(float(v @ v))
+
+
+def rpy_matrix(rpy_deg: tuple[float, float, float]) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), angles in degrees."""
+    r, p, y = (math.radians(a) for a in rpy_deg)
+    return pin.rpy.rpyToMatrix(r, p, y)

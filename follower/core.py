@@ -92,7 +92,7 @@ class FollowerCore:
         self._watchdog_s = control.watchdog_ms * 1e-3
         self._engage_window_s = control.teleoperation.engage_window_ms * 1e-3
         self._fbg_stale_s = control.fbg_stale_ms * 1e-3
-        self._last_epoch = -1  # newest epoch ever engaged: a new engage needs a newer one
+        self._last_epoch: dict[str, int] = {}  # per leader, newest epoch engaged: a new engage needs a newer one
         self._last_seen: dict[str, tuple[int, int]] = {}  # leader -> (epoch, seq) of its newest sample
         self._refused: str | None = None  # the leader last told it is refused
         self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
@@ -115,6 +115,13 @@ class FollowerCore:
         self._admittance.filtered[:] = 0.0
         self.leader = None
         return True, f"mode is now {mode}"
+
+    def stop(self, reason: str) -> tuple[str, ...]:
+        """Stop following (node shutting down): to hold, as a clutch would. Returns the events."""
+        events: list[str] = []
+        if self.state == State.FOLLOWING:
+            self._apply(Event.RELEASE, events, reason)
+        return tuple(events)
 
     def reset_fault(self) -> bool:
         """Clear a fault: back to idle, a new engage is needed."""
@@ -274,16 +281,19 @@ class FollowerCore:
             if len(self._last_seen) >= MAX_LEADERS_TRACKED:
                 self._last_seen.clear()
             self._last_seen[s.leader] = (s.epoch, s.seq)
+        last_epoch = self._last_epoch.get(s.leader, -1)
         if self.state == State.FOLLOWING and s.leader != self.leader:
             if new:
                 self.rejected["foreign_leader"] += 1
                 if self._refused != s.leader:
                     self._refused = s.leader
                     events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
-        elif s.epoch > self._last_epoch and s.engaged and self.state != State.FAULT:
+        elif s.epoch > last_epoch and s.engaged and self.state != State.FAULT:
             if (s.t - s.t0) * 1e-9 <= self._engage_window_s:
                 self._tracker.engage(s, kin, t_rx)
-                self._last_epoch = s.epoch
+                if len(self._last_epoch) >= MAX_LEADERS_TRACKED and s.leader not in self._last_epoch:
+                    self._last_epoch.pop(next(iter(self._last_epoch)))
+                self._last_epoch[s.leader] = s.epoch
                 self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
                 self.leader = s.leader
                 self._refused = None
@@ -294,8 +304,8 @@ class FollowerCore:
                     f"ignored epoch {s.epoch} of leader {s.leader!r}: it began "
                     f"{(s.t - s.t0) * 1e-6:.0f} ms before its first sample seen here; re-engage"
                 )
-        elif s.epoch < self._last_epoch:
-            if new and s.leader == self.leader:
+        elif s.epoch < last_epoch:
+            if new:
                 self.rejected["old_epoch"] += 1
         elif self.state == State.FOLLOWING and self._tracker.update(s, t_rx) and not s.engaged:
             self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")

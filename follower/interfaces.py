@@ -7,40 +7,21 @@ which they were sampled. ``check_*`` validate them before they reach the control
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from common.errors import InvalidInput
 from common.kinematics import JointLimits
+from common.readings import FbgReading, JointReading, WrenchReading
+
+__all__ = ["FbgReading", "JointReading", "WrenchReading", "ReadingChecks", "RobotBackend", "FbgBackend"]
 
 FBG_FORCE_RANGE_N = 5.0  # beyond any sclera or tip force the tool can take
 FBG_DEPTH_RANGE_M = 0.1
 WRENCH_FORCE_RANGE_N = 20.0  # ATI Nano17 SI-12-0.12 saturates at 12 N (17 N in z)
 WRENCH_TORQUE_RANGE_NM = 0.2  # saturates at 0.12 Nm
 JOINT_READING_MARGIN = np.array([0.005, 0.005, 0.005, 0.09, 0.09])  # beyond the hard stops = broken
-
-
-@dataclass(frozen=True, slots=True)
-class JointReading:
-    t: float  # s
-    q: np.ndarray  # (5,) m, m, m, rad, rad
-    q_dot: np.ndarray  # (5,) m/s and rad/s
-
-
-@dataclass(frozen=True, slots=True)
-class FbgReading:
-    t: float  # s
-    fs_body: np.ndarray  # (2,) N, sclera force x, y in {B}: the force the tool applies to the sclera
-    ftip: float  # N, tip force magnitude
-    depth: float  # m, insertion depth (shaft length inside the eye)
-
-
-@dataclass(frozen=True, slots=True)
-class WrenchReading:
-    t: float  # s
-    wrench_body: np.ndarray  # (6,) force (N) and torque (Nm) on the handle, at and in {B}
 
 
 class RobotBackend(Protocol):

@@ -1,7 +1,10 @@
 """The ``sher-teleop`` command line.
 
 Every subcommand takes ``--set dotted.key=value`` (repeatable) to override any value of
-``common/defaults.toml`` and ``--config FILE`` for a Zenoh configuration file.
+``common/defaults.toml`` and ``--config FILE`` for a Zenoh configuration file; the network
+commands also take ``--connect EP`` / ``--listen EP`` (repeatable), ``--robot-id ID`` and
+``--no-multicast``. Errors are one sentence on stderr, exit status 2 (bad usage or
+configuration) or 1 (the nodes did not do what was asked).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from common.errors import SherTeleopError
 from common.modes import MODE_NAMES, Mode
 from sher_teleop import __version__
 
-DEFAULT_ZENOH_CONFIG = Path(__file__).resolve().parent.parent / "zenoh.json5"
+DEFAULT_MODE = Mode.ADAPTIVE_TELEOPERATION.value
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -37,17 +40,49 @@ def _common(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
+    parser.add_argument(
+        "--robot-id", default="sher21", metavar="ID", help="robot id in the key space (default: %(default)s)"
+    )
+    if robot_only:
+        return
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="EP",
+        help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.20:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="EP",
+        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    parser.add_argument("--no-multicast", action="store_true", help="turn multicast scouting off (then use --connect)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    return value
+
+
 def load_zenoh_config(path: Path | None):
     """Parse a Zenoh configuration file, with a clear error if it is missing or invalid."""
-    import zenoh
+    from bridge.session import build_config
 
-    path = path or DEFAULT_ZENOH_CONFIG
-    if not path.is_file():
-        raise SherTeleopError(f"Zenoh configuration {path} does not exist; pass --config FILE with a JSON5 file.")
-    try:
-        return zenoh.Config.from_file(str(path))
-    except Exception as exc:  # zenoh raises its own ZError
-        raise SherTeleopError(f"Zenoh configuration {path} is not valid: {exc}") from exc
+    return build_config(path)
+
+
+def _sub(sub, name: str, help: str, description: str) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=help, description=description)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,47 +93,104 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sher-teleop {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser(
-        "simulate",
-        help="run the follower on the simulated SHER in virtual time with a scripted operator",
-        description=(
-            "Run the follower control stack on the simulated SHER 2.1, eye phantom and FBG tool, "
-            "in one process and in virtual time. A scripted operator sweeps the tool laterally "
-            "(increments in the teleoperation modes, a hand on the handle in the cooperative "
-            "modes); prints the sclera force summary."
-        ),
+    p = _sub(
+        sub,
+        "demo",
+        "follower and leader as two processes on loopback with the simulated devices; prints a summary",
+        "Start the follower and the leader as two processes over Zenoh on loopback with the simulated SHER "
+        "and Omni (its simulated surgeon follows a vessel), watch them, and print a latency and sclera force "
+        "summary.",
     )
     p.add_argument(
-        "--mode",
-        choices=MODE_NAMES,
-        default=Mode.ADAPTIVE_TELEOPERATION.value,
-        help="control mode (default: %(default)s)",
+        "--duration", type=_positive, default=20.0, metavar="S", help="seconds to run (default: %(default)s)"
     )
+    p.add_argument("--mode", choices=MODE_NAMES, default=DEFAULT_MODE, help="control mode (default: %(default)s)")
+    p.add_argument("--scale", type=float, default=None, metavar="S", help="leader motion scale in [0.01, 1]")
+    p.add_argument("--port", type=int, default=None, help="loopback port of the follower (default: a free one)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _network(p, robot_only=True)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "follower",
+        "the SHER side: the follower node on the (simulated) robot",
+        "Run the follower node: the control stack on the simulated SHER 2.1, eye phantom and FBG tool, over Zenoh.",
+    )
+    p.add_argument("--mode", choices=MODE_NAMES, default=DEFAULT_MODE, help="control mode (default: %(default)s)")
+    p.add_argument("--rate", type=_positive, default=None, metavar="HZ", help="control rate (default 1000)")
+    p.add_argument(
+        "--watchdog-ms", type=_positive, default=None, metavar="MS", help="leader sample age that stops motion (50)"
+    )
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "leader",
+        "the Omni side: the leader node with an input device",
+        "Run the leader node: input device, clutch and engage, motion scaling, haptic feedback.",
+    )
+    p.add_argument("--device", choices=("sim", "keyboard", "omni"), default="sim", help="input device (default: sim)")
+    p.add_argument("--scale", type=float, default=None, metavar="S", help="motion scale in [0.01, 1] (default 0.2)")
+    p.add_argument("--leader-id", default=None, metavar="ID", help="this leader's id (default: host-pid)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    _network(p)
+    _common(p)
+
+    p = _sub(sub, "scale", "set the leader's motion scale live", "Set the leader's motion scale; waits for it.")
+    p.add_argument("value", type=float, metavar="S", help="new motion scale in [0.01, 1]")
+    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
+    _network(p)
+    _common(p)
+
+    p = _sub(sub, "mode", "switch the follower's mode", "Switch the follower's mode (refused while engaged).")
+    p.add_argument("value", choices=MODE_NAMES, metavar="MODE", help=", ".join(MODE_NAMES))
+    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
+    _network(p)
+    _common(p)
+
+    p = _sub(sub, "status", "query both nodes' status", "Query the status queryables of the follower and leaders.")
+    p.add_argument("--json", action="store_true", help="print the status documents as JSON")
+    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "router",
+        "run a Zenoh router for PCs that cannot reach each other directly",
+        "Run a Zenoh router; both nodes connect to it (default listen tcp/0.0.0.0:7447).",
+    )
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "simulate",
+        "the follower on the simulated SHER in virtual time with a scripted operator",
+        "Run the follower control stack on the simulated SHER 2.1, eye phantom and FBG tool, in one process "
+        "and in virtual time. A scripted operator sweeps the tool laterally (increments in the teleoperation "
+        "modes, a hand on the handle in the cooperative modes); prints the sclera force summary.",
+    )
+    p.add_argument("--mode", choices=MODE_NAMES, default=DEFAULT_MODE, help="control mode (default: %(default)s)")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds (default: %(default)s)")
     p.add_argument("--all-modes", action="store_true", help="run every mode in turn and print a comparison")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _common(p)
 
-    p = sub.add_parser(
-        "config",
-        help="print the effective configuration",
-        description="Print the configuration after --set overrides, as JSON.",
-    )
+    p = _sub(sub, "config", "print the effective configuration", "Print the configuration after --set, as JSON.")
     _common(p)
 
-    p = sub.add_parser(
-        "bench",
-        help="benchmarks (ratios against a baseline measured in the same run)",
-        description="Benchmarks. The last line printed is a JSON object.",
-    )
+    p = _sub(sub, "bench", "benchmarks (ratios against a baseline in the same run)", "Benchmarks; last line JSON.")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     b = bench.add_parser(
         "cycle",
         help="follower cycle compute time against a bare Clarabel solve of the same QP",
-        description=(
-            "Compute time of one follower cycle (sense, control, QP, command) against one bare "
-            "Clarabel update+solve of the same QP, measured in the same run."
-        ),
+        description="Compute time of one follower cycle (sense, control, QP, command) against one bare "
+        "Clarabel update+solve of the same QP, measured in the same run.",
     )
     b.add_argument("--cycles", type=int, default=5000, help="cycles to time (default: %(default)s)")
     _common(b)
@@ -129,22 +221,62 @@ def _cmd_config(args: argparse.Namespace, config: Config) -> int:
 def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     from bench import cycle
 
-    if args.bench == "cycle":
-        if args.cycles < 100:
-            raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
-        cycle.main(config, args.cycles)
+    if args.cycles < 100:
+        raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
+    cycle.main(config, args.cycles)
     return 0
+
+
+def _cmd_demo(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop.demo import run_demo
+
+    if args.scale is not None and not 0.01 <= args.scale <= 1.0:
+        raise SherTeleopError(f"--scale {args.scale} is outside [0.01, 1].")
+    return run_demo(args, args.overrides)
+
+
+def _cmd_network(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop import nodes, tools
+
+    nodes.setup_logging(args.verbose)
+    handlers = {
+        "follower": lambda: nodes.run_follower(args, config),
+        "leader": lambda: nodes.run_leader(args, config),
+        "scale": lambda: tools.run_scale(args),
+        "mode": lambda: tools.run_mode(args),
+        "status": lambda: tools.run_status(args),
+        "router": lambda: tools.run_router(args),
+    }
+    try:
+        return handlers[args.command]()
+    except tools.CommandFailed as exc:
+        print(f"sher-teleop {args.command}: {exc}", file=sys.stderr)
+        return 1
+
+
+def _option_overrides(args: argparse.Namespace) -> list[str]:
+    """Command-line options that are configuration values, as overrides."""
+    extra = []
+    if getattr(args, "rate", None) is not None:
+        extra.append(f"control.rate_hz={args.rate}")
+    if getattr(args, "watchdog_ms", None) is not None:
+        extra.append(f"control.watchdog_ms={args.watchdog_ms}")
+    if args.command == "leader" and args.scale is not None:
+        extra.append(f"leader.scale={args.scale}")
+    return extra
+
+
+HANDLERS = {"simulate": _cmd_simulate, "config": _cmd_config, "bench": _cmd_bench, "demo": _cmd_demo}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        config = load_config(args.overrides)
+        config = load_config([*args.overrides, *_option_overrides(args)])
         if args.config is not None:
             load_zenoh_config(args.config)
-        handler = {"simulate": _cmd_simulate, "config": _cmd_config, "bench": _cmd_bench}[args.command]
-        return handler(args, config)
+        return HANDLERS.get(args.command, _cmd_network)(args, config)
     except SherTeleopError as exc:
         print(f"sher-teleop {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -91,3 +91,78 @@ class InProcessRig:
         tr.compliance.append(np.array(self.core._adaptive.compliance))
         tr.qp_solve_s.append(out.qp.solve_time_s if out.qp else math.nan)
         tr.events.extend((out.t, e) for e in out.events)
+
+
+class TeleopRig:
+    """Leader core + simulated Omni and surgeon, and follower core + simulated SHER, in one
+    process on a virtual clock, joined by ``SimLink``s in both directions.
+
+    The follower runs every control period; the leader at its own rate. Samples cross the
+    links as objects (the codec is tested on its own); the receivers keep the newest.
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        mode: Mode,
+        delay_s: float = 0.0005,
+        jitter_s: float = 0.0,
+        loss: float = 0.0,
+        device=None,
+        leader_id: str = "sim-leader",
+    ) -> None:
+        from bridge.simlink import SimLink
+        from leader.core import LeaderCore
+        from sim.omni import OmniOperator, SimOmni
+
+        self.follower = InProcessRig(config, mode)
+        self.leader = LeaderCore(config.leader, leader_id, epoch_base=0)
+        if device is None:
+            self.operator = OmniOperator(config, vision=lambda: self.leader.follower, scale=lambda: self.leader.scale)
+            device = SimOmni(config, self.operator)
+        self.device = device
+        self.uplink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed)
+        self.downlink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed + 1)
+        self.leader_period = 1.0 / config.leader.rate_hz
+        self._t_leader = 0.0
+        self._seq = 0
+        self.outputs = []
+
+    @property
+    def t(self) -> float:
+        return self.follower.world.t
+
+    def step(self):
+        """One follower period (and the leader cycles that fall in it)."""
+        from common.messages import FollowerMeasured
+
+        t = self.t
+        ns = lambda x: int(round(x * 1e9))  # noqa: E731
+        for arrival, m in self.downlink.deliver(t):
+            self.leader.take_follower(m, ns(arrival))
+        while self._t_leader <= t + 1e-12:
+            sample = self.device.read(self._t_leader)
+            out = self.leader.step(ns(self._t_leader), sample)
+            self.device.render_force(out.haptic_device)
+            self.uplink.send(self._t_leader, out.servo)
+            self._t_leader += self.leader_period
+        for _, servo in self.uplink.deliver(t):
+            self.follower.receive(servo)
+        out = self.follower.cycle()
+        kin = out.kin
+        self._seq += 1
+        import pinocchio as pin
+
+        m = FollowerMeasured(
+            seq=self._seq, t=ns(t), mode=str(out.mode), state=str(out.state),
+            q=tuple(kin.q.tolist()), q_dot=tuple(out.q_dot.tolist()), tip=tuple(kin.p_spatial_tip.tolist()),
+            rot=tuple(pin.log3(kin.R_spatial_body).tolist()), fs=tuple(out.fbg.fs_body.tolist()),
+            fs_norm=float(np.hypot(*out.fbg.fs_body)), ftip=out.fbg.ftip, depth=out.fbg.depth,
+            wrench=tuple(out.handle.wrench_body.tolist()),
+            adaptive=out.adaptive.active if out.adaptive else (False, False),
+            f_des=out.adaptive.f_des if out.adaptive else (0.0, 0.0),
+            alpha=tuple(self.follower.core._adaptive.compliance), echo=None, leader=self.follower.core.leader,
+            rejected=0, rejects={}, lost=0, cycle_us=0.0, misses=0, active=(), fault=None,
+        )  # fmt: skip
+        self.downlink.send(t, m)
+        return out

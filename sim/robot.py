@@ -14,7 +14,7 @@ import numpy as np
 
 from common.config import SimRobotConfig
 from common.kinematics import JointLimits
-from follower.interfaces import JointReading
+from common.readings import JointReading
 
 
 class SimRobot:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import SimFbgConfig, SimHandleConfig
+from common.readings import FbgReading, WrenchReading
 from common.vec import cross3, norm
-from follower.interfaces import FbgReading, WrenchReading
 from sim.eye import Contact
 
 

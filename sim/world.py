@@ -16,7 +16,7 @@ import numpy as np
 from common.config import SimConfig
 from common.kinematics import Kinematics, SherModel
 from common.phantom import place_eye
-from follower.interfaces import FbgReading, JointReading, WrenchReading
+from common.readings import FbgReading, JointReading, WrenchReading
 from sim.eye import Contact, tool_contact
 from sim.robot import SimRobot
 from sim.sensors import FbgTool, HandleSensor

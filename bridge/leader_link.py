@@ -1,0 +1,90 @@
+"""The leader's side of the wire over Zenoh (docs/protocol.md).
+
+Publishes ``servo_cr`` with the control QoS and ``leader/measured``; subscribes ``measured``
+(newest kept) and ``leader/scale`` (newest request kept); watches the follower's liveliness
+token; answers ``status/leader``; holds ``alive/leader/<id>``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from bridge.receivers import Newest, Rejections
+from bridge.session import CONTROL_QOS
+from common.codec import decode_measured, decode_scale
+from common.errors import InvalidInput
+from common.keys import Keys
+from common.latency import SequenceLoss
+from common.messages import FollowerMeasured
+
+log = logging.getLogger("sher.leader")
+
+
+class ZenohLeaderLink:
+    def __init__(self, session: zenoh.Session, keys: Keys, leader_id: str, status: Callable[[], dict]) -> None:
+        self.session = session
+        self.keys = keys
+        self.rejections = Rejections(log)
+        self.measured: Newest[FollowerMeasured] = Newest()
+        self.scale_request: Newest[float] = Newest()
+        self.follower_alive = False
+        self.loss = SequenceLoss(2000)  # of the follower's measured stream, counted on every sample
+        self._status = status
+        self._servo = session.declare_publisher(keys.servo_cr, **CONTROL_QOS)
+        self._measured_pub = session.declare_publisher(keys.leader_measured)
+        self._subscribers = [
+            session.declare_subscriber(keys.measured, self._on_measured),
+            session.declare_subscriber(keys.leader_scale, self._on_scale),
+            session.liveliness().declare_subscriber(keys.alive_follower, self._on_alive, history=True),
+        ]
+        self._queryable = session.declare_queryable(keys.status_leader, self._on_status)
+        self._token = session.liveliness().declare_token(keys.alive_leader(leader_id))
+
+    def _on_measured(self, sample: zenoh.Sample) -> None:
+        t_rx = time.monotonic_ns()
+        try:
+            measured = decode_measured(sample.payload.to_bytes())
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        except Exception as exc:
+            self.rejections.add("measured", f"rejected measured: {exc!r}")
+            return
+        self.loss.add(measured.seq)
+        self.measured.put(measured, t_rx)
+
+    def _on_scale(self, sample: zenoh.Sample) -> None:
+        try:
+            self.scale_request.put(decode_scale(sample.payload.to_bytes()), time.monotonic_ns())
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            log.warning("scale request refused: %s", exc.reason)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.follower_alive = sample.kind == zenoh.SampleKind.PUT
+        log.info("follower %s", "present" if self.follower_alive else "gone")
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        try:
+            body = json.dumps(self._status(), default=str)
+        except Exception as exc:
+            body = json.dumps({"role": "leader", "error": f"status failed: {exc!r}"})
+        query.reply(self.keys.status_leader, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def publish_servo(self, payload: bytes) -> None:
+        self._servo.put(payload)
+
+    def publish_measured(self, payload: bytes) -> None:
+        self._measured_pub.put(payload)
+
+    def close(self) -> None:
+        for entity in (self._token, self._queryable, self._servo, self._measured_pub, *self._subscribers):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass

@@ -1,0 +1,88 @@
+"""Opening Zenoh sessions the way every sher-teleop process does.
+
+A node's configuration is a Zenoh JSON5 file (default: the project's ``zenoh.json5``) plus
+the ``--listen``/``--connect`` endpoints of the command line, which are added to the
+file's own. Control streams use ``CONTROL_QOS`` (DESIGN.md): express, real-time priority,
+dropped rather than queued on congestion.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable
+from pathlib import Path
+
+import zenoh
+
+from common.errors import SherTeleopError
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "zenoh.json5"
+CONTROL_QOS = {
+    "congestion_control": zenoh.CongestionControl.DROP,
+    "priority": zenoh.Priority.REAL_TIME,
+    "express": True,
+}
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
+
+
+class TransportError(SherTeleopError):
+    """A Zenoh configuration or session problem, with what to do about it."""
+
+
+def check_endpoint(endpoint: str) -> str:
+    if not _ENDPOINT.match(endpoint):
+        raise TransportError(
+            f"endpoint {endpoint!r} is not a Zenoh locator; write it as tcp/HOST:PORT "
+            "(or tls/HOST:PORT, udp/HOST:PORT)."
+        )
+    return endpoint
+
+
+def _endpoints(config: zenoh.Config, key: str) -> list[str]:
+    try:
+        value = json.loads(config.get_json(key))
+    except Exception:
+        return []
+    return list(value) if isinstance(value, list) else []
+
+
+def build_config(
+    path: str | Path | None = None,
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    multicast: bool | None = None,
+    mode: str | None = None,
+) -> zenoh.Config:
+    """The Zenoh configuration of a node: the file, plus command-line endpoints."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.is_file():
+        raise TransportError(f"Zenoh configuration {path} does not exist; pass --config FILE with a JSON5 file.")
+    try:
+        config = zenoh.Config.from_file(str(path))
+    except Exception as exc:
+        raise TransportError(f"Zenoh configuration {path} is not valid: {exc}") from exc
+    listen, connect = [check_endpoint(e) for e in listen], [check_endpoint(e) for e in connect]
+    try:
+        if mode is not None:
+            config.insert_json5("mode", json.dumps(mode))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(_endpoints(config, "listen/endpoints") + listen))
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(_endpoints(config, "connect/endpoints") + connect))
+        if multicast is not None:
+            config.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    except Exception as exc:
+        raise TransportError(f"could not apply the endpoints to the Zenoh configuration: {exc}") from exc
+    return config
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with an error that says what to check. Close it (``with`` or ``finally``)."""
+    try:
+        return zenoh.open(config)
+    except Exception as exc:
+        raise TransportError(
+            f"could not open the Zenoh session ({exc}); check that the listen endpoints are free "
+            "and the certificates of a TLS configuration exist."
+        ) from exc

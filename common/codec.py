@@ -1,0 +1,275 @@
+"""msgpack codec of every payload on the wire, with validation on decode.
+
+Every payload is a msgpack map with ``v`` (schema version). Decoding checks types, shapes,
+finiteness and bounds and raises ``InvalidInput`` (with the payload's kind and the reason);
+a node counts and drops such a sample. The field names are those of docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+
+from common.errors import InvalidInput
+from common.messages import (
+    SCALE_MAX,
+    SCALE_MIN,
+    SCHEMA_VERSION,
+    Echo,
+    FollowerMeasured,
+    LeaderLatency,
+    LeaderMeasured,
+    ServoCr,
+    check_bool,
+    check_float,
+    check_id,
+    check_int,
+    check_vector,
+)
+from common.modes import MODE_NAMES, Mode
+
+MAX_PAYLOAD_BYTES = 65536
+STATES = ("idle", "following", "hold", "fault")
+BIG = 1e6  # generous bound for monitored quantities (they are checked for finiteness)
+
+
+def unpack(payload: bytes, kind: str) -> Any:
+    """Raw msgpack decode with size limits; any malformed input becomes ``InvalidInput``."""
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise InvalidInput(kind, f"payload must be bytes, got {type(payload).__name__}.")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise InvalidInput(kind, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}.")
+    try:
+        return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated exception types
+        raise InvalidInput(kind, f"not valid msgpack ({type(exc).__name__}: {exc}).") from None
+
+
+def _map(payload: bytes, kind: str) -> dict:
+    data = unpack(payload, kind)
+    if not isinstance(data, dict):
+        raise InvalidInput(kind, f"payload must be a msgpack map, got {type(data).__name__}.")
+    if data.get("v") != SCHEMA_VERSION:
+        raise InvalidInput(kind, f"schema version {data.get('v')!r} is not the supported {SCHEMA_VERSION}.")
+    return data
+
+
+def _field(data: dict, kind: str, name: str) -> Any:
+    if name not in data:
+        raise InvalidInput(kind, f"field '{name}' is missing.")
+    return data[name]
+
+
+def _pack(data: dict) -> bytes:
+    return msgpack.packb(data, use_bin_type=True)
+
+
+# ----------------------------------------------------------------------------- echo
+def _echo_to_wire(echo: Echo | None, origin_name: str) -> dict | None:
+    if echo is None:
+        return None
+    return {"seq": echo.seq, origin_name: echo.t_origin, "t_rx": echo.t_rx, "t_tx": echo.t_tx}
+
+
+def _echo_from_wire(value: Any, kind: str, origin_name: str) -> Echo | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise InvalidInput(kind, "'echo' must be a map or nil.")
+    return Echo(
+        seq=check_int(kind, "echo.seq", _field(value, kind, "seq")),
+        t_origin=check_int(kind, f"echo.{origin_name}", _field(value, kind, origin_name)),
+        t_rx=check_int(kind, "echo.t_rx", _field(value, kind, "t_rx")),
+        t_tx=check_int(kind, "echo.t_tx", _field(value, kind, "t_tx")),
+    )
+
+
+# ----------------------------------------------------------------------------- servo_cr
+def encode_servo(s: ServoCr, echo: Echo | None = None) -> bytes:
+    """``servo_cr`` with an optional echo of the newest follower sample (for its latency)."""
+    return _pack(
+        {
+            "v": s.v, "leader": s.leader, "epoch": s.epoch, "seq": s.seq, "t": s.t, "t0": s.t0,
+            "engaged": s.engaged, "scale": s.scale, "dp": list(s.dp), "dr": list(s.dr),
+            "cp": list(s.cp), "cr": list(s.cr), "echo": _echo_to_wire(echo, "t_follower"),
+        }
+    )  # fmt: skip
+
+
+def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
+    """A validated ``ServoCr`` and the echo it carries (None if absent)."""
+    k = "servo_cr"
+    d = _map(payload, k)
+    names = ("leader", "epoch", "seq", "t", "engaged", "scale", "dp", "dr", "cp", "cr")
+    values = {n: _field(d, k, n) for n in names}
+    values["t0"] = d.get("t0", values["t"])  # optional: third-party clients may omit it
+    for n in ("dp", "dr", "cp", "cr"):
+        if isinstance(values[n], list):
+            values[n] = tuple(values[n])
+    return ServoCr(**values), _echo_from_wire(d.get("echo"), k, "t_follower")
+
+
+# ----------------------------------------------------------------------------- measured
+def encode_measured(m: FollowerMeasured) -> bytes:
+    return _pack(
+        {
+            "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "mode": m.mode, "state": m.state,
+            "q": list(m.q), "q_dot": list(m.q_dot), "tip": list(m.tip), "rot": list(m.rot),
+            "fs": list(m.fs), "fs_norm": m.fs_norm, "ftip": m.ftip, "depth": m.depth,
+            "wrench": list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
+            "alpha": list(m.alpha), "echo": _echo_to_wire(m.echo, "t_leader"), "leader": m.leader,
+            "rejected": m.rejected, "rejects": m.rejects, "lost": m.lost, "cycle_us": m.cycle_us,
+            "misses": m.misses, "active": list(m.active), "fault": m.fault,
+        }
+    )  # fmt: skip
+
+
+def _bools(kind: str, name: str, value: Any, n: int) -> tuple[bool, ...]:
+    if not isinstance(value, list) or len(value) != n or not all(isinstance(b, bool) for b in value):
+        raise InvalidInput(kind, f"'{name}' must be a list of {n} booleans.")
+    return tuple(value)
+
+
+def _optional_str(kind: str, name: str, value: Any) -> str | None:
+    if value is not None and (not isinstance(value, str) or len(value) > 512):
+        raise InvalidInput(kind, f"'{name}' must be a string (at most 512 characters) or nil.")
+    return value
+
+
+def decode_measured(payload: bytes) -> FollowerMeasured:
+    k = "measured"
+    d = _map(payload, k)
+    f = lambda name: _field(d, k, name)  # noqa: E731
+    mode, state = f("mode"), f("state")
+    if mode not in MODE_NAMES:
+        raise InvalidInput(k, f"'mode' {mode!r} is not one of {', '.join(MODE_NAMES)}.")
+    if state not in STATES:
+        raise InvalidInput(k, f"'state' {state!r} is not one of {', '.join(STATES)}.")
+    rejects = d.get("rejects", {})
+    counts_ok = isinstance(rejects, dict) and all(type(v) is int for v in rejects.values())
+    if not counts_ok:
+        raise InvalidInput(k, "'rejects' must map kinds to counts.")
+    active = d.get("active", [])
+    if not isinstance(active, list) or not all(isinstance(a, str) for a in active):
+        raise InvalidInput(k, "'active' must be a list of strings.")
+    leader = d.get("leader")
+    if leader is not None:
+        check_id(k, "leader", leader)
+    return FollowerMeasured(
+        seq=check_int(k, "seq", f("seq")),
+        t=check_int(k, "t", f("t")),
+        mode=mode,
+        state=state,
+        q=check_vector(k, "q", f("q"), 5, BIG),
+        q_dot=check_vector(k, "q_dot", d.get("q_dot", [0.0] * 5), 5, BIG),
+        tip=check_vector(k, "tip", f("tip"), 3, BIG),
+        rot=check_vector(k, "rot", d.get("rot", [0.0] * 3), 3, 4.0),
+        fs=check_vector(k, "fs", f("fs"), 2, BIG),
+        fs_norm=check_float(k, "fs_norm", f("fs_norm"), 0.0, BIG),
+        ftip=check_float(k, "ftip", f("ftip"), -BIG, BIG),
+        depth=check_float(k, "depth", f("depth"), -BIG, BIG),
+        wrench=check_vector(k, "wrench", d.get("wrench", [0.0] * 6), 6, BIG),
+        adaptive=_bools(k, "adaptive", f("adaptive"), 2),
+        f_des=check_vector(k, "f_des", d.get("f_des", [0.0, 0.0]), 2, BIG),
+        alpha=check_vector(k, "alpha", d.get("alpha", [0.0, 0.0]), 2, BIG),
+        echo=_echo_from_wire(f("echo"), k, "t_leader"),
+        leader=leader,
+        rejected=check_int(k, "rejected", f("rejected")),
+        rejects={str(key): v for key, v in rejects.items()},
+        lost=check_int(k, "lost", d.get("lost", 0)),
+        cycle_us=check_float(k, "cycle_us", d.get("cycle_us", 0.0), 0.0, BIG),
+        misses=check_int(k, "misses", d.get("misses", 0)),
+        active=tuple(active),
+        fault=_optional_str(k, "fault", d.get("fault")),
+    )
+
+
+# ----------------------------------------------------------------------------- leader/measured
+def encode_leader_measured(m: LeaderMeasured) -> bytes:
+    lat = m.latency
+    return _pack(
+        {
+            "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "leader": m.leader, "engaged": m.engaged,
+            "clutch": m.clutch, "scale": m.scale, "epoch": m.epoch, "p_device": list(m.p_device),
+            "rot_device": list(m.rot_device), "buttons": list(m.buttons), "haptic": list(m.haptic),
+            "latency": {
+                "rtt_p50_ms": lat.rtt_p50, "rtt_p99_ms": lat.rtt_p99, "rtt_max_ms": lat.rtt_max,
+                "one_way_p50_ms": lat.one_way_p50, "offset_ms": lat.offset, "loss_pct": lat.loss_pct,
+            },
+        }
+    )  # fmt: skip
+
+
+def _float_or_nan(kind: str, name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidInput(kind, f"'{name}' must be a number.")
+    value = float(value)
+    if math.isinf(value):
+        raise InvalidInput(kind, f"'{name}' is infinite.")
+    return value
+
+
+def decode_leader_measured(payload: bytes) -> LeaderMeasured:
+    k = "leader/measured"
+    d = _map(payload, k)
+    f = lambda name: _field(d, k, name)  # noqa: E731
+    lat = f("latency")
+    if not isinstance(lat, dict):
+        raise InvalidInput(k, "'latency' must be a map.")
+    g = lambda name: _float_or_nan(k, f"latency.{name}", _field(lat, k, name))  # noqa: E731
+    return LeaderMeasured(
+        seq=check_int(k, "seq", f("seq")),
+        t=check_int(k, "t", f("t")),
+        leader=check_id(k, "leader", f("leader")),
+        engaged=check_bool(k, "engaged", f("engaged")),
+        clutch=check_bool(k, "clutch", f("clutch")),
+        scale=check_float(k, "scale", f("scale"), SCALE_MIN, SCALE_MAX),
+        epoch=check_int(k, "epoch", f("epoch")),
+        p_device=check_vector(k, "p_device", f("p_device"), 3, BIG),
+        rot_device=check_vector(k, "rot_device", f("rot_device"), 3, 4.0),
+        buttons=_bools(k, "buttons", f("buttons"), 2),
+        haptic=check_vector(k, "haptic", f("haptic"), 3, BIG),
+        latency=LeaderLatency(
+            rtt_p50=g("rtt_p50_ms"), rtt_p99=g("rtt_p99_ms"), rtt_max=g("rtt_max_ms"),
+            one_way_p50=g("one_way_p50_ms"), offset=g("offset_ms"), loss_pct=g("loss_pct"),
+        ),
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- commands
+def encode_scale(scale: float) -> bytes:
+    return _pack(float(scale))
+
+
+def decode_scale(payload: bytes) -> float:
+    """``leader/scale``: a msgpack float in [0.01, 1]."""
+    return check_float("leader/scale", "scale", unpack(payload, "leader/scale"), SCALE_MIN, SCALE_MAX)
+
+
+def encode_mode(mode: Mode | str) -> bytes:
+    return _pack(str(mode))
+
+
+def decode_mode(payload: bytes) -> Mode:
+    """``follower/mode``: a msgpack string naming one of the four modes."""
+    value = unpack(payload, "follower/mode")
+    if not isinstance(value, str) or value not in MODE_NAMES:
+        raise InvalidInput("follower/mode", f"{value!r:.40} is not one of {', '.join(MODE_NAMES)}.")
+    return Mode(value)
+
+
+__all__ = [
+    "decode_leader_measured",
+    "decode_measured",
+    "decode_mode",
+    "decode_scale",
+    "decode_servo",
+    "encode_leader_measured",
+    "encode_measured",
+    "encode_mode",
+    "encode_scale",
+    "encode_servo",
+    "unpack",
+]

@@ -1,0 +1,76 @@
+"""The Zenoh key space of one robot (DESIGN.md, "The wire"; docs/protocol.md)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from common.errors import ConfigError
+
+_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def check_id(kind: str, value: str) -> str:
+    """A robot or leader id: 1-64 of letters, digits, '-' and '_' (safe inside a key)."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ConfigError(f"{kind} {value!r} must be 1-64 letters, digits, '-' or '_'.")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    robot: str = "sher21"
+
+    def __post_init__(self) -> None:
+        check_id("robot id", self.robot)
+
+    @property
+    def root(self) -> str:
+        return f"sher/{self.robot}"
+
+    @property
+    def servo_cr(self) -> str:
+        return f"{self.root}/servo_cr"
+
+    @property
+    def measured(self) -> str:
+        return f"{self.root}/measured"
+
+    @property
+    def leader_measured(self) -> str:
+        return f"{self.root}/leader/measured"
+
+    @property
+    def leader_scale(self) -> str:
+        return f"{self.root}/leader/scale"
+
+    @property
+    def follower_mode(self) -> str:
+        return f"{self.root}/follower/mode"
+
+    @property
+    def status_follower(self) -> str:
+        return f"{self.root}/status/follower"
+
+    @property
+    def status_leader(self) -> str:
+        return f"{self.root}/status/leader"
+
+    @property
+    def status_all(self) -> str:
+        return f"{self.root}/status/*"
+
+    @property
+    def alive_follower(self) -> str:
+        return f"{self.root}/alive/follower"
+
+    def alive_leader(self, leader_id: str) -> str:
+        return f"{self.root}/alive/leader/{check_id('leader id', leader_id)}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/**"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.root}/**"

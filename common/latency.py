@@ -1,0 +1,110 @@
+"""Latency without synchronised clocks, and sample loss, over sliding windows.
+
+Each side echoes the newest sample it took from the other (``common.messages.Echo``). With
+t1 = the sample's send time (origin clock), t2/t3 = receive and echo-send times (remote
+clock) and t4 = the time the echo comes back (origin clock), as in NTP:
+
+    rtt    = (t4 - t1) - (t3 - t2)
+    offset = ((t2 - t1) + (t3 - t4)) / 2      (remote clock minus origin clock)
+    one-way ~ rtt / 2
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from common.messages import Echo, LeaderLatency
+
+NAN = math.nan
+
+
+class SequenceLoss:
+    """Counts samples lost on the way from sequence numbers (late ones are not lost)."""
+
+    def __init__(self, window: int) -> None:
+        self.lost = 0
+        self.received = 0
+        self._last: int | None = None
+        self._window: deque[int] = deque(maxlen=window)  # 1 received / 0 lost, newest last
+
+    def add(self, seq: int) -> None:
+        self.received += 1
+        if self._last is None or seq > self._last + 1000000:  # first sample, or the sender restarted
+            self._last = seq
+            self._window.append(1)
+            return
+        if seq > self._last:
+            gap = seq - self._last - 1
+            self.lost += gap
+            self._window.extend([0] * min(gap, self._window.maxlen or gap))
+            self._window.append(1)
+            self._last = seq
+        elif seq < self._last and self.lost > 0:  # a late sample: it was not lost after all
+            self.lost -= 1
+            self._window.append(1)
+
+    def reset(self) -> None:
+        self._last = None
+
+    @property
+    def loss_pct(self) -> float:
+        if not self._window:
+            return NAN
+        return 100.0 * (1.0 - sum(self._window) / len(self._window))
+
+
+class LatencyWindow:
+    """RTT, clock offset and one-way estimate from echoes over the last ``window`` echoes.
+
+    ``loss`` is the sequence-loss counter of the other side's stream; the receiver that sees
+    every sample (the subscriber, not the control loop, which keeps only the newest) feeds it.
+    """
+
+    def __init__(self, window: int, loss: SequenceLoss | None = None) -> None:
+        self._rtt: deque[float] = deque(maxlen=window)  # ns
+        self._offset: deque[float] = deque(maxlen=window)
+        self._last_seq: int | None = None
+        self.loss = loss if loss is not None else SequenceLoss(window)
+
+    def add_echo(self, echo: Echo, t_back_ns: int) -> float | None:
+        """Take an echo that came back at ``t_back_ns``; returns the RTT (ns) if it was new."""
+        if echo.seq == self._last_seq:
+            return None
+        self._last_seq = echo.seq
+        rtt = (t_back_ns - echo.t_origin) - (echo.t_tx - echo.t_rx)
+        if rtt < 0 or rtt > 60e9:  # clock went backwards or a nonsense echo: not a measurement
+            return None
+        self._rtt.append(rtt)
+        self._offset.append(((echo.t_rx - echo.t_origin) + (echo.t_tx - t_back_ns)) / 2)
+        return rtt
+
+    def summary(self) -> LeaderLatency:
+        """p50 / p99 / max of the RTT, median one-way estimate and offset (ms), loss (%)."""
+        if not self._rtt:
+            return LeaderLatency(NAN, NAN, NAN, NAN, NAN, self.loss.loss_pct)
+        rtt = np.fromiter(self._rtt, dtype=float) * 1e-6
+        p50, p99 = np.percentile(rtt, [50, 99])
+        return LeaderLatency(
+            rtt_p50=float(p50),
+            rtt_p99=float(p99),
+            rtt_max=float(rtt.max()),
+            one_way_p50=float(p50) / 2.0,
+            offset=float(np.median(np.fromiter(self._offset, dtype=float))) * 1e-6,
+            loss_pct=self.loss.loss_pct,
+        )
+
+    def as_dict(self) -> dict:
+        s = self.summary()
+        return {
+            "rtt_p50_ms": s.rtt_p50,
+            "rtt_p99_ms": s.rtt_p99,
+            "rtt_max_ms": s.rtt_max,
+            "one_way_p50_ms": s.one_way_p50,
+            "offset_ms": s.offset,
+            "loss_pct": s.loss_pct,
+            "lost": self.loss.lost,
+            "received": self.loss.received,
+        }

@@ -1,0 +1,235 @@
+"""The follower node: the thin shell binding ``FollowerCore`` to a clock, a backend and a link.
+
+One loop at ``rate_hz`` on the monotonic clock: sync and read the backend, take mode
+requests and the newest leader samples, step the core, send the command, publish
+``measured``. Sleeping to the next deadline; a cycle starting more than one period late is
+a deadline miss (counted), and after a stall the loop resynchronises instead of catching
+up. Stopping (``stop`` event, SIGINT/SIGTERM in the CLI) commands zero velocity and puts
+the core in hold before the link is closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+from common.codec import encode_measured
+from common.latency import LatencyWindow
+from common.messages import Echo, FollowerMeasured, ServoCr
+from common.modes import Mode
+from follower.core import CycleInput, CycleOutput, FollowerCore
+from follower.interfaces import FbgBackend, HandleSensorBackend, RobotBackend
+
+log = logging.getLogger("sher.follower")
+
+
+class Backend(RobotBackend, FbgBackend, HandleSensorBackend, Protocol):
+    name: str
+
+    def sync(self, t: float) -> None: ...
+
+    def pedal(self) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class Link(Protocol):
+    def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]: ...
+
+    def mode_requests(self) -> list[Mode]: ...
+
+    def publish_measured(self, payload: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class FollowerNode:
+    def __init__(self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21") -> None:
+        self.core = core
+        self.backend = backend
+        self.rate_hz = rate_hz
+        self.robot_id = robot_id
+        self.link: Link | None = None
+        self.rejections = None  # the link's wire rejections, once attached
+        self.latency = LatencyWindow(core.config.leader.latency_window)
+        self.cycles = 0
+        self.misses = 0
+        self.last_mode_request: dict | None = None
+        self.last_output: CycleOutput | None = None
+        self.started = time.monotonic()
+        self._cycle_us: deque[float] = deque(maxlen=2000)
+        self._seq = 0
+        self._echo_of: dict[str, tuple[int, int, int]] = {}  # leader -> (seq, t_leader, t_rx) newest
+        self._scale_of: dict[str, float] = {}
+        self._loss_leader: str | None = None
+
+    def attach(self, link: Link) -> None:
+        self.link = link
+        self.rejections = getattr(link, "rejections", None)
+
+    # ----------------------------------------------------------------- loop
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        assert self.link is not None, "attach a link first"
+        period = 1.0 / self.rate_hz
+        t_next = time.monotonic()
+        t_end = t_next + duration_s if duration_s else math.inf
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if now >= t_end:
+                    break
+                if now - t_next > period:
+                    self.misses += 1
+                    t_next = now  # resynchronise after a stall
+                self.cycle(now)
+                t_next += period
+                delay = t_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            self.shutdown()
+
+    def cycle(self, now: float) -> CycleOutput:
+        """One cycle at node time ``now`` (s)."""
+        link, core, backend = self.link, self.core, self.backend
+        t0 = time.perf_counter()
+        for mode in link.mode_requests():
+            ok, reason = core.request_mode(mode)
+            self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
+            log.info("mode request %s: %s", mode, reason)
+        backend.sync(now)
+        received = link.servo()
+        servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
+        inp = CycleInput(
+            t=now,
+            joints=backend.read_joints(),
+            fbg=backend.read_fbg(),
+            handle=backend.read_wrench(),
+            servo=servo,
+            pedal=backend.pedal(),
+        )
+        out = core.step(inp)
+        backend.command_joint_velocity(out.q_dot)
+        self._cycle_us.append(1e6 * (time.perf_counter() - t0))
+        self._track_leaders(received)
+        for event in out.events:
+            log.info("%s", event)
+        self.last_output = out
+        self.cycles += 1
+        link.publish_measured(encode_measured(self.measured(out)))
+        return out
+
+    def _track_leaders(self, received) -> None:
+        """Latency (from the echo each leader sample carries) and loss of the engaged leader's
+        stream (or, while none is engaged, of the leader heard)."""
+        for (s, echo), t_rx in received:
+            newest = self._echo_of.get(s.leader)
+            if newest is not None and newest[0] == s.seq:
+                continue
+            if newest is None and len(self._echo_of) >= 16:
+                self._echo_of.pop(next(iter(self._echo_of)))
+            self._echo_of[s.leader] = (s.seq, s.t, t_rx)
+            self._scale_of[s.leader] = s.scale
+            if s.leader != (self.core.leader or s.leader):
+                continue
+            if self._loss_leader != s.leader:
+                self._loss_leader = s.leader
+                self.latency = LatencyWindow(self.core.config.leader.latency_window, self._link_loss(s.leader))
+            if echo is not None:
+                self.latency.add_echo(echo, t_rx)
+
+    def _link_loss(self, leader: str):
+        loss = getattr(self.link, "loss", {})
+        return loss.get(leader)
+
+    def measured(self, out: CycleOutput) -> FollowerMeasured:
+        self._seq += 1
+        kin, fbg, handle, adaptive = out.kin, out.fbg, out.handle, out.adaptive
+        echo = None
+        holder = self.core.leader or next(iter(self._echo_of), None)
+        if holder in self._echo_of:
+            seq, t_leader, t_rx = self._echo_of[holder]
+            echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=time.monotonic_ns())
+        nan3 = (math.nan,) * 3
+        fs = tuple(fbg.fs_body.tolist()) if fbg is not None else (math.nan, math.nan)
+        rejects = dict(self.core.rejected)
+        if self.rejections is not None:
+            rejects.update({f"wire:{k}": v for k, v in self.rejections.counts.items()})
+        return FollowerMeasured(
+            seq=self._seq,
+            t=time.monotonic_ns(),
+            mode=str(out.mode),
+            state=str(out.state),
+            q=tuple(kin.q.tolist()) if kin is not None else (math.nan,) * 5,
+            q_dot=tuple(out.q_dot.tolist()),
+            tip=tuple(kin.p_spatial_tip.tolist()) if kin is not None else nan3,
+            rot=tuple(pin.log3(kin.R_spatial_body).tolist()) if kin is not None else nan3,
+            fs=fs,
+            fs_norm=math.hypot(*fs),
+            ftip=fbg.ftip if fbg is not None else math.nan,
+            depth=fbg.depth if fbg is not None else math.nan,
+            wrench=tuple(handle.wrench_body.tolist()) if handle is not None else (math.nan,) * 6,
+            adaptive=adaptive.active if adaptive is not None else (False, False),
+            f_des=adaptive.f_des if adaptive is not None else (0.0, 0.0),
+            alpha=tuple(self.core._adaptive.compliance),
+            echo=echo,
+            leader=self.core.leader,
+            rejected=sum(rejects.values()),
+            rejects=rejects,
+            lost=self.latency.loss.lost,
+            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0,
+            misses=self.misses,
+            active=out.qp.active if out.qp is not None else (),
+            fault=self.core.fault_reason,
+        )
+
+    def shutdown(self) -> None:
+        """Hold: zero velocity, core out of following, a last ``measured``, then let go."""
+        self.backend.command_joint_velocity(np.zeros(5))
+        events = self.core.stop("the follower node is stopping")
+        for event in events:
+            log.info("%s", event)
+        if self.link is not None and self.last_output is not None:
+            try:
+                final = self.last_output._replace(state=self.core.state, q_dot=np.zeros(5))
+                self.link.publish_measured(encode_measured(self.measured(final)))
+            except Exception:  # the session may already be closing
+                pass
+
+    # ----------------------------------------------------------------- status
+    def status(self) -> dict:
+        core = self.core
+        out = self.last_output
+        cycle = np.fromiter(self._cycle_us, dtype=float) if self._cycle_us else np.array([math.nan])
+        return {
+            "role": "follower",
+            "robot": self.robot_id,
+            "backend": self.backend.name,
+            "mode": str(core.mode),
+            "state": str(core.state),
+            "leader": core.leader,
+            "scale": self._scale_of.get(core.leader) if core.leader else None,
+            "fault": core.fault_reason,
+            "uptime_s": time.monotonic() - self.started,
+            "rejected": dict(core.rejected),
+            "wire_rejected": self.rejections.as_dict() if self.rejections is not None else {},
+            "latency": self.latency.as_dict(),
+            "loop": {
+                "rate_hz": self.rate_hz,
+                "cycles": self.cycles,
+                "deadline_misses": self.misses,
+                "cycle_us_p50": float(np.percentile(cycle, 50)),
+                "cycle_us_p99": float(np.percentile(cycle, 99)),
+            },
+            "last_mode_request": self.last_mode_request,
+            "sclera_force_mN": None if out is None or out.fbg is None else 1e3 * float(np.hypot(*out.fbg.fs_body)),
+            "adaptive": None if out is None or out.adaptive is None else list(out.adaptive.active),
+            "leaders_seen": sorted(self._echo_of),
+        }

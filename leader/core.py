@@ -1,0 +1,205 @@
+"""The leader's pure core: engage and clutch, scaling and registration, haptics, latency.
+
+Per cycle: read the device sample, decide whether motion is transmitted (operator present
+and not clutched), and build the ``servo_cr`` sample: the cumulative increment since the
+epoch began, in the follower's frame {S}:
+
+    cp = cp_base + s R_reg (p_dev - p_anchor)
+    R_cum = exp(s_rot log(R_reg R_dev R_anchor^T R_reg^T)) R_base,   cr = log(R_cum)
+
+Every engage and clutch release starts a new epoch (the follower re-anchors); a scale change
+re-anchors the device without a new epoch (``cp_base``/``R_base`` take the value reached),
+so the commanded motion is continuous: nothing jumps. The returned sclera force is rendered
+on the device, clamped to the Omni's continuous force, faded out when the follower's
+samples are stale and zero unless engaged.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from common.config import LeaderConfig
+from common.latency import LatencyWindow
+from common.messages import SCALE_MAX, SCALE_MIN, Echo, FollowerMeasured, LeaderMeasured, ServoCr
+from common.vec import norm, rpy_matrix
+from leader.device import DeviceSample
+
+
+class LeaderOutput(NamedTuple):
+    servo: ServoCr  # the sample to send this cycle
+    echo: Echo | None  # echo of the newest follower sample, sent with it
+    haptic_device: np.ndarray  # (3,) N, force rendered on the device
+    transmitting: bool
+    events: tuple[str, ...]
+
+
+class LeaderCore:
+    def __init__(self, cfg: LeaderConfig, leader_id: str, epoch_base: int) -> None:
+        """``epoch_base``: first epoch number minus one; take it from the wall clock (ms) so a
+        restarted leader's epochs are always newer than the ones the follower has seen."""
+        self.cfg = cfg
+        self.leader_id = leader_id
+        self.scale = cfg.scale
+        self.R_reg = rpy_matrix(cfg.registration_rpy_deg)
+        self.epoch = epoch_base
+        self.seq = 0
+        self.transmitting = False
+        self.latency = LatencyWindow(cfg.latency_window)
+        self.follower: FollowerMeasured | None = None
+        self.follower_rx_ns = 0
+        self.refused: str | None = None  # why the follower does not take our samples
+        self._t0_ns = 0
+        self._cp = np.zeros(3)
+        self._R_cum = np.eye(3)
+        self._cr = np.zeros(3)
+        self._cp_base = np.zeros(3)
+        self._R_base = np.eye(3)
+        self._p_anchor = np.zeros(3)
+        self._R_anchor = np.eye(3)
+        self._last_sent_p = np.zeros(3)
+        self._last_sent_R = np.eye(3)
+        self._device: DeviceSample | None = None
+        self._haptic = np.zeros(3)
+        self._pending_scale: float | None = None
+
+    # ----------------------------------------------------------------- requests
+    def request_scale(self, scale: float) -> None:
+        """Take a new motion scale at the next cycle (re-anchors, no jump)."""
+        if not SCALE_MIN <= scale <= SCALE_MAX:
+            raise ValueError(f"scale {scale} is outside [{SCALE_MIN}, {SCALE_MAX}]")
+        self._pending_scale = float(scale)
+
+    def take_follower(self, measured: FollowerMeasured, t_rx_ns: int) -> None:
+        """The newest follower sample, received at ``t_rx_ns`` (leader clock)."""
+        if self.follower is None or measured.seq != self.follower.seq:
+            if measured.echo is not None and measured.echo.seq <= self.seq:
+                self.latency.add_echo(measured.echo, t_rx_ns)
+        self.follower, self.follower_rx_ns = measured, t_rx_ns
+
+    # ----------------------------------------------------------------- the cycle
+    def step(self, t_ns: int, device: DeviceSample) -> LeaderOutput:
+        events: list[str] = []
+        want = device.engage and not device.clutch
+        if want and not self.transmitting:
+            self._begin_epoch(t_ns, device)
+            events.append(f"engage: epoch {self.epoch}")
+        elif not want and self.transmitting:
+            self.transmitting = False
+            events.append("clutch" if device.engage else "release")
+        if self._pending_scale is not None:
+            if self.transmitting:
+                self._rebase(device)
+            events.append(f"scale {self.scale:g} -> {self._pending_scale:g}")
+            self.scale, self._pending_scale = self._pending_scale, None
+        if self.transmitting:
+            self._cp = self._cp_base + self.scale * (self.R_reg @ (device.p_device - self._p_anchor))
+            relative = self.R_reg @ device.R_device @ self._R_anchor.T @ self.R_reg.T
+            self._R_cum = pin.exp3(self.cfg.rotation_scale * pin.log3(relative)) @ self._R_base
+            self._cr = pin.log3(self._R_cum)
+        self.seq += 1
+        dp = self._cp - self._last_sent_p
+        dr = pin.log3(self._R_cum @ self._last_sent_R.T)
+        self._last_sent_p, self._last_sent_R = self._cp.copy(), self._R_cum.copy()
+        servo = ServoCr(
+            leader=self.leader_id,
+            epoch=max(self.epoch, 0),
+            seq=self.seq,
+            t=t_ns,
+            t0=min(self._t0_ns, t_ns),
+            engaged=self.transmitting,
+            scale=self.scale,
+            dp=tuple(dp.tolist()),
+            dr=tuple(dr.tolist()),
+            cp=tuple(self._cp.tolist()),
+            cr=tuple(self._cr.tolist()),
+        )
+        self._device = device
+        self._haptic = self._haptic_force(t_ns)
+        self._check_refusal()
+        echo = None
+        if self.follower is not None:
+            echo = Echo(seq=self.follower.seq, t_origin=self.follower.t, t_rx=self.follower_rx_ns, t_tx=t_ns)
+        return LeaderOutput(servo, echo, self._haptic, self.transmitting, tuple(events))
+
+    def release_sample(self, t_ns: int) -> ServoCr | None:
+        """A last sample with ``engaged`` false, so the follower holds at once (shutdown)."""
+        if not self.transmitting:
+            return None
+        self.transmitting = False
+        self.seq += 1
+        return ServoCr(
+            leader=self.leader_id, epoch=max(self.epoch, 0), seq=self.seq, t=t_ns, t0=min(self._t0_ns, t_ns),
+            engaged=False, scale=self.scale, dp=(0.0, 0.0, 0.0), dr=(0.0, 0.0, 0.0),
+            cp=tuple(self._cp.tolist()), cr=tuple(self._cr.tolist()),
+        )  # fmt: skip
+
+    def measured(self, t_ns: int, seq: int) -> LeaderMeasured:
+        """The ``leader/measured`` sample describing this leader now."""
+        d = self._device
+        p = d.p_device if d is not None else np.zeros(3)
+        rot = pin.log3(d.R_device) if d is not None else np.zeros(3)
+        return LeaderMeasured(
+            seq=seq,
+            t=t_ns,
+            leader=self.leader_id,
+            engaged=bool(d.engage) if d is not None else False,
+            clutch=bool(d.clutch) if d is not None else False,
+            scale=self.scale,
+            p_device=tuple(p.tolist()),
+            rot_device=tuple(rot.tolist()),
+            buttons=(bool(d.engage), bool(d.clutch)) if d is not None else (False, False),
+            haptic=tuple(self._haptic.tolist()),
+            latency=self.latency.summary(),
+            epoch=max(self.epoch, 0),
+        )
+
+    # ----------------------------------------------------------------- helpers
+    def _begin_epoch(self, t_ns: int, device: DeviceSample) -> None:
+        self.epoch += 1
+        self.transmitting = True
+        self._t0_ns = t_ns
+        self._cp_base = np.zeros(3)
+        self._R_base = np.eye(3)
+        self._cp = np.zeros(3)
+        self._R_cum = np.eye(3)
+        self._cr = np.zeros(3)
+        self._last_sent_p = np.zeros(3)
+        self._last_sent_R = np.eye(3)
+        self._p_anchor = device.p_device.copy()
+        self._R_anchor = device.R_device.copy()
+
+    def _rebase(self, device: DeviceSample) -> None:
+        """Re-anchor at the current device pose, keeping the cumulative value reached."""
+        self._cp_base = self._cp.copy()
+        self._R_base = self._R_cum.copy()
+        self._p_anchor = device.p_device.copy()
+        self._R_anchor = device.R_device.copy()
+
+    def _haptic_force(self, t_ns: int) -> np.ndarray:
+        """Reaction of the sclera on the tool, in the device frame, clamped and faded."""
+        cfg = self.cfg
+        m = self.follower
+        if not self.transmitting or m is None or cfg.haptic_gain == 0.0 or m.leader != self.leader_id:
+            return np.zeros(3)
+        age_ms = (t_ns - self.follower_rx_ns) * 1e-6
+        fade = 1.0 - (age_ms - cfg.haptic_stale_ms) / cfg.haptic_fade_ms
+        fade = min(max(fade, 0.0), 1.0)
+        if fade == 0.0:
+            return np.zeros(3)
+        R_tip = pin.exp3(np.array(m.rot))
+        reaction_spatial = -(R_tip @ np.array([m.fs[0], m.fs[1], 0.0]))
+        force = cfg.haptic_gain * fade * (self.R_reg.T @ reaction_spatial)
+        size = norm(force)
+        if size > cfg.haptic_max_N:
+            force *= cfg.haptic_max_N / size
+        return force
+
+    def _check_refusal(self) -> None:
+        m = self.follower
+        if self.transmitting and m is not None and m.leader not in (None, self.leader_id):
+            self.refused = f"leader {m.leader!r} holds the engagement of the follower"
+        elif m is not None and m.leader == self.leader_id:
+            self.refused = None

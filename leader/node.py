@@ -1,0 +1,142 @@
+"""The leader node: the thin shell binding ``LeaderCore`` to a device, a clock and a link.
+
+At ``rate_hz``: take the newest follower sample and scale request, read the device, step
+the core, publish ``servo_cr`` (with the echo of the newest follower sample), render the
+haptic force, and publish ``leader/measured`` at its own lower rate. On stop it sends a
+last sample with ``engaged`` false (the follower holds at once instead of waiting for its
+watchdog), zeroes the device force and lets go of the device.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+from common.codec import encode_leader_measured, encode_servo
+from common.messages import FollowerMeasured
+from leader.core import LeaderCore, LeaderOutput
+from leader.device import InputDevice
+
+log = logging.getLogger("sher.leader")
+
+
+class Link(Protocol):
+    follower_alive: bool
+
+    def publish_servo(self, payload: bytes) -> None: ...
+
+    def publish_measured(self, payload: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class LeaderNode:
+    def __init__(self, core: LeaderCore, device: InputDevice, rate_hz: float, robot_id: str = "sher21") -> None:
+        self.core = core
+        self.device = device
+        self.rate_hz = rate_hz
+        self.robot_id = robot_id
+        self.link = None
+        self.cycles = 0
+        self.misses = 0
+        self.started = time.monotonic()
+        self.last_output: LeaderOutput | None = None
+        self._measured_seq = 0
+        self._t_measured = 0.0
+
+    def attach(self, link) -> None:
+        self.link = link
+        loss = getattr(link, "loss", None)
+        if loss is not None:
+            self.core.latency.loss = loss
+
+    def follower(self) -> FollowerMeasured | None:
+        """The newest follower sample (what the operator sees through the microscope)."""
+        return self.core.follower
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        period = 1.0 / self.rate_hz
+        t_next = time.monotonic()
+        t_end = t_next + duration_s if duration_s else math.inf
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if now >= t_end:
+                    break
+                if now - t_next > period:
+                    self.misses += 1
+                    t_next = now
+                self.cycle(now)
+                t_next += period
+                delay = t_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            self.shutdown()
+
+    def cycle(self, now: float) -> LeaderOutput:
+        link, core = self.link, self.core
+        newest = link.measured.get()
+        if newest is not None:
+            core.take_follower(*newest)
+        request = link.scale_request.take()
+        if request is not None:
+            core.request_scale(request[0])
+        sample = self.device.read(now)
+        t_ns = time.monotonic_ns()
+        out = core.step(t_ns, sample)
+        link.publish_servo(encode_servo(out.servo, out.echo))
+        self.device.render_force(out.haptic_device)
+        for event in out.events:
+            log.info("%s", event)
+        if now - self._t_measured >= 1.0 / core.cfg.measured_rate_hz:
+            self._t_measured = now
+            self._measured_seq += 1
+            link.publish_measured(encode_leader_measured(core.measured(t_ns, self._measured_seq)))
+        self.last_output = out
+        self.cycles += 1
+        return out
+
+    def shutdown(self) -> None:
+        try:
+            self.device.render_force(np.zeros(3))
+            if self.link is not None and self.last_output is not None:
+                last = self.last_output.servo
+                released = self.core.release_sample(time.monotonic_ns())
+                if released is not None and last.engaged:
+                    self.link.publish_servo(encode_servo(released))
+        finally:
+            self.device.close()
+
+    def status(self) -> dict:
+        core = self.core
+        m = core.follower
+        d = core._device
+        return {
+            "role": "leader",
+            "robot": self.robot_id,
+            "leader": core.leader_id,
+            "device": self.device.name,
+            "engaged": core.transmitting,
+            "operator_present": bool(d.engage) if d is not None else False,
+            "clutch": bool(d.clutch) if d is not None else False,
+            "scale": core.scale,
+            "epoch": core.epoch,
+            "refused": core.refused,
+            "follower_alive": bool(getattr(self.link, "follower_alive", False)),
+            "follower_state": m.state if m is not None else None,
+            "follower_mode": m.mode if m is not None else None,
+            "follower_leader": m.leader if m is not None else None,
+            "latency": core.latency.as_dict(),
+            "haptic_N": list(core._haptic.tolist()),
+            "device_pose": None if d is None else {"p_m": d.p_device.tolist(), "rot": pin.log3(d.R_device).tolist()},
+            "rejected": self.link.rejections.as_dict() if self.link is not None else {},
+            "loop": {"rate_hz": self.rate_hz, "cycles": self.cycles, "deadline_misses": self.misses},
+            "uptime_s": time.monotonic() - self.started,
+        }

@@ -1,0 +1,203 @@
+"""``sher-teleop demo``: follower and leader as two processes over Zenoh on loopback.
+
+Both run the simulated devices (SHER 2.1 and the eye phantom; the Omni and its surgeon).
+This process watches the bus like a monitor would, prints progress, and at the end prints
+the summary: round-trip latency p50/p99, one-way estimate, samples lost, sclera force max
+and mean, percent of time above 120 mN. The children are stopped with SIGTERM (then killed
+if they do not exit), whatever happens here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from bridge.session import build_config, open_session
+from common.codec import decode_measured
+from common.errors import InvalidInput, SherTeleopError
+from common.keys import Keys
+from sher_teleop.tools import query_status
+
+SAFETY_N = 0.120
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Watch:
+    """Accumulates the follower's ``measured`` stream."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.fs: list[float] = []
+        self.states: dict[str, int] = {}
+        self.last = None
+        self.count = 0
+        self.engaged_once = False
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:
+            m = decode_measured(sample.payload.to_bytes())
+        except InvalidInput:
+            return
+        with self.lock:
+            self.count += 1
+            self.last = m
+            self.states[m.state] = self.states.get(m.state, 0) + 1
+            self.engaged_once = self.engaged_once or m.state == "following"
+            if self.engaged_once and math.isfinite(m.fs_norm):
+                self.fs.append(m.fs_norm)
+
+
+def child(command: list[str], log_path: Path) -> subprocess.Popen:
+    log = open(log_path, "w")
+    return subprocess.Popen(
+        [sys.executable, "-m", "sher_teleop", *command], stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+
+
+def stop_children(children: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
+    for p in children:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in children:
+        try:
+            p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_demo(args, overrides: list[str]) -> int:
+    keys = Keys(args.robot_id)
+    port = args.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    logs = Path(tempfile.mkdtemp(prefix="sher-demo-"))
+    common = ["--robot-id", keys.robot, "--no-multicast"]
+    for o in overrides:
+        common += ["--set", o]
+    follower_cmd = ["follower", "--listen", endpoint, "--mode", args.mode, *common]
+    leader_cmd = ["leader", "--device", "sim", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, *common]
+    if args.scale is not None:
+        leader_cmd += ["--scale", str(args.scale)]
+    children: list[subprocess.Popen] = []
+    watch = Watch()
+    try:
+        children.append(child(follower_cmd, logs / "follower.log"))
+        children.append(child(leader_cmd, logs / "leader.log"))
+        config = build_config(args.config, [], [endpoint], multicast=False)
+        with open_session(config) as session:
+            sub = session.declare_subscriber(keys.measured, watch)
+            t_start = time.monotonic()
+            if not _wait_for(lambda: watch.count > 0, 20.0, children):
+                raise SherTeleopError(f"the follower did not start; see {logs / 'follower.log'}")
+            t_run = time.monotonic()
+            while time.monotonic() - t_run < args.duration:
+                for p, name in zip(children, ("follower", "leader")):
+                    if p.poll() is not None:
+                        raise SherTeleopError(
+                            f"the {name} exited early (status {p.returncode}); see {logs / (name + '.log')}"
+                        )
+                time.sleep(0.5)
+                _progress(watch, time.monotonic() - t_run, args.duration)
+            if sys.stderr.isatty():
+                print(file=sys.stderr)
+            status = query_status(session, keys, 2.0)
+            sub.undeclare()
+        summary = _summary(watch, status, time.monotonic() - t_start)
+        summary["logs"] = str(logs)
+    finally:
+        stop_children(children)
+    print(format_summary(summary) if not args.json else json.dumps(summary, indent=2))
+    return 0 if summary["engaged"] else 1
+
+
+def _wait_for(predicate, timeout_s: float, children) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        if any(p.poll() is not None for p in children):
+            return False
+        time.sleep(0.1)
+    return False
+
+
+def _progress(watch: Watch, elapsed: float, total: float) -> None:
+    """One status line, rewritten in place on a terminal, every 5 s otherwise."""
+    with watch.lock:
+        m = watch.last
+    tty = sys.stderr.isatty()
+    if m is None or (not tty and int(elapsed * 2) % 10 != 0):
+        return
+    adaptive = ("x" if m.adaptive[0] else "-") + ("y" if m.adaptive[1] else "-")
+    line = (
+        f"{elapsed:5.1f}/{total:.0f} s  {m.state:9s}  |Fs| {1e3 * m.fs_norm:6.1f} mN  "
+        f"depth {1e3 * m.depth:5.1f} mm  adaptive {adaptive}"
+    )
+    print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+
+def _summary(watch: Watch, status: dict, wall_s: float) -> dict:
+    fs = np.array(watch.fs) if watch.fs else np.array([math.nan])
+    follower = status.get("follower") or {}
+    leaders = status.get("leaders") or []
+    leader = leaders[0] if leaders else {}
+    lat = leader.get("latency", {})
+    flat = follower.get("latency", {})
+    return {
+        "engaged": watch.engaged_once,
+        "samples": watch.count,
+        "states": watch.states,
+        "rtt_p50_ms": lat.get("rtt_p50_ms"),
+        "rtt_p99_ms": lat.get("rtt_p99_ms"),
+        "rtt_max_ms": lat.get("rtt_max_ms"),
+        "one_way_ms": lat.get("one_way_p50_ms"),
+        "clock_offset_ms": lat.get("offset_ms"),
+        "servo_lost": flat.get("lost"),
+        "servo_received": flat.get("received"),
+        "measured_lost": lat.get("lost"),
+        "measured_received": lat.get("received"),
+        "max_fs_mN": 1e3 * float(np.nanmax(fs)),
+        "mean_fs_mN": 1e3 * float(np.nanmean(fs)),
+        "pct_time_above_120mN": 100.0 * float(np.mean(fs > SAFETY_N)) if watch.fs else math.nan,
+        "follower_mode": follower.get("mode"),
+        "follower_deadline_misses": (follower.get("loop") or {}).get("deadline_misses"),
+        "wall_s": wall_s,
+    }
+
+
+def format_summary(s: dict) -> str:
+    def f(x, d=3):
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{d}f}"
+
+    return "\n".join(
+        [
+            f"demo: follower mode {s['follower_mode']}, {s['samples']} follower samples watched",
+            f"round trip (leader -> follower -> leader)  p50 {f(s['rtt_p50_ms'])} ms   p99 {f(s['rtt_p99_ms'])} ms"
+            f"   max {f(s['rtt_max_ms'])} ms",
+            f"one-way estimate                          {f(s['one_way_ms'])} ms"
+            f" (clock offset {f(s['clock_offset_ms'])} ms)",
+            f"samples lost                              servo_cr {s['servo_lost']} of {s['servo_received']},"
+            f" measured {s['measured_lost']} of {s['measured_received']}",
+            f"sclera force                              max {f(s['max_fs_mN'], 1)} mN"
+            f"   mean {f(s['mean_fs_mN'], 1)} mN",
+            f"time above 120 mN                         {f(s['pct_time_above_120mN'], 1)} %",
+            f"follower loop deadline misses             {s['follower_deadline_misses']}",
+            f"logs                                      {s['logs']}",
+        ]
+    )

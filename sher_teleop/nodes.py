@@ -1,0 +1,151 @@
+"""Wiring of the follower and leader processes: backends, cores, links, signals, cleanup."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from bridge.follower_link import ZenohFollowerLink
+from bridge.leader_link import ZenohLeaderLink
+from bridge.session import build_config, open_session
+from common.config import Config
+from common.errors import SherTeleopError
+from common.keys import Keys, check_id
+from common.kinematics import SherModel
+from common.modes import Mode
+from follower.core import FollowerCore
+from follower.node import FollowerNode
+from leader.core import LeaderCore
+from leader.node import LeaderNode
+
+log = logging.getLogger("sher")
+
+
+def setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT or SIGTERM (the previous handlers come back afterwards)."""
+    stop = threading.Event()
+    previous = {}
+
+    def handler(signum, frame):
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def session_for(args, mode: str | None = None):
+    config = build_config(
+        args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
+    )
+    return open_session(config)
+
+
+def default_leader_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_\-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def run_follower(args, config: Config) -> int:
+    """``sher-teleop follower``: the SHER side, on the simulated robot."""
+    from sim.live import LiveSimBackend
+
+    keys = Keys(args.robot_id)
+    model = SherModel()
+    core = FollowerCore(model, config, Mode(args.mode))
+    backend = LiveSimBackend(config.sim, model, t_start=time.monotonic())
+    node = FollowerNode(core, backend, config.control.rate_hz, keys.robot)
+    session = session_for(args)
+    link = None
+    try:
+        link = ZenohFollowerLink(session, keys, node.status)
+        node.attach(link)
+        log.info(
+            "follower %s up: simulated SHER 2.1, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",
+            keys.robot, core.mode, config.control.rate_hz, config.control.watchdog_ms, session.zid(),
+        )  # fmt: skip
+        with stop_on_signals() as stop:
+            node.run(stop, args.duration)
+        log.info("follower stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)
+    finally:
+        if link is not None:
+            link.close()
+        backend.close()
+        session.close()
+    return 0
+
+
+def make_device(kind: str, config: Config, node_holder: dict):
+    if kind == "sim":
+        from sim.omni import OmniOperator, SimOmni
+
+        operator = OmniOperator(
+            config,
+            vision=lambda: node_holder["node"].follower(),
+            scale=lambda: node_holder["node"].core.scale,
+            seed=config.sim.seed,
+        )
+        return SimOmni(config, operator)
+    if kind == "keyboard":
+        from leader.keyboard import KeyboardDevice
+
+        return KeyboardDevice()
+    if kind == "omni":
+        from leader.omni import OmniDevice
+
+        return OmniDevice()
+    raise SherTeleopError(f"unknown device {kind!r}; choose sim, keyboard or omni.")
+
+
+def run_leader(args, config: Config) -> int:
+    """``sher-teleop leader``: the Omni side."""
+    keys = Keys(args.robot_id)
+    leader_id = check_id("leader id", args.leader_id or default_leader_id())
+    core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000))
+    holder: dict = {}
+    device = make_device(args.device, config, holder)
+    node = LeaderNode(core, device, config.leader.rate_hz, keys.robot)
+    holder["node"] = node
+    session = None
+    link = None
+    try:
+        session = session_for(args)
+        link = ZenohLeaderLink(session, keys, leader_id, node.status)
+        node.attach(link)
+        log.info(
+            "leader %s up for robot %s: device %s, scale %g, zenoh id %s; Ctrl-C to stop",
+            leader_id, keys.robot, device.name, core.scale, session.zid(),
+        )  # fmt: skip
+        with stop_on_signals() as stop:
+            node.run(stop, args.duration)
+        log.info("leader stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)
+    finally:
+        if link is None:
+            device.close()
+        if link is not None:
+            link.close()
+        if session is not None:
+            session.close()
+    return 0

@@ -1,0 +1,152 @@
+"""``scale``, ``mode``, ``status`` and ``router``: small clients of the running nodes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+import zenoh
+
+from common.codec import decode_leader_measured, encode_mode, encode_scale
+from common.errors import InvalidInput, SherTeleopError
+from common.keys import Keys
+from common.messages import SCALE_MAX, SCALE_MIN
+from common.modes import Mode
+from sher_teleop.nodes import session_for, stop_on_signals
+
+log = logging.getLogger("sher")
+
+
+class CommandFailed(SherTeleopError):
+    """The nodes did not do what was asked (exit status 1)."""
+
+
+def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
+    """{"follower": {...} or None, "leaders": [...]} from the status queryables."""
+    found: dict = {"follower": None, "leaders": []}
+    for reply in session.get(keys.status_all, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            doc = json.loads(reply.ok.payload.to_string())
+        except ValueError:
+            continue
+        if doc.get("role") == "follower":
+            found["follower"] = doc
+        elif doc.get("role") == "leader":
+            found["leaders"].append(doc)
+    return found
+
+
+def run_scale(args) -> int:
+    if not SCALE_MIN <= args.value <= SCALE_MAX:
+        raise CommandFailed(f"scale {args.value:g} is outside [{SCALE_MIN}, {SCALE_MAX}]; nothing was sent.")
+    keys = Keys(args.robot_id)
+    confirmed = threading.Event()
+    answer: dict = {}
+
+    def on_measured(sample: zenoh.Sample) -> None:
+        try:
+            m = decode_leader_measured(sample.payload.to_bytes())
+        except InvalidInput:
+            return
+        if abs(m.scale - args.value) < 1e-9:
+            answer["leader"] = m.leader
+            confirmed.set()
+
+    with session_for(args) as session:
+        sub = session.declare_subscriber(keys.leader_measured, on_measured)
+        deadline = time.monotonic() + args.timeout
+        while not confirmed.is_set() and time.monotonic() < deadline:
+            session.put(keys.leader_scale, encode_scale(args.value))  # repeated: a late joiner still gets it
+            confirmed.wait(0.25)
+        sub.undeclare()
+    if not confirmed.is_set():
+        raise CommandFailed(
+            f"no leader of robot {keys.robot} confirmed scale {args.value:g} within {args.timeout:g} s; "
+            "is the leader running and reachable (--connect)?"
+        )
+    print(f"scale {args.value:g} in effect (leader {answer['leader']})")
+    return 0
+
+
+def run_mode(args) -> int:
+    keys = Keys(args.robot_id)
+    mode = Mode(args.value)
+    with session_for(args) as session:
+        deadline = time.monotonic() + args.timeout
+        sent = False
+        while time.monotonic() < deadline:
+            status = query_status(session, keys, 0.5)["follower"]
+            if status is None:
+                time.sleep(0.1)
+                continue
+            if status.get("mode") == mode.value and sent:
+                print(f"mode {mode} in effect (follower {keys.robot}, state {status.get('state')})")
+                return 0
+            request = status.get("last_mode_request") or {}
+            if sent and request.get("mode") == mode.value and not request.get("accepted"):
+                raise CommandFailed(f"the follower refused mode {mode}: {request.get('reason')}")
+            if not sent:
+                session.put(keys.follower_mode, encode_mode(mode))
+                sent = True
+            time.sleep(0.05)
+    raise CommandFailed(
+        f"no follower of robot {keys.robot} confirmed mode {mode} within {args.timeout:g} s; "
+        "is it running and reachable (--connect)?"
+    )
+
+
+def _fmt(value, unit: str = "", digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}{unit}"
+    return f"{value}{unit}"
+
+
+def run_status(args) -> int:
+    keys = Keys(args.robot_id)
+    with session_for(args) as session:
+        time.sleep(min(0.3, args.timeout / 2))  # let the scouting find the nodes
+        found = query_status(session, keys, args.timeout)
+    if args.json:
+        print(json.dumps(found, indent=2))
+    else:
+        f = found["follower"]
+        if f is None:
+            print(f"follower {keys.robot}: not answering")
+        else:
+            lat = f.get("latency", {})
+            print(
+                f"follower {keys.robot}: mode {f['mode']}, state {f['state']}, leader {f.get('leader') or '-'}, "
+                f"scale {_fmt(f.get('scale'))}, sclera force {_fmt(f.get('sclera_force_mN'), ' mN', 1)}"
+            )
+            rtt = f"RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}, p99 {_fmt(lat.get('rtt_p99_ms'), ' ms', 3)}"
+            print(
+                f"  latency {rtt}, "
+                f"loss {_fmt(lat.get('loss_pct'), ' %')}; rejected {sum(f.get('rejected', {}).values())}; "
+                f"loop misses {f.get('loop', {}).get('deadline_misses')}"
+            )
+        for leader in found["leaders"]:
+            lat = leader.get("latency", {})
+            print(
+                f"leader {leader['leader']}: device {leader['device']}, engaged {leader['engaged']}, "
+                f"scale {_fmt(leader['scale'], '', 3)}, RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}"
+                + (f", REFUSED: {leader['refused']}" if leader.get("refused") else "")
+            )
+        if not found["leaders"]:
+            print("no leader answering")
+    return 0 if found["follower"] or found["leaders"] else 1
+
+
+def run_router(args) -> int:
+    if not args.listen:
+        args.listen = ["tcp/0.0.0.0:7447"]
+    with session_for(args, mode="router") as session:
+        log.info("zenoh router up (id %s) listening on %s; Ctrl-C to stop", session.zid(), ", ".join(args.listen))
+        with stop_on_signals() as stop:
+            stop.wait(args.duration)
+    return 0
