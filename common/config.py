@@ -224,6 +224,9 @@ class SimOmniConfig:
 
 @dataclass(frozen=True)
 class SimOperatorConfig:
+    task: str
+    line_m: tuple[float, float, float]
+    line_speed_m_s: float
     vessel: str
     follow_speed_m_s: float
     hover_m: float
@@ -241,6 +244,9 @@ class SimOperatorConfig:
         _positive(self, "follow_speed_m_s", "position_gain_per_s", "orientation_gain_per_s", "hand_speed_max_m_s")
         _positive(self, "tip_speed_m_s")
         _non_negative(self, "hover_m", "reaction_s", "tremor_rms_m", "pivot_error_m", "clutch_margin_m")
+        if self.task not in ("vessel", "line"):
+            raise ConfigError(f"sim.operator.task {self.task!r} must be vessel or line.")
+        _positive(self, "line_speed_m_s")
         if self.vessel not in ("red", "green", "blue", "yellow"):
             raise ConfigError(f"sim.operator.vessel {self.vessel!r} must be red, green, blue or yellow.")
         if len(self.tremor_band_hz) != 2 or not 0 < self.tremor_band_hz[0] < self.tremor_band_hz[1]:

@@ -164,7 +164,7 @@ class FollowerNode:
             rejects.update({f"wire:{k}": v for k, v in self.rejections.counts.items()})
         return FollowerMeasured(
             seq=self._seq,
-            t=time.monotonic_ns(),
+            t=int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
             mode=str(out.mode),
             state=str(out.state),
             q=tuple(kin.q.tolist()) if kin is not None else (math.nan,) * 5,
@@ -215,7 +215,7 @@ class FollowerNode:
             "mode": str(core.mode),
             "state": str(core.state),
             "leader": core.leader,
-            "scale": self._scale_of.get(core.leader) if core.leader else None,
+            "scale": self._scale_of.get(core.leader or self._loss_leader),  # engaged (else last heard) leader
             "fault": core.fault_reason,
             "uptime_s": time.monotonic() - self.started,
             "rejected": dict(core.rejected),

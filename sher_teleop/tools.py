@@ -42,7 +42,7 @@ def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
 
 def run_scale(args) -> int:
     if not SCALE_MIN <= args.value <= SCALE_MAX:
-        raise CommandFailed(f"scale {args.value:g} is outside [{SCALE_MIN}, {SCALE_MAX}]; nothing was sent.")
+        raise CommandFailed(f"scale {args.value:g} is outside [{SCALE_MIN:g}, {SCALE_MAX:g}]; nothing was sent.")
     keys = Keys(args.robot_id)
     confirmed = threading.Event()
     answer: dict = {}

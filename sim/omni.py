@@ -125,9 +125,9 @@ class OmniOperator:
         if view is None:
             self.engage = False
             return
-        # engage once the follower is there and waiting; re-engage after a hold
+        # engage once the follower is seen (not in fault); re-engage after a hold
         if not self.engage:
-            if view.state in ("idle", "hold") and math.isinf(self._t_press):
+            if view.state != "fault" and math.isinf(self._t_press):
                 self._t_press = t + cfg.reaction_s
             if t >= self._t_press:
                 self.engage, self._t_press, self._t_hold, self._t_engaged = True, math.inf, None, t
@@ -146,10 +146,21 @@ class OmniOperator:
         self._t_hold = None
         if view.state != "following":
             return
+        if cfg.task == "line":
+            self._line(dt)
+            return
         if (np.abs(self.p_hand) > self.workspace / 2 - cfg.clutch_margin_m).any():
             self.clutch = True
             return
         self._steer(view, dt, t)
+
+    def _line(self, dt: float) -> None:
+        """The "line" task: move the stylus by ``line_m`` at ``line_speed_m_s``, then hold still."""
+        goal = np.array(self.cfg.line_m)
+        rest = goal - self.p_hand
+        step = self.cfg.line_speed_m_s * dt
+        distance = float(np.linalg.norm(rest))
+        self.p_hand = goal.copy() if distance <= step else self.p_hand + rest * (step / distance)
 
     def _recentre(self, dt: float) -> None:
         step = self.cfg.hand_speed_max_m_s * dt

@@ -1,0 +1,126 @@
+"""Real processes on loopback for the network tests: free ports, multicast off, cleanup.
+
+No sleeps as synchronisation: every wait polls for a condition with a deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zenoh_config(connect=(), listen=()) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return c
+
+
+def wait_until(predicate, timeout_s: float, what: str, interval_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Procs:
+    """Starts sher-teleop processes and makes sure none outlives the test."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, *args: str, name: str = "node", prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        log = self.tmp / f"{name}-{len(self.procs)}.log"
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen(
+            [*prefix, sys.executable, "-m", "sher_teleop", *args],
+            cwd=ROOT,
+            stdout=open(log, "w"),
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+        self.procs.append((p, log))
+        return p
+
+    def log(self, p: subprocess.Popen) -> str:
+        return next(path for q, path in self.procs if q is p).read_text()
+
+    def stop(self, p: subprocess.Popen, sig=signal.SIGTERM, timeout_s: float = 10.0) -> int:
+        if p.poll() is None:
+            p.send_signal(sig)
+        return p.wait(timeout_s)
+
+    def cleanup(self) -> None:
+        for p, _ in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(5)
+
+
+class Watcher:
+    """A raw Zenoh session that records the follower's and the leader's streams."""
+
+    def __init__(self, session: zenoh.Session, robot: str = "sher21") -> None:
+        self.session = session
+        self.lock = threading.Lock()
+        self.measured: list[tuple[float, dict]] = []
+        self.leader: list[tuple[float, dict]] = []
+        self._subs = [
+            session.declare_subscriber(f"sher/{robot}/measured", lambda s: self._add(self.measured, s)),
+            session.declare_subscriber(f"sher/{robot}/leader/measured", lambda s: self._add(self.leader, s)),
+        ]
+
+    def _add(self, into, sample) -> None:
+        data = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        with self.lock:
+            into.append((time.monotonic(), data))
+
+    def last(self, which: str = "measured") -> dict | None:
+        with self.lock:
+            stream = self.measured if which == "measured" else self.leader
+            return stream[-1][1] if stream else None
+
+    def since(self, t: float, which: str = "measured") -> list[dict]:
+        with self.lock:
+            stream = self.measured if which == "measured" else self.leader
+            return [d for tt, d in stream if tt >= t]
+
+
+def status(session: zenoh.Session, robot: str = "sher21", timeout_s: float = 2.0) -> dict:
+    out = {"follower": None, "leaders": []}
+    for reply in session.get(f"sher/{robot}/status/*", timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        doc = json.loads(reply.ok.payload.to_string())
+        if doc.get("role") == "follower":
+            out["follower"] = doc
+        else:
+            out["leaders"].append(doc)
+    return out

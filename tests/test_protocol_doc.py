@@ -1,0 +1,88 @@
+"""docs/protocol.md is enough to drive the follower: a raw Zenoh + msgpack client built from
+the field names of its tables (no project code on the sending side) moves the tip."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from tests.processes import ROOT, Procs, free_port, wait_until, zenoh_config
+
+DOC = (ROOT / "docs" / "protocol.md").read_text()
+
+
+def table(key: str) -> dict[str, dict[str, str]]:
+    """The field table under the heading of ``key``: name -> {type, unit, required}."""
+    section = DOC.split(f"### `{key}`", 1)[1].split("\n#", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0].startswith("`"):
+            name = cells[0].strip("`")
+            rows[name] = {"type": cells[1], "unit": cells[2], "required": cells[3]}
+    return rows
+
+
+def test_the_doc_lists_every_field_the_issue_requires():
+    servo, measured = table("sher/<robot>/servo_cr"), table("sher/<robot>/measured")
+    assert {"v", "leader", "epoch", "seq", "t", "engaged", "scale", "dp", "dr", "cp", "cr"} <= set(servo)
+    assert {"v", "seq", "t", "mode", "state", "q", "tip", "fs", "fs_norm", "ftip", "depth", "adaptive", "echo",
+            "rejected"} <= set(measured)  # fmt: skip
+    assert re.search(r"`sher/<robot>/leader/scale`.*msgpack float", DOC)
+    assert re.search(r"`sher/<robot>/follower/mode`.*msgpack string", DOC)
+
+
+@pytest.fixture
+def follower(tmp_path):
+    procs = Procs(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    yield endpoint
+    procs.cleanup()
+
+
+def value_for(name: str, spec: dict, k: int, t0: int, epoch: int, x: float):
+    """A value for each documented required field (semantics as the doc describes them)."""
+    now = time.monotonic_ns()
+    known = {
+        "v": 1, "leader": "raw-client", "epoch": epoch, "seq": k + 1, "t": now, "t0": t0, "engaged": True,
+        "scale": 1.0, "dp": [0.0, 0.0, 0.0], "dr": [0.0, 0.0, 0.0], "cp": [x, 0.0, 0.0], "cr": [0.0, 0.0, 0.0],
+    }  # fmt: skip
+    if name not in known:
+        raise AssertionError(f"docs/protocol.md requires field {name!r} ({spec}) that this client does not know")
+    return known[name]
+
+
+def test_a_raw_client_drives_the_follower_from_the_doc_alone(follower):
+    servo_fields = {n: s for n, s in table("sher/<robot>/servo_cr").items() if s["required"] == "yes"}
+    measured_fields = table("sher/<robot>/measured")
+    assert "tip" in measured_fields and "state" in measured_fields
+    got: list[dict] = []
+    with zenoh.open(zenoh_config(connect=[follower])) as s:
+        s.declare_subscriber("sher/sher21/measured", lambda m: got.append(msgpack.unpackb(m.payload.to_bytes())))
+        wait_until(lambda: got, 30, "the follower's measured stream")
+        start = np.array(got[-1]["tip"])
+        pub = s.declare_publisher(
+            "sher/sher21/servo_cr", express=True, priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )  # fmt: skip
+        t0, epoch = time.monotonic_ns(), int(time.time() * 1000)
+        for k in range(1200):  # 0.6 s ramp to 1 mm, then hold the value
+            x = min(k / 600, 1.0) * 1e-3
+            pub.put(msgpack.packb({n: value_for(n, spec, k, t0, epoch, x) for n, spec in servo_fields.items()}))
+            time.sleep(0.0005)
+
+        # keep the stream alive (same cumulative value) until the tip has arrived
+        def arrived():
+            nonlocal k
+            k += 1
+            pub.put(msgpack.packb({n: value_for(n, spec, k, t0, epoch, 1e-3) for n, spec in servo_fields.items()}))
+            return got[-1]["state"] == "following" and abs(got[-1]["tip"][0] - start[0] - 1e-3) < 2e-5
+
+        wait_until(arrived, 10, "the tip to move 1 mm along x")
+    assert got[-1]["leader"] == "raw-client"
