@@ -8,6 +8,7 @@ a node counts and drops such a sample. The field names are those of docs/protoco
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -87,11 +88,20 @@ def _echo_from_wire(value: Any, kind: str, origin_name: str) -> Echo | None:
 
 
 # ----------------------------------------------------------------------------- servo_cr
-def encode_servo(s: ServoCr, echo: Echo | None = None) -> bytes:
-    """``servo_cr`` with an optional echo of the newest follower sample (for its latency)."""
+def encode_servo(s: ServoCr, echo: Echo | None = None, t_send: int | None = None) -> bytes:
+    """``servo_cr`` with an optional echo of the newest follower sample (for its latency).
+
+    ``t_send`` (ns), taken just before sending, replaces ``s.t`` and the echo's ``t_tx``, so
+    the work of building the sample does not count as network latency.
+    """
+    if t_send is not None:
+        s_t = t_send
+        echo = echo if echo is None else Echo(echo.seq, echo.t_origin, echo.t_rx, t_send)
+    else:
+        s_t = s.t
     return _pack(
         {
-            "v": s.v, "leader": s.leader, "epoch": s.epoch, "seq": s.seq, "t": s.t, "t0": s.t0,
+            "v": s.v, "leader": s.leader, "epoch": s.epoch, "seq": s.seq, "t": s_t, "t0": min(s.t0, s_t),
             "engaged": s.engaged, "scale": s.scale, "dp": list(s.dp), "dr": list(s.dr),
             "cp": list(s.cp), "cr": list(s.cr), "echo": _echo_to_wire(echo, "t_follower"),
         }
@@ -112,7 +122,10 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
 
 
 # ----------------------------------------------------------------------------- measured
-def encode_measured(m: FollowerMeasured) -> bytes:
+def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
+    """``measured``; ``t_send`` (ns, just before sending) replaces the echo's ``t_tx``."""
+    if t_send is not None and m.echo is not None:
+        m = replace(m, echo=Echo(m.echo.seq, m.echo.t_origin, m.echo.t_rx, t_send))
     return _pack(
         {
             "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "mode": m.mode, "state": m.state,

@@ -10,11 +10,13 @@ the core in hold before the link is closed.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
 import time
 from collections import deque
+from contextlib import contextmanager
 from typing import Protocol
 
 import numpy as np
@@ -28,6 +30,38 @@ from follower.core import CycleInput, CycleOutput, FollowerCore
 from follower.interfaces import FbgBackend, HandleSensorBackend, RobotBackend
 
 log = logging.getLogger("sher.follower")
+
+
+@contextmanager
+def collect_in_slack(every: int = 200, min_slack_s: float = 4e-4):
+    """Run the garbage collector ourselves, in the slack before a deadline.
+
+    Automatic collections start whenever allocations pass a threshold, in the middle of a
+    cycle, and a full one can take milliseconds. Here the startup objects are frozen out of
+    the collector's sight and the young generation is collected every ``every`` cycles when
+    at least ``min_slack_s`` is left before the next deadline. The loops allocate no
+    reference cycles of their own (everything is freed by reference counting); this only
+    bounds what a library might leave behind.
+    """
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    count = 0
+
+    def collect(slack_s: float) -> None:
+        nonlocal count
+        count += 1
+        if count >= every and slack_s >= min_slack_s:
+            count = 0
+            gc.collect(0)
+
+    try:
+        yield collect
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 class Backend(RobotBackend, FbgBackend, HandleSensorBackend, Protocol):
@@ -80,21 +114,23 @@ class FollowerNode:
         period = 1.0 / self.rate_hz
         t_next = time.monotonic()
         t_end = t_next + duration_s if duration_s else math.inf
-        try:
-            while not stop.is_set():
-                now = time.monotonic()
-                if now >= t_end:
-                    break
-                if now - t_next > period:
-                    self.misses += 1
-                    t_next = now  # resynchronise after a stall
-                self.cycle(now)
-                t_next += period
-                delay = t_next - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-        finally:
-            self.shutdown()
+        with collect_in_slack() as collect:
+            try:
+                while not stop.is_set():
+                    now = time.monotonic()
+                    if now >= t_end:
+                        break
+                    if now - t_next > period:
+                        self.misses += 1
+                        t_next = now  # resynchronise after a stall
+                    self.cycle(now)
+                    t_next += period
+                    collect(t_next - time.monotonic())
+                    delay = t_next - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+            finally:
+                self.shutdown()
 
     def cycle(self, now: float) -> CycleOutput:
         """One cycle at node time ``now`` (s)."""
@@ -119,11 +155,12 @@ class FollowerNode:
         backend.command_joint_velocity(out.q_dot)
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
-        for event in out.events:
-            log.info("%s", event)
         self.last_output = out
         self.cycles += 1
-        link.publish_measured(encode_measured(self.measured(out)))
+        measured = self.measured(out)
+        link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
+        for event in out.events:
+            log.info("%s", event)
         return out
 
     def _track_leaders(self, received) -> None:

@@ -191,11 +191,11 @@ class LeaderCore:
             return np.zeros(3)
         R_tip = pin.exp3(np.array(m.rot))
         reaction_spatial = -(R_tip @ np.array([m.fs[0], m.fs[1], 0.0]))
-        force = cfg.haptic_gain * fade * (self.R_reg.T @ reaction_spatial)
+        force = cfg.haptic_gain * (self.R_reg.T @ reaction_spatial)
         size = norm(force)
         if size > cfg.haptic_max_N:
             force *= cfg.haptic_max_N / size
-        return force
+        return fade * force  # clamp, then fade: a stale link always lowers what is rendered
 
     def _check_refusal(self) -> None:
         m = self.follower

@@ -91,7 +91,7 @@ class LeaderNode:
         sample = self.device.read(now)
         t_ns = time.monotonic_ns()
         out = core.step(t_ns, sample)
-        link.publish_servo(encode_servo(out.servo, out.echo))
+        link.publish_servo(encode_servo(out.servo, out.echo, t_send=time.monotonic_ns()))
         self.device.render_force(out.haptic_device)
         for event in out.events:
             log.info("%s", event)

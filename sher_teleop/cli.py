@@ -61,7 +61,22 @@ def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
         help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
     )
     parser.add_argument("--no-multicast", action="store_true", help="turn multicast scouting off (then use --connect)")
+    parser.add_argument(
+        "--client", action="store_true", help="be a Zenoh client of the router or peer given by --connect"
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _realtime(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--realtime",
+        type=int,
+        nargs="?",
+        const=20,
+        default=None,
+        metavar="PRIO",
+        help="ask for SCHED_FIFO real-time scheduling (default priority 20 when given); needs rtprio rights",
+    )
 
 
 def _positive(text: str) -> float:
@@ -123,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--watchdog-ms", type=_positive, default=None, metavar="MS", help="leader sample age that stops motion (50)"
     )
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    _realtime(p)
     _network(p)
     _common(p)
 
@@ -136,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=None, metavar="S", help="motion scale in [0.01, 1] (default 0.2)")
     p.add_argument("--leader-id", default=None, metavar="ID", help="this leader's id (default: host-pid)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    _realtime(p)
     _network(p)
     _common(p)
 
@@ -194,6 +211,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--cycles", type=int, default=5000, help="cycles to time (default: %(default)s)")
     _common(b)
+    b = bench.add_parser(
+        "latency",
+        help="leader -> follower -> leader round trip against a bare Zenoh ping-pong",
+        description="Round trip through the real nodes (two processes, loopback) against a bare Zenoh "
+        "ping-pong with the same QoS and payload sizes, in the same run.",
+    )
+    b.add_argument("--duration", type=_positive, default=20.0, metavar="S", help="seconds (default: %(default)s)")
+    b.add_argument("--realtime", action="store_true", help="run the nodes with --realtime (SCHED_FIFO)")
+    _common(b)
+    b = bench.add_parser(
+        "loop",
+        help="deadline misses of the follower's 1 kHz loop against a bare sleep loop",
+        description="Deadline misses of the follower's loop with the leader running, against a bare sleep "
+        "loop of the same period running at the same time.",
+    )
+    b.add_argument("--duration", type=_positive, default=30.0, metavar="S", help="seconds (default: %(default)s)")
+    _common(b)
     return parser
 
 
@@ -219,11 +253,20 @@ def _cmd_config(args: argparse.Namespace, config: Config) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
-    from bench import cycle
+    if args.bench == "cycle":
+        from bench import cycle
 
-    if args.cycles < 100:
-        raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
-    cycle.main(config, args.cycles)
+        if args.cycles < 100:
+            raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
+        cycle.main(config, args.cycles)
+    elif args.bench == "latency":
+        from bench import latency
+
+        latency.main(args.duration, args.realtime)
+    elif args.bench == "loop":
+        from bench import loop
+
+        loop.main(args.duration)
     return 0
 
 

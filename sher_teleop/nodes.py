@@ -29,6 +29,25 @@ from leader.node import LeaderNode
 log = logging.getLogger("sher")
 
 
+def setup_realtime(priority: int | None) -> None:
+    """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
+    so that a sample is not held back by the control loop's computation; with ``priority``,
+    ask for SCHED_FIFO at that priority before any thread exists (Zenoh's threads inherit
+    it). The loops sleep between cycles, so a real-time policy cannot starve the machine."""
+    sys.setswitchinterval(float(os.environ.get("SHER_SWITCH", "2e-4")))
+    if priority is None:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        log.info("real-time scheduling: SCHED_FIFO priority %d", priority)
+    except (AttributeError, PermissionError, OSError) as exc:
+        log.warning(
+            "could not get real-time scheduling (%s); running with the normal scheduler. On Linux, give "
+            "the user an rtprio limit (/etc/security/limits.conf) or run with CAP_SYS_NICE.",
+            exc,
+        )
+
+
 def setup_logging(verbose: bool = False) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
@@ -57,6 +76,10 @@ def stop_on_signals() -> Iterator[threading.Event]:
 
 
 def session_for(args, mode: str | None = None):
+    if mode is None and getattr(args, "client", False):
+        if not args.connect:
+            raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
+        mode = "client"
     config = build_config(
         args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
     )
@@ -72,6 +95,7 @@ def run_follower(args, config: Config) -> int:
     """``sher-teleop follower``: the SHER side, on the simulated robot."""
     from sim.live import LiveSimBackend
 
+    setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     model = SherModel()
     core = FollowerCore(model, config, Mode(args.mode))
@@ -121,6 +145,7 @@ def make_device(kind: str, config: Config, node_holder: dict):
 
 def run_leader(args, config: Config) -> int:
     """``sher-teleop leader``: the Omni side."""
+    setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     leader_id = check_id("leader id", args.leader_id or default_leader_id())
     core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000))

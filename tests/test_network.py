@@ -197,3 +197,16 @@ def test_sigterm_stops_both_nodes_cleanly_and_withdraws_their_tokens(net, procs)
     wait_until(lambda: "sher/sher21/alive/follower" not in alive, 5, "the follower's token withdrawn")
     lock_sub.undeclare()
     assert "follower stopped after" in procs.log(f)
+
+
+def test_through_a_router_when_the_two_sides_cannot_reach_each_other(procs, tmp_path):
+    router = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("router", "--listen", router, "--no-multicast", name="router")
+    client = ("--client", "--connect", router, "--no-multicast")
+    with zenoh.open(zenoh_config(connect=[router])) as session:
+        watch = Watcher(session)
+        procs.start("follower", *client, "--mode", "teleoperation", name="follower")
+        procs.start("leader", "--device", "sim", "--leader-id", "far", *client, *LINE, name="leader")
+        wait_until(lambda: following(watch) and watch.last()["leader"] == "far", 30, "following through the router")
+        s = status(session)
+        assert s["follower"]["leader"] == "far" and s["leaders"][0]["follower_state"] == "following"
