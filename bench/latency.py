@@ -5,8 +5,10 @@ simulated surgeon engaged); the leader measures the round trip leader -> followe
 from the echo in ``measured`` (NTP style, without the follower's holding time), over the
 whole run. Baseline: a bare ping-pong between two processes with the same QoS (express,
 real-time priority, drop), ping and pong payloads of the size of ``servo_cr`` and
-``measured``, at the same 1 kHz, half before and half after ours, in the same run. Last
-line JSON with ``ratio`` = ours p50 / baseline p50.
+``measured``, at the same 1 kHz, half before and half after ours, and once more beside the
+running nodes (same machine load), in the same run. Both run with the nodes' default
+SCHED_FIFO scheduling (``--no-realtime``: both on the normal scheduler). Last line JSON
+with ``ratio`` = ours p50 / baseline-alone p50.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from bridge.session import build_config, open_session
 from common.codec import encode_measured, encode_servo
 from common.keys import Keys
 from common.messages import Echo, FollowerMeasured, ServoCr
+from sher_teleop.nodes import REALTIME_PRIORITY
 from sher_teleop.tools import query_status
 
 
@@ -39,13 +42,13 @@ def payload_sizes() -> tuple[int, int]:
     return len(encode_servo(servo, echo)), len(encode_measured(measured))
 
 
-def ours(seconds: float, realtime: bool = False, loaded_baseline: tuple[int, int] | None = None) -> dict:
+def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int] | None = None) -> dict:
     """The nodes' round trip over ``seconds``; with ``loaded_baseline`` (ping, pong sizes), a
     bare ping-pong then runs for ``seconds`` more while the nodes keep running."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys("sher21")
-    rt = ("--realtime",) if realtime else ()
+    rt = () if realtime else ("--no-realtime",)
     with Children() as kids:
         kids.start(
             "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt
@@ -65,29 +68,33 @@ def ours(seconds: float, realtime: bool = False, loaded_baseline: tuple[int, int
                 raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
             time.sleep(seconds)
             leader = query_status(session, keys, 2.0)["leaders"][0]
-        loaded = baseline(seconds, *loaded_baseline) if loaded_baseline else []
+        loaded = baseline(seconds, *loaded_baseline, realtime=realtime) if loaded_baseline else []
     lat = leader["latency"]
     return {"p50_ms": lat["rtt_p50_ms"], "p99_ms": lat["rtt_p99_ms"], "max_ms": lat["rtt_max_ms"], "loaded": loaded}
 
 
-def baseline(seconds: float, ping_size: int, pong_size: int) -> list[float]:
+def baseline(seconds: float, ping_size: int, pong_size: int, realtime: bool = True) -> list[float]:
+    """Bare ping-pong RTTs (ns); with ``realtime``, both ends run SCHED_FIFO like the nodes."""
     port = free_port()
+    prio = ("--realtime", str(REALTIME_PRIORITY)) if realtime else ()
     with Children() as kids:
         kids.start(
-            "pong", "pong", "--connect", f"tcp/127.0.0.1:{port}", "--size", str(pong_size), module="bench.pingpong"
-        )
-        return ping(f"tcp/127.0.0.1:{port}", ping_size, 1000.0, seconds)
+            "pong", "pong", "--connect", f"tcp/127.0.0.1:{port}", "--size", str(pong_size), *prio,
+            module="bench.pingpong",
+        )  # fmt: skip
+        priority = REALTIME_PRIORITY if realtime else None
+        return ping(f"tcp/127.0.0.1:{port}", ping_size, 1000.0, seconds, priority=priority)
 
 
-def main(seconds: float = 20.0, realtime: bool = False) -> dict:
+def main(seconds: float = 20.0, realtime: bool = True) -> dict:
     """Bare ping-pong alone (half before, half after), the nodes, and a bare ping-pong
     running beside the nodes (same machine load): ``ratio`` is against the bare one alone,
     ``ratio_same_load`` against the one beside the nodes."""
     servo_size, measured_size = payload_sizes()
     print(f"payloads: servo_cr {servo_size} B, measured {measured_size} B; {seconds:g} s each", file=sys.stderr)
-    first = baseline(seconds / 2, servo_size, measured_size)
+    first = baseline(seconds / 2, servo_size, measured_size, realtime)
     mine = ours(seconds, realtime, loaded_baseline=(servo_size, measured_size))
-    second = baseline(seconds / 2, servo_size, measured_size)
+    second = baseline(seconds / 2, servo_size, measured_size, realtime)
     bare = np.array(first + second) * 1e-6
     loaded = np.array(mine["loaded"]) * 1e-6
     result = {

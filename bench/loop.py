@@ -3,13 +3,16 @@ leader running, against a bare sleep loop of the same period run at the same tim
 
 A deadline miss is a cycle starting more than one period late (both loops count the same
 way and resynchronise after a stall). The three processes (follower, leader, bare loop)
-share this machine's cores for the same ``--duration``; last line JSON with ``ratio`` =
-our miss rate / the bare loop's miss rate.
+share this machine's cores for the same ``--duration``, under the same scheduling policy
+(the nodes' default: all three SCHED_FIFO at priority 20; ``--no-realtime``: all three on
+the normal scheduler); last line JSON with ``ratio`` = our
+miss rate / the bare loop's miss rate.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -39,19 +42,24 @@ def bare_loop(seconds: float, rate_hz: float = 1000.0) -> tuple[int, int]:
             time.sleep(delay)
 
 
-if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "bare":
+if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "bare":
+    if len(sys.argv) == 4:  # same scheduling as the nodes under test
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[3])))
     print(json.dumps(dict(zip(("cycles", "misses"), bare_loop(float(sys.argv[2]))))))
     sys.exit(0)
 
 
-def main(seconds: float = 30.0) -> dict:
+def main(seconds: float = 30.0, realtime: bool = True) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
+    rt = () if realtime else ("--no-realtime",)
     with Children() as kids:
-        kids.start("follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation")
+        kids.start(
+            "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt
+        )
         kids.start(
             "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
-            "--connect", endpoint, "--no-multicast",
+            "--connect", endpoint, "--no-multicast", *rt,
         )  # fmt: skip
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
@@ -63,7 +71,7 @@ def main(seconds: float = 30.0) -> dict:
             else:
                 raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
             start = f["loop"]
-            bare = kids.start("bare", "bare", str(seconds), module="bench.loop")
+            bare = kids.start("bare", "bare", str(seconds), *(("20",) if realtime else ()), module="bench.loop")
             time.sleep(seconds)
             end = query_status(session, keys, 2.0)["follower"]["loop"]
             bare.wait(30)
@@ -72,6 +80,7 @@ def main(seconds: float = 30.0) -> dict:
     misses = end["deadline_misses"] - start["deadline_misses"]
     result = {
         "bench": "loop",
+        "realtime": realtime,
         "seconds": seconds,
         "ours_cycles": cycles,
         "ours_misses": misses,

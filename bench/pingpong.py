@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import struct
 import threading
@@ -28,7 +29,13 @@ def config(connect=(), listen=()) -> zenoh.Config:
     return c
 
 
-def pong(connect: str, size: int) -> None:
+def _fifo(priority: int | None) -> None:
+    if priority is not None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def pong(connect: str, size: int, priority: int | None = None) -> None:
+    _fifo(priority)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with zenoh.open(config(connect=[connect])) as session:
@@ -42,8 +49,22 @@ def pong(connect: str, size: int) -> None:
         stop.wait()
 
 
-def ping(listen: str, size: int, rate_hz: float, seconds: float, ready_timeout_s: float = 20.0) -> list[float]:
-    """RTTs (ns) of pings of ``size`` bytes sent at ``rate_hz`` for ``seconds``."""
+def ping(
+    listen: str, size: int, rate_hz: float, seconds: float, ready_timeout_s: float = 20.0, priority: int | None = None
+) -> list[float]:
+    """RTTs (ns) of pings of ``size`` bytes sent at ``rate_hz`` for ``seconds``; with ``priority``,
+    in a thread of its own at that SCHED_FIFO priority (like the nodes)."""
+    if priority is not None:
+        result: list[list[float]] = []
+
+        def run() -> None:
+            _fifo(priority)
+            result.append(ping(listen, size, rate_hz, seconds, ready_timeout_s))
+
+        thread = threading.Thread(target=run)
+        thread.start()
+        thread.join()
+        return result[0] if result else []
     rtts: list[float] = []
     filler = b"\0" * max(size - 8, 0)
     with zenoh.open(config(listen=[listen])) as session:
@@ -77,5 +98,6 @@ if __name__ == "__main__":
     parser.add_argument("role", choices=["pong"])
     parser.add_argument("--connect", required=True)
     parser.add_argument("--size", type=int, default=700)
+    parser.add_argument("--realtime", type=int, default=None, metavar="PRIO")
     args = parser.parse_args()
-    pong(args.connect, args.size)
+    pong(args.connect, args.size, args.realtime)

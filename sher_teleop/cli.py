@@ -67,15 +67,21 @@ def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
+REALTIME_PRIORITY = 20  # as sher_teleop.nodes.REALTIME_PRIORITY (not imported here: keeps --help light)
+
+
 def _realtime(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
         "--realtime",
         type=int,
-        nargs="?",
-        const=20,
-        default=None,
+        default=REALTIME_PRIORITY,
         metavar="PRIO",
-        help="ask for SCHED_FIFO real-time scheduling (default priority 20 when given); needs rtprio rights",
+        help="SCHED_FIFO priority of the node's threads (default %(default)s; falls back to the normal "
+        "scheduler, with a warning, without rtprio rights)",
+    )
+    group.add_argument(
+        "--no-realtime", dest="realtime", action="store_const", const=None, help="use the normal scheduler"
     )
 
 
@@ -218,7 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
         "ping-pong with the same QoS and payload sizes, in the same run.",
     )
     b.add_argument("--duration", type=_positive, default=20.0, metavar="S", help="seconds (default: %(default)s)")
-    b.add_argument("--realtime", action="store_true", help="run the nodes with --realtime (SCHED_FIFO)")
+    b.add_argument(
+        "--no-realtime", dest="realtime", action="store_false", help="nodes and baseline on the normal scheduler"
+    )
     _common(b)
     b = bench.add_parser(
         "loop",
@@ -227,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
         "loop of the same period running at the same time.",
     )
     b.add_argument("--duration", type=_positive, default=30.0, metavar="S", help="seconds (default: %(default)s)")
+    b.add_argument(
+        "--no-realtime", dest="realtime", action="store_false", help="nodes and baseline on the normal scheduler"
+    )
     _common(b)
     return parser
 
@@ -266,7 +277,7 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     elif args.bench == "loop":
         from bench import loop
 
-        loop.main(args.duration)
+        loop.main(args.duration, args.realtime)
     return 0
 
 

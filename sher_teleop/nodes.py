@@ -29,6 +29,9 @@ from leader.node import LeaderNode
 log = logging.getLogger("sher")
 
 
+REALTIME_PRIORITY = 20  # SCHED_FIFO priority of the nodes by default (below the kernel's IRQ threads at 50)
+
+
 def setup_realtime(priority: int | None) -> None:
     """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
     so that a sample is not held back by the control loop's computation; with ``priority``,
