@@ -4,7 +4,8 @@ Runs the adaptive teleoperation scenario of ``simulate`` in virtual time and, fo
 cycle, times ``FollowerCore.step`` (sensor checks, kinematics, operator input, control law,
 adaptive controller, QP build, solve and clamp). The baseline is a bare Clarabel solver fed
 the very same QP data in the same run (update + solve, the cheapest way to solve it), timed
-right after each cycle. Printed: both medians and p99s; last line JSON.
+right after each cycle; for reference, also a solver built and solved for that QP alone.
+Printed: medians and p99s; last line JSON (``ratio`` against update + solve).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def main(config: Config, cycles: int) -> dict:
     world, core = rig.world, rig.core
     bare = None
     data = None
-    ours, base = [], []
+    ours, base, fresh = [], [], []
     newest = None
     for _ in range(cycles):
         t = world.t
@@ -55,10 +56,13 @@ def main(config: Config, cycles: int) -> dict:
             bare.update(P=P, q=q, A=A, b=b)
             bare.solve()
             t3 = time.perf_counter()
+            new_clarabel_solver(P, q, A, b).solve()  # a solver built for this QP alone
+            t4 = time.perf_counter()
             ours.append(t1 - t0)
             base.append(t3 - t2)
+            fresh.append(t4 - t3)
         world.advance(rig.dt)
-    ours_us, base_us = 1e6 * np.array(ours), 1e6 * np.array(base)
+    ours_us, base_us, fresh_us = 1e6 * np.array(ours), 1e6 * np.array(base), 1e6 * np.array(fresh)
     result = {
         "bench": "cycle",
         "cycles": len(ours),
@@ -66,13 +70,17 @@ def main(config: Config, cycles: int) -> dict:
         "ours_p99_us": float(np.percentile(ours_us, 99)),
         "baseline_p50_us": float(np.median(base_us)),
         "baseline_p99_us": float(np.percentile(base_us, 99)),
+        "build_and_solve_p50_us": float(np.median(fresh_us)),
     }
     result["ratio"] = result["ours_p50_us"] / result["baseline_p50_us"]
+    result["ratio_vs_build_and_solve"] = result["ours_p50_us"] / result["build_and_solve_p50_us"]
     print(
         f"follower cycle   p50 {result['ours_p50_us']:7.1f} us   p99 {result['ours_p99_us']:7.1f} us"
         f"   ({len(ours)} cycles)"
     )
     print(f"bare Clarabel    p50 {result['baseline_p50_us']:7.1f} us   p99 {result['baseline_p99_us']:7.1f} us")
-    print(f"ratio (p50)      {result['ratio']:.2f}  (target <= 2.5)")
+    print(f"Clarabel built and solved for each QP  p50 {result['build_and_solve_p50_us']:7.1f} us")
+    fresh_ratio = result["ratio_vs_build_and_solve"]
+    print(f"ratio (p50)      {result['ratio']:.2f}  (target <= 2.5; {fresh_ratio:.2f} against build + solve)")
     print(json.dumps(result))
     return result

@@ -182,13 +182,21 @@ class ClarabelData:
         return [a * b for a, b in zip(y, self._v_max_list)]
 
 
-def _pattern() -> tuple[sparse.csc_matrix, sparse.csc_matrix]:
+def _build_pattern() -> tuple[sparse.csc_matrix, sparse.csc_matrix]:
     P = sparse.csc_matrix((np.ones(len(_P_ROWS)), (_P_ROWS, _P_COLS)), shape=(N, N))
     rows = np.concatenate([[j, N + j, 11, 12, 13] for j in range(N)])
     cols = np.repeat(np.arange(N), 5)
     A = sparse.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(14, N))
     A.sort_indices()
     return P, A
+
+
+_PATTERN = _build_pattern()
+
+
+def _pattern() -> tuple[sparse.csc_matrix, sparse.csc_matrix]:
+    """Fresh copies of the fixed sparsity pattern of P (upper triangle) and A."""
+    return _PATTERN[0].copy(), _PATTERN[1].copy()
 
 
 def clarabel_settings() -> clarabel.DefaultSettings:
