@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from bench.pingpong import ping
-from bench.procs import Children, free_port
+from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session
 from common.codec import encode_measured, encode_servo
 from common.keys import Keys
@@ -48,15 +48,8 @@ def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int]
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys("sher21")
-    rt = () if realtime else ("--no-realtime",)
     with Children() as kids:
-        kids.start(
-            "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt
-        )
-        kids.start(
-            "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
-            "--connect", endpoint, "--no-multicast", "--set", "leader.latency_window=100000", *rt,
-        )  # fmt: skip
+        start_nodes(kids, endpoint, realtime, "--set", "leader.latency_window=100000")
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:

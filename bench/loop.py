@@ -16,30 +16,18 @@ import os
 import sys
 import time
 
-from bench.procs import Children, free_port
+from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session
+from common.clock import PeriodicLoop
 from common.keys import Keys
 from sher_teleop.tools import query_status
 
 
 def bare_loop(seconds: float, rate_hz: float = 1000.0) -> tuple[int, int]:
-    """(cycles, misses) of a plain sleep loop."""
-    period = 1.0 / rate_hz
-    t_next = time.monotonic()
-    end = t_next + seconds
-    cycles = misses = 0
-    while True:
-        now = time.monotonic()
-        if now >= end:
-            return cycles, misses
-        if now - t_next > period:
-            misses += 1
-            t_next = now
-        cycles += 1
-        t_next += period
-        delay = t_next - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+    """(cycles, misses) of the nodes' own loop with nothing to do in its cycles."""
+    loop = PeriodicLoop(rate_hz)
+    loop.run(lambda now: None, duration_s=seconds)
+    return loop.cycles, loop.misses
 
 
 if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "bare":
@@ -52,15 +40,8 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "bare":
 def main(seconds: float = 30.0, realtime: bool = True) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
-    rt = () if realtime else ("--no-realtime",)
     with Children() as kids:
-        kids.start(
-            "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt
-        )
-        kids.start(
-            "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
-            "--connect", endpoint, "--no-multicast", *rt,
-        )  # fmt: skip
+        start_nodes(kids, endpoint, realtime)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:

@@ -11,9 +11,20 @@ from pathlib import Path
 
 
 def free_port() -> int:
+    """A TCP port free on loopback now (bound and released)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str) -> None:
+    """Follower (adaptive teleoperation, listening on ``endpoint``) and a simulated leader."""
+    rt = () if realtime else ("--no-realtime",)
+    kids.start("follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt)
+    kids.start(
+        "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
+        "--connect", endpoint, "--no-multicast", *rt, *leader_extra,
+    )  # fmt: skip
 
 
 class Children:

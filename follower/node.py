@@ -1,11 +1,10 @@
 """The follower node: the thin shell binding ``FollowerCore`` to a clock, a backend and a link.
 
-One loop at ``rate_hz`` on the monotonic clock: sync and read the backend, take mode
+One ``common.clock.PeriodicLoop`` at ``rate_hz``: sync and read the backend, take mode
 requests and the newest leader samples, step the core, send the command, publish
-``measured``. Sleeping to the next deadline; a cycle starting more than one period late is
-a deadline miss (counted), and after a stall the loop resynchronises instead of catching
-up. Stopping (``stop`` event, SIGINT/SIGTERM in the CLI) commands zero velocity and puts
-the core in hold before the link is closed.
+``measured``; deadline misses are counted by the loop. Stopping (``stop`` event,
+SIGINT/SIGTERM in the CLI) commands zero velocity and puts the core in hold before the link
+is closed.
 """
 
 from __future__ import annotations
@@ -22,6 +21,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from common.clock import PeriodicLoop
 from common.codec import encode_measured
 from common.latency import LatencyWindow
 from common.messages import Echo, FollowerMeasured, ServoCr
@@ -93,8 +93,7 @@ class FollowerNode:
         self.link: Link | None = None
         self.rejections = None  # the link's wire rejections, once attached
         self.latency = LatencyWindow(core.config.leader.latency_window)
-        self.cycles = 0
-        self.misses = 0
+        self.loop = PeriodicLoop(rate_hz)
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
         self.started = time.monotonic()
@@ -111,26 +110,19 @@ class FollowerNode:
     # ----------------------------------------------------------------- loop
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         assert self.link is not None, "attach a link first"
-        period = 1.0 / self.rate_hz
-        t_next = time.monotonic()
-        t_end = t_next + duration_s if duration_s else math.inf
         with collect_in_slack() as collect:
             try:
-                while not stop.is_set():
-                    now = time.monotonic()
-                    if now >= t_end:
-                        break
-                    if now - t_next > period:
-                        self.misses += 1
-                        t_next = now  # resynchronise after a stall
-                    self.cycle(now)
-                    t_next += period
-                    collect(t_next - time.monotonic())
-                    delay = t_next - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
+                self.loop.run(self.cycle, stop, duration_s, slack=collect)
             finally:
                 self.shutdown()
+
+    @property
+    def cycles(self) -> int:
+        return self.loop.cycles
+
+    @property
+    def misses(self) -> int:
+        return self.loop.misses
 
     def cycle(self, now: float) -> CycleOutput:
         """One cycle at node time ``now`` (s)."""
@@ -156,7 +148,6 @@ class FollowerNode:
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
         self.last_output = out
-        self.cycles += 1
         measured = self.measured(out)
         link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
         for event in out.events:

@@ -52,15 +52,7 @@ class LeaderCore:
         self.follower_rx_ns = 0
         self.refused: str | None = None  # why the follower does not take our samples
         self._t0_ns = 0
-        self._cp = np.zeros(3)
-        self._R_cum = np.eye(3)
-        self._cr = np.zeros(3)
-        self._cp_base = np.zeros(3)
-        self._R_base = np.eye(3)
-        self._p_anchor = np.zeros(3)
-        self._R_anchor = np.eye(3)
-        self._last_sent_p = np.zeros(3)
-        self._last_sent_R = np.eye(3)
+        self._zero_motion(np.zeros(3), np.eye(3))
         self._device: DeviceSample | None = None
         self._haptic = np.zeros(3)
         self._pending_scale: float | None = None
@@ -157,19 +149,18 @@ class LeaderCore:
         )
 
     # ----------------------------------------------------------------- helpers
+    def _zero_motion(self, p_anchor: np.ndarray, R_anchor: np.ndarray) -> None:
+        """Nothing commanded yet in this epoch; the device is anchored at the given pose."""
+        self._cp, self._cp_base, self._last_sent_p = np.zeros(3), np.zeros(3), np.zeros(3)
+        self._cr = np.zeros(3)
+        self._R_cum, self._R_base, self._last_sent_R = np.eye(3), np.eye(3), np.eye(3)
+        self._p_anchor, self._R_anchor = p_anchor.copy(), R_anchor.copy()
+
     def _begin_epoch(self, t_ns: int, device: DeviceSample) -> None:
         self.epoch += 1
         self.transmitting = True
         self._t0_ns = t_ns
-        self._cp_base = np.zeros(3)
-        self._R_base = np.eye(3)
-        self._cp = np.zeros(3)
-        self._R_cum = np.eye(3)
-        self._cr = np.zeros(3)
-        self._last_sent_p = np.zeros(3)
-        self._last_sent_R = np.eye(3)
-        self._p_anchor = device.p_device.copy()
-        self._R_anchor = device.R_device.copy()
+        self._zero_motion(device.p_device, device.R_device)
 
     def _rebase(self, device: DeviceSample) -> None:
         """Re-anchor at the current device pose, keeping the cumulative value reached."""

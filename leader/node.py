@@ -10,7 +10,6 @@ watchdog), zeroes the device force and lets go of the device.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from typing import Protocol
@@ -18,6 +17,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from common.clock import PeriodicLoop
 from common.codec import encode_leader_measured, encode_servo
 from common.messages import FollowerMeasured
 from leader.core import LeaderCore, LeaderOutput
@@ -43,8 +43,7 @@ class LeaderNode:
         self.rate_hz = rate_hz
         self.robot_id = robot_id
         self.link = None
-        self.cycles = 0
-        self.misses = 0
+        self.loop = PeriodicLoop(rate_hz)
         self.started = time.monotonic()
         self.last_output: LeaderOutput | None = None
         self._measured_seq = 0
@@ -61,24 +60,18 @@ class LeaderNode:
         return self.core.follower
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
-        period = 1.0 / self.rate_hz
-        t_next = time.monotonic()
-        t_end = t_next + duration_s if duration_s else math.inf
         try:
-            while not stop.is_set():
-                now = time.monotonic()
-                if now >= t_end:
-                    break
-                if now - t_next > period:
-                    self.misses += 1
-                    t_next = now
-                self.cycle(now)
-                t_next += period
-                delay = t_next - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
+            self.loop.run(self.cycle, stop, duration_s)
         finally:
             self.shutdown()
+
+    @property
+    def cycles(self) -> int:
+        return self.loop.cycles
+
+    @property
+    def misses(self) -> int:
+        return self.loop.misses
 
     def cycle(self, now: float) -> LeaderOutput:
         link, core = self.link, self.core
@@ -100,7 +93,6 @@ class LeaderNode:
             self._measured_seq += 1
             link.publish_measured(encode_leader_measured(core.measured(t_ns, self._measured_seq)))
         self.last_output = out
-        self.cycles += 1
         return out
 
     def shutdown(self) -> None:

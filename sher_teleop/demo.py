@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from bench.procs import free_port
 from bridge.session import build_config, open_session
 from common.codec import decode_measured
 from common.errors import InvalidInput, SherTeleopError
@@ -29,12 +29,6 @@ from common.keys import Keys
 from sher_teleop.tools import query_status
 
 SAFETY_N = 0.120
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Watch:

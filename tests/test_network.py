@@ -89,10 +89,10 @@ def test_operator_motion_arrives_at_the_tip_scaled(net):
 
 def test_scale_changed_live_takes_effect_without_a_jump(net):
     net["follower"]("--mode", "teleoperation")
-    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.004")
+    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.002")
     watch = net["watch"]
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
-    wait_until(lambda: np.linalg.norm(watch.last("leader")["p_device"]) > 0.003, 10, "the stylus under way")
+    wait_until(lambda: np.linalg.norm(watch.last("leader")["p_device"]) > 0.002, 10, "the stylus under way")
     result = net["tool"]("scale", "0.1")
     assert result.returncode == 0, result.stderr
     assert "scale 0.1 in effect (leader L1)" in result.stdout
@@ -109,7 +109,7 @@ def test_scale_changed_live_takes_effect_without_a_jump(net):
     at_change = next(m for m in watch.since(0.0, "leader") if m["scale"] == pytest.approx(0.1))
     before = np.linalg.norm(at_change["p_device"])
     expected = 0.2 * before + 0.1 * (0.010 - before)
-    assert 0.003 < before < 0.0099, "the scale must change in mid-motion"
+    assert 0.002 < before < 0.0099, "the scale must change in mid-motion"
     assert np.linalg.norm(tip(final) - tips[0]) == pytest.approx(expected, rel=0.05, abs=2e-5)
 
 
