@@ -229,6 +229,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(b)
     b = bench.add_parser(
+        "fuzz",
+        help="hypothesis fuzzing of every key the nodes listen on, through the real decoder and core",
+        description="Fuzz servo_cr, leader/scale, follower/mode, measured and status payloads through the real "
+        "decoders (and servo_cr through a real follower core); reports examples and crashes per key.",
+    )
+    b.add_argument("--examples", type=int, default=10_000, help="examples per key (default: %(default)s)")
+    _common(b)
+    b = bench.add_parser(
         "loop",
         help="deadline misses of the follower's 1 kHz loop against a bare sleep loop",
         description="Deadline misses of the follower's loop with the leader running, against a bare sleep "
@@ -274,6 +282,10 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
         from bench import latency
 
         latency.main(args.duration, args.realtime)
+    elif args.bench == "fuzz":
+        from bench import fuzz
+
+        fuzz.main(args.examples)
     elif args.bench == "loop":
         from bench import loop
 
