@@ -192,6 +192,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(
         sub,
+        "certs",
+        "make a CA, certificates and mutual-TLS Zenoh configurations for follower, leader and monitor",
+        "Write DIR/ca.pem, DIR/<role>.pem and .key, and DIR/<role>.json5 (mutual TLS, access control: only the "
+        "leader may put servo_cr, leader/scale and follower/mode; the monitor may only subscribe and query).",
+    )
+    p.add_argument("directory", type=Path, metavar="DIR", help="where to write them")
+    p.add_argument("--host", action="append", default=[], metavar="NAME", help="robot PC name or address (repeatable)")
+    p.add_argument("--days", type=int, default=825, help="validity (default: %(default)s days)")
+    _common(p)
+
+    p = _sub(
+        sub,
         "simulate",
         "the follower on the simulated SHER in virtual time with a scripted operator",
         "Run the follower control stack on the simulated SHER 2.1, eye phantom and FBG tool, in one process "
@@ -332,7 +344,21 @@ def _option_overrides(args: argparse.Namespace) -> list[str]:
     return extra
 
 
-HANDLERS = {"simulate": _cmd_simulate, "config": _cmd_config, "bench": _cmd_bench, "demo": _cmd_demo}
+def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop.certs import make_certs
+
+    for path in make_certs(args.directory, args.host, args.days):
+        print(path)
+    return 0
+
+
+HANDLERS = {
+    "simulate": _cmd_simulate,
+    "config": _cmd_config,
+    "bench": _cmd_bench,
+    "demo": _cmd_demo,
+    "certs": _cmd_certs,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
