@@ -81,6 +81,8 @@ class FollowerCore:
         self.rejected: Counter[str] = Counter()
         self.fault_reason: str | None = None
         self.leader: str | None = None  # leader holding the engagement
+        self.watchdog_trips = 0
+        self.last_trip_age_s: float | None = None  # age of the newest sample when the watchdog tripped
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
@@ -273,6 +275,8 @@ class FollowerCore:
         if self.state == State.FOLLOWING:
             age = inp.t - self._tracker.last_rx
             if age > self._watchdog_s:
+                self.watchdog_trips += 1
+                self.last_trip_age_s = age
                 self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
 
     def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:

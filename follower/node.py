@@ -257,6 +257,11 @@ class FollowerNode:
                 "cycle_us_p99": float(np.percentile(cycle, 99)),
             },
             "last_mode_request": self.last_mode_request,
+            "watchdog": {
+                "timeout_ms": core.config.control.watchdog_ms,
+                "trips": core.watchdog_trips,
+                "last_trip_age_ms": None if core.last_trip_age_s is None else 1e3 * core.last_trip_age_s,
+            },
             "sclera_force_mN": None if out is None or out.fbg is None else 1e3 * float(np.hypot(*out.fbg.fs_body)),
             "adaptive": None if out is None or out.adaptive is None else list(out.adaptive.active),
             "leaders_seen": sorted(self._echo_of),

@@ -241,6 +241,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(b)
     b = bench.add_parser(
+        "faults",
+        help="fault injection with real processes and a TCP relay: kills, freezes, stalls, cuts, delay spikes",
+        description="Inject leader killed, leader frozen, link stalled, link cut, delay spike and follower restarted, "
+        "and check each halts within the watchdog plus two cycles, holds still and resumes without a jump.",
+    )
+    b.add_argument("--injections", type=int, default=20, help="injections per fault kind (default: %(default)s)")
+    _common(b)
+    b = bench.add_parser(
         "fuzz",
         help="hypothesis fuzzing of every key the nodes listen on, through the real decoder and core",
         description="Fuzz servo_cr, leader/scale, follower/mode, measured and status payloads through the real "
@@ -294,6 +302,10 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
         from bench import latency
 
         latency.main(args.duration, args.realtime)
+    elif args.bench == "faults":
+        from bench import faults
+
+        faults.main(args.injections)
     elif args.bench == "fuzz":
         from bench import fuzz
 

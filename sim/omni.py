@@ -137,7 +137,8 @@ class OmniOperator:
             if not self.clutch:
                 self._t_engaged = t  # releasing the clutch engages anew
             return
-        if view.state == "hold" and self._view_t > self._t_engaged:  # a hold seen after engaging
+        # a hold (or a restarted, idle follower) seen after engaging: it is not following us
+        if view.state in ("hold", "idle") and self._view_t > self._t_engaged:
             self._t_hold = self._t_hold if self._t_hold is not None else t
             if t - self._t_hold > cfg.reaction_s:  # it stopped following: release, press again
                 self.engage = False

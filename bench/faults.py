@@ -1,0 +1,272 @@
+"""``sher-teleop bench faults``: fault injection with real processes and a TCP relay.
+
+Follower (teleoperation: no adaptive relief, so any motion in hold is a fault) listening on
+loopback; the leader (simulated surgeon on a straight line back and forth) reaches it only
+through ``bridge.relay.FaultRelay``. Per injection: wait until following, inject, wait for
+``hold``, watch the tip while held, clear the fault, wait until the surgeon has re-engaged,
+and check the first half second of motion. Faults: leader killed (SIGKILL, a new leader
+process takes over), leader frozen (SIGSTOP, then SIGCONT), link stalled, link cut, delay
+spike above the watchdog, follower restarted while the leader keeps sending.
+
+Per injection: the age of the newest sample when the watchdog tripped must be at most the
+watchdog plus two cycles; tip motion while held (from the first ``hold`` sample, so the
+velocity loop's stop is included) below 10 um; on resume, no cycle moves the tip more than
+the tip speed limit allows; every process exits on SIGTERM. Last line JSON. The surgeon's
+tip moves at 0.8 mm/s here; stopping from the 5 mm/s limit would take about 25 um with the
+simulated stages' 0.5 m/s^2 acceleration limit (an assumption of the simulation).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from bench.procs import Children, free_port
+from bridge.relay import FaultRelay
+
+KINDS = ("leader_killed", "leader_frozen", "link_stalled", "link_cut", "delay_spike", "follower_restarted")
+WATCHDOG_MS = 50.0
+CYCLE_MS = 1.0
+HELD_S = 0.3  # how long each fault lasts
+TIP_SPEED = 0.005
+
+LEADER_CONFIG = """{
+  mode: "peer",
+  scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
+  listen: { endpoints: [] },
+  connect: { retry: { period_init_ms: 50, period_max_ms: 200, period_increase_factor: 1.5 } },
+}
+"""
+
+
+class Stream:
+    """The follower's measured stream, seen directly (not through the relay)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.lock = threading.Lock()
+        self.samples: list[tuple[float, dict]] = []
+        session.declare_subscriber("sher/sher21/measured", self._add)
+
+    def _add(self, sample: zenoh.Sample) -> None:
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        with self.lock:
+            self.samples.append((time.monotonic(), m))
+            if len(self.samples) > 200_000:
+                del self.samples[:100_000]
+
+    def last(self) -> dict | None:
+        with self.lock:
+            return self.samples[-1][1] if self.samples else None
+
+    def since(self, t: float) -> list[dict]:
+        with self.lock:
+            return [m for tt, m in self.samples if tt >= t]
+
+
+def wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def status(session: zenoh.Session) -> dict | None:
+    for reply in session.get("sher/sher21/status/follower", timeout=2.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_string())
+    return None
+
+
+class Rig:
+    def __init__(self, kids: Children) -> None:
+        self.kids = kids
+        self.f_port, self.r_port = free_port(), free_port()
+        self.config = Path(tempfile.mkdtemp(prefix="sher-faults-")) / "leader.json5"
+        self.config.write_text(LEADER_CONFIG)
+        self.relay = FaultRelay(self.r_port, self.f_port).start()
+        self.follower = self.start_follower()
+        self.leader = self.start_leader(0)
+        c = zenoh.Config()
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{self.f_port}"]))
+        c.insert_json5("connect/retry", "{period_init_ms: 50, period_max_ms: 200, period_increase_factor: 1.5}")
+        self.session = zenoh.open(c)
+        self.stream = Stream(self.session)
+        self.leaders = 0
+
+    def start_follower(self) -> subprocess.Popen:
+        return self.kids.start(
+            "follower", "follower", "--listen", f"tcp/127.0.0.1:{self.f_port}", "--no-multicast",
+            "--mode", "teleoperation", "--watchdog-ms", str(WATCHDOG_MS),
+        )  # fmt: skip
+
+    def start_leader(self, n: int) -> subprocess.Popen:
+        return self.kids.start(
+            f"leader{n}", "leader", "--config", str(self.config), "--connect", f"tcp/127.0.0.1:{self.r_port}",
+            "--device", "sim", "--leader-id", f"L{n}", "--set", "sim.operator.task=line",
+            "--set", "sim.operator.line_m=[0.02, 0, 0]", "--set", "sim.operator.line_speed_m_s=0.004",
+        )  # fmt: skip
+
+    def following(self) -> bool:
+        m = self.stream.last()
+        return m is not None and m["state"] == "following"
+
+    def close(self) -> None:
+        self.session.close()
+        self.relay.close()
+
+
+def inject(rig: Rig, kind: str):
+    """Apply the fault; return the function that clears it."""
+    if kind == "leader_killed":
+        rig.leader.send_signal(signal.SIGKILL)
+
+        def clear():
+            rig.leader.wait(5)
+            rig.leaders += 1
+            rig.leader = rig.start_leader(rig.leaders)
+
+        return clear
+    if kind == "leader_frozen":
+        rig.leader.send_signal(signal.SIGSTOP)
+        return lambda: rig.leader.send_signal(signal.SIGCONT)
+    if kind == "link_stalled":
+        rig.relay.stall()
+        return rig.relay.resume
+    if kind == "link_cut":
+        rig.relay.cut()
+        return rig.relay.restore
+    if kind == "delay_spike":
+        rig.relay.delay(3 * WATCHDOG_MS / 1000)
+        return lambda: rig.relay.delay(0.0)
+    if kind == "follower_restarted":
+        rig.follower.send_signal(signal.SIGTERM)
+        rig.follower.wait(10)
+
+        def clear():
+            rig.follower = rig.start_follower()
+
+        return clear
+    raise ValueError(kind)
+
+
+def one(rig: Rig, kind: str) -> dict:
+    """One injection; returns what was measured."""
+    if not wait(rig.following, 30):
+        return {"ok": False, "why": "never following before the fault"}
+    time.sleep(0.2)
+    before = status(rig.session)
+    t_fault = time.monotonic()
+    clear = inject(rig, kind)
+    result: dict = {"kind": kind}
+    if kind == "follower_restarted":
+        time.sleep(HELD_S)
+        clear()
+        result["hold"] = True
+        if not wait(
+            lambda: rig.stream.last() and rig.stream.last()["state"] == "idle" and rig.stream.since(t_fault + HELD_S),
+            30,
+        ):
+            return {**result, "ok": False, "why": "the restarted follower did not come back"}
+        # the leader's old epoch must not be followed: idle until the surgeon engages anew
+        t_back = time.monotonic()
+        seen = rig.stream.since(t_back)
+        result["followed_old_epoch"] = any(m["state"] == "following" and m["leader"] is None for m in seen)
+        trip_ok, hold_motion = True, 0.0
+    else:
+        if not wait(lambda: (m := rig.stream.last()) is not None and m["state"] == "hold", 5):
+            clear()
+            return {**result, "ok": False, "why": "no hold"}
+        held = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"]
+        hold_tip = np.array(held[0]["tip"])
+        time.sleep(HELD_S)
+        during = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"]
+        hold_motion = max(np.linalg.norm(np.array(m["tip"]) - hold_tip) for m in during)
+        clear()
+        after = status(rig.session)
+        trips = after["watchdog"]["trips"] - before["watchdog"]["trips"]
+        age_ms = after["watchdog"]["last_trip_age_ms"]
+        trip_ok = trips >= 1 and age_ms is not None and age_ms <= WATCHDOG_MS + 2 * CYCLE_MS
+        result.update(trips=trips, trip_age_ms=age_ms)
+    if not wait(rig.following, 30):
+        return {**result, "ok": False, "why": "did not resume"}
+    t_resume = time.monotonic()
+    time.sleep(0.5)
+    resumed = [m for m in rig.stream.since(t_resume - 0.05) if m["state"] == "following"]
+    tips = np.array([m["tip"] for m in resumed])
+    dts = np.diff([m["t"] for m in resumed]) * 1e-9
+    steps = np.linalg.norm(np.diff(tips, axis=0), axis=1) if len(tips) > 1 else np.zeros(0)
+    jump = bool((steps > TIP_SPEED * dts + 1e-6).any()) if steps.size else False
+    result.update(
+        hold_motion_um=1e6 * hold_motion,
+        jump=jump,
+        within_bound=trip_ok,
+        ok=trip_ok and hold_motion < 10e-6 and not jump and not result.get("followed_old_epoch", False),
+    )
+    return result
+
+
+def main(injections: int = 20, kinds: tuple[str, ...] = KINDS) -> dict:
+    results: dict[str, list[dict]] = {k: [] for k in kinds}
+    started = time.monotonic()
+    hung = 0
+    with Children() as kids:
+        rig = Rig(kids)
+        try:
+            for kind in kinds:
+                for i in range(injections):
+                    r = one(rig, kind)
+                    results[kind].append(r)
+                    print(f"\r{kind:20s} {i + 1:3d}/{injections}  {'ok' if r['ok'] else r.get('why', 'FAILED')}",
+                          end="", file=sys.stderr, flush=True)  # fmt: skip
+                print(file=sys.stderr)
+        finally:
+            rig.close()
+            for p in kids.procs:  # everything must stop on SIGTERM
+                if p.poll() is None:
+                    p.send_signal(signal.SIGCONT)
+                    p.terminate()
+            for p in kids.procs:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    hung += 1
+    summary = {}
+    for kind, rs in results.items():
+        ages = [r["trip_age_ms"] for r in rs if r.get("trip_age_ms") is not None]
+        summary[kind] = {
+            "injections": len(rs),
+            "ok": sum(r["ok"] for r in rs),
+            "halted_within_bound": sum(bool(r.get("within_bound", r.get("hold"))) for r in rs),
+            "max_trip_age_ms": max(ages) if ages else None,
+            "max_hold_motion_um": max((r.get("hold_motion_um", 0.0) for r in rs), default=None),
+            "jumps": sum(bool(r.get("jump")) for r in rs),
+            "failures": [r.get("why") for r in rs if not r["ok"]][:5],
+        }
+        s = summary[kind]
+        print(f"{kind:20s} {s['ok']:3d}/{s['injections']} ok, halted within {WATCHDOG_MS:.0f}+2 ms: "
+              f"{s['halted_within_bound']}, max trip age {s['max_trip_age_ms']} ms, "
+              f"max motion in hold {s['max_hold_motion_um']:.2f} um, jumps {s['jumps']}")  # fmt: skip
+    out = {
+        "bench": "faults",
+        "kinds": summary,
+        "injections": sum(s["injections"] for s in summary.values()),
+        "ok": sum(s["ok"] for s in summary.values()),
+        "hung_processes": hung,
+        "seconds": time.monotonic() - started,
+    }
+    print(json.dumps(out))
+    return out
