@@ -190,7 +190,7 @@ def one(rig: Rig, kind: str) -> dict:
         if not wait(lambda: (m := rig.stream.last()) is not None and m["state"] == "hold", 5):
             clear()
             return {**result, "ok": False, "why": "no hold"}
-        held = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"]
+        held = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"] or [rig.stream.last()]
         hold_tip = np.array(held[0]["tip"])
         time.sleep(HELD_S)
         during = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"]
@@ -210,11 +210,21 @@ def one(rig: Rig, kind: str) -> dict:
     dts = np.diff([m["t"] for m in resumed]) * 1e-9
     steps = np.linalg.norm(np.diff(tips, axis=0), axis=1) if len(tips) > 1 else np.zeros(0)
     jump = bool((steps > TIP_SPEED * dts + 1e-6).any()) if steps.size else False
+    problems = []
+    if not trip_ok:
+        problems.append(f"watchdog: {result.get('trips')} trips, newest sample {result.get('trip_age_ms')} ms old")
+    if hold_motion >= 10e-6:
+        problems.append(f"moved {1e6 * hold_motion:.1f} um while held")
+    if jump:
+        problems.append("jump on resume")
+    if result.get("followed_old_epoch"):
+        problems.append("followed the old epoch after a restart")
     result.update(
         hold_motion_um=1e6 * hold_motion,
         jump=jump,
         within_bound=trip_ok,
-        ok=trip_ok and hold_motion < 10e-6 and not jump and not result.get("followed_old_epoch", False),
+        ok=not problems,
+        why="; ".join(problems) or None,
     )
     return result
 
@@ -228,7 +238,10 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS) -> dict:
         try:
             for kind in kinds:
                 for i in range(injections):
-                    r = one(rig, kind)
+                    try:
+                        r = one(rig, kind)
+                    except Exception as exc:  # record and go on: one broken injection is a figure too
+                        r = {"kind": kind, "ok": False, "why": f"error: {exc!r}"}
                     results[kind].append(r)
                     print(f"\r{kind:20s} {i + 1:3d}/{injections}  {'ok' if r['ok'] else r.get('why', 'FAILED')}",
                           end="", file=sys.stderr, flush=True)  # fmt: skip

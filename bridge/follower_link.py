@@ -1,6 +1,8 @@
 """The follower's side of the wire over Zenoh (keys and rules: docs/protocol.md).
 
-Subscribes ``servo_cr`` (decoded and validated in the callback, newest per leader kept) and
+Subscribes ``servo_cr`` (decoded and validated in the callback, newest per leader kept: an
+older (epoch, seq) never displaces a newer one, it is counted as ``old_epoch`` or
+``stale_seq``) and
 ``follower/mode`` (queued); publishes ``measured`` with the control QoS; answers the
 ``status/follower`` queryable with JSON; holds the ``alive/follower`` liveliness token.
 A payload that fails validation is dropped, counted by kind and logged once per kind.
@@ -27,6 +29,10 @@ from common.messages import Echo, ServoCr
 from common.modes import Mode
 
 log = logging.getLogger("sher.follower")
+
+
+def _order(item: tuple[ServoCr, Echo | None]) -> tuple[int, int]:
+    return item[0].epoch, item[0].seq
 
 
 class ZenohFollowerLink:
@@ -64,7 +70,17 @@ class ZenohFollowerLink:
                 self.loss.pop(next(iter(self.loss)))
             loss = self.loss[servo.leader] = SequenceLoss(2000)
         loss.add(servo.seq)
-        self._servo.put(servo.leader, (servo, echo), t_rx)
+        if not self._servo.put_if_newer(servo.leader, (servo, echo), t_rx, _order):
+            held = self._servo.snapshot()
+            kind = "stale_seq"
+            for (s, _), _t in held:
+                if s.leader == servo.leader and servo.epoch < s.epoch:
+                    kind = "old_epoch"
+            self.rejections.add(
+                kind,
+                f"rejected servo_cr: {kind.replace('_', ' ')} from leader {servo.leader!r} "
+                f"(epoch {servo.epoch}, seq {servo.seq}) behind the newest sample held",
+            )
 
     def _on_mode(self, sample: zenoh.Sample) -> None:
         try:

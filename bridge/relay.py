@@ -101,9 +101,15 @@ class FaultRelay:
 
     def close(self) -> None:
         async def stop() -> None:
-            self.cut()
+            self._cut = True
+            for w in list(self._writers):
+                w.close()
             if self._server is not None:
                 self._server.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
 
         asyncio.run_coroutine_threadsafe(stop(), self._loop).result(5)
         self._loop.call_soon_threadsafe(self._loop.stop)

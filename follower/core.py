@@ -311,8 +311,12 @@ class FollowerCore:
         elif s.epoch < last_epoch:
             if new:
                 self.rejected["old_epoch"] += 1
-        elif self.state == State.FOLLOWING and self._tracker.update(s, t_rx) and not s.engaged:
-            self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
+        elif self.state == State.FOLLOWING:
+            if self._tracker.update(s, t_rx):
+                if not s.engaged:
+                    self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
+            elif new and s.epoch == self._tracker.epoch:  # replayed or reordered: takes no effect
+                self.rejected["stale_seq"] += 1
 
     def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[str]) -> None:
         """Cooperative modes: the pedal engages and releases; a stale wrench is a timeout."""

@@ -1,0 +1,95 @@
+"""Arbitrary bytes on every key the running nodes listen on: nothing crashes, nothing
+moves the robot, each kind is counted in status and logged once."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh_config
+
+GARBAGE = [
+    b"",
+    b"\xc1\xc1",
+    b"\x93\x01\x02",  # truncated array
+    msgpack.packb({"v": 1, "leader": "L1"})[:-3],  # truncated map
+    msgpack.packb([1, 2, 3]),
+    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1}),  # wrong schema version
+    msgpack.packb({"v": 1, "leader": "L1", "epoch": "x", "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+                   "dp": [0, 0], "dr": [0, 0, 0], "cp": [0, 0, 0], "cr": [0, 0, 0]}),  # wrong types and shapes
+    msgpack.packb({"v": 1, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+                   "dp": [math.nan, 0, 0], "dr": [0, 0, 0], "cp": [math.inf, 0, 0], "cr": [0, 0, 0]}),
+    msgpack.packb({"v": 1, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+                   "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [1e300, 0, 0], "cr": [0, 0, 0]}),  # huge
+    bytes(range(256)) * 300,  # too large
+]  # fmt: skip
+
+
+@pytest.fixture
+def nodes(tmp_path):
+    procs = Procs(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    f = procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    leader = procs.start(
+        "leader", "--device", "sim", "--leader-id", "L1", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint,
+        "--no-multicast", "--set", "sim.operator.task=line", "--set", "sim.operator.line_speed_m_s=0.002",
+        name="leader",
+    )  # fmt: skip
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        yield procs, f, leader, session
+    procs.cleanup()
+
+
+def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
+    procs, follower, leader, session = nodes
+    watch = Watcher(session)
+    wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 30, "following")
+    for key in ("sher/sher21/servo_cr", "sher/sher21/follower/mode", "sher/sher21/leader/scale"):
+        for _ in range(3):
+            for payload in GARBAGE:
+                session.put(key, payload)
+    for payload in GARBAGE[:4]:
+        list(session.get("sher/sher21/status/*", payload=payload, timeout=1.0))
+    # valid samples in the engaged leader's name: a replay (old seq of its current epoch) and an
+    # epoch going backwards (without TLS anyone may speak for any leader id: see Secure deployment)
+    epoch = wait_until(lambda: watch.last("leader"), 5, "leader/measured")["epoch"]
+    for seq, e in ((1, epoch), (2, epoch - 1)):
+        session.put("sher/sher21/servo_cr", msgpack.packb({
+            "v": 1, "leader": "L1", "epoch": e, "seq": seq, "t": time.monotonic_ns(), "engaged": True,
+            "scale": 0.2, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [0.01, 0, 0], "cr": [0, 0, 0],
+        }))  # fmt: skip
+
+    def counted():
+        s = status(session)
+        counts = (s["follower"] or {}).get("wire_rejected", {}).get("counts", {})
+        enough = counts.get("servo_cr", 0) >= len(GARBAGE) and counts.get("follower/mode", 0) >= 3
+        return s if enough else None
+
+    s = wait_until(counted, 10, "the rejections to be counted")
+    f, (leader_status,) = s["follower"], s["leaders"]
+    assert follower.poll() is None and leader.poll() is None  # nothing crashed
+    assert f["state"] == "following" and f["leader"] == "L1"
+
+    def wire(kind):
+        return status(session)["follower"]["wire_rejected"]["counts"].get(kind, 0)
+
+    wait_until(lambda: wire("old_epoch") >= 1 and wire("stale_seq") >= 1, 5, "the replay and the old epoch counted")
+    assert leader_status["rejected"]["counts"].get("leader/scale", 0) >= len(GARBAGE)
+    assert all(isinstance(r, str) and r for r in f["wire_rejected"]["last_reason"].values())
+    # the robot kept following its leader only: no jump, no motion along y
+    samples = [m for m in watch.since(0.0) if m["state"] == "following"]
+    tips = np.array([m["tip"] for m in samples])
+    steps = np.linalg.norm(np.diff(tips, axis=0), axis=1)
+    dts = np.diff([m["t"] for m in samples]) * 1e-9
+    assert (steps <= 0.005 * dts + 1e-6).all()
+    assert np.ptp(tips[:, 1]) < 2e-4  # tracking wobble only; a hijack would move millimetres
+    # logged once per kind, however many arrived
+    log = procs.log(follower)
+    kinds = status(session)["follower"]["wire_rejected"]["counts"]
+    assert set(kinds) >= {"servo_cr", "follower/mode", "old_epoch", "stale_seq"}
+    assert log.count("further rejections of this kind are only counted") == len(kinds)
