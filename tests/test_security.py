@@ -68,9 +68,13 @@ def test_only_the_leader_certificate_moves_the_robot(certs, tmp_path):
             for payload in intruder_samples(1):
                 pub.put(payload)
                 time.sleep(0.001)
-            assert status(monitor)["follower"]["state"] == "idle"  # it can query ...
+            monitor.put("sher/sher21/follower/mode", msgpack.packb("cooperative"))
+            time.sleep(0.3)
+            follower_status = status(monitor)["follower"]  # it can query ...
+            assert follower_status["state"] == "idle"
             assert np.linalg.norm(np.array(watch.last()["tip"]) - start) < 1e-6  # ... but not command
-            assert "intruder" not in status(monitor)["follower"]["leaders_seen"]
+            assert "intruder" not in follower_status["leaders_seen"]
+            assert follower_status["mode"] == "teleoperation" and follower_status["last_mode_request"] is None
             # 2. an intruder with no certificate from the CA cannot even connect
             bare = zenoh.Config()
             bare.insert_json5("scouting/multicast/enabled", "false")
@@ -105,5 +109,19 @@ def test_only_the_leader_certificate_moves_the_robot(certs, tmp_path):
                         "--set", "sim.operator.task=line", name="leader")  # fmt: skip
             wait_until(lambda: watch.last()["state"] == "following" and watch.last()["leader"] == "L1", 30, "following")
             wait_until(lambda: np.linalg.norm(np.array(watch.last()["tip"]) - start) > 5e-4, 20, "the tip moving")
+            # the monitor cannot change the leader's scale either
+            for _ in range(20):
+                monitor.put("sher/sher21/leader/scale", msgpack.packb(0.05))
+                time.sleep(0.02)
+            time.sleep(0.3)
+            assert watch.last("leader")["scale"] == pytest.approx(0.2)
+            # control: the same put with the leader's certificate is taken
+            with session_with(certs / "leader.json5", endpoint) as trusted:
+
+                def scaled() -> bool:
+                    trusted.put("sher/sher21/leader/scale", msgpack.packb(0.05))
+                    return watch.last("leader")["scale"] == pytest.approx(0.05)
+
+                wait_until(scaled, 10, "the scale put with the leader's certificate to be taken")
     finally:
         procs.cleanup()
