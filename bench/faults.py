@@ -124,6 +124,11 @@ class Rig:
         m = self.stream.last()
         return m is not None and m["state"] == "following"
 
+    def steadily_following(self, seconds: float = 0.5) -> bool:
+        """Following, without a break, for ``seconds`` (the surgeon is not re-engaging)."""
+        recent = self.stream.since(time.monotonic() - seconds)
+        return len(recent) > 200 and all(m["state"] == "following" for m in recent)
+
     def close(self) -> None:
         self.session.close()
         self.relay.close()
@@ -165,9 +170,8 @@ def inject(rig: Rig, kind: str):
 
 def one(rig: Rig, kind: str) -> dict:
     """One injection; returns what was measured."""
-    if not wait(rig.following, 30):
-        return {"ok": False, "why": "never following before the fault"}
-    time.sleep(0.2)
+    if not wait(rig.steadily_following, 30):
+        return {"ok": False, "why": "never following steadily before the fault"}
     before = status(rig.session)
     t_fault = time.monotonic()
     clear = inject(rig, kind)
