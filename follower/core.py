@@ -83,6 +83,8 @@ class FollowerCore:
         self.leader: str | None = None  # leader holding the engagement
         self.watchdog_trips = 0
         self.last_trip_age_s: float | None = None  # age of the newest sample when the watchdog tripped
+        self.last_trip_gap_s: float | None = None  # time since the previous cycle at that trip
+        self._t_prev_cycle = -math.inf
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
@@ -157,6 +159,7 @@ class FollowerCore:
             self._leader_events(inp, kin, events)
         else:
             self._pedal_events(inp, handle, events)
+        self._t_prev_cycle = t
 
         v_user = np.zeros(6)
         if self.state == State.FOLLOWING:
@@ -277,6 +280,7 @@ class FollowerCore:
             if age > self._watchdog_s:
                 self.watchdog_trips += 1
                 self.last_trip_age_s = age
+                self.last_trip_gap_s = inp.t - self._t_prev_cycle
                 self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
 
     def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:

@@ -261,6 +261,7 @@ class FollowerNode:
                 "timeout_ms": core.config.control.watchdog_ms,
                 "trips": core.watchdog_trips,
                 "last_trip_age_ms": None if core.last_trip_age_s is None else 1e3 * core.last_trip_age_s,
+                "last_trip_cycle_gap_ms": None if core.last_trip_gap_s is None else 1e3 * core.last_trip_gap_s,
             },
             "sclera_force_mN": None if out is None or out.fbg is None else 1e3 * float(np.hypot(*out.fbg.fs_body)),
             "adaptive": None if out is None or out.adaptive is None else list(out.adaptive.active),

@@ -93,6 +93,8 @@ def test_demo_runs_two_processes_and_prints_a_summary():
     assert summary["engaged"] and summary["samples"] > 2000
     assert 0 < summary["rtt_p50_ms"] < 50 and summary["rtt_p99_ms"] >= summary["rtt_p50_ms"]
     assert summary["one_way_ms"] == pytest.approx(summary["rtt_p50_ms"] / 2)
-    assert summary["servo_lost"] == 0 and summary["measured_lost"] == 0
+    # express samples are dropped rather than queued under congestion: a few may be lost
+    assert summary["servo_lost"] <= 0.01 * summary["servo_received"]
+    assert summary["measured_lost"] <= 0.01 * summary["measured_received"]
     assert summary["max_fs_mN"] >= summary["mean_fs_mN"] > 0
     assert 0 <= summary["pct_time_above_120mN"] <= 100
