@@ -22,10 +22,10 @@ import numpy as np
 from bench.pingpong import ping
 from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session
+from common.clock import REALTIME_PRIORITY
 from common.codec import encode_measured, encode_servo
 from common.keys import Keys
 from common.messages import Echo, FollowerMeasured, ServoCr
-from sher_teleop.nodes import REALTIME_PRIORITY
 from sher_teleop.tools import query_status
 
 

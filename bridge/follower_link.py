@@ -70,12 +70,9 @@ class ZenohFollowerLink:
                 self.loss.pop(next(iter(self.loss)))
             loss = self.loss[servo.leader] = SequenceLoss(2000)
         loss.add(servo.seq)
-        if not self._servo.put_if_newer(servo.leader, (servo, echo), t_rx, _order):
-            held = self._servo.snapshot()
-            kind = "stale_seq"
-            for (s, _), _t in held:
-                if s.leader == servo.leader and servo.epoch < s.epoch:
-                    kind = "old_epoch"
+        held = self._servo.put_if_newer(servo.leader, (servo, echo), t_rx, _order)
+        if held is not None:
+            kind = "old_epoch" if servo.epoch < held[0].epoch else "stale_seq"
             self.rejections.add(
                 kind,
                 f"rejected servo_cr: {kind.replace('_', ' ')} from leader {servo.leader!r} "

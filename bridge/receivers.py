@@ -51,18 +51,19 @@ class NewestPerSender(Generic[T]):
                 del self._values[oldest]
             self._values[sender] = (value, t_rx_ns)
 
-    def put_if_newer(self, sender: str, value: T, t_rx_ns: int, order) -> bool:
+    def put_if_newer(self, sender: str, value: T, t_rx_ns: int, order) -> T | None:
         """Put unless the held value of this sender is newer or the same by ``order(value)``
-        (e.g. (epoch, seq)): an old sample never displaces a newer one. Returns whether put."""
+        (e.g. (epoch, seq)): an old sample never displaces a newer one. Returns None when
+        put, else the held value that stays."""
         with self._lock:
             held = self._values.get(sender)
             if held is not None and order(value) <= order(held[0]):
-                return False
+                return held[0]
             if held is None and len(self._values) >= self.limit:
                 oldest = min(self._values, key=lambda k: self._values[k][1])
                 del self._values[oldest]
             self._values[sender] = (value, t_rx_ns)
-            return True
+            return None
 
     def snapshot(self) -> tuple[tuple[T, int], ...]:
         with self._lock:

@@ -14,6 +14,8 @@ import threading
 import time
 from collections.abc import Callable
 
+REALTIME_PRIORITY = 20  # default SCHED_FIFO priority of the nodes (below the kernel's IRQ threads at 50)
+
 
 class PeriodicLoop:
     def __init__(self, rate_hz: float) -> None:

@@ -46,9 +46,6 @@ class SequenceLoss:
             self.lost -= 1
             self._window.append(1)
 
-    def reset(self) -> None:
-        self._last = None
-
     @property
     def loss_pct(self) -> float:
         if not self._window:

@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from common.clock import REALTIME_PRIORITY
 from common.config import Config, load_config
 from common.errors import SherTeleopError
 from common.modes import MODE_NAMES, Mode
@@ -65,9 +66,6 @@ def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
         "--client", action="store_true", help="be a Zenoh client of the router or peer given by --connect"
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-
-
-REALTIME_PRIORITY = 20  # as sher_teleop.nodes.REALTIME_PRIORITY (not imported here: keeps --help light)
 
 
 def _realtime(parser: argparse.ArgumentParser) -> None:

@@ -29,15 +29,12 @@ from leader.node import LeaderNode
 log = logging.getLogger("sher")
 
 
-REALTIME_PRIORITY = 20  # SCHED_FIFO priority of the nodes by default (below the kernel's IRQ threads at 50)
-
-
 def setup_realtime(priority: int | None) -> None:
     """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
     so that a sample is not held back by the control loop's computation; with ``priority``,
     ask for SCHED_FIFO at that priority before any thread exists (Zenoh's threads inherit
     it). The loops sleep between cycles, so a real-time policy cannot starve the machine."""
-    sys.setswitchinterval(float(os.environ.get("SHER_SWITCH", "2e-4")))
+    sys.setswitchinterval(2e-4)
     if priority is None:
         return
     try:
