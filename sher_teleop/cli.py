@@ -180,6 +180,33 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(
         sub,
+        "record",
+        "record every follower sample (with the newest leader fields) to CSV",
+        "Record every measured sample of the follower, one CSV row each with the newest servo_cr and "
+        "leader/measured fields, SI units in the column names; counts sequence gaps. Crash-safe: the file "
+        "holds everything up to the last 100 ms even after a kill.",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="where to write")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--trial", default="1", metavar="LABEL", help="trial marker written in every row (default 1)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "analyze",
+        "recordings -> the paper's Table I and Table II (Markdown and CSV)",
+        "Split recordings into trials (by the trial and mode columns), compute the per-trial metrics of "
+        "Table I (and the tip's tracking error) and the t-test p-values of Table II (equal variance, as "
+        "MATLAB ttest2).",
+    )
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE.csv", help="recordings")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write trials.csv and table1/2.csv|md here")
+    _common(p)
+
+    p = _sub(
+        sub,
         "router",
         "run a Zenoh router for PCs that cannot reach each other directly",
         "Run a Zenoh router; both nodes connect to it (default listen tcp/0.0.0.0:7447).",
@@ -334,6 +361,7 @@ def _cmd_network(args: argparse.Namespace, config: Config) -> int:
         "mode": lambda: tools.run_mode(args),
         "status": lambda: tools.run_status(args),
         "router": lambda: tools.run_router(args),
+        "record": lambda: tools.run_record(args),
     }
     try:
         return handlers[args.command]()
@@ -354,6 +382,13 @@ def _option_overrides(args: argparse.Namespace) -> list[str]:
     return extra
 
 
+def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
+    from study.analyze import run
+
+    print(run(args.files, args.out, config), end="")
+    return 0
+
+
 def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
     from sher_teleop.certs import make_certs
 
@@ -368,6 +403,7 @@ HANDLERS = {
     "bench": _cmd_bench,
     "demo": _cmd_demo,
     "certs": _cmd_certs,
+    "analyze": _cmd_analyze,
 }
 
 

@@ -150,3 +150,24 @@ def run_router(args) -> int:
         with stop_on_signals() as stop:
             stop.wait(args.duration)
     return 0
+
+
+def run_record(args) -> int:
+    """``sher-teleop record``: every follower sample to CSV until --duration or Ctrl-C."""
+    from bridge import recorder
+    from bridge.recording import RowWriter
+
+    keys = Keys(args.robot_id)
+    with RowWriter(args.out) as writer, session_for(args) as session:
+        rec = recorder.Recorder(writer, trial=args.trial)
+        subs = recorder.attach(session, keys, rec)
+        log.info("recording sher/%s to %s; Ctrl-C to stop", keys.robot, args.out)
+        with stop_on_signals() as stop:
+            recorder.wait(stop, args.duration, rec)
+        for s in subs:
+            s.undeclare()
+        summary = rec.summary()
+    print(json.dumps(summary) if args.json else recorder.format_summary(summary))
+    if summary["rows"] == 0:
+        raise CommandFailed(f"no follower samples of robot {keys.robot} arrived; is it running and reachable?")
+    return 0

@@ -1,0 +1,157 @@
+"""``sher-teleop record``: a tap on the bus that writes every follower sample to CSV.
+
+Subscribes ``measured``, ``servo_cr`` and ``leader/measured`` (best effort, like any other
+subscriber: it never slows the control loop down, which does not wait for subscribers).
+Each ``measured`` sample becomes one row (``bridge.recording``) with the newest leader
+fields. Sequence gaps are counted per stream as they arrive: the recorder writes every
+sample it receives, so a gap in the file is a gap on the wire.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from bridge.receivers import Rejections
+from bridge.recording import RowWriter, row
+from common.codec import decode_leader_measured, decode_measured, decode_servo
+from common.errors import InvalidInput
+from common.keys import Keys
+from common.messages import LeaderMeasured, ServoCr
+
+
+@dataclass
+class GapCounter:
+    """Sequence gaps of one stream: ``gaps`` holes holding ``missing`` samples in all."""
+
+    received: int = 0
+    gaps: int = 0
+    missing: int = 0
+    out_of_order: int = 0  # duplicates and samples older than the newest
+    last: int | None = None
+
+    def add(self, seq: int) -> None:
+        self.received += 1
+        if self.last is not None and seq > self.last + 1:
+            self.gaps += 1
+            self.missing += seq - self.last - 1
+        elif self.last is not None and seq <= self.last:
+            self.out_of_order += 1
+            return
+        self.last = seq
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("received", "gaps", "missing", "out_of_order")}
+
+
+@dataclass
+class RecorderCounts:
+    measured: GapCounter = field(default_factory=GapCounter)
+    servo: dict[str, GapCounter] = field(default_factory=dict)  # per leader (its seq runs on across epochs)
+    leader: dict[str, GapCounter] = field(default_factory=dict)  # per leader
+
+
+class Recorder:
+    """Turns decoded samples into rows; thread-safe (Zenoh calls back on its own threads)."""
+
+    def __init__(self, writer: RowWriter, trial: str = "") -> None:
+        self.writer = writer
+        self.trial = trial
+        self.counts = RecorderCounts()
+        self.rejections = Rejections(logging.getLogger("sher.record"))
+        self._servo: ServoCr | None = None
+        self._leader: LeaderMeasured | None = None
+        self._lock = threading.Lock()
+
+    def on_measured(self, payload: bytes) -> None:
+        try:
+            m = decode_measured(payload)
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        with self._lock:
+            self.counts.measured.add(m.seq)
+            self.writer.write(row(m, self._servo, self._leader, self.trial))
+
+    def on_servo(self, payload: bytes) -> None:
+        try:
+            s, _ = decode_servo(payload)
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        with self._lock:
+            self.counts.servo.setdefault(s.leader, GapCounter()).add(s.seq)
+            if (
+                self._servo is None
+                or s.leader != self._servo.leader
+                or (s.epoch, s.seq)
+                > (
+                    self._servo.epoch,
+                    self._servo.seq,
+                )
+            ):
+                self._servo = s
+
+    def on_leader(self, payload: bytes) -> None:
+        try:
+            lm = decode_leader_measured(payload)
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        with self._lock:
+            self.counts.leader.setdefault(lm.leader, GapCounter()).add(lm.seq)
+            self._leader = lm
+
+    def flush(self) -> None:
+        with self._lock:
+            self.writer.flush()
+
+    def summary(self) -> dict:
+        with self._lock:
+            c = self.counts
+            return {
+                "file": str(self.writer.path),
+                "rows": self.writer.rows,
+                "measured": c.measured.as_dict(),
+                "servo_cr": {k: v.as_dict() for k, v in c.servo.items()},
+                "leader_measured": {k: v.as_dict() for k, v in c.leader.items()},
+                "rejected": self.rejections.as_dict(),
+            }
+
+
+def attach(session: zenoh.Session, keys: Keys, recorder: Recorder) -> list:
+    """Subscribe the recorder to the robot's streams; undeclare the returned subscribers to stop."""
+    return [
+        session.declare_subscriber(keys.measured, lambda s: recorder.on_measured(s.payload.to_bytes())),
+        session.declare_subscriber(keys.servo_cr, lambda s: recorder.on_servo(s.payload.to_bytes())),
+        session.declare_subscriber(keys.leader_measured, lambda s: recorder.on_leader(s.payload.to_bytes())),
+    ]
+
+
+def format_summary(s: dict) -> str:
+    m = s["measured"]
+    lines = [
+        f"recorded {s['rows']} rows to {s['file']}",
+        f"measured   {m['received']} received, {m['gaps']} gaps ({m['missing']} samples missing),"
+        f" {m['out_of_order']} out of order",
+    ]
+    for leader, g in s["servo_cr"].items():
+        lines.append(
+            f"servo_cr   {leader}: {g['received']} received, {g['gaps']} gaps ({g['missing']} samples missing)"
+        )
+    if s["rejected"]:
+        lines.append(f"rejected   {s['rejected']}")
+    return "\n".join(lines)
+
+
+def wait(stop: threading.Event, duration_s: float | None, recorder: Recorder, tick_s: float = 0.05) -> None:
+    """Until ``stop`` or ``duration_s``; flushes every ``tick_s`` even when the stream pauses."""
+    t_end = time.monotonic() + duration_s if duration_s is not None else None
+    while not stop.wait(tick_s):
+        recorder.flush()
+        if t_end is not None and time.monotonic() >= t_end:
+            break

@@ -1,0 +1,147 @@
+"""The recorder: CSV round trip, gap counting on the wire, crash safety (SIGKILL)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import signal
+import time
+
+import pytest
+import zenoh
+
+from bridge.recorder import GapCounter
+from bridge.recording import COLUMNS, RowWriter, load, row
+from common.codec import encode_leader_measured, encode_measured, encode_servo
+from tests.processes import Procs, free_port, wait_until, zenoh_config
+from tests.test_codec import LEADER, MEASURED, SERVO
+
+
+def measured(seq: int, **changes):
+    return dataclasses.replace(MEASURED, seq=seq, t=1_000_000 * seq, **changes)
+
+
+def test_row_round_trip_is_exact(tmp_path):
+    path = tmp_path / "r.csv"
+    with RowWriter(path) as w:
+        w.write(row(MEASURED, SERVO, LEADER, trial="7"))
+        w.write(row(measured(4, fault="fbg stale"), None, None, trial="7"))
+    cols = load(path)
+    assert list(cols) == list(COLUMNS)
+    assert cols["t_s"][0] == MEASURED.t / 1e9 and cols["seq"].tolist() == [3, 4]
+    assert cols["trial"][0] == "7" and cols["mode"][0] == "adaptive-teleoperation"
+    assert [cols[f"q_{j}"][0] for j in ("x_m", "y_m", "z_m", "rot_rad", "tilt_rad")] == list(MEASURED.q)
+    assert [cols[f"tip_{a}_m"][0] for a in "xyz"] == list(MEASURED.tip)
+    assert (cols["fs_x_N"][0], cols["fs_y_N"][0], cols["fs_norm_N"][0]) == (*MEASURED.fs, MEASURED.fs_norm)
+    assert cols["adaptive_x"][0] == 1 and cols["adaptive_y"][0] == 0
+    assert cols["cycle_time_s"][0] == MEASURED.cycle_us / 1e6
+    assert cols["leader_id"][0] == "omni-1" and cols["leader_epoch"][0] == SERVO.epoch
+    assert [cols[f"cp_{a}_m"][0] for a in "xyz"] == list(SERVO.cp)
+    assert cols["rtt_p50_s"][0] == LEADER.latency.rtt_p50 / 1e3
+    assert [cols[f"haptic_{a}_N"][0] for a in "xyz"] == list(LEADER.haptic)
+    # no leader yet: empty cells, read back as NaN; text stays text
+    assert cols["leader_id"][1] == "" and cols["scale"][1] != cols["scale"][1]
+    assert cols["fault"][1] == "fbg stale"
+
+
+def test_rows_reach_the_os_within_the_flush_period(tmp_path):
+    """Whole rows only, and none older than flush_s left in the process (a SIGKILL loses no more)."""
+    now = [0.0]
+    path = tmp_path / "r.csv"
+    w = RowWriter(path, flush_s=0.05, clock=lambda: now[0])
+    on_disk = lambda: path.read_text().splitlines()  # noqa: E731  read through another handle
+    assert on_disk() == [",".join(COLUMNS)]  # the header at once
+    for k in range(100):
+        now[0] = k * 0.001
+        w.write(row(measured(k), None, None))
+        lines = on_disk()
+        written = [int(line.split(",")[1]) for line in lines[1:]]
+        assert written == list(range(len(written)))  # a prefix, whole rows
+        assert len(written) >= k + 1 - 50  # rows written more than 50 ms ago are all on disk
+    w.close()
+    assert len(on_disk()) == 101
+
+
+def test_gap_counter():
+    g = GapCounter()
+    for s in [1, 2, 3, 6, 7, 7, 5, 8, 20]:
+        g.add(s)
+    assert (g.received, g.gaps, g.missing, g.out_of_order) == (9, 2, 2 + 11, 2)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.cleanup()
+
+
+def start_recorder(procs, tmp_path, *extra):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "rec.csv"
+    p = procs.start(
+        "record", "--out", str(out), "--listen", endpoint, "--no-multicast", "--json", *extra, name="record"
+    )
+    session = zenoh.open(zenoh_config(connect=[endpoint]))
+    pubs = {
+        k: session.declare_publisher(f"sher/sher21/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
+        for k in ("measured", "servo_cr", "leader/measured")
+    }
+    wait_until(lambda: all(pub.matching_status.matching for pub in pubs.values()), 30, "the recorder's subscribers")
+    return p, session, pubs, out
+
+
+def test_record_process_round_trip_and_gaps(procs, tmp_path):
+    p, session, pubs, out = start_recorder(procs, tmp_path, "--trial", "3")
+    try:
+        skipped = {10, 20, 21, 22}
+        pubs["leader/measured"].put(encode_leader_measured(LEADER))
+        sent = []
+        for seq in range(1, 61):
+            if seq == 30:
+                pubs["servo_cr"].put(encode_servo(dataclasses.replace(SERVO, seq=99)))
+            if seq in skipped:
+                continue
+            pubs["measured"].put(encode_measured(measured(seq)))
+            sent.append(seq)
+            time.sleep(0.001)
+        wait_until(lambda: out.read_text().count("\n") == len(sent) + 1, 20, "every row on disk")
+    finally:
+        session.close()
+    assert procs.stop(p, signal.SIGINT) == 0
+    summary = json.loads(procs.log(p).strip().splitlines()[-1])
+    assert summary["measured"] == {"received": 56, "gaps": 2, "missing": 4, "out_of_order": 0}
+    assert summary["rows"] == 56
+    cols = load(out)
+    assert cols["seq"].tolist() == sent
+    assert set(cols["trial"]) == {"3"}
+    # the newest servo_cr joins the rows once it arrived (the keys are delivered on separate threads)
+    with_servo = cols["seq"][cols["leader_seq"] == 99]
+    assert with_servo.min() >= 30 and with_servo.tolist() == [s for s in sent if s >= with_servo.min()]
+    assert (cols["rtt_p50_s"] == LEADER.latency.rtt_p50 / 1e3).all()
+
+
+def test_record_survives_sigkill(procs, tmp_path):
+    p, session, pubs, out = start_recorder(procs, tmp_path)
+    try:
+        for seq in range(1, 201):  # a burst, then the stream pauses
+            pubs["measured"].put(encode_measured(measured(seq)))
+        time.sleep(0.1)  # the bound under test: everything older than 100 ms is in the file
+        t_kill = time.monotonic()
+        seq = 201
+        while time.monotonic() - t_kill < 0.3:  # kill it in mid-stream
+            pubs["measured"].put(encode_measured(measured(seq)))
+            seq += 1
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    finally:
+        session.close()
+    text = out.read_text()
+    assert text.endswith("\n")
+    rows = list(csv.reader(text.splitlines()))
+    assert rows[0] == list(COLUMNS) and all(len(r) == len(COLUMNS) for r in rows)
+    seqs = [int(r[1]) for r in rows[1:]]
+    assert seqs == list(range(1, len(seqs) + 1))  # contiguous prefix of what was sent
+    assert len(seqs) >= 200, "samples older than 100 ms were lost"
