@@ -90,6 +90,14 @@ class SherModel:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
         return self.data.oMf[self.model.getFrameId(frame)].homogeneous.copy()
 
+    def link_placements(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """g_S,link(q) (4x4) of every link of the URDF, by link name (for drawing the robot)."""
+        model, data = self.model, self.data
+        pin.framesForwardKinematics(model, data, np.asarray(q, dtype=float))
+        return {
+            f.name: data.oMf[i].homogeneous.copy() for i, f in enumerate(model.frames) if f.type == pin.FrameType.BODY
+        }
+
     def kinematics(self, q: np.ndarray) -> Kinematics:
         """Forward kinematics and Jacobians of {B} and {T} at q (one Pinocchio pass)."""
         model, data = self.model, self.data

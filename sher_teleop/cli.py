@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=None, metavar="S", help="leader motion scale in [0.01, 1]")
     p.add_argument("--port", type=int, default=None, help="loopback port of the follower (default: a free one)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--rrd", type=Path, default=Path("demo.rrd"), metavar="FILE", help="rerun recording (default: "
+                   "%(default)s)")  # fmt: skip
+    p.add_argument("--no-rrd", dest="rrd", action="store_const", const=None, help="do not write a rerun recording")
+    p.add_argument("--viewer", action="store_true", help="open a rerun viewer and watch live")
     _network(p, robot_only=True)
     _common(p)
 
@@ -175,6 +179,26 @@ def build_parser() -> argparse.ArgumentParser:
     p = _sub(sub, "status", "query both nodes' status", "Query the status queryables of the follower and leaders.")
     p.add_argument("--json", action="store_true", help="print the status documents as JSON")
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "monitor",
+        "live rerun monitor: forces, adaptive controller, latency, loop health, the 3D scene",
+        "Subscribe to everything of the robot and log it to rerun: sclera force with the 100/120 mN thresholds, "
+        "the adaptive controller's desired force and compliance estimate, tip force, insertion depth, latency and "
+        "loss, follower cycle time and deadline misses, scale, haptic force, events, and the robot, tool, eye, "
+        "trocar, vessels, tip trail and sclera force arrow in 3D.",
+    )
+    p.add_argument("--spawn", action="store_true", help="start a local rerun viewer")
+    p.add_argument("--connect-viewer", default=None, metavar="URL", help="a viewer on another PC, "
+                   "e.g. rerun+http://192.168.1.30:9876/proxy")  # fmt: skip
+    p.add_argument("--web", action="store_true", help="serve the web viewer (port 9090, data on port 9876)")
+    p.add_argument("--save", type=Path, default=None, metavar="FILE.rrd", help="write a recording (headless)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--series-hz", type=_positive, default=100.0, metavar="HZ", help="time series rate (100)")
+    p.add_argument("--scene-hz", type=_positive, default=20.0, metavar="HZ", help="3D scene rate (20)")
     _network(p)
     _common(p)
 
@@ -362,12 +386,19 @@ def _cmd_network(args: argparse.Namespace, config: Config) -> int:
         "status": lambda: tools.run_status(args),
         "router": lambda: tools.run_router(args),
         "record": lambda: tools.run_record(args),
+        "monitor": lambda: _monitor(args, config),
     }
     try:
         return handlers[args.command]()
     except tools.CommandFailed as exc:
         print(f"sher-teleop {args.command}: {exc}", file=sys.stderr)
         return 1
+
+
+def _monitor(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop.monitor import run_monitor  # rerun is imported by the commands that use it only
+
+    return run_monitor(args, config)
 
 
 def _option_overrides(args: argparse.Namespace) -> list[str]:

@@ -1,7 +1,8 @@
 """``sher-teleop demo``: follower and leader as two processes over Zenoh on loopback.
 
 Both run the simulated devices (SHER 2.1 and the eye phantom; the Omni and its surgeon).
-This process watches the bus like a monitor would, prints progress, and at the end prints
+This process watches the bus, records it with the rerun monitor (to ``demo.rrd`` by default;
+``--viewer`` shows it live), prints progress, and at the end prints
 the summary: round-trip latency p50/p99, one-way estimate, samples lost, sclera force max
 and mean, percent of time above 120 mN. The children are stopped with SIGTERM (then killed
 if they do not exit), whatever happens here.
@@ -19,13 +20,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from bench.procs import free_port
+from bridge.monitor import attach
 from bridge.session import build_config, open_session
-from common.codec import decode_measured
-from common.errors import InvalidInput, SherTeleopError
+from common.config import load_config
+from common.errors import SherTeleopError
 from common.keys import Keys
+from common.messages import FollowerMeasured
+from sher_teleop.monitor import make_logger, open_recording
 from sher_teleop.tools import query_status
 
 SAFETY_N = 0.120
@@ -42,11 +45,7 @@ class Watch:
         self.count = 0
         self.engaged_once = False
 
-    def __call__(self, sample: zenoh.Sample) -> None:
-        try:
-            m = decode_measured(sample.payload.to_bytes())
-        except InvalidInput:
-            return
+    def __call__(self, m: FollowerMeasured) -> None:
         with self.lock:
             self.count += 1
             self.last = m
@@ -94,8 +93,14 @@ def run_demo(args, overrides: list[str]) -> int:
         children.append(child(follower_cmd, logs / "follower.log"))
         children.append(child(leader_cmd, logs / "leader.log"))
         config = build_config(args.config, [], [endpoint], multicast=False)
+        rec = None
+        if args.rrd is not None or args.viewer:
+            rec, told = open_recording(args.rrd, spawn=args.viewer, application="sher-teleop-demo")
+            for line in told:
+                print(f"demo: {line}", file=sys.stderr)
+        logger = make_logger(rec, load_config(overrides), 100.0, 20.0) if rec is not None else None
         with open_session(config) as session:
-            sub = session.declare_subscriber(keys.measured, watch)
+            sub = attach(session, keys, logger, also_measured=(watch,))
             t_start = time.monotonic()
             if not _wait_for(lambda: watch.count > 0, 20.0, children):
                 raise SherTeleopError(f"the follower did not start; see {logs / 'follower.log'}")
@@ -112,8 +117,13 @@ def run_demo(args, overrides: list[str]) -> int:
                 print(file=sys.stderr)
             status = query_status(session, keys, 2.0)
             sub.undeclare()
+            if logger is not None:
+                logger.close()
+                rec.flush()
+                rec.disconnect()
         summary = _summary(watch, status, time.monotonic() - t_start)
         summary["logs"] = str(logs)
+        summary["rrd"] = str(args.rrd) if args.rrd is not None else None
     finally:
         stop_children(children)
     print(format_summary(summary) if not args.json else json.dumps(summary, indent=2))
@@ -193,5 +203,7 @@ def format_summary(s: dict) -> str:
             f"time above 120 mN                         {f(s['pct_time_above_120mN'], 1)} %",
             f"follower loop deadline misses             {s['follower_deadline_misses']}",
             f"logs                                      {s['logs']}",
+            f"rerun recording                           {s['rrd'] or '-'}"
+            + ("  (open it with: rerun " + s["rrd"] + ")" if s["rrd"] else ""),
         ]
     )

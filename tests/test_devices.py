@@ -83,9 +83,10 @@ def test_tremor_has_the_configured_rms_in_its_band():
     assert spectrum[(freqs >= 7.9) & (freqs <= 12.1)].sum() > 0.99 * spectrum.sum()
 
 
-def test_demo_runs_two_processes_and_prints_a_summary():
+def test_demo_runs_two_processes_and_prints_a_summary(tmp_path):
+    rrd = tmp_path / "demo.rrd"
     result = subprocess.run(
-        [sys.executable, "-m", "sher_teleop", "demo", "--duration", "4", "--json"],
+        [sys.executable, "-m", "sher_teleop", "demo", "--duration", "4", "--json", "--rrd", str(rrd)],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
@@ -98,3 +99,11 @@ def test_demo_runs_two_processes_and_prints_a_summary():
     assert summary["measured_lost"] <= 0.01 * summary["measured_received"]
     assert summary["max_fs_mN"] >= summary["mean_fs_mN"] > 0
     assert 0 <= summary["pct_time_above_120mN"] <= 100
+    # the demo records with the monitor: the rerun file holds the forces and the moving robot
+    from tests.test_monitor import read_rrd
+
+    data = read_rrd(rrd)
+    norm = [v[0] for v in data["/forces/sclera_mN/norm"]["Scalars:scalars"]]
+    assert len(norm) > 100 and max(norm) == pytest.approx(summary["max_fs_mN"], rel=0.5)
+    tips = data["/world/robot/tool_tip"]["Transform3D:translation"]
+    assert len(tips) > 20 and len({tuple(t[0]) for t in tips}) > 1
