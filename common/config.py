@@ -235,15 +235,20 @@ class SimOperatorConfig:
     orientation_gain_per_s: float
     hand_speed_max_m_s: float
     tip_speed_m_s: float
+    angular_speed_max_rad_s: float
     tremor_rms_m: float
     tremor_band_hz: tuple[float, float]
     pivot_error_m: float
     clutch_margin_m: float
+    plan_hz: float
+    hand_stiffness_N_m: float
+    haptic_yield_m_per_N_s: float
 
     def __post_init__(self) -> None:
         _positive(self, "follow_speed_m_s", "position_gain_per_s", "orientation_gain_per_s", "hand_speed_max_m_s")
-        _positive(self, "tip_speed_m_s")
+        _positive(self, "tip_speed_m_s", "plan_hz", "hand_stiffness_N_m", "angular_speed_max_rad_s")
         _non_negative(self, "hover_m", "reaction_s", "tremor_rms_m", "pivot_error_m", "clutch_margin_m")
+        _non_negative(self, "haptic_yield_m_per_N_s")
         if self.task not in ("vessel", "line"):
             raise ConfigError(f"sim.operator.task {self.task!r} must be vessel or line.")
         _positive(self, "line_speed_m_s")
@@ -266,6 +271,26 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class StudyConfig:
+    vessels: int
+    delay_ms: float
+    jitter_ms: float
+    loss: float
+    timeout_s: float
+    variation: float
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "delay_ms", "jitter_ms", "variation")
+        _positive(self, "timeout_s")
+        if not 0.0 <= self.loss < 1.0:
+            raise ConfigError(f"study.loss = {self.loss} must be in [0, 1).")
+        if not 1 <= self.vessels <= 4:
+            raise ConfigError(f"study.vessels = {self.vessels} must be 1 to 4.")
+        if self.variation > 0.5:
+            raise ConfigError(f"study.variation = {self.variation} must be at most 0.5 (a relative spread).")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of one sher-teleop process."""
 
@@ -273,6 +298,7 @@ class Config:
     leader: LeaderConfig
     qp: QpConfig
     sim: SimConfig
+    study: StudyConfig
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -84,6 +84,44 @@ class Link(Protocol):
     def close(self) -> None: ...
 
 
+def measured_sample(
+    out: CycleOutput, core: FollowerCore, seq: int, t_ns: int, echo: Echo | None = None,
+    rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0,
+) -> FollowerMeasured:  # fmt: skip
+    """The ``measured`` sample of one cycle (NaN where a reading was rejected this cycle)."""
+    kin, fbg, handle, adaptive = out.kin, out.fbg, out.handle, out.adaptive
+    nan3 = (math.nan,) * 3
+    fs = tuple(fbg.fs_body.tolist()) if fbg is not None else (math.nan, math.nan)
+    rejects = dict(core.rejected) if rejects is None else rejects
+    return FollowerMeasured(
+        seq=seq,
+        t=t_ns,
+        mode=str(out.mode),
+        state=str(out.state),
+        q=tuple(kin.q.tolist()) if kin is not None else (math.nan,) * 5,
+        q_dot=tuple(out.q_dot.tolist()),
+        tip=tuple(kin.p_spatial_tip.tolist()) if kin is not None else nan3,
+        rot=tuple(pin.log3(kin.R_spatial_body).tolist()) if kin is not None else nan3,
+        fs=fs,
+        fs_norm=math.hypot(*fs),
+        ftip=fbg.ftip if fbg is not None else math.nan,
+        depth=fbg.depth if fbg is not None else math.nan,
+        wrench=tuple(handle.wrench_body.tolist()) if handle is not None else (math.nan,) * 6,
+        adaptive=adaptive.active if adaptive is not None else (False, False),
+        f_des=adaptive.f_des if adaptive is not None else (0.0, 0.0),
+        alpha=tuple(core._adaptive.compliance),
+        echo=echo,
+        leader=core.leader,
+        rejected=sum(rejects.values()),
+        rejects=rejects,
+        lost=lost,
+        cycle_us=cycle_us,
+        misses=misses,
+        active=out.qp.active if out.qp is not None else (),
+        fault=core.fault_reason,
+    )
+
+
 class FollowerNode:
     def __init__(self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21") -> None:
         self.core = core
@@ -179,44 +217,19 @@ class FollowerNode:
 
     def measured(self, out: CycleOutput) -> FollowerMeasured:
         self._seq += 1
-        kin, fbg, handle, adaptive = out.kin, out.fbg, out.handle, out.adaptive
         echo = None
         holder = self.core.leader or next(iter(self._echo_of), None)
         if holder in self._echo_of:
             seq, t_leader, t_rx = self._echo_of[holder]
             echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=time.monotonic_ns())
-        nan3 = (math.nan,) * 3
-        fs = tuple(fbg.fs_body.tolist()) if fbg is not None else (math.nan, math.nan)
         rejects = dict(self.core.rejected)
         if self.rejections is not None:
             rejects.update({f"wire:{k}": v for k, v in self.rejections.counts.items()})
-        return FollowerMeasured(
-            seq=self._seq,
-            t=int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
-            mode=str(out.mode),
-            state=str(out.state),
-            q=tuple(kin.q.tolist()) if kin is not None else (math.nan,) * 5,
-            q_dot=tuple(out.q_dot.tolist()),
-            tip=tuple(kin.p_spatial_tip.tolist()) if kin is not None else nan3,
-            rot=tuple(pin.log3(kin.R_spatial_body).tolist()) if kin is not None else nan3,
-            fs=fs,
-            fs_norm=math.hypot(*fs),
-            ftip=fbg.ftip if fbg is not None else math.nan,
-            depth=fbg.depth if fbg is not None else math.nan,
-            wrench=tuple(handle.wrench_body.tolist()) if handle is not None else (math.nan,) * 6,
-            adaptive=adaptive.active if adaptive is not None else (False, False),
-            f_des=adaptive.f_des if adaptive is not None else (0.0, 0.0),
-            alpha=tuple(self.core._adaptive.compliance),
-            echo=echo,
-            leader=self.core.leader,
-            rejected=sum(rejects.values()),
-            rejects=rejects,
-            lost=self.latency.loss.lost,
-            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0,
-            misses=self.misses,
-            active=out.qp.active if out.qp is not None else (),
-            fault=self.core.fault_reason,
-        )
+        return measured_sample(
+            out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
+            echo=echo, rejects=rejects, lost=self.latency.loss.lost,
+            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0, misses=self.misses,
+        )  # fmt: skip
 
     def shutdown(self) -> None:
         """Hold: zero velocity, core out of following, a last ``measured``, then let go."""

@@ -11,7 +11,8 @@ and J J^T is singular. Instead, every cycle:
 W = diag(w_lin, w_lin, w_lin, w_ang, w_ang, w_roll) with w_roll = 0: SHER has no roll.
 Building the problem (``build_problem``, an inspectable ``QpProblem``) is separate from
 solving it (``ClarabelQp.solve``), so the QP of any cycle can be logged and replayed.
-Without an active limit the solution is (J^T W J + lambda I)^-1 J^T W V.
+Without an active limit the solution is (J^T W J + lambda I)^-1 J^T W V: ``ClarabelQp``
+computes that first and calls Clarabel only when it is not strictly inside every limit.
 """
 
 from __future__ import annotations
@@ -270,11 +271,28 @@ class ClarabelQp:
         self._data: ClarabelData | None = None
         self._at_bound = AT_BOUND * np.asarray(v_max, dtype=float)
         self._at_bound_list = self._at_bound.tolist()
+        self.use_shortcut = True  # False: Clarabel on every cycle (the benchmark's and tests' reference)
+        self.shortcuts = 0  # cycles answered by the unconstrained minimiser
+        self.solves = 0  # cycles Clarabel solved
 
     def solve(self, problem: QpProblem) -> QpResult:
         t0 = time.perf_counter()
         if self._data is None:  # the first problem sets the objective's scale for good
             self._data = ClarabelData(self._v_max, ClarabelData.nominal_scale(problem.H, self._v_max))
+        # The problem is convex: when its unconstrained minimiser lies strictly inside every
+        # limit (clear of each bound by the at-bound tolerance, tip speed below its cone), it
+        # is the constrained optimum, exactly. Then Clarabel has nothing to add; it runs
+        # whenever a limit may be active. (Hand-written: a 5x5 solve and a bounds check.)
+        x = np.linalg.solve(problem.H, problem.g)
+        lower, upper = problem.box
+        if (
+            self.use_shortcut
+            and bool((x - lower > self._at_bound).all() and (upper - x > self._at_bound).all())
+            and norm(problem.J_tip @ x) < problem.tip_speed_max * (1.0 - 1e-5)
+        ):
+            self.shortcuts += 1
+            return self._result(x, True, "Unconstrained", problem, 0, t0)
+        self.solves += 1
         P_values, q, A_values, b = self._data.fill(problem)
         if self._solver is None:
             self._solver = new_clarabel_solver(P_values, q, A_values, b)

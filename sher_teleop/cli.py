@@ -19,6 +19,7 @@ from common.config import Config, load_config
 from common.errors import SherTeleopError
 from common.modes import MODE_NAMES, Mode
 from sher_teleop import __version__
+from study.modes import DEFAULT_SEED, HAPTIC, PAPER_MODES, STUDY_MODES
 
 DEFAULT_MODE = Mode.ADAPTIVE_TELEOPERATION.value
 
@@ -265,6 +266,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _common(p)
 
+    p = _sub(
+        sub,
+        "study",
+        "the paper's comparative study in simulation: trials, recordings, Table I/II, figures",
+        "Run the vessel-following study in simulation: a simulated surgeon follows the phantom's vessels in "
+        "random order, TRIALS times per mode, with the real leader and follower cores on a virtual clock. "
+        "Writes DIR/trials.csv, DIR/recordings/, DIR/table1.md|csv, DIR/table2.md|csv and DIR/figures/*.png.",
+    )
+    p.add_argument("--trials", type=int, default=25, metavar="N", help="trials per mode (default: %(default)s)")
+    p.add_argument(
+        "--modes", nargs="+", default=list(PAPER_MODES), choices=STUDY_MODES, metavar="MODE",
+        help=f"modes to compare (default: the paper's four; also {HAPTIC})",
+    )  # fmt: skip
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="study seed (default: %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("study-results"), metavar="DIR", help="output (default: "
+                   "%(default)s)")  # fmt: skip
+    p.add_argument("--jobs", type=int, default=None, metavar="J", help="worker processes (default: every core)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _common(p)
+
     p = _sub(sub, "config", "print the effective configuration", "Print the configuration after --set, as JSON.")
     _common(p)
 
@@ -304,6 +325,15 @@ def build_parser() -> argparse.ArgumentParser:
         "decoders (and servo_cr through a real follower core); reports examples and crashes per key.",
     )
     b.add_argument("--examples", type=int, default=10_000, help="examples per key (default: %(default)s)")
+    _common(b)
+    b = bench.add_parser(
+        "study",
+        help="simulated seconds per wall second of the full default study",
+        description="Run the full default study (25 trials x 4 modes, every core) into a temporary directory "
+        "and report simulated seconds per wall second (speedup).",
+    )
+    b.add_argument("--trials", type=int, default=25, help="trials per mode (default: %(default)s)")
+    b.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core)")
     _common(b)
     b = bench.add_parser(
         "loop",
@@ -363,6 +393,10 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
         from bench import loop
 
         loop.main(args.duration, args.realtime)
+    elif args.bench == "study":
+        from bench import study
+
+        study.main(args.trials, args.jobs, args.overrides)
     return 0
 
 
@@ -413,6 +447,18 @@ def _option_overrides(args: argparse.Namespace) -> list[str]:
     return extra
 
 
+def _cmd_study(args: argparse.Namespace, config: Config) -> int:
+    from study.runner import format_summary, run_study
+
+    print(f"study: seed {args.seed}, {args.trials} trials x {len(args.modes)} modes -> {args.out}", file=sys.stderr)
+    summary = run_study(args.trials, args.modes, args.seed, args.overrides, args.out, args.jobs, progress=True)
+    if args.json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "results"}, indent=2))
+    else:
+        print(format_summary(summary))
+    return 0 if summary["incomplete"] == 0 else 1
+
+
 def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
     from study.analyze import run
 
@@ -435,6 +481,7 @@ HANDLERS = {
     "demo": _cmd_demo,
     "certs": _cmd_certs,
     "analyze": _cmd_analyze,
+    "study": _cmd_study,
 }
 
 

@@ -15,9 +15,10 @@ import numpy as np
 
 from common.config import Config
 from common.kinematics import SherModel
-from common.messages import ServoCr
+from common.messages import FollowerMeasured, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
+from follower.node import measured_sample
 from sim.world import HandInput, SimWorld
 
 
@@ -54,8 +55,16 @@ class InProcessRig:
         self._newest: dict[str, tuple[ServoCr, float]] = {}  # ring of one per leader
 
     def receive(self, servo: ServoCr) -> None:
-        """A leader sample arrives now: it replaces the one held for its leader (ring of one)."""
+        """A leader sample arrives now: it replaces the one held for its leader (ring of one) unless
+        it is older (epoch, seq) than that one, as in the Zenoh link."""
+        held = self._newest.get(servo.leader)
+        if held is not None and (servo.epoch, servo.seq) < (held[0].epoch, held[0].seq):
+            return
         self._newest[servo.leader] = (servo, self.world.t)
+
+    def held(self) -> tuple[ServoCr, ...]:
+        """The leader samples held now (newest per leader)."""
+        return tuple(s for s, _ in self._newest.values())
 
     def cycle(self, servo: ServoCr | None = None, pedal: bool = False) -> CycleOutput:
         """One control period; ``servo`` is a sample arriving now (or None)."""
@@ -93,12 +102,24 @@ class InProcessRig:
         tr.events.extend((out.t, e) for e in out.events)
 
 
+def follower_measured(out: CycleOutput, seq: int, t_ns: int, core: FollowerCore) -> FollowerMeasured:
+    """The ``measured`` sample the follower node would publish for this cycle (no echo, no loop figures)."""
+    return measured_sample(out, core, seq, t_ns)
+
+
+def ns(t_s: float) -> int:
+    return int(round(t_s * 1e9))
+
+
 class TeleopRig:
     """Leader core + simulated Omni and surgeon, and follower core + simulated SHER, in one
     process on a virtual clock, joined by ``SimLink``s in both directions.
 
-    The follower runs every control period; the leader at its own rate. Samples cross the
-    links as objects (the codec is tested on its own); the receivers keep the newest.
+    The follower runs every control period; the leader at its own rate and publishes its
+    ``leader/measured`` at ``measured_rate_hz``. Samples cross the links as objects (the codec
+    is tested on its own); the receivers keep the newest. After each ``step``, ``measured``,
+    ``servo`` (the newest leader sample the follower holds) and ``leader_measured`` are the
+    samples a recorder on the bus would have seen.
     """
 
     def __init__(
@@ -110,6 +131,7 @@ class TeleopRig:
         loss: float = 0.0,
         device=None,
         leader_id: str = "sim-leader",
+        operator: dict | None = None,
     ) -> None:
         from bridge.simlink import SimLink
         from leader.core import LeaderCore
@@ -118,26 +140,29 @@ class TeleopRig:
         self.follower = InProcessRig(config, mode)
         self.leader = LeaderCore(config.leader, leader_id, epoch_base=0)
         if device is None:
-            self.operator = OmniOperator(config, vision=lambda: self.leader.follower, scale=lambda: self.leader.scale)
+            self.operator = OmniOperator(
+                config, vision=lambda: self.leader.follower, scale=lambda: self.leader.scale, **(operator or {})
+            )
             device = SimOmni(config, self.operator)
         self.device = device
         self.uplink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed)
         self.downlink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed + 1)
         self.leader_period = 1.0 / config.leader.rate_hz
+        self._measured_every = max(int(round(config.leader.rate_hz / config.leader.measured_rate_hz)), 1)
         self._t_leader = 0.0
+        self._leader_cycles = 0
         self._seq = 0
-        self.outputs = []
+        self.measured: FollowerMeasured | None = None
+        self.servo: ServoCr | None = None
+        self.leader_measured = None
 
     @property
     def t(self) -> float:
         return self.follower.world.t
 
-    def step(self):
+    def step(self) -> CycleOutput:
         """One follower period (and the leader cycles that fall in it)."""
-        from common.messages import FollowerMeasured
-
         t = self.t
-        ns = lambda x: int(round(x * 1e9))  # noqa: E731
         for arrival, m in self.downlink.deliver(t):
             self.leader.take_follower(m, ns(arrival))
         while self._t_leader <= t + 1e-12:
@@ -145,24 +170,16 @@ class TeleopRig:
             out = self.leader.step(ns(self._t_leader), sample)
             self.device.render_force(out.haptic_device)
             self.uplink.send(self._t_leader, out.servo)
+            self._leader_cycles += 1
+            if self._leader_cycles % self._measured_every == 0:
+                self.leader_measured = self.leader.measured(ns(self._t_leader), self._leader_cycles)
             self._t_leader += self.leader_period
         for _, servo in self.uplink.deliver(t):
             self.follower.receive(servo)
         out = self.follower.cycle()
-        kin = out.kin
         self._seq += 1
-        import pinocchio as pin
-
-        m = FollowerMeasured(
-            seq=self._seq, t=ns(t), mode=str(out.mode), state=str(out.state),
-            q=tuple(kin.q.tolist()), q_dot=tuple(out.q_dot.tolist()), tip=tuple(kin.p_spatial_tip.tolist()),
-            rot=tuple(pin.log3(kin.R_spatial_body).tolist()), fs=tuple(out.fbg.fs_body.tolist()),
-            fs_norm=float(np.hypot(*out.fbg.fs_body)), ftip=out.fbg.ftip, depth=out.fbg.depth,
-            wrench=tuple(out.handle.wrench_body.tolist()),
-            adaptive=out.adaptive.active if out.adaptive else (False, False),
-            f_des=out.adaptive.f_des if out.adaptive else (0.0, 0.0),
-            alpha=tuple(self.follower.core._adaptive.compliance), echo=None, leader=self.follower.core.leader,
-            rejected=0, rejects={}, lost=0, cycle_us=0.0, misses=0, active=(), fault=None,
-        )  # fmt: skip
-        self.downlink.send(t, m)
+        held = self.follower.held()
+        self.servo = held[0] if held else None
+        self.measured = follower_measured(out, self._seq, ns(t), self.follower.core)
+        self.downlink.send(t, self.measured)
         return out

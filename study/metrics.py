@@ -12,7 +12,9 @@ are uniform in time at the follower's rate):
 - ``completion_time_s``: the window's length;
 - ``pct_time_above_120mN``: share of samples with |Fs| above the 120 mN safety threshold;
 - ``tracking_error_rms_m`` (ours; the paper has no accuracy metric): RMS distance from the
-  tip, projected radially onto the retina, to the nearest vessel of the phantom.
+  tip, projected radially onto the retina, to the nearest vessel of the phantom, over the
+  samples within ``TRACKING_BAND_M`` (2 mm) of a vessel: while following one, not while
+  moving from one vessel to the next (a recording does not say which vessel was meant).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import math
 import numpy as np
 
 SAFETY_N = 0.120
+TRACKING_BAND_M = 0.002
 METRICS: tuple[str, ...] = (
     "mean_fs_N",
     "max_fs_N",
@@ -92,7 +95,9 @@ def trial_metrics(cols: dict[str, np.ndarray], eye=None, vessels: dict | None = 
     if eye is not None and vessels:
         tip = np.column_stack([cols[f"tip_{a}_m"][window] for a in "xyz"])
         err = tracking_error(tip, eye.center_spatial, eye.retina_radius, vessels)
-        out["tracking_error_rms_m"] = float(np.sqrt(np.mean(err**2)))
+        err = err[err < TRACKING_BAND_M]
+        if err.size:
+            out["tracking_error_rms_m"] = float(np.sqrt(np.mean(err**2)))
     return out
 
 

@@ -1,0 +1,248 @@
+"""``sher-teleop study``: the paper's comparative study, in simulation.
+
+Each trial is one simulated surgeon following the four vessels in a random order, in one
+mode, with the real follower core (and, in the teleoperation modes, the real leader core,
+joined by ``bridge.simlink`` links with delay, jitter and loss) on a virtual clock at the
+follower's rate. Every follower sample is written to ``recordings/`` in the recorder's CSV
+format, and the trial's metrics are computed from that file with the same code as
+``analyze``: the study's numbers are what ``analyze`` finds in its recordings.
+
+Per trial ``k`` the surgeon's parameters (speed, gains, reaction time, tremor, pivot
+error) are drawn around the configuration's values with a spread of ``study.variation``,
+the vessel order is shuffled, and the sensors get their own noise, all from a seed derived
+from (study seed, k): trial ``k`` has the same surgeon in every mode (common random numbers,
+which sharpens the comparison between modes). Nothing here knows the paper's results.
+
+Modes: the four of the paper, and ``haptic-teleoperation`` (teleoperation with the sclera
+force rendered on the Omni, which the simulated hand gives way to; the paper's future
+work). The paper's teleoperation had no force feedback, so the other teleoperation modes
+run with the leader's haptic gain at 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from bridge.recording import RowWriter, load, row
+from common.config import Config, SimOperatorConfig, load_config
+from common.errors import SherTeleopError
+from common.modes import Mode
+from common.phantom import VESSEL_COLORS
+from study.analyze import phantom
+from study.metrics import METRICS, trial_metrics
+from study.modes import HAPTIC, STUDY_MODES
+
+TRIAL_COLUMNS = ("mode", "trial", "seed", *METRICS, "completed", "simulated_s")
+VARIED = ("follow_speed_m_s", "reaction_s", "position_gain_per_s", "orientation_gain_per_s", "tip_speed_m_s",
+          "tremor_rms_m", "pivot_error_m")  # fmt: skip
+AFTER_DONE_S = 0.5  # the recording runs on this long after the surgeon let go
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialSpec:
+    mode: str
+    trial: int  # 1-based
+    seed: int
+    overrides: tuple[str, ...]
+    recordings: str  # directory
+
+
+def follower_mode(study_mode: str) -> Mode:
+    return Mode.TELEOPERATION if study_mode == HAPTIC else Mode(study_mode)
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The seed of trial ``trial`` (the same in every mode)."""
+    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
+
+
+def surgeon_params(base: SimOperatorConfig, rng: np.random.Generator, variation: float) -> SimOperatorConfig:
+    """The configured surgeon with each varied parameter scaled by 1 + variation x N(0, 1), within [0.5, 1.5]."""
+    factors = np.clip(1.0 + variation * rng.standard_normal(len(VARIED)), 0.5, 1.5)
+    return dataclasses.replace(base, **{k: getattr(base, k) * float(f) for k, f in zip(VARIED, factors)})
+
+
+def recording_path(spec: TrialSpec) -> Path:
+    return Path(spec.recordings) / f"{spec.mode}-{spec.trial:03d}.csv"
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """Run one trial, write its recording, and return its row of ``trials.csv``."""
+    config = load_config(spec.overrides)
+    rng = np.random.default_rng(spec.seed)
+    params = surgeon_params(config.sim.operator, rng, config.study.variation)
+    order = [str(c) for c in rng.permutation(VESSEL_COLORS)][: config.study.vessels]
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, seed=int(rng.integers(2**31))))
+    if spec.mode != HAPTIC and follower_mode(spec.mode).is_teleoperation:
+        config = dataclasses.replace(config, leader=dataclasses.replace(config.leader, haptic_gain=0.0))
+    surgeon_seed = int(rng.integers(2**31))
+    path = recording_path(spec)
+    trial = str(spec.trial)
+    with RowWriter(path, flush_s=1.0) as writer:
+        if follower_mode(spec.mode).is_teleoperation:
+            done, t = _teleoperation(config, spec.mode, order, params, surgeon_seed, writer, trial)
+        else:
+            done, t = _cooperative(config, spec.mode, order, params, surgeon_seed, writer, trial)
+    eye, vessels = phantom(config)
+    metrics = trial_metrics(load(path), eye, vessels)
+    return {"mode": spec.mode, "trial": spec.trial, "seed": spec.seed, **metrics, "completed": int(done),
+            "simulated_s": t}  # fmt: skip
+
+
+def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
+    from sher_teleop.inprocess import TeleopRig
+
+    study = config.study
+    rig = TeleopRig(
+        config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
+        operator={"seed": seed, "order": order, "vessels": len(order), "params": params},
+    )  # fmt: skip
+    surgeon = rig.operator
+    t_done = math.inf
+    while rig.t < min(study.timeout_s, t_done + AFTER_DONE_S):
+        rig.step()
+        writer.write(row(rig.measured, rig.servo, rig.leader_measured, trial))
+        if surgeon.done and math.isinf(t_done):
+            t_done = rig.t
+    return surgeon.done, rig.t
+
+
+def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
+    from sher_teleop.inprocess import InProcessRig, follower_measured, ns
+    from sim.hand import HandSurgeon
+
+    last = [None]
+    surgeon = HandSurgeon(config, vision=lambda: last[0], seed=seed, order=order, vessels=len(order), params=params)
+    rig = InProcessRig(config, Mode(mode), hand=surgeon.wrench)
+    timeout = config.study.timeout_s
+    t_done = math.inf
+    seq = 0
+    while rig.world.t < min(timeout, t_done + AFTER_DONE_S):
+        t = rig.world.t
+        surgeon.update(t)
+        out = rig.cycle(pedal=surgeon.pedal)
+        seq += 1
+        last[0] = follower_measured(out, seq, ns(t), rig.core)
+        writer.write(row(last[0], None, None, trial))
+        if surgeon.done and math.isinf(t_done):
+            t_done = rig.world.t
+    return surgeon.done, rig.world.t
+
+
+# ----------------------------------------------------------------------------- the study
+def plan(trials: int, modes: Sequence[str], seed: int, overrides: Sequence[str], out: Path) -> list[TrialSpec]:
+    recordings = out / "recordings"
+    recordings.mkdir(parents=True, exist_ok=True)
+    # trial-major order: with fewer workers than trials, every mode progresses together
+    return [
+        TrialSpec(mode, k, trial_seed(seed, k), tuple(overrides), str(recordings))
+        for k in range(1, trials + 1)
+        for mode in modes
+    ]
+
+
+class Progress:
+    """One line on stderr: trials done, the last one, simulated seconds per wall second, ETA."""
+
+    def __init__(self, total: int, stream=sys.stderr) -> None:
+        self.total, self.done, self.simulated = total, 0, 0.0
+        self.t0 = time.monotonic()
+        self.stream = stream
+        self.tty = stream.isatty()
+
+    def update(self, result: dict) -> None:
+        self.done += 1
+        self.simulated += result["simulated_s"]
+        wall = time.monotonic() - self.t0
+        eta = wall / self.done * (self.total - self.done)
+        width = 30
+        bar = "#" * int(width * self.done / self.total)
+        line = (
+            f"study [{bar:<{width}}] {self.done}/{self.total} trials  last: {result['mode']} #{result['trial']} "
+            f"max |Fs| {1e3 * result['max_fs_N']:.0f} mN  {self.simulated / max(wall, 1e-9):.1f} sim s/s  "
+            f"eta {eta:.0f} s"
+        )
+        print(f"\r{line}" if self.tty else line, end="" if self.tty else "\n", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            print(file=self.stream)
+
+
+def run_study(
+    trials: int, modes: Sequence[str], seed: int, overrides: Sequence[str], out: Path, jobs: int | None,
+    progress: bool = True,
+) -> dict:  # fmt: skip
+    """Run every trial (on ``jobs`` processes), then write trials.csv, the tables and the figures."""
+    from study.figures import write_figures
+    from study.tables import write_csv, write_tables
+
+    unknown = [m for m in modes if m not in STUDY_MODES]
+    if unknown:
+        raise SherTeleopError(f"unknown study mode(s) {', '.join(unknown)}; choose from {', '.join(STUDY_MODES)}.")
+    if trials < 1:
+        raise SherTeleopError("--trials must be at least 1.")
+    load_config(overrides)  # a bad --set fails here, before any work starts
+    out.mkdir(parents=True, exist_ok=True)
+    specs = plan(trials, modes, seed, overrides, out)
+    jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
+    bar = Progress(len(specs)) if progress else None
+    t0 = time.monotonic()
+    results = []
+    if jobs == 1:
+        for spec in specs:
+            results.append(run_trial(spec))
+            if bar:
+                bar.update(results[-1])
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(run_trial, spec) for spec in specs]
+            for future in as_completed(futures):
+                results.append(future.result())
+                if bar:
+                    bar.update(results[-1])
+    if bar:
+        bar.close()
+    wall = time.monotonic() - t0
+    results.sort(key=lambda r: (list(modes).index(r["mode"]), r["trial"]))
+    write_csv(out / "trials.csv", [{k: r[k] for k in TRIAL_COLUMNS} for r in results])
+    tables = write_tables(out, results, modes)
+    figures = write_figures(out, results, modes)
+    simulated = sum(r["simulated_s"] for r in results)
+    return {
+        "trials": len(results),
+        "modes": list(modes),
+        "seed": seed,
+        "jobs": jobs,
+        "incomplete": sum(1 for r in results if not r["completed"]),
+        "simulated_s": simulated,
+        "wall_s": wall,
+        "speedup": simulated / wall if wall > 0 else math.nan,
+        "out": str(out),
+        "tables": {k: str(v) for k, v in tables.items()},
+        "figures": [str(f) for f in figures],
+        "results": results,
+    }
+
+
+def format_summary(s: dict) -> str:
+    from study.tables import table1, table1_markdown
+
+    lines = [
+        f"study: {s['trials']} trials ({', '.join(s['modes'])}), seed {s['seed']}, {s['jobs']} jobs",
+        f"simulated {s['simulated_s']:.0f} s in {s['wall_s']:.0f} s wall: {s['speedup']:.1f} simulated s per wall s",
+    ]
+    if s["incomplete"]:
+        lines.append(f"WARNING: {s['incomplete']} trials did not finish within study.timeout_s (see trials.csv)")
+    lines += ["", "Table I (mean ± std per mode)", "", table1_markdown(table1(s["results"], s["modes"]))]
+    lines.append(f"written: {s['out']}/trials.csv, recordings/, table1.md|csv, table2.md|csv, figures/")
+    return "\n".join(lines)

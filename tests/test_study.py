@@ -1,0 +1,170 @@
+"""The simulated study: a small one end to end, its numbers against `analyze`, the haptic mode,
+determinism, and the surgeon model it rests on."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bridge.recording import load
+from common.config import load_config
+from study.analyze import analyze_files
+from study.metrics import METRICS
+from study.modes import DEFAULT_SEED, PAPER_MODES
+from study.runner import TrialSpec, run_study, run_trial, surgeon_params, trial_seed
+from tests.processes import ROOT
+
+SHORT = ("study.vessels=1",)  # one vessel per trial keeps the suite short
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    summary = run_study(3, PAPER_MODES, DEFAULT_SEED, SHORT, out, jobs=2, progress=False)
+    return out, summary
+
+
+def read_trials(path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_small_study_writes_everything(small_study):
+    out, summary = small_study
+    assert summary["trials"] == 12 and summary["incomplete"] == 0
+    rows = read_trials(out / "trials.csv")
+    assert [(r["mode"], int(r["trial"])) for r in rows] == [(m, k) for m in PAPER_MODES for k in (1, 2, 3)]
+    assert set(rows[0]) >= {"mode", "trial", "seed", *METRICS}
+    assert len(list((out / "recordings").glob("*.csv"))) == 12
+    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv"):
+        assert (out / name).stat().st_size > 100
+    for name in ("fig3_sclera_force", "fig4_insertion_depth", "fig5_mean_sclera_force"):
+        png = (out / "figures" / f"{name}.png").read_bytes()
+        assert png.startswith(b"\x89PNG") and len(png) > 10_000
+    # trial k has the same seed (the same surgeon) in every mode
+    seeds = {(r["trial"], r["seed"]) for r in rows}
+    assert len(seeds) == 3
+
+
+def test_analyze_of_the_recordings_matches_the_study(small_study):
+    out, _ = small_study
+    reported = {(r["mode"], r["trial"]): r for r in read_trials(out / "trials.csv")}
+    found = analyze_files(sorted((out / "recordings").glob("*.csv")), load_config(SHORT))
+    assert len(found) == len(reported)
+    for t in found:
+        r = reported[(t["mode"], t["trial"])]
+        for metric in METRICS:
+            assert float(r[metric]) == pytest.approx(t[metric], rel=1e-12, abs=1e-15), metric
+
+
+def test_the_trials_are_plausible(small_study):
+    out, summary = small_study
+    for r in summary["results"]:
+        cols = load(out / "recordings" / f"{r['mode']}-{r['trial']:03d}.csv")
+        following = cols["state"] == "following"
+        assert following.mean() > 0.8  # the surgeon engaged and stayed on task
+        assert np.nanmax(cols["depth_m"]) > 0.02  # deep in the eye, near the retina
+        assert 5.0 < r["completion_time_s"] < 60.0
+        assert r["tracking_error_rms_m"] < 1e-3  # on the vessel while following it
+        if r["mode"].endswith("teleoperation"):
+            assert r["mean_handle_force_N"] < 0.3  # nobody holds the handle: only the tool's reaction
+    # the surgeon of a cooperative trial pushes the handle
+    coop = [r for r in summary["results"] if r["mode"] == "cooperative"]
+    assert min(r["mean_handle_force_N"] for r in coop) > 0.05
+
+
+def test_adaptive_modes_lower_the_sclera_force_in_the_small_study(small_study):
+    """Deterministic (fixed seed); the full-size figures, and the stiffness sweep, are in docs/study.md."""
+    _, summary = small_study
+    by = {m: [r for r in summary["results"] if r["mode"] == m] for m in PAPER_MODES}
+
+    def mean(mode, metric):
+        return float(np.mean([r[metric] for r in by[mode]]))
+
+    for plain in ("cooperative", "teleoperation"):
+        adaptive = f"adaptive-{plain}"
+        assert mean(adaptive, "max_fs_N") < mean(plain, "max_fs_N")
+        assert mean(adaptive, "pct_time_above_120mN") < mean(plain, "pct_time_above_120mN")
+
+
+def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_path):
+    rec = tmp_path / "recordings"
+    rec.mkdir()
+    seed = trial_seed(DEFAULT_SEED, 1)
+    haptic = run_trial(TrialSpec("haptic-teleoperation", 1, seed, SHORT, str(rec)))
+    plain = run_trial(TrialSpec("teleoperation", 1, seed, SHORT, str(rec)))
+    assert haptic["completed"] and plain["completed"]
+    h = load(rec / "haptic-teleoperation-001.csv")
+    p = load(rec / "teleoperation-001.csv")
+    force = lambda c: np.linalg.norm(np.column_stack([c[f"haptic_{a}_N"] for a in "xyz"]), axis=1)  # noqa: E731
+    assert np.nanmax(force(h)) > 0.01 and np.nanmax(force(h)) <= load_config().leader.haptic_max_N + 1e-9
+    assert np.nanmax(force(p)) == 0.0
+    # the same surgeon, feeling the force, moves differently
+    assert haptic["max_fs_N"] != plain["max_fs_N"]
+
+
+def test_a_trial_is_reproducible(tmp_path):
+    spec = TrialSpec("adaptive-cooperative", 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=4"), str(tmp_path))
+    first = run_trial(spec)
+    text = (tmp_path / "adaptive-cooperative-002.csv").read_text()
+    second = run_trial(spec)
+    assert first == second and (tmp_path / "adaptive-cooperative-002.csv").read_text() == text
+
+
+def test_surgeon_parameters_vary_per_trial_within_bounds():
+    base = load_config().sim.operator
+    a = surgeon_params(base, np.random.default_rng(1), 0.15)
+    b = surgeon_params(base, np.random.default_rng(2), 0.15)
+    assert a != b
+    for p in (a, b):
+        for name in ("follow_speed_m_s", "tremor_rms_m", "reaction_s"):
+            assert 0.5 * getattr(base, name) <= getattr(p, name) <= 1.5 * getattr(base, name)
+    assert surgeon_params(base, np.random.default_rng(1), 0.0) == base
+
+
+def test_cooperative_surgeon_tremor_becomes_force_not_motion():
+    """The steady hand: the hand's 182 um tremor reaches the tip attenuated by the admittance law."""
+    from sher_teleop.inprocess import InProcessRig
+    from sim.hand import HandSurgeon
+    from common.modes import Mode
+
+    config = load_config(["sim.operator.follow_speed_m_s=1e-9"])
+    surgeon = HandSurgeon(config, vision=lambda: None, seed=3)
+    rig = InProcessRig(config, Mode.COOPERATIVE, hand=surgeon.wrench)
+    tips = []
+    for k in range(3000):
+        surgeon.pedal = True  # pressed, nothing seen yet: only tremor on the handle
+        rig.cycle(pedal=True)
+        tips.append(rig.trace.tip[-1])
+    tips = np.array(tips[1000:])
+    tip_motion_rms = float(np.sqrt(((tips - tips.mean(axis=0)) ** 2).sum(axis=1).mean()))
+    assert tip_motion_rms < 0.1 * config.sim.operator.tremor_rms_m
+
+
+def test_study_command_help_and_bad_mode():
+    r = subprocess.run(
+        [sys.executable, "-m", "sher_teleop", "study", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0 and "--trials" in r.stdout and "haptic-teleoperation" in r.stdout
+    r = subprocess.run(
+        [sys.executable, "-m", "sher_teleop", "study", "--modes", "telepathy"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_bench_study_reports_a_speedup(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2",
+         "--set", "study.vessels=1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    result = json.loads(r.stdout.strip().splitlines()[-1])
+    assert result["trials"] == 4 and result["speedup"] > 0 and math.isfinite(result["speedup"])
