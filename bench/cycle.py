@@ -5,7 +5,10 @@ cycle, times ``FollowerCore.step`` (sensor checks, kinematics, operator input, c
 adaptive controller, QP build, solve and clamp). The baseline is a bare Clarabel solver fed
 the very same QP data in the same run (update + solve, the cheapest way to solve it), timed
 right after each cycle; for reference, also a solver built and solved for that QP alone.
-Printed: medians and p99s; last line JSON (``ratio`` against update + solve).
+Printed: medians and p99s; last line JSON (``ratio`` against update + solve). Our cycle
+calls Clarabel only when the unconstrained optimum is not strictly inside every limit (it is
+then the exact answer); the share of cycles that needed Clarabel, and the median of those
+cycles alone, are printed too.
 """
 
 from __future__ import annotations
@@ -25,12 +28,28 @@ from sim.scripted import ScriptedLeader
 
 
 def main(config: Config, cycles: int) -> dict:
+    result = measure(config, cycles, lambda t: _triangle(t))
+    limited = measure(config, cycles, lambda t: 0.01 * t, verbose=False)  # 10 mm/s asked: the 5 mm/s tip limit binds
+    result["limited_ours_p50_us"] = limited["ours_p50_us"]
+    result["limited_baseline_p50_us"] = limited["baseline_p50_us"]
+    result["limited_clarabel_share"] = limited["clarabel_share"]
+    result["limited_ratio"] = limited["ratio"]
+    print(
+        f"with the tip speed limit binding (10 mm/s asked): ours p50 {limited['ours_p50_us']:.1f} us, "
+        f"{100 * limited['clarabel_share']:.0f} % of cycles through Clarabel, bare Clarabel p50 "
+        f"{limited['baseline_p50_us']:.1f} us, ratio {limited['ratio']:.2f}"
+    )
+    print(json.dumps(result))
+    return result
+
+
+def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
     rig = InProcessRig(config, Mode.ADAPTIVE_TELEOPERATION)
-    leader = ScriptedLeader(lambda t: np.array([_triangle(t), 0.0, 0.0]), engage_at=0.0)
+    leader = ScriptedLeader(lambda t: np.array([x_of_t(t), 0.0, 0.0]), engage_at=0.0)
     world, core = rig.world, rig.core
     bare = None
     data = None
-    ours, base, fresh = [], [], []
+    ours, base, fresh, used_clarabel = [], [], [], []
     newest = None
     for _ in range(cycles):
         t = world.t
@@ -61,6 +80,7 @@ def main(config: Config, cycles: int) -> dict:
             ours.append(t1 - t0)
             base.append(t3 - t2)
             fresh.append(t4 - t3)
+            used_clarabel.append(out.qp.status != "Unconstrained")
         world.advance(rig.dt)
     ours_us, base_us, fresh_us = 1e6 * np.array(ours), 1e6 * np.array(base), 1e6 * np.array(fresh)
     result = {
@@ -72,15 +92,25 @@ def main(config: Config, cycles: int) -> dict:
         "baseline_p99_us": float(np.percentile(base_us, 99)),
         "build_and_solve_p50_us": float(np.median(fresh_us)),
     }
+    used = np.array(used_clarabel)
+    result["clarabel_share"] = float(used.mean())
+    result["ours_clarabel_cycles_p50_us"] = float(np.median(ours_us[used])) if used.any() else float("nan")
+    result["ours_shortcut_cycles_p50_us"] = float(np.median(ours_us[~used])) if (~used).any() else float("nan")
     result["ratio"] = result["ours_p50_us"] / result["baseline_p50_us"]
     result["ratio_vs_build_and_solve"] = result["ours_p50_us"] / result["build_and_solve_p50_us"]
+    if not verbose:
+        return result
     print(
         f"follower cycle   p50 {result['ours_p50_us']:7.1f} us   p99 {result['ours_p99_us']:7.1f} us"
         f"   ({len(ours)} cycles)"
+    )
+    print(
+        f"  of which {100 * result['clarabel_share']:.0f} % needed Clarabel (p50 "
+        f"{result['ours_clarabel_cycles_p50_us']:.1f} us); the others' unconstrained optimum was inside every limit "
+        f"(p50 {result['ours_shortcut_cycles_p50_us']:.1f} us)"
     )
     print(f"bare Clarabel    p50 {result['baseline_p50_us']:7.1f} us   p99 {result['baseline_p99_us']:7.1f} us")
     print(f"Clarabel built and solved for each QP  p50 {result['build_and_solve_p50_us']:7.1f} us")
     fresh_ratio = result["ratio_vs_build_and_solve"]
     print(f"ratio (p50)      {result['ratio']:.2f}  (target <= 2.5; {fresh_ratio:.2f} against build + solve)")
-    print(json.dumps(result))
     return result

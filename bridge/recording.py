@@ -106,12 +106,6 @@ def row(m: FollowerMeasured, servo: ServoCr | None, lm: LeaderMeasured | None, t
     return follower_cells(m, trial) + servo_cells(servo) + leader_cells(lm)
 
 
-def _cell(x) -> str:
-    if isinstance(x, float):  # numpy floats too; repr of a float round-trips exactly
-        return repr(float(x)) if not math.isnan(x) else ""
-    return str(x)
-
-
 class RowWriter:
     """Appends rows to a CSV file crash-safely (see the module docstring)."""
 
@@ -133,7 +127,8 @@ class RowWriter:
         self.flush()
 
     def write(self, cells: Iterable) -> None:
-        self._csv.writerow([_cell(x) for x in cells])
+        # csv writes floats (numpy's too) with repr, which round-trips exactly; NaN (x != x) is a missing value
+        self._csv.writerow([x if x == x else "" for x in cells])
         self.rows += 1
         if self._clock() - self._last_flush >= self.flush_s:
             self.flush()
