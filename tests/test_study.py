@@ -138,7 +138,7 @@ def test_cooperative_surgeon_tremor_becomes_force_not_motion():
     surgeon = HandSurgeon(config, vision=lambda: None, seed=3)
     rig = InProcessRig(config, Mode.COOPERATIVE, hand=surgeon.wrench)
     tips = []
-    for k in range(3000):
+    for _ in range(3000):
         surgeon.pedal = True  # pressed, nothing seen yet: only tremor on the handle
         rig.cycle(pedal=True)
         tips.append(rig.trace.tip[-1])
