@@ -67,40 +67,35 @@ class Recorder:
         self._leader: LeaderMeasured | None = None
         self._lock = threading.Lock()
 
-    def on_measured(self, payload: bytes) -> None:
+    def _decode(self, decode, payload: bytes):
         try:
-            m = decode_measured(payload)
+            return decode(payload)
         except InvalidInput as exc:
             self.rejections.add(exc.kind, str(exc))
+            return None
+
+    def on_measured(self, payload: bytes) -> None:
+        m = self._decode(decode_measured, payload)
+        if m is None:
             return
         with self._lock:
             self.counts.measured.add(m.seq)
             self.writer.write(row(m, self._servo, self._leader, self.trial))
 
     def on_servo(self, payload: bytes) -> None:
-        try:
-            s, _ = decode_servo(payload)
-        except InvalidInput as exc:
-            self.rejections.add(exc.kind, str(exc))
+        decoded = self._decode(decode_servo, payload)
+        if decoded is None:
             return
+        s = decoded[0]
         with self._lock:
             self.counts.servo.setdefault(s.leader, GapCounter()).add(s.seq)
-            if (
-                self._servo is None
-                or s.leader != self._servo.leader
-                or (s.epoch, s.seq)
-                > (
-                    self._servo.epoch,
-                    self._servo.seq,
-                )
-            ):
+            held = self._servo
+            if held is None or s.leader != held.leader or (s.epoch, s.seq) > (held.epoch, held.seq):
                 self._servo = s
 
     def on_leader(self, payload: bytes) -> None:
-        try:
-            lm = decode_leader_measured(payload)
-        except InvalidInput as exc:
-            self.rejections.add(exc.kind, str(exc))
+        lm = self._decode(decode_leader_measured, payload)
+        if lm is None:
             return
         with self._lock:
             self.counts.leader.setdefault(lm.leader, GapCounter()).add(lm.seq)

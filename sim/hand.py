@@ -13,26 +13,18 @@ the task is done.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
-from common.config import Config, SimOperatorConfig
+from common.config import Config
 from common.vec import cross3
 from sim.surgeon import Surgeon, Vision
 
 
 class HandSurgeon(Surgeon):
-    def __init__(
-        self,
-        config: Config,
-        vision: Vision,
-        seed: int = 0,
-        order: Sequence[str] | None = None,
-        vessels: int | None = None,
-        params: SimOperatorConfig | None = None,
-    ) -> None:
-        super().__init__(config, vision, seed, order, vessels, params)
+    def __init__(self, config: Config, vision: Vision, **surgeon) -> None:
+        """``surgeon``: the ``Surgeon`` options (seed, order, vessels, params)."""
+        super().__init__(config, vision, **surgeon)
         adm = config.control.admittance
         self.inverse_gain = np.array([1.0 / adm.gain_linear_m_s_per_N] * 3 + [1.0 / adm.gain_angular_rad_s_per_Nm] * 3)
         self.pedal = False

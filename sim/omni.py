@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
 
-from common.config import Config, SimOperatorConfig
+from common.config import Config
 from common.messages import FollowerMeasured
 from common.readings import DeviceSample
 from common.vec import norm, rpy_matrix
@@ -37,17 +37,9 @@ class OmniOperator(Surgeon):
     unloads the sclera). Without haptic feedback both are zero.
     """
 
-    def __init__(
-        self,
-        config: Config,
-        vision: Vision,
-        scale: Callable[[], float],
-        seed: int = 0,
-        order: Sequence[str] | None = None,
-        vessels: int | None = None,
-        params: SimOperatorConfig | None = None,
-    ) -> None:
-        super().__init__(config, vision, seed, order, vessels, params)
+    def __init__(self, config: Config, vision: Vision, scale: Callable[[], float], **surgeon) -> None:
+        """``surgeon``: the ``Surgeon`` options (seed, order, vessels, params)."""
+        super().__init__(config, vision, **surgeon)
         self.scale = scale
         self.rotation_scale = max(config.leader.rotation_scale, 1e-6)
         self.R_reg = rpy_matrix(config.leader.registration_rpy_deg)

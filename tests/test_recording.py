@@ -8,6 +8,7 @@ import json
 import signal
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -120,7 +121,8 @@ def test_record_process_round_trip_and_gaps(procs, tmp_path):
     # the newest servo_cr joins the rows once it arrived (the keys are delivered on separate threads)
     with_servo = cols["seq"][cols["leader_seq"] == 99]
     assert with_servo.min() >= 30 and with_servo.tolist() == [s for s in sent if s >= with_servo.min()]
-    assert (cols["rtt_p50_s"] == LEADER.latency.rtt_p50 / 1e3).all()
+    rtt = cols["rtt_p50_s"]  # from leader/measured, put first, but on another key: it may join a row or two late
+    assert (rtt[~np.isnan(rtt)] == LEADER.latency.rtt_p50 / 1e3).all() and np.isnan(rtt).sum() < 10
 
 
 def test_record_survives_sigkill(procs, tmp_path):
