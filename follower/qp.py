@@ -283,7 +283,10 @@ class ClarabelQp:
         # limit (clear of each bound by the at-bound tolerance, tip speed below its cone), it
         # is the constrained optimum, exactly. Then Clarabel has nothing to add; it runs
         # whenever a limit may be active. (Hand-written: a 5x5 solve and a bounds check.)
-        x = np.linalg.solve(problem.H, problem.g)
+        try:
+            x = np.linalg.solve(problem.H, problem.g)
+        except np.linalg.LinAlgError:  # singular data: let Clarabel judge (and refuse) it
+            x = np.full(N, math.nan)
         lower, upper = problem.box
         if (
             self.use_shortcut

@@ -76,6 +76,27 @@ def test_without_active_limits_the_solution_is_damped_weighted_least_squares(mod
     assert np.abs(result.q_dot - closed).max() <= 1e-6
 
 
+@pytest.fixture(scope="module")
+def clarabel_always(model):
+    qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
+    qp.use_shortcut = False
+    return qp
+
+
+@given(v=twists, fraction=fractions)
+def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(
+    model, qp, clarabel_always, builder, v, fraction
+):
+    """The shortcut (the unconstrained optimum, when strictly inside every limit) gives Clarabel's answer."""
+    problem = builder.build(model.kinematics(configuration(model, fraction)), v)
+    fast, reference = qp.solve(problem), clarabel_always.solve(problem)
+    assert fast.active == reference.active
+    if fast.status == "Unconstrained":  # (otherwise both went through Clarabel)
+        assert not reference.active
+        scale = max(float(np.abs(reference.q_dot).max()), 1e-9)
+        assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-6 * scale + 1e-9  # Clarabel: within its tolerance
+
+
 def test_roll_alone_asks_for_nothing(model, qp, builder):
     kin = model.kinematics(np.zeros(5))
     result = qp.solve(builder.build(kin, np.array([0, 0, 0, 0, 0, 1e3])))
