@@ -243,10 +243,12 @@ class SimOperatorConfig:
     plan_hz: float
     hand_stiffness_N_m: float
     haptic_yield_m_per_N_s: float
+    load_adaptation_s: float
 
     def __post_init__(self) -> None:
         _positive(self, "follow_speed_m_s", "position_gain_per_s", "orientation_gain_per_s", "hand_speed_max_m_s")
         _positive(self, "tip_speed_m_s", "plan_hz", "hand_stiffness_N_m", "angular_speed_max_rad_s")
+        _positive(self, "load_adaptation_s")
         _non_negative(self, "hover_m", "reaction_s", "tremor_rms_m", "pivot_error_m", "clutch_margin_m")
         _non_negative(self, "haptic_yield_m_per_N_s")
         if self.task not in ("vessel", "line"):

@@ -32,6 +32,17 @@ class FbgTool:
         )
 
 
+def tissue_wrench_body(
+    contact: Contact, R_spatial_body: np.ndarray, p_spatial_body: np.ndarray, p_spatial_tip: np.ndarray
+) -> np.ndarray:
+    """The eye's reactions on the tool (sclera at the trocar, retina at the tip) as a wrench at and in {B}."""
+    force = -contact.fs_spatial - contact.ftip_spatial
+    torque = cross3(contact.sclera_point - p_spatial_body, -contact.fs_spatial) + cross3(
+        p_spatial_tip - p_spatial_body, -contact.ftip_spatial
+    )
+    return np.concatenate([R_spatial_body.T @ force, R_spatial_body.T @ torque])
+
+
 class HandleSensor:
     """6-axis wrench on the handle at {B}: the hand's wrench plus the tool's reactions.
 
@@ -52,11 +63,7 @@ class HandleSensor:
         p_spatial_tip: np.ndarray,
         hand_wrench_body: np.ndarray,
     ) -> WrenchReading:
-        force = -contact.fs_spatial - contact.ftip_spatial
-        torque = cross3(contact.sclera_point - p_spatial_body, -contact.fs_spatial) + cross3(
-            p_spatial_tip - p_spatial_body, -contact.ftip_spatial
-        )
-        wrench = np.concatenate([R_spatial_body.T @ force, R_spatial_body.T @ torque]) + hand_wrench_body
+        wrench = tissue_wrench_body(contact, R_spatial_body, p_spatial_body, p_spatial_tip) + hand_wrench_body
         noise = self.rng.standard_normal(6)
         wrench[:3] += self.cfg.force_noise_N * noise[:3]
         wrench[3:] += self.cfg.torque_noise_Nm * noise[3:]
