@@ -21,6 +21,7 @@ run with the leader's haptic gain at 0.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import math
 import os
@@ -197,24 +198,34 @@ def run_study(
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
     bar = Progress(len(specs)) if progress else None
     t0 = time.monotonic()
-    results = []
-    if jobs == 1:
-        for spec in specs:
-            results.append(run_trial(spec))
-            if bar:
-                bar.update(results[-1])
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(run_trial, spec) for spec in specs]
-            for future in as_completed(futures):
-                results.append(future.result())
-                if bar:
-                    bar.update(results[-1])
+    results: list[dict] = []
+    partial = open(out / "trials.csv", "w", newline="")  # each trial as it finishes: an interrupted study keeps them
+    writer = csv.DictWriter(partial, fieldnames=TRIAL_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+
+    def finished(result: dict) -> None:
+        results.append(result)
+        writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in result.items()})
+        partial.flush()
+        if bar:
+            bar.update(result)
+
+    try:
+        if jobs == 1:
+            for spec in specs:
+                finished(run_trial(spec))
+        else:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futures = [pool.submit(run_trial, spec) for spec in specs]
+                for future in as_completed(futures):
+                    finished(future.result())
+    finally:
+        partial.close()
     if bar:
         bar.close()
     wall = time.monotonic() - t0
     results.sort(key=lambda r: (list(modes).index(r["mode"]), r["trial"]))
-    write_csv(out / "trials.csv", [{k: r[k] for k in TRIAL_COLUMNS} for r in results])
+    write_csv(out / "trials.csv", [{k: r[k] for k in TRIAL_COLUMNS} for r in results])  # now in order
     tables = write_tables(out, results, modes)
     figures = write_figures(out, results, modes)
     simulated = sum(r["simulated_s"] for r in results)
