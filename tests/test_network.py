@@ -62,6 +62,13 @@ def following(watch: Watcher) -> bool:
     return m is not None and m["state"] == "following"
 
 
+def stylus_beyond(watch: Watcher, distance_m: float) -> bool:
+    """The newest leader/measured has the stylus more than ``distance_m`` from where it began
+    (False before any leader/measured arrived: it is on another key than measured)."""
+    m = watch.last("leader")
+    return m is not None and np.linalg.norm(m["p_device"]) > distance_m
+
+
 def settled(watch: Watcher, seconds: float = 0.3, tol_m: float = 2e-6) -> dict | None:
     """The newest sample if the tip has not moved more than ``tol_m`` over ``seconds``."""
     recent = watch.since(time.monotonic() - seconds)
@@ -78,7 +85,7 @@ def test_operator_motion_arrives_at_the_tip_scaled(net):
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
     start = watch.since(0.0)
     first = next(m for m in start if m["state"] == "following")
-    wait_until(lambda: np.linalg.norm(watch.last("leader")["p_device"]) > 0.0099, 20, "the stylus to finish the line")
+    wait_until(lambda: stylus_beyond(watch, 0.0099), 20, "the stylus to finish the line")
     final = wait_until(lambda: settled(watch), 30, "the tip to settle after the line")
     device_moved = np.array(watch.last("leader")["p_device"])
     tip_moved = tip(final) - tip(first)
@@ -92,11 +99,11 @@ def test_scale_changed_live_takes_effect_without_a_jump(net):
     net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.002")
     watch = net["watch"]
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
-    wait_until(lambda: np.linalg.norm(watch.last("leader")["p_device"]) > 0.002, 10, "the stylus under way")
+    wait_until(lambda: stylus_beyond(watch, 0.002), 10, "the stylus under way")
     result = net["tool"]("scale", "0.1")
     assert result.returncode == 0, result.stderr
     assert "scale 0.1 in effect (leader L1)" in result.stdout
-    wait_until(lambda: np.linalg.norm(watch.last("leader")["p_device"]) > 0.0099, 20, "the stylus to finish the line")
+    wait_until(lambda: stylus_beyond(watch, 0.0099), 20, "the stylus to finish the line")
     final = wait_until(lambda: settled(watch), 30, "the tip to settle")
     samples = [m for m in watch.since(0.0) if m["state"] == "following"]
     tips = np.array([m["tip"] for m in samples])
