@@ -62,6 +62,18 @@ def following(watch: Watcher) -> bool:
     return m is not None and m["state"] == "following"
 
 
+def start_tip() -> np.ndarray:
+    """Where the simulated follower's tip starts (the default configuration)."""
+    from common.config import load_config
+    from common.kinematics import TIP_FRAME, SherModel
+    from common.phantom import place_eye
+
+    model = SherModel()
+    config = load_config()
+    _, q_start = place_eye(model, config.sim.eye, config.sim.start)
+    return model.forward(q_start, TIP_FRAME)[:3, 3]
+
+
 def stylus_beyond(watch: Watcher, distance_m: float) -> bool:
     """The newest leader/measured has the stylus more than ``distance_m`` from where it began
     (False before any leader/measured arrived: it is on another key than measured)."""
@@ -83,8 +95,9 @@ def test_operator_motion_arrives_at_the_tip_scaled(net):
     net["leader"]("L1", "--scale", "0.2", *LINE)
     watch = net["watch"]
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
-    start = watch.since(0.0)
-    first = next(m for m in start if m["state"] == "following")
+    # The robot is still until the operator engages, at the simulated start pose. (Not the first
+    # sample the watcher got: on a loaded machine its session may connect after motion began.)
+    first = {"tip": start_tip()}
     wait_until(lambda: stylus_beyond(watch, 0.0099), 20, "the stylus to finish the line")
     final = wait_until(lambda: settled(watch), 30, "the tip to settle after the line")
     device_moved = np.array(watch.last("leader")["p_device"])
@@ -117,7 +130,7 @@ def test_scale_changed_live_takes_effect_without_a_jump(net):
     before = np.linalg.norm(at_change["p_device"])
     expected = 0.2 * before + 0.1 * (0.010 - before)
     assert 0.002 < before < 0.0099, "the scale must change in mid-motion"
-    assert np.linalg.norm(tip(final) - tips[0]) == pytest.approx(expected, rel=0.05, abs=2e-5)
+    assert np.linalg.norm(tip(final) - start_tip()) == pytest.approx(expected, rel=0.05, abs=2e-5)
 
 
 def test_scale_out_of_range_or_without_leader_exits_1(net):
