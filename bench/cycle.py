@@ -22,9 +22,9 @@ from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
 from follower.qp import build_problem, new_clarabel_solver
-from sher_teleop.inprocess import InProcessRig
 from sher_teleop.simulate import _triangle
 from sim.scripted import ScriptedLeader
+from study.rigs import InProcessRig
 
 
 def main(config: Config, cycles: int) -> dict:

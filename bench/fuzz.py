@@ -27,7 +27,7 @@ from common.config import load_config
 from common.errors import InvalidInput
 from common.messages import ServoCr
 from common.modes import Mode
-from sher_teleop.inprocess import InProcessRig
+from study.rigs import InProcessRig
 
 VALID_SERVO = ServoCr("fuzz", 1, 1, 10**9, 10**9, True, 0.2, (1e-5, 0, 0), (0, 0, 0), (1e-4, 0, 0), (0, 0, 0))
 SERVO_MAP = msgpack.unpackb(encode_servo(VALID_SERVO))

@@ -15,8 +15,8 @@ import numpy as np
 
 from common.config import Config
 from common.modes import Mode
-from sher_teleop.inprocess import InProcessRig
 from sim.scripted import ScriptedLeader
+from study.rigs import InProcessRig
 
 SWEEP_SPEED_M_S = 0.002  # teleoperation sweep speed of the tip
 SWEEP_AMPLITUDE_M = 0.003

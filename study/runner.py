@@ -100,7 +100,7 @@ def run_trial(spec: TrialSpec) -> dict:
 
 
 def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
-    from sher_teleop.inprocess import TeleopRig
+    from study.rigs import TeleopRig
 
     study = config.study
     rig = TeleopRig(
@@ -118,8 +118,8 @@ def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: 
 
 
 def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
-    from sher_teleop.inprocess import InProcessRig, follower_measured, ns
     from sim.hand import HandSurgeon
+    from study.rigs import InProcessRig, follower_measured, ns
 
     last = [None]
     surgeon = HandSurgeon(config, vision=lambda: last[0], seed=seed, order=order, vessels=len(order), params=params)

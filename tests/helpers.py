@@ -6,8 +6,8 @@ import numpy as np
 
 from common.config import load_config
 from common.modes import Mode
-from sher_teleop.inprocess import InProcessRig
 from sim.scripted import ScriptedLeader
+from study.rigs import InProcessRig
 
 
 def rig(mode: Mode, *overrides: str, hand=None, model=None) -> InProcessRig:

@@ -14,7 +14,7 @@ from common.config import load_config
 from common.modes import Mode
 from leader.keyboard import KeyboardDevice
 from leader.omni import DeviceError, OmniDevice
-from sher_teleop.inprocess import TeleopRig
+from study.rigs import TeleopRig
 from tests.processes import ROOT
 
 

@@ -11,7 +11,7 @@ import pinocchio as pin
 from common.config import load_config
 from common.messages import MAX_CUMULATIVE_M, ServoCr
 from common.modes import Mode
-from sher_teleop.inprocess import InProcessRig
+from study.rigs import InProcessRig
 
 CYCLES = 100_000
 SEGMENT = 5_000  # cycles per random scenario (a new rig, mode and tissue each time)

@@ -131,8 +131,8 @@ def test_surgeon_parameters_vary_per_trial_within_bounds():
 def test_cooperative_surgeon_tremor_becomes_force_not_motion():
     """The steady hand: the hand's 182 um tremor reaches the tip attenuated by the admittance law."""
     from common.modes import Mode
-    from sher_teleop.inprocess import InProcessRig
     from sim.hand import HandSurgeon
+    from study.rigs import InProcessRig
 
     config = load_config(["sim.operator.follow_speed_m_s=1e-9"])
     surgeon = HandSurgeon(config, vision=lambda: None, seed=3)

@@ -1,9 +1,11 @@
-"""The follower core on the simulated world, in one process, on a virtual clock.
+"""The cores on the simulated world, in one process, on a virtual clock (the in-process rigs).
 
-Used by the tests, the ``simulate`` command and the benchmarks: each ``cycle`` samples the
+Used by the study, the tests, the ``simulate`` command and the benchmarks. ``InProcessRig``:
+the follower core on the simulated SHER; each ``cycle`` samples the
 simulated sensors, runs one ``FollowerCore.step``, sends its command to the simulated robot
 and advances the world by one control period. The receiver side of the link keeps only the
-newest leader sample (ring of one), as the Zenoh node does.
+newest leader sample (ring of one), as the Zenoh node does. ``TeleopRig``: the leader core
+and the simulated Omni and surgeon added, joined by simulated links.
 """
 
 from __future__ import annotations
