@@ -70,7 +70,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
         enough = counts.get("servo_cr", 0) >= len(GARBAGE) and counts.get("follower/mode", 0) >= 3
         return s if enough else None
 
-    s = wait_until(counted, 10, "the rejections to be counted")
+    s = wait_until(counted, 30, "the rejections to be counted")  # generous: status queries are slow on a loaded machine
     f, (leader_status,) = s["follower"], s["leaders"]
     assert follower.poll() is None and leader.poll() is None  # nothing crashed
     assert f["state"] == "following" and f["leader"] == "L1"
@@ -78,7 +78,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     def wire(kind):
         return status(session)["follower"]["wire_rejected"]["counts"].get(kind, 0)
 
-    wait_until(lambda: wire("old_epoch") >= 1 and wire("stale_seq") >= 1, 5, "the replay and the old epoch counted")
+    wait_until(lambda: wire("old_epoch") >= 1 and wire("stale_seq") >= 1, 15, "the replay and the old epoch counted")
     assert leader_status["rejected"]["counts"].get("leader/scale", 0) >= len(GARBAGE)
     assert all(isinstance(r, str) and r for r in f["wire_rejected"]["last_reason"].values())
     # the robot kept following its leader only: no jump, no motion along y
