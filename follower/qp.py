@@ -231,7 +231,7 @@ def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
     return bool((x >= lower).all() and (x <= upper).all()) and norm(problem.J_tip @ x) <= problem.tip_speed_max
 
 
-def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray) -> np.ndarray:
+def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray, unconstrained: np.ndarray) -> np.ndarray:
     """Refine an interior-point solution near a bound to the exact optimum of its active set.
 
     An interior-point method stops a little inside the feasible set (about the square root
@@ -239,19 +239,23 @@ def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray) -> np.nd
     ``polish`` does, take the bounds the solution sits on (``at_bound``, 2x5: lower, upper)
     as equalities, solve the reduced KKT system exactly, and keep the result if it is
     feasible and every multiplier has the right sign; first try no bound at all, the
-    unconstrained optimum, which is exact when feasible (the problem is convex). Otherwise,
-    or when the tip speed cone binds, the solver's answer stands.
+    unconstrained optimum (``unconstrained``, computed by the caller), which is exact when
+    feasible (the problem is convex). Otherwise, or when the tip speed cone binds, the solver's
+    answer stands.
     """
     lower, upper = problem.box
     at_lower, at_upper = at_bound[0] & ~at_bound[1], at_bound[1]
     H, g = problem.H, problem.g
     tol = 1e-12 * (1.0 + float(np.abs(g).max()))
     for fixed in (np.zeros(N, dtype=bool), at_lower | at_upper):
-        x = np.where(at_upper & fixed, upper, np.where(at_lower & fixed, lower, 0.0))
         free = ~fixed
-        if free.any():
-            rhs = g[free] - H[np.ix_(free, fixed)] @ x[fixed]
-            x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+        if free.all():
+            x = unconstrained
+        else:
+            x = np.where(at_upper & fixed, upper, np.where(at_lower & fixed, lower, 0.0))
+            if free.any():
+                rhs = g[free] - H[np.ix_(free, fixed)] @ x[fixed]
+                x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
         gradient = H @ x - g  # of 1/2 x^T H x - g^T x: KKT wants <= 0 at an upper bound, >= 0 at a lower
         signs = bool((gradient[at_upper & fixed] <= tol).all() and (gradient[at_lower & fixed] >= -tol).all())
         if signs and _acceptable(problem, x):
@@ -271,9 +275,7 @@ class ClarabelQp:
         self._data: ClarabelData | None = None
         self._at_bound = AT_BOUND * np.asarray(v_max, dtype=float)
         self._at_bound_list = self._at_bound.tolist()
-        self.use_shortcut = True  # False: Clarabel on every cycle (the benchmark's and tests' reference)
-        self.shortcuts = 0  # cycles answered by the unconstrained minimiser
-        self.solves = 0  # cycles Clarabel solved
+        self.use_shortcut = True  # False: Clarabel on every cycle (the tests' reference)
 
     def solve(self, problem: QpProblem) -> QpResult:
         t0 = time.perf_counter()
@@ -284,18 +286,16 @@ class ClarabelQp:
         # is the constrained optimum, exactly. Then Clarabel has nothing to add; it runs
         # whenever a limit may be active. (Hand-written: a 5x5 solve and a bounds check.)
         try:
-            x = np.linalg.solve(problem.H, problem.g)
+            free = problem.unconstrained_solution()
         except np.linalg.LinAlgError:  # singular data: let Clarabel judge (and refuse) it
-            x = np.full(N, math.nan)
+            free = np.full(N, math.nan)
         lower, upper = problem.box
         if (
             self.use_shortcut
-            and bool((x - lower > self._at_bound).all() and (upper - x > self._at_bound).all())
-            and norm(problem.J_tip @ x) < problem.tip_speed_max * (1.0 - 1e-5)
+            and bool((free - lower > self._at_bound).all() and (upper - free > self._at_bound).all())
+            and norm(problem.J_tip @ free) < problem.tip_speed_max * (1.0 - 1e-5)
         ):
-            self.shortcuts += 1
-            return self._result(x, True, "Unconstrained", problem, 0, t0)
-        self.solves += 1
+            return self._result(free, True, "Unconstrained", problem, 0, t0)
         P_values, q, A_values, b = self._data.fill(problem)
         if self._solver is None:
             self._solver = new_clarabel_solver(P_values, q, A_values, b)
@@ -304,6 +304,15 @@ class ClarabelQp:
         solution = self._solver.solve()
         status = str(solution.status)
         ok = status in self._OK
+        if not ok:
+            # A solver built for a very different problem and updated to this one can stop at its
+            # iteration limit where a solver built for this problem converges (seen on about 2 in
+            # 10,000 random problems: the solver's data scaling is set when it is built). Build
+            # one for this problem and try once more.
+            self._solver = new_clarabel_solver(P_values, q, A_values, b)
+            solution = self._solver.solve()
+            status = str(solution.status)
+            ok = status in self._OK
         x = solution.x
         if ok and not math.isfinite(sum(x)):
             ok, status = False, f"{status} (non-finite solution)"
@@ -320,9 +329,13 @@ class ClarabelQp:
             q_dot.append(y)
         q_dot = np.array(q_dot)
         at_bound = None
-        if near:
+        if not near and _acceptable(problem, free):
+            # interior and the unconstrained optimum is feasible: that optimum is the exact answer
+            # (the interior-point one stops within its tolerance of it)
+            q_dot = free
+        elif near:
             at_bound = np.abs(problem.box - q_dot) <= self._at_bound
-            q_dot = polish(problem, q_dot, at_bound)
+            q_dot = polish(problem, q_dot, at_bound, free)
             at_bound = np.abs(problem.box - q_dot) <= self._at_bound
         return self._result(q_dot, True, status, problem, solution.iterations, t0, at_bound)
 

@@ -76,19 +76,15 @@ def test_without_active_limits_the_solution_is_damped_weighted_least_squares(mod
     assert np.abs(result.q_dot - closed).max() <= 1e-6
 
 
-@pytest.fixture(scope="module")
-def clarabel_always(model):
-    qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
-    qp.use_shortcut = False
-    return qp
-
-
 @given(v=twists, fraction=fractions)
-def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(
-    model, qp, clarabel_always, builder, v, fraction
-):
-    """The shortcut (the unconstrained optimum, when strictly inside every limit) gives Clarabel's answer."""
+def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(model, builder, v, fraction):
+    """The shortcut (the unconstrained optimum, when strictly inside every limit) gives Clarabel's answer.
+
+    Both optimizers are new for each example, so that neither carries a solver built for another problem.
+    """
     problem = builder.build(model.kinematics(configuration(model, fraction)), v)
+    qp, clarabel_always = ClarabelQp(JOINT_NAMES, model.limits.velocity), ClarabelQp(JOINT_NAMES, model.limits.velocity)
+    clarabel_always.use_shortcut = False
     fast, reference = qp.solve(problem), clarabel_always.solve(problem)
     assert fast.active == reference.active
     if fast.status == "Unconstrained":  # (otherwise both went through Clarabel)
