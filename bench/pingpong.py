@@ -9,7 +9,6 @@ and returns the round-trip times.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import struct
@@ -18,15 +17,8 @@ import time
 
 import zenoh
 
+from bench.procs import bare_zenoh_config
 from bridge.session import CONTROL_QOS
-
-
-def config(connect=(), listen=()) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return c
 
 
 def _fifo(priority: int | None) -> None:
@@ -38,7 +30,7 @@ def pong(connect: str, size: int, priority: int | None = None) -> None:
     _fifo(priority)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    with zenoh.open(config(connect=[connect])) as session:
+    with zenoh.open(bare_zenoh_config(connect=[connect])) as session:
         pub = session.declare_publisher("bench/pong", **CONTROL_QOS)
         filler = b"\0" * max(size - 8, 0)
 
@@ -67,7 +59,7 @@ def ping(
         return result[0] if result else []
     rtts: list[float] = []
     filler = b"\0" * max(size - 8, 0)
-    with zenoh.open(config(listen=[listen])) as session:
+    with zenoh.open(bare_zenoh_config(listen=[listen])) as session:
         pub = session.declare_publisher("bench/ping", **CONTROL_QOS)
 
         def back(sample: zenoh.Sample) -> None:

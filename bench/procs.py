@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
@@ -9,12 +10,23 @@ import tempfile
 import time
 from pathlib import Path
 
+import zenoh
+
 
 def free_port() -> int:
     """A TCP port free on loopback now (bound and released)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
+    """A plain Zenoh configuration (not the project's file): these endpoints, multicast scouting off."""
+    c = zenoh.Config()
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return c
 
 
 def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str) -> None:

@@ -86,3 +86,11 @@ def vessel_polylines(eye: EyeGeometry, spacing_m: float = 2e-4, path: Path = VES
                 line.append(v)
         out[color] = eye.center_spatial + eye.retina_radius * np.array(line)
     return out
+
+
+def eye_and_vessels(
+    eye: SimEyeConfig, start: SimStartConfig, model: SherModel | None = None
+) -> tuple[EyeGeometry, dict[str, np.ndarray]]:
+    """The phantom placed for the configured start pose, and its vessels on the retina."""
+    geometry, _ = place_eye(model if model is not None else SherModel(), eye, start)
+    return geometry, vessel_polylines(geometry)

@@ -30,8 +30,7 @@ from common.keys import Keys
 from common.messages import FollowerMeasured
 from sher_teleop.monitor import make_logger, open_recording
 from sher_teleop.tools import query_status
-
-SAFETY_N = 0.120
+from study.metrics import SAFETY_N
 
 
 class Watch:

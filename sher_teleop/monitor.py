@@ -9,7 +9,6 @@ it prints).
 from __future__ import annotations
 
 import logging
-import time
 import uuid
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from common.config import Config
 from common.errors import SherTeleopError
 from common.keys import Keys
 from common.kinematics import SherModel
-from common.phantom import place_eye, vessel_polylines
+from common.phantom import eye_and_vessels
 
 log = logging.getLogger("sher.monitor")
 VIEWER_PORT = 9876
@@ -77,8 +76,8 @@ def open_recording(
 
 def make_logger(rec: rr.RecordingStream, config: Config, series_hz: float, scene_hz: float) -> MonitorLogger:
     model = SherModel()
-    eye, _ = place_eye(model, config.sim.eye, config.sim.start)
-    logger = MonitorLogger(rec, model, eye, vessel_polylines(eye), series_hz=series_hz, scene_hz=scene_hz)
+    eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start, model)
+    logger = MonitorLogger(rec, model, eye, vessels, series_hz=series_hz, scene_hz=scene_hz)
     logger.log_static()
     return logger
 
@@ -95,11 +94,8 @@ def run_monitor(args, config: Config) -> int:
             for line in told:
                 log.info("%s", line)
             log.info("monitoring sher/%s/**; Ctrl-C to stop", keys.robot)
-            t_end = time.monotonic() + args.duration if args.duration else None
             with stop_on_signals() as stop:
-                while not stop.wait(0.5):
-                    if t_end is not None and time.monotonic() >= t_end:
-                        break
+                stop.wait(args.duration)
             sub.undeclare()
     finally:
         logger.close()

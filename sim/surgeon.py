@@ -23,9 +23,8 @@ import numpy as np
 import pinocchio as pin
 
 from common.config import Config, SimOperatorConfig
-from common.kinematics import SherModel
 from common.messages import FollowerMeasured
-from common.phantom import VESSEL_COLORS, place_eye, vessel_polylines
+from common.phantom import VESSEL_COLORS, eye_and_vessels
 from common.vec import cross3, norm
 
 Vision = Callable[[], FollowerMeasured | None]
@@ -66,8 +65,7 @@ class Surgeon:
         cfg = params if params is not None else config.sim.operator
         self.cfg = cfg
         self.vision = vision
-        self.eye, _ = place_eye(SherModel(), config.sim.eye, config.sim.start)
-        lines = vessel_polylines(self.eye)
+        self.eye, lines = eye_and_vessels(config.sim.eye, config.sim.start)
         if order is None:
             start = VESSEL_COLORS.index(cfg.vessel)
             order = [VESSEL_COLORS[(start + k) % 4] for k in range(4)]

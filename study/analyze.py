@@ -13,23 +13,16 @@ from pathlib import Path
 from bridge.recording import load
 from common.config import Config
 from common.errors import SherTeleopError
-from common.kinematics import SherModel
-from common.phantom import place_eye, vessel_polylines
+from common.phantom import eye_and_vessels
 from study.metrics import METRICS, split_trials, trial_metrics
 from study.tables import table1, table1_markdown, table2, table2_markdown, write_csv, write_tables
 
 TRIAL_COLUMNS = ("mode", "trial", "file", *METRICS)
 
 
-def phantom(config: Config):
-    """The phantom's geometry and vessels as the configuration places them (for tracking error)."""
-    eye, _ = place_eye(SherModel(), config.sim.eye, config.sim.start)
-    return eye, vessel_polylines(eye)
-
-
 def analyze_files(paths: Sequence[Path], config: Config) -> list[dict]:
     """Per-trial metrics of every trial in the recordings."""
-    eye, vessels = phantom(config)
+    eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
     trials = []
     for path in paths:
         cols = load(path)

@@ -20,12 +20,13 @@ import numpy as np  # noqa: E402
 
 from bridge.recording import load  # noqa: E402
 from study.metrics import SAFETY_N, following_window  # noqa: E402
+from study.modes import RECORDINGS, recording_path  # noqa: E402
 
 ACTIVATION_N = 0.100
 
 
 def _recording(out: Path, mode: str, trial: int) -> dict:
-    return load(out / "recordings" / f"{mode}-{trial:03d}.csv")
+    return load(recording_path(out / RECORDINGS, mode, trial))
 
 
 def _window(cols: dict) -> dict:

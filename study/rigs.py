@@ -104,11 +104,6 @@ class InProcessRig:
         tr.events.extend((out.t, e) for e in out.events)
 
 
-def follower_measured(out: CycleOutput, seq: int, t_ns: int, core: FollowerCore) -> FollowerMeasured:
-    """The ``measured`` sample the follower node would publish for this cycle (no echo, no loop figures)."""
-    return measured_sample(out, core, seq, t_ns)
-
-
 def ns(t_s: float) -> int:
     return int(round(t_s * 1e9))
 
@@ -182,6 +177,6 @@ class TeleopRig:
         self._seq += 1
         held = self.follower.held()
         self.servo = held[0] if held else None
-        self.measured = follower_measured(out, self._seq, ns(t), self.follower.core)
+        self.measured = measured_sample(out, self.follower.core, self._seq, ns(t))
         self.downlink.send(t, self.measured)
         return out

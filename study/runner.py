@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import math
 import os
 import sys
@@ -37,10 +38,9 @@ from bridge.recording import RowWriter, load, row
 from common.config import Config, SimOperatorConfig, load_config
 from common.errors import SherTeleopError
 from common.modes import Mode
-from common.phantom import VESSEL_COLORS
-from study.analyze import phantom
+from common.phantom import VESSEL_COLORS, eye_and_vessels
 from study.metrics import METRICS, trial_metrics
-from study.modes import HAPTIC, STUDY_MODES
+from study.modes import HAPTIC, RECORDINGS, STUDY_MODES, recording_path
 
 TRIAL_COLUMNS = ("mode", "trial", "seed", *METRICS, "completed", "simulated_s")
 VARIED = ("follow_speed_m_s", "reaction_s", "position_gain_per_s", "orientation_gain_per_s", "tip_speed_m_s",
@@ -72,10 +72,6 @@ def surgeon_params(base: SimOperatorConfig, rng: np.random.Generator, variation:
     return dataclasses.replace(base, **{k: getattr(base, k) * float(f) for k, f in zip(VARIED, factors)})
 
 
-def recording_path(spec: TrialSpec) -> Path:
-    return Path(spec.recordings) / f"{spec.mode}-{spec.trial:03d}.csv"
-
-
 def run_trial(spec: TrialSpec) -> dict:
     """Run one trial, write its recording, and return its row of ``trials.csv``."""
     config = load_config(spec.overrides)
@@ -86,14 +82,14 @@ def run_trial(spec: TrialSpec) -> dict:
     if spec.mode != HAPTIC and follower_mode(spec.mode).is_teleoperation:
         config = dataclasses.replace(config, leader=dataclasses.replace(config.leader, haptic_gain=0.0))
     surgeon_seed = int(rng.integers(2**31))
-    path = recording_path(spec)
+    path = recording_path(spec.recordings, spec.mode, spec.trial)
     trial = str(spec.trial)
     with RowWriter(path, flush_s=1.0) as writer:
         if follower_mode(spec.mode).is_teleoperation:
             done, t = _teleoperation(config, spec.mode, order, params, surgeon_seed, writer, trial)
         else:
             done, t = _cooperative(config, spec.mode, order, params, surgeon_seed, writer, trial)
-    eye, vessels = phantom(config)
+    eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
     metrics = trial_metrics(load(path), eye, vessels)
     return {"mode": spec.mode, "trial": spec.trial, "seed": spec.seed, **metrics, "completed": int(done),
             "simulated_s": t}  # fmt: skip
@@ -107,41 +103,47 @@ def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: 
         config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
         operator={"seed": seed, "order": order, "vessels": len(order), "params": params},
     )  # fmt: skip
-    surgeon = rig.operator
-    t_done = math.inf
-    while rig.t < min(study.timeout_s, t_done + AFTER_DONE_S):
+
+    def step() -> None:
         rig.step()
         writer.write(row(rig.measured, rig.servo, rig.leader_measured, trial))
-        if surgeon.done and math.isinf(t_done):
-            t_done = rig.t
-    return surgeon.done, rig.t
+
+    return _until_done(lambda: rig.t, rig.operator, study.timeout_s, step)
 
 
 def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
+    from follower.node import measured_sample
     from sim.hand import HandSurgeon
-    from study.rigs import InProcessRig, follower_measured, ns
+    from study.rigs import InProcessRig, ns
 
     last = [None]
     surgeon = HandSurgeon(config, vision=lambda: last[0], seed=seed, order=order, vessels=len(order), params=params)
     rig = InProcessRig(config, Mode(mode), hand=surgeon.wrench)
-    timeout = config.study.timeout_s
-    t_done = math.inf
-    seq = 0
-    while rig.world.t < min(timeout, t_done + AFTER_DONE_S):
+    seq = itertools.count(1)
+
+    def step() -> None:
         t = rig.world.t
         surgeon.update(t)
         out = rig.cycle(pedal=surgeon.pedal)
-        seq += 1
-        last[0] = follower_measured(out, seq, ns(t), rig.core)
+        last[0] = measured_sample(out, rig.core, next(seq), ns(t))
         writer.write(row(last[0], None, None, trial))
+
+    return _until_done(lambda: rig.world.t, surgeon, config.study.timeout_s, step)
+
+
+def _until_done(now, surgeon, timeout_s: float, step) -> tuple[bool, float]:
+    """Step until the surgeon is done (and ``AFTER_DONE_S`` more) or ``timeout_s``: (done, simulated s)."""
+    t_done = math.inf
+    while now() < min(timeout_s, t_done + AFTER_DONE_S):
+        step()
         if surgeon.done and math.isinf(t_done):
-            t_done = rig.world.t
-    return surgeon.done, rig.world.t
+            t_done = now()
+    return surgeon.done, now()
 
 
 # ----------------------------------------------------------------------------- the study
 def plan(trials: int, modes: Sequence[str], seed: int, overrides: Sequence[str], out: Path) -> list[TrialSpec]:
-    recordings = out / "recordings"
+    recordings = out / RECORDINGS
     recordings.mkdir(parents=True, exist_ok=True)
     # trial-major order: with fewer workers than trials, every mode progresses together
     return [

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,21 +17,10 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from bench.procs import bare_zenoh_config as zenoh_config  # noqa: F401  (raw sessions of the tests)
+from bench.procs import free_port  # noqa: F401
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zenoh_config(connect=(), listen=()) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return c
 
 
 def wait_until(predicate, timeout_s: float, what: str, interval_s: float = 0.02):

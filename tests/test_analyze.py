@@ -15,7 +15,8 @@ from scipy import stats
 
 from bridge.recording import RowWriter, row
 from common.config import load_config
-from study.analyze import analyze_files, phantom
+from common.phantom import eye_and_vessels
+from study.analyze import analyze_files
 from study.metrics import segment_distance, split_trials
 from study.tables import table1, table2
 from tests.processes import ROOT
@@ -48,7 +49,8 @@ def synthetic_trial(writer: RowWriter, mode: str, trial: str, level_N: float, n:
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
-    eye, vessels = phantom(load_config())
+    config = load_config()
+    eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
     # a point of the red vessel, 0.5 mm above the retina: tracking error 0
     p = vessels["red"][5]
     above = p + 0.0005 * (eye.center_spatial - p) / np.linalg.norm(eye.center_spatial - p)
