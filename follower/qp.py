@@ -263,6 +263,45 @@ def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray, unconstr
     return q_dot
 
 
+def polish_cone(problem: QpProblem, q_dot: np.ndarray, iterations: int = 8) -> np.ndarray:
+    """Refine an interior-point solution whose only active limit is the tip speed cone.
+
+    Clarabel can stop up to about 1e-4 (relative) inside the cone. With only the cone active,
+    the KKT conditions are (H + mu A^T A) x = g, |A x| = c, mu >= 0 (A = J_tip, c the tip speed
+    limit): Newton's method on the scalar mu, started from the multiplier that fits the
+    solver's answer. The result is kept if it converged, mu >= 0 and it is inside the box;
+    otherwise the solver's answer stands. (Hand-written: a one-dimensional root search.)
+    """
+    H, g, A, c = problem.H, problem.g, problem.J_tip, problem.tip_speed_max
+    AtA = A.T @ A
+    direction = AtA @ q_dot
+    denominator = float(direction @ direction)
+    if denominator <= 0.0 or c <= 0.0:
+        return q_dot
+    mu = max(float(direction @ (g - H @ q_dot)) / denominator, 0.0)
+    for _ in range(iterations):
+        M = H + mu * AtA
+        try:
+            x = np.linalg.solve(M, g)
+            dx = -np.linalg.solve(M, AtA @ x)
+        except np.linalg.LinAlgError:
+            return q_dot
+        tip = A @ x
+        speed = norm(tip)
+        slope = float(tip @ (A @ dx)) / speed if speed > 0 else 0.0
+        if abs(speed - c) <= 1e-12 * c:
+            break
+        if slope >= 0.0:
+            return q_dot
+        mu = max(mu - (speed - c) / slope, 0.0)
+    else:
+        return q_dot
+    lower, upper = problem.box
+    if mu >= 0.0 and bool((x >= lower).all() and (x <= upper).all()):
+        return x
+    return q_dot
+
+
 class ClarabelQp:
     """The follower's optimizer: one Clarabel solver built once, its data updated per cycle."""
 
@@ -333,6 +372,9 @@ class ClarabelQp:
             # interior and the unconstrained optimum is feasible: that optimum is the exact answer
             # (the interior-point one stops within its tolerance of it)
             q_dot = free
+        elif not near:
+            # clear of every box bound while the unconstrained optimum is infeasible: the cone binds
+            q_dot = polish_cone(problem, q_dot)
         elif near:
             at_bound = np.abs(problem.box - q_dot) <= self._at_bound
             q_dot = polish(problem, q_dot, at_bound, free)

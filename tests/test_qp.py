@@ -119,3 +119,29 @@ def test_the_problem_of_a_cycle_can_be_inspected_and_replayed(model, qp, builder
     assert np.allclose(first.q_dot, again.q_dot, atol=1e-10)
     if not first.active:
         assert np.allclose(first.q_dot, problem.unconstrained_solution(), atol=1e-6)
+
+
+@given(
+    v=st.lists(st.floats(-1, 1), min_size=6, max_size=6).map(np.array).filter(lambda v: np.abs(v).max() > 1e-3),
+    fraction=st.lists(st.floats(-0.9, 0.9), min_size=5, max_size=5).map(np.array),
+    excess=st.floats(-6, 1),
+)
+def test_when_only_the_tip_speed_limit_binds_the_answer_is_on_it_and_optimal(model, builder, v, fraction, excess):
+    """A twist whose unconstrained optimum is just too fast for the tip: with no box bound active the
+    answer lies on the cone (reported active) and meets the KKT conditions g - H x = mu J^T J x, mu >= 0."""
+    kin = model.kinematics(configuration(model, fraction))
+    problem = builder.build(kin, v)
+    speed = np.linalg.norm(problem.J_tip @ problem.unconstrained_solution())
+    if speed < 1e-12:
+        return
+    problem = builder.build(kin, v * problem.tip_speed_max / speed * (1 + 10.0**excess))
+    result = ClarabelQp(JOINT_NAMES, model.limits.velocity).solve(problem)
+    if any(not name.startswith("tip") for name in result.active):
+        return  # a joint limit binds too
+    assert "tip_speed" in result.active
+    x, A = result.q_dot, problem.J_tip
+    assert np.linalg.norm(A @ x) == pytest.approx(problem.tip_speed_max, rel=1e-9)
+    residual, direction = problem.g - problem.H @ x, A.T @ A @ x
+    mu = float(direction @ residual) / float(direction @ direction)
+    assert mu >= 0
+    assert np.linalg.norm(residual - mu * direction) <= 1e-7 * np.linalg.norm(problem.g)
