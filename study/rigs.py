@@ -46,14 +46,21 @@ class Trace:
 
 class InProcessRig:
     def __init__(
-        self, config: Config, mode: Mode, hand: HandInput | None = None, model: SherModel | None = None
+        self,
+        config: Config,
+        mode: Mode,
+        hand: HandInput | None = None,
+        model: SherModel | None = None,
+        trace: bool = True,
     ) -> None:
+        """``trace=False`` keeps no ``Trace`` (the study, which records the bus samples instead)."""
         self.config = config
         self.model = model if model is not None else SherModel()
         self.world = SimWorld(config.sim, self.model, hand)
         self.core = FollowerCore(self.model, config, mode)
         self.dt = config.control.dt
         self.trace = Trace()
+        self._tracing = trace
         self._newest: dict[str, tuple[ServoCr, float]] = {}  # ring of one per leader
 
     def receive(self, servo: ServoCr) -> None:
@@ -84,7 +91,8 @@ class InProcessRig:
         )
         out = self.core.step(inp)
         world.command_joint_velocity(out.q_dot)
-        self._record(out)
+        if self._tracing:
+            self._record(out)
         world.advance(self.dt)
         return out
 
@@ -129,12 +137,13 @@ class TeleopRig:
         device=None,
         leader_id: str = "sim-leader",
         operator: dict | None = None,
+        trace: bool = True,
     ) -> None:
         from bridge.simlink import SimLink
         from leader.core import LeaderCore
         from sim.omni import OmniOperator, SimOmni
 
-        self.follower = InProcessRig(config, mode)
+        self.follower = InProcessRig(config, mode, trace=trace)
         self.leader = LeaderCore(config.leader, leader_id, epoch_base=0)
         if device is None:
             self.operator = OmniOperator(

@@ -101,7 +101,7 @@ def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: 
     study = config.study
     rig = TeleopRig(
         config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
-        operator={"seed": seed, "order": order, "vessels": len(order), "params": params},
+        operator={"seed": seed, "order": order, "vessels": len(order), "params": params}, trace=False,
     )  # fmt: skip
 
     def step() -> None:
@@ -118,7 +118,7 @@ def _cooperative(config: Config, mode: str, order, params, seed: int, writer: Ro
 
     last = [None]
     surgeon = HandSurgeon(config, vision=lambda: last[0], seed=seed, order=order, vessels=len(order), params=params)
-    rig = InProcessRig(config, Mode(mode), hand=surgeon.wrench)
+    rig = InProcessRig(config, Mode(mode), hand=surgeon.wrench, trace=False)
     seq = itertools.count(1)
 
     def step() -> None:
