@@ -6,9 +6,9 @@ adaptive controller, QP build, solve and clamp). The baseline is a bare Clarabel
 the very same QP data in the same run (update + solve, the cheapest way to solve it), timed
 right after each cycle; for reference, also a solver built and solved for that QP alone.
 Printed: medians and p99s; last line JSON (``ratio`` against update + solve). Our cycle
-calls Clarabel only when the unconstrained optimum is not strictly inside every limit (it is
-then the exact answer); the share of cycles that needed Clarabel, and the median of those
-cycles alone, are printed too.
+calls Clarabel only when neither the unconstrained optimum nor the tip speed cone's exact
+solution lies strictly inside every other limit (either is then the exact answer); the
+share of cycles that needed Clarabel, and the median of those cycles alone, are printed too.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
-from follower.qp import build_problem, new_clarabel_solver
+from follower.qp import CLOSED_FORM, build_problem, new_clarabel_solver
 from sher_teleop.simulate import _triangle
 from sim.scripted import ScriptedLeader
 from study.rigs import InProcessRig
@@ -80,7 +80,7 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
             ours.append(t1 - t0)
             base.append(t3 - t2)
             fresh.append(t4 - t3)
-            used_clarabel.append(out.qp.status != "Unconstrained")
+            used_clarabel.append(out.qp.status not in CLOSED_FORM)
         world.advance(rig.dt)
     ours_us, base_us, fresh_us = 1e6 * np.array(ours), 1e6 * np.array(base), 1e6 * np.array(fresh)
     result = {

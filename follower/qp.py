@@ -11,8 +11,9 @@ and J J^T is singular. Instead, every cycle:
 W = diag(w_lin, w_lin, w_lin, w_ang, w_ang, w_roll) with w_roll = 0: SHER has no roll.
 Building the problem (``build_problem``, an inspectable ``QpProblem``) is separate from
 solving it (``ClarabelQp.solve``), so the QP of any cycle can be logged and replayed.
-Without an active limit the solution is (J^T W J + lambda I)^-1 J^T W V: ``ClarabelQp``
-computes that first and calls Clarabel only when it is not strictly inside every limit.
+Without an active limit the solution is (J^T W J + lambda I)^-1 J^T W V; with only the tip
+speed limit active it solves a scalar secular equation. ``ClarabelQp`` computes these first
+and calls Clarabel only when neither is strictly inside every other limit.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import NamedTuple
 import clarabel
 import numpy as np
 from scipy import sparse
-from scipy.linalg.lapack import dposv
+from scipy.linalg.lapack import dgesdd, dposv, dpotrf, dtrtrs
 
 from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
@@ -230,11 +231,16 @@ def new_clarabel_solver(
 
 
 AT_BOUND = 1e-4  # a joint rate within this fraction of v_max of a bound is at that bound
+CLOSED_FORM = ("Unconstrained", "TipSpeed")  # statuses of answers found without Clarabel
+
+
+def _in_box(problem: QpProblem, x: np.ndarray) -> bool:
+    lower, upper = problem.box
+    return bool((x >= lower).all() and (x <= upper).all())
 
 
 def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
-    lower, upper = problem.box
-    return bool((x >= lower).all() and (x <= upper).all()) and norm(problem.J_tip @ x) <= problem.tip_speed_max
+    return _in_box(problem, x) and norm(problem.J_tip @ x) <= problem.tip_speed_max
 
 
 def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray, unconstrained: np.ndarray) -> np.ndarray:
@@ -269,43 +275,59 @@ def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray, unconstr
     return q_dot
 
 
-def polish_cone(problem: QpProblem, q_dot: np.ndarray, iterations: int = 8) -> np.ndarray:
-    """Refine an interior-point solution whose only active limit is the tip speed cone.
+def tip_cone_solution(problem: QpProblem) -> np.ndarray | None:
+    """The minimiser of 1/2 x^T H x - g^T x subject to |J_tip x| <= c alone (no box), when the
+    cone binds; None when it does not (or the data are singular).
 
-    Clarabel can stop up to about 1e-4 (relative) inside the cone. With only the cone active,
-    the KKT conditions are (H + mu A^T A) x = g, |A x| = c, mu >= 0 (A = J_tip, c the tip speed
-    limit): Newton's method on the scalar mu, started from the multiplier that fits the
-    solver's answer. The result is kept if it converged, mu >= 0 and it is inside the box;
-    otherwise the solver's answer stands. (Hand-written: a one-dimensional root search.)
+    With H = L L^T, Y = L^-1 J_tip^T = U diag(s) V^T and b = U^T L^-1 g, the KKT point
+    (H + mu J_tip^T J_tip) x = g has |J_tip x(mu)|^2 = sum s_i^2 b_i^2 / (1 + mu s_i^2)^2, a
+    trust-region secular equation in the scalar mu >= 0. Newton's method on
+    1 / |J_tip x(mu)| - 1 / c from mu = 0 converges monotonically (that function is concave
+    and increasing), to machine precision in a few steps. If the answer lies inside the box,
+    it meets every KKT condition of the whole QP, so it is the optimum, exactly; Clarabel
+    stops up to about 1e-4 (relative) inside the cone. Hand-written (Moré and Sorensen's
+    iteration): no library solves this small subproblem, and it runs on every cycle at the
+    tip speed limit.
     """
-    H, g, A, c = problem.H, problem.g, problem.J_tip, problem.tip_speed_max
-    AtA = A.T @ A
-    direction = AtA @ q_dot
-    denominator = float(direction @ direction)
-    if denominator <= 0.0 or c <= 0.0:
-        return q_dot
-    mu = max(float(direction @ (g - H @ q_dot)) / denominator, 0.0)
-    for _ in range(iterations):
-        M = H + mu * AtA
-        try:
-            x = np.linalg.solve(M, g)
-            dx = -np.linalg.solve(M, AtA @ x)
-        except np.linalg.LinAlgError:
-            return q_dot
-        tip = A @ x
-        speed = norm(tip)
-        slope = float(tip @ (A @ dx)) / speed if speed > 0 else 0.0
-        if abs(speed - c) <= 1e-12 * c:
+    c = problem.tip_speed_max
+    L, info = dpotrf(problem.H, lower=1, clean=1)
+    if info != 0 or c <= 0.0:
+        return None
+    Y, info_y = dtrtrs(L, problem.J_tip.T, lower=1)
+    z, info_z = dtrtrs(L, problem.g, lower=1)
+    U, s, _, info_s = dgesdd(Y, full_matrices=0)
+    if info_y or info_z or info_s:
+        return None
+    b = U.T @ z
+    terms = [(si * si, bi) for si, bi in zip(s.tolist(), b.tolist())]
+    c2 = c * c
+
+    def speed2(mu: float) -> tuple[float, float]:
+        """|J_tip x(mu)|^2 and its derivative in mu."""
+        value = slope = 0.0
+        for lam, beta in terms:
+            d = 1.0 / (1.0 + mu * lam)
+            t = lam * beta * beta * d * d
+            value += t
+            slope -= 2.0 * lam * t * d
+        return value, slope
+
+    mu = 0.0
+    value, slope = speed2(mu)
+    if not value > c2 or not math.isfinite(value):
+        return None  # the unconstrained optimum already satisfies the cone (or the data are not finite)
+    for _ in range(60):
+        if value - c2 <= 1e-13 * c2 or slope >= 0.0:
             break
-        if slope >= 0.0:
-            return q_dot
-        mu = max(mu - (speed - c) / slope, 0.0)
+        # Newton on psi(mu) = value^-1/2 - 1/c: psi' = -1/2 value^-3/2 slope
+        root = math.sqrt(value)
+        mu += (1.0 / c - 1.0 / root) / (-0.5 * slope / (value * root))
+        value, slope = speed2(mu)
     else:
-        return q_dot
-    lower, upper = problem.box
-    if mu >= 0.0 and bool((x >= lower).all() and (x <= upper).all()):
-        return x
-    return q_dot
+        return None
+    shrink = np.array([mu * lam / (1.0 + mu * lam) for lam, _ in terms])
+    x, info = dtrtrs(L, z - U @ (shrink * b), lower=1, trans=1)
+    return x if info == 0 and math.isfinite(float(x.sum())) else None
 
 
 class ClarabelQp:
@@ -334,13 +356,17 @@ class ClarabelQp:
             free = problem.unconstrained_solution()
         except np.linalg.LinAlgError:  # singular data: let Clarabel judge (and refuse) it
             free = np.full(N, math.nan)
-        lower, upper = problem.box
         if (
             self.use_shortcut
-            and bool((free - lower > self._at_bound).all() and (upper - free > self._at_bound).all())
+            and self._clear_of_box(problem, free)
             and norm(problem.J_tip @ free) < problem.tip_speed_max * (1.0 - 1e-5)
         ):
             return self._result(free, True, "Unconstrained", problem, 0, t0)
+        # The same with the tip speed cone as the only active limit: its exact solution, when
+        # that lies strictly inside the box, is the optimum (see ``tip_cone_solution``).
+        cone = tip_cone_solution(problem) if not _acceptable(problem, free) else None
+        if self.use_shortcut and cone is not None and self._clear_of_box(problem, cone):
+            return self._result(cone, True, "TipSpeed", problem, 0, t0)
         P_values, q, A_values, b = self._data.fill(problem)
         if self._solver is None:
             self._solver = new_clarabel_solver(P_values, q, A_values, b)
@@ -378,14 +404,20 @@ class ClarabelQp:
             # interior and the unconstrained optimum is feasible: that optimum is the exact answer
             # (the interior-point one stops within its tolerance of it)
             q_dot = free
-        elif not near:
-            # clear of every box bound while the unconstrained optimum is infeasible: the cone binds
-            q_dot = polish_cone(problem, q_dot)
+        elif not near and cone is not None and _in_box(problem, cone):
+            # clear of every box bound while the unconstrained optimum is infeasible: the cone binds,
+            # and its exact solution is the optimum
+            q_dot = cone
         elif near:
             at_bound = np.abs(problem.box - q_dot) <= self._at_bound
             q_dot = polish(problem, q_dot, at_bound, free)
             at_bound = np.abs(problem.box - q_dot) <= self._at_bound
         return self._result(q_dot, True, status, problem, solution.iterations, t0, at_bound)
+
+    def _clear_of_box(self, problem: QpProblem, x: np.ndarray) -> bool:
+        """Strictly inside the box, clear of each bound by the at-bound tolerance (NaN fails)."""
+        lower, upper = problem.box
+        return bool((x - lower > self._at_bound).all() and (upper - x > self._at_bound).all())
 
     def _result(self, q_dot, ok, status, problem, iterations, t0, at_bound=None) -> QpResult:
         tip_speed = norm(problem.J_tip @ q_dot)

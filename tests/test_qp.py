@@ -78,7 +78,8 @@ def test_without_active_limits_the_solution_is_damped_weighted_least_squares(mod
 
 @given(v=twists, fraction=fractions)
 def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(model, builder, v, fraction):
-    """The shortcut (the unconstrained optimum, when strictly inside every limit) gives Clarabel's answer.
+    """The shortcuts (the unconstrained optimum, or the tip speed cone's exact solution, when strictly inside
+    every other limit) give Clarabel's answer, or a better one.
 
     Both optimizers are new for each example, so that neither carries a solver built for another problem.
     """
@@ -86,11 +87,20 @@ def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(model, bu
     qp, clarabel_always = ClarabelQp(JOINT_NAMES, model.limits.velocity), ClarabelQp(JOINT_NAMES, model.limits.velocity)
     clarabel_always.use_shortcut = False
     fast, reference = qp.solve(problem), clarabel_always.solve(problem)
+    scale = max(float(np.abs(reference.q_dot).max()), 1e-9)
+    if fast.status == "TipSpeed":  # the cone's exact solution, inside the box: at least as good as Clarabel's
+        assert fast.active == ("tip_speed",)
+        assert objective(problem, fast.q_dot) <= objective(problem, reference.q_dot) + 1e-12 * scale
+        assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-3 * scale  # Clarabel: within its tolerance
+        return
     assert fast.active == reference.active
     if fast.status == "Unconstrained":  # (otherwise both went through Clarabel)
         assert not reference.active
-        scale = max(float(np.abs(reference.q_dot).max()), 1e-9)
         assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-6 * scale + 1e-9  # Clarabel: within its tolerance
+
+
+def objective(problem, x):
+    return 0.5 * x @ problem.H @ x - problem.g @ x
 
 
 def test_roll_alone_asks_for_nothing(model, qp, builder):
