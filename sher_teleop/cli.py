@@ -485,6 +485,9 @@ HANDLERS = {
 }
 
 
+QUICK_COMMANDS = frozenset({"scale", "mode", "status", "router", "certs", "config"})  # no control math
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -492,6 +495,10 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config([*args.overrides, *_option_overrides(args)])
         if args.config is not None:
             load_zenoh_config(args.config)
+        if args.command not in QUICK_COMMANDS:
+            from common.threads import single_threaded_math
+
+            single_threaded_math()
         return HANDLERS.get(args.command, _cmd_network)(args, config)
     except SherTeleopError as exc:
         print(f"sher-teleop {args.command}: error: {exc}", file=sys.stderr)

@@ -39,6 +39,7 @@ from common.config import Config, SimOperatorConfig, load_config
 from common.errors import SherTeleopError
 from common.modes import Mode
 from common.phantom import VESSEL_COLORS, eye_and_vessels
+from common.threads import single_threaded_math
 from study.metrics import METRICS, trial_metrics
 from study.modes import HAPTIC, RECORDINGS, STUDY_MODES, recording_path
 
@@ -72,8 +73,8 @@ def surgeon_params(base: SimOperatorConfig, rng: np.random.Generator, variation:
     return dataclasses.replace(base, **{k: getattr(base, k) * float(f) for k, f in zip(VARIED, factors)})
 
 
-def run_trial(spec: TrialSpec) -> dict:
-    """Run one trial, write its recording, and return its row of ``trials.csv``."""
+def prepare(spec: TrialSpec) -> tuple[Config, list[str], SimOperatorConfig, int]:
+    """A trial's configuration, vessel order, surgeon parameters and surgeon seed, all from its seed."""
     config = load_config(spec.overrides)
     rng = np.random.default_rng(spec.seed)
     params = surgeon_params(config.sim.operator, rng, config.study.variation)
@@ -81,7 +82,23 @@ def run_trial(spec: TrialSpec) -> dict:
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, seed=int(rng.integers(2**31))))
     if spec.mode != HAPTIC and follower_mode(spec.mode).is_teleoperation:
         config = dataclasses.replace(config, leader=dataclasses.replace(config.leader, haptic_gain=0.0))
-    surgeon_seed = int(rng.integers(2**31))
+    return config, order, params, int(rng.integers(2**31))
+
+
+def teleoperation_rig(config: Config, mode: str, order, params, seed: int):
+    """The leader and follower cores with the simulated surgeon, Omni and SHER, joined by the study's links."""
+    from study.rigs import TeleopRig
+
+    study = config.study
+    return TeleopRig(
+        config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
+        operator={"seed": seed, "order": order, "vessels": len(order), "params": params}, trace=False,
+    )  # fmt: skip
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """Run one trial, write its recording, and return its row of ``trials.csv``."""
+    config, order, params, surgeon_seed = prepare(spec)
     path = recording_path(spec.recordings, spec.mode, spec.trial)
     trial = str(spec.trial)
     with RowWriter(path, flush_s=1.0) as writer:
@@ -96,19 +113,13 @@ def run_trial(spec: TrialSpec) -> dict:
 
 
 def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
-    from study.rigs import TeleopRig
-
-    study = config.study
-    rig = TeleopRig(
-        config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
-        operator={"seed": seed, "order": order, "vessels": len(order), "params": params}, trace=False,
-    )  # fmt: skip
+    rig = teleoperation_rig(config, mode, order, params, seed)
 
     def step() -> None:
         rig.step()
         writer.write(row(rig.measured, rig.servo, rig.leader_measured, trial))
 
-    return _until_done(lambda: rig.t, rig.operator, study.timeout_s, step)
+    return _until_done(lambda: rig.t, rig.operator, config.study.timeout_s, step)
 
 
 def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
@@ -195,6 +206,7 @@ def run_study(
     if trials < 1:
         raise SherTeleopError("--trials must be at least 1.")
     load_config(overrides)  # a bad --set fails here, before any work starts
+    single_threaded_math()  # (and in every worker): BLAS threads only spin against the other jobs
     out.mkdir(parents=True, exist_ok=True)
     specs = plan(trials, modes, seed, overrides, out)
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
@@ -217,7 +229,7 @@ def run_study(
             for spec in specs:
                 finished(run_trial(spec))
         else:
-            with ProcessPoolExecutor(max_workers=jobs) as pool:
+            with ProcessPoolExecutor(max_workers=jobs, initializer=single_threaded_math) as pool:
                 futures = [pool.submit(run_trial, spec) for spec in specs]
                 for future in as_completed(futures):
                     finished(future.result())

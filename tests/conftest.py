@@ -11,6 +11,10 @@ from hypothesis import settings
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from common.threads import single_threaded_math  # noqa: E402
+
+single_threaded_math()  # as every sher-teleop process does: BLAS threads would spin against the nodes under test
+
 settings.register_profile("ci", deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
