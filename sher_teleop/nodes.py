@@ -33,7 +33,10 @@ def setup_realtime(priority: int | None) -> None:
     """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
     so that a sample is not held back by the control loop's computation; with ``priority``,
     ask for SCHED_FIFO at that priority before any thread exists (Zenoh's threads inherit
-    it). The loops sleep between cycles, so a real-time policy cannot starve the machine."""
+    it). The loops sleep between cycles, so a real-time policy cannot starve the machine.
+    Measured on the 2-core development machine (``bench latency``): round trip p50 0.46 ms
+    with every thread on SCHED_FIFO, 0.60 ms with only the control loop on it (Zenoh's
+    threads on the normal scheduler), 0.60 ms with none."""
     sys.setswitchinterval(2e-4)
     if priority is None:
         return
