@@ -13,7 +13,8 @@ PROBE = """
 import json
 from common.threads import single_threaded_math
 single_threaded_math()
-import follower.core, follower.qp, leader.core, sim.world, study.runner, bridge.recording  # everything a node or job loads
+# everything a node or a study job loads
+import follower.core, follower.qp, leader.core, sim.world, study.runner, bridge.recording
 from threadpoolctl import threadpool_info
 print(json.dumps([(pool["prefix"], pool["num_threads"]) for pool in threadpool_info()]))
 """
