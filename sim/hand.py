@@ -22,7 +22,6 @@ import numpy as np
 
 from common.config import Config
 from common.vec import cross3
-from sim.sensors import tissue_wrench_body
 from sim.surgeon import Surgeon, Vision
 
 
@@ -51,7 +50,7 @@ class HandSurgeon(Surgeon):
 
     def wrench(self, t: float, world) -> np.ndarray:
         """``HandInput``: the wrench (6,) on the handle at and in {B}, N and Nm."""
-        kin, contact = world.truth()
+        kin, _ = world.truth()
         R = kin.R_spatial_body
         tremor_force = R.T @ (self.cfg.hand_stiffness_N_m * self.tremor.at(t))
         dt = 0.0 if self._t_load is None else t - self._t_load
@@ -60,7 +59,7 @@ class HandSurgeon(Surgeon):
         if not self.pedal or view is None or view.state != "following":
             self._load[:] = 0.0
             return np.concatenate([tremor_force, np.zeros(3)])
-        felt = tissue_wrench_body(contact, R, kin.p_spatial_body, kin.p_spatial_tip)
+        felt = world.tissue_wrench()
         self._load += (1.0 - math.exp(-dt / self.cfg.load_adaptation_s)) * (-felt - self._load)
         v_tip, w = self.steer(view, t)
         # velocity of the handle frame's origin for the wanted tip velocity and rotation

@@ -1,7 +1,8 @@
 """Simulated sensors: the FBG force-sensing tool and the ATI Nano17 at the handle.
 
-Both read the true contact (``sim.eye.Contact``) and add white Gaussian noise from a seeded
-generator.
+Both read the true contact (``sim.eye.Contact``; the handle sensor through
+``tissue_wrench_body``, the tool's reactions as a wrench) and add white Gaussian noise from
+a seeded generator.
 """
 
 from __future__ import annotations
@@ -54,16 +55,9 @@ class HandleSensor:
         self.cfg = cfg
         self.rng = rng
 
-    def measure(
-        self,
-        t: float,
-        contact: Contact,
-        R_spatial_body: np.ndarray,
-        p_spatial_body: np.ndarray,
-        p_spatial_tip: np.ndarray,
-        hand_wrench_body: np.ndarray,
-    ) -> WrenchReading:
-        wrench = tissue_wrench_body(contact, R_spatial_body, p_spatial_body, p_spatial_tip) + hand_wrench_body
+    def measure(self, t: float, tissue_wrench_body: np.ndarray, hand_wrench_body: np.ndarray) -> WrenchReading:
+        """The reading for the tool's reactions (``tissue_wrench_body``) and the hand's wrench, both at and in {B}."""
+        wrench = tissue_wrench_body + hand_wrench_body
         noise = self.rng.standard_normal(6)
         wrench[:3] += self.cfg.force_noise_N * noise[:3]
         wrench[3:] += self.cfg.torque_noise_Nm * noise[3:]

@@ -19,7 +19,7 @@ from common.phantom import place_eye
 from common.readings import FbgReading, JointReading, WrenchReading
 from sim.eye import Contact, tool_contact
 from sim.robot import SimRobot
-from sim.sensors import FbgTool, HandleSensor
+from sim.sensors import FbgTool, HandleSensor, tissue_wrench_body
 
 HandInput = Callable[[float, "SimWorld"], np.ndarray]  # (t, world) -> wrench (6,) at and in {B}
 
@@ -36,6 +36,7 @@ class SimWorld:
         self.handle_sensor = HandleSensor(cfg.handle, rng)
         self.hand = hand
         self._cache: tuple[float, Kinematics, Contact] | None = None
+        self._tissue: tuple[float, np.ndarray] | None = None
 
     @property
     def t(self) -> float:
@@ -56,6 +57,15 @@ class SimWorld:
             self._cache = (self.robot.t, kin, contact)
         return self._cache[1], self._cache[2]
 
+    def tissue_wrench(self) -> np.ndarray:
+        """The eye's reactions on the tool now, as a wrench at and in {B} (cached per time step:
+        the handle sensor and the simulated hand both feel it)."""
+        if self._tissue is None or self._tissue[0] != self.robot.t:
+            kin, contact = self.truth()
+            wrench = tissue_wrench_body(contact, kin.R_spatial_body, kin.p_spatial_body, kin.p_spatial_tip)
+            self._tissue = (self.robot.t, wrench)
+        return self._tissue[1]
+
     # RobotBackend
     def read_joints(self) -> JointReading:
         return self.robot.read_joints()
@@ -70,11 +80,8 @@ class SimWorld:
 
     # HandleSensorBackend
     def read_wrench(self) -> WrenchReading:
-        kin, contact = self.truth()
         hand = np.zeros(6) if self.hand is None else np.asarray(self.hand(self.t, self), dtype=float)
-        return self.handle_sensor.measure(
-            self.t, contact, kin.R_spatial_body, kin.p_spatial_body, kin.p_spatial_tip, hand
-        )
+        return self.handle_sensor.measure(self.t, self.tissue_wrench(), hand)
 
     def advance(self, dt: float) -> None:
         self.robot.advance(dt)
