@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import clarabel
@@ -243,33 +244,37 @@ def _acceptable(problem: QpProblem, x: np.ndarray) -> bool:
     return _in_box(problem, x) and norm(problem.J_tip @ x) <= problem.tip_speed_max
 
 
-def polish(problem: QpProblem, q_dot: np.ndarray, at_bound: np.ndarray, unconstrained: np.ndarray) -> np.ndarray:
+def polish(
+    problem: QpProblem, q_dot: np.ndarray, candidates: Sequence[np.ndarray], unconstrained: np.ndarray
+) -> np.ndarray:
     """Refine an interior-point solution near a bound to the exact optimum of its active set.
 
     An interior-point method stops a little inside the feasible set (about the square root
     of its tolerance when the optimum touches a bound with a zero multiplier). As OSQP's
-    ``polish`` does, take the bounds the solution sits on (``at_bound``, 2x5: lower, upper)
-    as equalities, solve the reduced KKT system exactly, and keep the result if it is
-    feasible and every multiplier has the right sign; first try no bound at all, the
-    unconstrained optimum (``unconstrained``, computed by the caller), which is exact when
-    feasible (the problem is convex). Otherwise, or when the tip speed cone binds, the solver's
-    answer stands.
+    ``polish`` does, take a guess of the active bounds (each of ``candidates`` in turn, 2x5
+    masks: lower, upper) as equalities, solve the reduced KKT system exactly, and keep the
+    result if it is feasible and every multiplier has the right sign; first try no bound at
+    all, the unconstrained optimum (``unconstrained``, computed by the caller), which is exact
+    when feasible (the problem is convex). Otherwise, or when the tip speed cone binds, the
+    solver's answer stands.
     """
+    if _acceptable(problem, unconstrained):
+        return unconstrained
     lower, upper = problem.box
-    at_lower, at_upper = at_bound[0] & ~at_bound[1], at_bound[1]
     H, g = problem.H, problem.g
     tol = 1e-12 * (1.0 + float(np.abs(g).max()))
-    for fixed in (np.zeros(N, dtype=bool), at_lower | at_upper):
+    for at_bound in candidates:
+        at_lower, at_upper = at_bound[0] & ~at_bound[1], at_bound[1]
+        fixed = at_lower | at_upper
+        if not fixed.any():
+            continue
+        x = np.where(at_upper, upper, np.where(at_lower, lower, 0.0))
         free = ~fixed
-        if free.all():
-            x = unconstrained
-        else:
-            x = np.where(at_upper & fixed, upper, np.where(at_lower & fixed, lower, 0.0))
-            if free.any():
-                rhs = g[free] - H[np.ix_(free, fixed)] @ x[fixed]
-                x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+        if free.any():
+            rhs = g[free] - H[np.ix_(free, fixed)] @ x[fixed]
+            x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
         gradient = H @ x - g  # of 1/2 x^T H x - g^T x: KKT wants <= 0 at an upper bound, >= 0 at a lower
-        signs = bool((gradient[at_upper & fixed] <= tol).all() and (gradient[at_lower & fixed] >= -tol).all())
+        signs = bool((gradient[at_upper] <= tol).all() and (gradient[at_lower] >= -tol).all())
         if signs and _acceptable(problem, x):
             return x
     return q_dot
@@ -408,10 +413,17 @@ class ClarabelQp:
             # clear of every box bound while the unconstrained optimum is infeasible: the cone binds,
             # and its exact solution is the optimum
             q_dot = cone
-        elif near:
-            at_bound = np.abs(problem.box - q_dot) <= self._at_bound
-            q_dot = polish(problem, q_dot, at_bound, free)
-            at_bound = np.abs(problem.box - q_dot) <= self._at_bound
+        else:
+            # Guesses of the active set: the bounds the answer sits on, then those together with
+            # the bounds the unconstrained optimum breaks (Clarabel can stop just outside the
+            # at-bound tolerance of a bound that binds: 1.2e-6 m/s inside a stage's limit was seen).
+            box = problem.box
+            sits = np.abs(box - q_dot) <= self._at_bound
+            broken = np.vstack([free < box[0], free > box[1]])  # (NaN breaks nothing)
+            candidates = [sits, sits | broken] if broken.any() else [sits]
+            if sits.any() or broken.any():
+                q_dot = polish(problem, q_dot, candidates, free)
+                at_bound = np.abs(box - q_dot) <= self._at_bound
         return self._result(q_dot, True, status, problem, solution.iterations, t0, at_bound)
 
     def _clear_of_box(self, problem: QpProblem, x: np.ndarray) -> bool:

@@ -155,3 +155,17 @@ def test_when_only_the_tip_speed_limit_binds_the_answer_is_on_it_and_optimal(mod
     mu = float(direction @ residual) / float(direction @ direction)
     assert mu >= 0
     assert np.linalg.norm(residual - mu * direction) <= 1e-7 * np.linalg.norm(problem.g)
+
+
+def test_a_binding_bound_that_clarabel_stops_short_of_is_still_found(model, builder):
+    """The x stage at its upper position limit and a small tilt asked: the optimum holds x at 0 m/s.
+    Clarabel stopped 1.2e-6 m/s inside that bound (outside the at-bound tolerance), with the tilt
+    rate 10x off; the bound the unconstrained optimum breaks is now tried as active."""
+    q = configuration(model, np.array([1.0, 0.0, 0.0, 0.0, 0.5]))
+    problem = builder.build(model.kinematics(q), np.array([0, 0, 0, 0, 1e-6, 0.0]))
+    result = ClarabelQp(JOINT_NAMES, model.limits.velocity).solve(problem)
+    assert "x.upper.position" in result.active and result.q_dot[0] == problem.upper[0] == 0.0
+    H, g = problem.H, problem.g
+    exact = np.linalg.solve(H[1:, 1:], g[1:])  # the reduced KKT system with x fixed at 0
+    assert np.abs(result.q_dot[1:] - exact).max() <= 1e-12
+    assert (H @ result.q_dot - g)[0] <= 1e-12  # the bound's multiplier has the right sign
