@@ -7,8 +7,11 @@ whole run. Baseline: a bare ping-pong between two processes with the same QoS (e
 real-time priority, drop), ping and pong payloads of the size of ``servo_cr`` and
 ``measured``, at the same 1 kHz, half before and half after ours, and once more beside the
 running nodes (same machine load), in the same run. Both run with the nodes' default
-SCHED_FIFO scheduling (``--no-realtime``: both on the normal scheduler). Last line JSON
-with ``ratio`` = ours p50 / baseline-alone p50.
+SCHED_FIFO scheduling (``--no-realtime``: both on the normal scheduler). Also printed: the
+age of the leader's sample when the follower's cycle takes it, and the share of engaged
+cycles that got a new one (the follower's phase lock sets both; ``--set
+control.phase_lock_lead_ms=0`` runs without it). Last line JSON with ``ratio`` = ours p50 /
+baseline-alone p50.
 """
 
 from __future__ import annotations
@@ -42,14 +45,15 @@ def payload_sizes() -> tuple[int, int]:
     return len(encode_servo(servo, echo)), len(encode_measured(measured))
 
 
-def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int] | None = None) -> dict:
+def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int] | None = None, overrides=()) -> dict:
     """The nodes' round trip over ``seconds``; with ``loaded_baseline`` (ping, pong sizes), a
     bare ping-pong then runs for ``seconds`` more while the nodes keep running."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys("sher21")
     with Children() as kids:
-        start_nodes(kids, endpoint, realtime, "--set", "leader.latency_window=100000")
+        sets = [a for o in overrides for a in ("--set", o)]
+        start_nodes(kids, endpoint, realtime, "--set", "leader.latency_window=100000", follower_extra=sets)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:
@@ -60,10 +64,16 @@ def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int]
             else:
                 raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
             time.sleep(seconds)
-            leader = query_status(session, keys, 2.0)["leaders"][0]
+            status = query_status(session, keys, 2.0)
+            leader, follower = status["leaders"][0], status["follower"]
         loaded = baseline(seconds, *loaded_baseline, realtime=realtime) if loaded_baseline else []
     lat = leader["latency"]
-    return {"p50_ms": lat["rtt_p50_ms"], "p99_ms": lat["rtt_p99_ms"], "max_ms": lat["rtt_max_ms"], "loaded": loaded}
+    loop = follower["loop"]
+    return {
+        "p50_ms": lat["rtt_p50_ms"], "p99_ms": lat["rtt_p99_ms"], "max_ms": lat["rtt_max_ms"], "loaded": loaded,
+        "sample_age_us": [loop["leader_sample_age_us_p50"], loop["leader_sample_age_us_p99"]],
+        "fresh_sample_pct": loop["fresh_sample_pct"],
+    }  # fmt: skip
 
 
 def baseline(seconds: float, ping_size: int, pong_size: int, realtime: bool = True) -> list[float]:
@@ -79,14 +89,14 @@ def baseline(seconds: float, ping_size: int, pong_size: int, realtime: bool = Tr
         return ping(f"tcp/127.0.0.1:{port}", ping_size, 1000.0, seconds, priority=priority)
 
 
-def main(seconds: float = 20.0, realtime: bool = True) -> dict:
+def main(seconds: float = 20.0, realtime: bool = True, overrides=()) -> dict:
     """Bare ping-pong alone (half before, half after), the nodes, and a bare ping-pong
     running beside the nodes (same machine load): ``ratio`` is against the bare one alone,
     ``ratio_same_load`` against the one beside the nodes."""
     servo_size, measured_size = payload_sizes()
     print(f"payloads: servo_cr {servo_size} B, measured {measured_size} B; {seconds:g} s each", file=sys.stderr)
     first = baseline(seconds / 2, servo_size, measured_size, realtime)
-    mine = ours(seconds, realtime, loaded_baseline=(servo_size, measured_size))
+    mine = ours(seconds, realtime, loaded_baseline=(servo_size, measured_size), overrides=overrides)
     second = baseline(seconds / 2, servo_size, measured_size, realtime)
     bare = np.array(first + second) * 1e-6
     loaded = np.array(mine["loaded"]) * 1e-6
@@ -101,6 +111,9 @@ def main(seconds: float = 20.0, realtime: bool = True) -> dict:
         "baseline_same_load_p99_ms": float(np.percentile(loaded, 99)),
         "baseline_samples": int(bare.size),
         "payload_bytes": [servo_size, measured_size],
+        "follower_sample_age_us_p50": mine["sample_age_us"][0],
+        "follower_sample_age_us_p99": mine["sample_age_us"][1],
+        "follower_fresh_sample_pct": mine["fresh_sample_pct"],
     }
     result["ratio"] = result["ours_p50_ms"] / result["baseline_p50_ms"]
     result["ratio_same_load"] = result["ours_p50_ms"] / result["baseline_same_load_p50_ms"]
@@ -110,6 +123,11 @@ def main(seconds: float = 20.0, realtime: bool = True) -> dict:
     print(
         f"bare ping-pong beside the nodes   p50 {r['baseline_same_load_p50_ms']:.3f} ms"
         f"   p99 {r['baseline_same_load_p99_ms']:.3f} ms"
+    )
+    print(
+        f"leader sample age at the follower's cycle  p50 {r['follower_sample_age_us_p50']:.0f} us"
+        f"   p99 {r['follower_sample_age_us_p99']:.0f} us"
+        f"   cycles with a new sample {r['follower_fresh_sample_pct']:.1f} %"
     )
     print(f"ratio (p50, vs alone)             {r['ratio']:.2f}  (target <= 1.5)")
     print(f"ratio (p50, vs same load)         {r['ratio_same_load']:.2f}")

@@ -29,10 +29,13 @@ def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
     return c
 
 
-def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str) -> None:
+def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str, follower_extra=()) -> None:
     """Follower (adaptive teleoperation, listening on ``endpoint``) and a simulated leader."""
     rt = () if realtime else ("--no-realtime",)
-    kids.start("follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt)
+    kids.start(
+        "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt,
+        *follower_extra,
+    )  # fmt: skip
     kids.start(
         "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
         "--connect", endpoint, "--no-multicast", *rt, *leader_extra,

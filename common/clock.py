@@ -4,7 +4,9 @@ Deadlines on the monotonic clock: ``cycle(now)`` is called once per period; the 
 until the next deadline. A cycle starting more than one period after its deadline is a
 deadline miss; after one, the loop resynchronises instead of running late cycles back to
 back. ``slack(seconds_left)`` is called after each cycle (the follower collects garbage
-there).
+there). A cycle may ask for the next deadline to move by a few microseconds
+(``shift_next``, bounded to ``max_shift_fraction`` of a period): ``PhaseLock`` uses that to
+keep the loop in step with a stream that arrives at the same rate.
 """
 
 from __future__ import annotations
@@ -18,10 +20,23 @@ REALTIME_PRIORITY = 20  # default SCHED_FIFO priority of the nodes (below the ke
 
 
 class PeriodicLoop:
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, max_shift_fraction: float = 0.02) -> None:
         self.period = 1.0 / rate_hz
+        self.max_shift = max_shift_fraction * self.period
         self.cycles = 0
         self.misses = 0
+        self._shift = 0.0
+
+    def shift_next(self, seconds: float) -> float:
+        """Move the next deadline by ``seconds`` (negative: earlier), clamped to
+        +-``max_shift``; once, for the next deadline only. Returns the shift that will apply."""
+        self._shift = max(-self.max_shift, min(self.max_shift, seconds)) if math.isfinite(seconds) else 0.0
+        return self._shift
+
+    def next_deadline(self, t_next: float) -> float:
+        """The deadline after ``t_next``: one period on, plus the shift asked for (then cleared)."""
+        t, self._shift = t_next + self.period + self._shift, 0.0
+        return t
 
     def run(
         self,
@@ -42,9 +57,39 @@ class PeriodicLoop:
                 t_next = now
             cycle(now)
             self.cycles += 1
-            t_next += period
+            t_next = self.next_deadline(t_next)
             if slack is not None:
                 slack(t_next - time.monotonic())
             delay = t_next - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+
+
+class PhaseLock:
+    """Keeps a stream's samples arriving ``lead_s`` before this loop's cycles start.
+
+    The follower runs it on the engaged leader's ``servo_cr``: both loops run at the same
+    rate, so without it the age of the leader's sample when a cycle uses it is fixed by the
+    chance phase of the two loops (anywhere in [0, period)), and a phase near a cycle start
+    makes samples fall alternately before and after it (cycles with no new sample, then two).
+    ``correction`` is the shift of the next deadline that moves the phase a ``gain``
+    fraction of the way to the target; ``PeriodicLoop.shift_next`` bounds it, so the loop's
+    period changes by at most that bound per cycle and its average rate by nothing.
+    """
+
+    def __init__(self, period_s: float, lead_s: float, gain: float = 0.5) -> None:
+        if not 0.0 < lead_s < period_s:
+            raise ValueError(f"lead {lead_s!r} s must lie inside the period (0, {period_s!r}) s")
+        if not 0.0 < gain <= 1.0:
+            raise ValueError(f"gain {gain!r} must lie in (0, 1]")
+        self.period, self.lead, self.gain = period_s, lead_s, gain
+
+    def correction(self, cycle_start_s: float, arrival_s: float) -> float:
+        """Shift (s) for the next deadline, from a cycle starting at ``cycle_start_s`` that took
+        a new sample received at ``arrival_s`` (same clock). The phase error is wrapped into
+        half a period either way: a sample that just missed the previous cycle start (age near a
+        whole period) delays the loop rather than advancing it by almost a period."""
+        p = self.period
+        error = (cycle_start_s - arrival_s) - self.lead
+        error = (error + p / 2) % p - p / 2
+        return -self.gain * error

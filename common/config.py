@@ -99,6 +99,7 @@ class ControlConfig:
     sensor_fault_cycles: int
     qp_fault_cycles: int
     fbg_stale_ms: float
+    phase_lock_lead_ms: float
     admittance: AdmittanceConfig
     teleoperation: TeleoperationConfig
     adaptive: AdaptiveConfig
@@ -106,6 +107,12 @@ class ControlConfig:
     def __post_init__(self) -> None:
         _positive(self, "rate_hz", "watchdog_ms", "sensor_fault_cycles", "qp_fault_cycles")
         _positive(self, "fbg_stale_ms")
+        _non_negative(self, "phase_lock_lead_ms")
+        if self.phase_lock_lead_ms >= 1e3 / self.rate_hz:
+            raise ConfigError(
+                f"control.phase_lock_lead_ms ({self.phase_lock_lead_ms:g}) must be shorter than the cycle period "
+                f"({1e3 / self.rate_hz:g} ms at {self.rate_hz:g} Hz); 0 turns the phase lock off."
+            )
 
     @property
     def dt(self) -> float:

@@ -2,7 +2,10 @@
 
 One ``common.clock.PeriodicLoop`` at ``rate_hz``: sync and read the backend, take mode
 requests and the newest leader samples, step the core, send the command, publish
-``measured``; deadline misses are counted by the loop. Stopping (``stop`` event,
+``measured``; deadline misses are counted by the loop. While a leader is engaged, the loop
+is phase-locked to its samples (``common.clock.PhaseLock``, ``control.phase_lock_lead_ms``):
+they arrive that long before a cycle starts, so each cycle takes a sample of a known, short
+age, and the Zenoh callback does not wait for the cycle's computation. Stopping (``stop`` event,
 SIGINT/SIGTERM in the CLI) commands zero velocity and puts the core in hold before the link
 is closed.
 """
@@ -21,7 +24,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
-from common.clock import PeriodicLoop
+from common.clock import PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.latency import LatencyWindow
 from common.messages import Echo, FollowerMeasured, ServoCr
@@ -132,6 +135,11 @@ class FollowerNode:
         self.rejections = None  # the link's wire rejections, once attached
         self.latency = LatencyWindow(core.config.leader.latency_window)
         self.loop = PeriodicLoop(rate_hz)
+        lead_ms = core.config.control.phase_lock_lead_ms
+        self.phase_lock = PhaseLock(self.loop.period, lead_ms * 1e-3) if lead_ms > 0 else None
+        self._sample_age_us: deque[float] = deque(maxlen=2000)  # engaged leader's sample, at the cycle using it
+        self._fresh: deque[bool] = deque(maxlen=2000)  # engaged cycles: did a new leader sample come?
+        self._fresh_key: tuple[str, int, int] | None = None
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
         self.started = time.monotonic()
@@ -185,6 +193,7 @@ class FollowerNode:
         backend.command_joint_velocity(out.q_dot)
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
+        self._lock_phase(now, received)
         self.last_output = out
         measured = self.measured(out)
         link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
@@ -210,6 +219,23 @@ class FollowerNode:
                 self.latency = LatencyWindow(self.core.config.leader.latency_window, self._link_loss(s.leader))
             if echo is not None:
                 self.latency.add_echo(echo, t_rx)
+
+    def _lock_phase(self, now: float, received) -> None:
+        """Age of the engaged leader's sample this cycle took, and the phase lock to it."""
+        leader = self.core.leader
+        if leader is None:
+            return
+        newest = next(((s, t_rx) for (s, _), t_rx in received if s.leader == leader), None)
+        key = None if newest is None else (leader, newest[0].epoch, newest[0].seq)
+        fresh = key is not None and key != self._fresh_key
+        self._fresh.append(fresh)
+        if not fresh:
+            return
+        self._fresh_key = key
+        arrival = newest[1] * 1e-9
+        self._sample_age_us.append(1e6 * (now - arrival))
+        if self.phase_lock is not None:
+            self.loop.shift_next(self.phase_lock.correction(now, arrival))
 
     def _link_loss(self, leader: str):
         loss = getattr(self.link, "loss", {})
@@ -249,6 +275,8 @@ class FollowerNode:
         core = self.core
         out = self.last_output
         cycle = np.fromiter(self._cycle_us, dtype=float) if self._cycle_us else np.array([math.nan])
+        age = np.fromiter(self._sample_age_us, dtype=float) if self._sample_age_us else np.array([math.nan])
+        fresh = 100.0 * sum(self._fresh) / len(self._fresh) if self._fresh else math.nan
         return {
             "role": "follower",
             "robot": self.robot_id,
@@ -268,6 +296,10 @@ class FollowerNode:
                 "deadline_misses": self.misses,
                 "cycle_us_p50": float(np.percentile(cycle, 50)),
                 "cycle_us_p99": float(np.percentile(cycle, 99)),
+                "phase_lock_lead_us": None if self.phase_lock is None else 1e6 * self.phase_lock.lead,
+                "leader_sample_age_us_p50": float(np.percentile(age, 50)),
+                "leader_sample_age_us_p99": float(np.percentile(age, 99)),
+                "fresh_sample_pct": fresh,
             },
             "last_mode_request": self.last_mode_request,
             "watchdog": {

@@ -380,7 +380,7 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     elif args.bench == "latency":
         from bench import latency
 
-        latency.main(args.duration, args.realtime)
+        latency.main(args.duration, args.realtime, args.overrides)
     elif args.bench == "faults":
         from bench import faults
 

@@ -1,0 +1,102 @@
+"""The periodic loop's bounded deadline shift and the phase lock the follower runs with it.
+
+The lock is simulated on a virtual clock: a leader sending at the same rate from a chance
+phase, with a random network delay, and the follower's deadlines computed by the loop's own
+arithmetic (``next_deadline``), so no test here depends on this machine's timing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.clock import PeriodicLoop, PhaseLock
+
+P = 1e-3
+
+
+def simulate(phase_s, seed, cycles=600, leader_period=P, lead=0.25e-3, delay=(0.12e-3, 0.30e-3), lock=True):
+    """Follower cycle starts, the age of the sample each cycle took (None: no new one), and the
+    deadlines, for a leader whose samples leave at ``phase_s + k * leader_period``."""
+    rng = np.random.default_rng(seed)
+    sends = phase_s + leader_period * np.arange(cycles + 50)
+    arrivals = np.sort(sends + rng.uniform(*delay, sends.size))
+    loop, phase_lock = PeriodicLoop(1.0 / P), PhaseLock(P, lead)
+    t, taken, starts, ages = 0.0, -1, [], []
+    for _ in range(cycles):
+        starts.append(t)
+        newest = int(np.searchsorted(arrivals, t, side="right")) - 1
+        if newest > taken and newest >= 0:
+            taken = newest
+            ages.append(t - arrivals[newest])
+            if lock:
+                loop.shift_next(phase_lock.correction(t, arrivals[newest]))
+        else:
+            ages.append(None)
+        t = loop.next_deadline(t)
+    return np.array(starts), ages, loop
+
+
+@pytest.mark.parametrize("phase_frac", np.linspace(0.0, 0.95, 20))
+def test_from_any_phase_the_lock_brings_samples_lead_before_each_cycle(phase_frac):
+    starts, ages, _ = simulate(phase_frac * P, seed=int(phase_frac * 100))
+    settled = ages[300:]
+    assert all(a is not None for a in settled), "a locked cycle went without a new sample"
+    settled = np.array(settled)
+    # the delay jitters by 0.18 ms; the lock holds the median age at the lead
+    assert abs(np.median(settled) - 0.25e-3) < 0.05e-3
+    assert settled.max() < 0.5e-3
+
+
+def test_without_the_lock_a_phase_near_the_cycle_start_gives_empty_and_stale_cycles():
+    # the counter-example the lock exists for: arrivals straddling the cycle starts
+    _, ages, _ = simulate(-0.21e-3, seed=3, lock=False)
+    assert sum(a is None for a in ages[300:]) > 10
+    _, locked, _ = simulate(-0.21e-3, seed=3)
+    assert sum(a is None for a in locked[300:]) == 0
+
+
+@pytest.mark.parametrize("leader_period", [P, P * 1.0005, P / 0.9, P * 0.5])
+def test_every_period_stays_within_the_bound_whatever_the_leader_does(leader_period):
+    starts, _, loop = simulate(0.4e-3, seed=1, cycles=2000, leader_period=leader_period)
+    intervals = np.diff(starts)
+    assert loop.max_shift == pytest.approx(0.02 * P)
+    assert intervals.min() >= P - loop.max_shift - 1e-12
+    assert intervals.max() <= P + loop.max_shift + 1e-12
+
+
+def test_locked_to_a_leader_at_the_same_rate_the_average_period_is_unchanged():
+    starts, _, _ = simulate(0.7e-3, seed=2, cycles=3000)
+    assert np.mean(np.diff(starts[1000:])) == pytest.approx(P, rel=1e-4)
+
+
+def test_a_clock_500_ppm_slow_is_tracked():
+    starts, ages, _ = simulate(0.1e-3, seed=4, cycles=3000, leader_period=P * 1.0005)
+    assert np.mean(np.diff(starts[1000:])) == pytest.approx(P * 1.0005, rel=1e-4)
+    assert all(a is not None for a in ages[1000:])
+
+
+def test_a_sample_that_just_missed_a_cycle_start_delays_the_loop():
+    lock = PhaseLock(P, 0.25e-3)
+    assert lock.correction(10.0, 10.0 - 0.99e-3) > 0  # age near a period: it came just after the last start
+    assert lock.correction(10.0, 10.0 - 0.60e-3) < 0  # came too early: start earlier
+    assert lock.correction(10.0, 10.0 - 0.25e-3) == pytest.approx(0.0)
+
+
+def test_shift_next_is_clamped_applies_once_and_ignores_nonsense():
+    loop = PeriodicLoop(1000.0)
+    assert loop.shift_next(1.0) == pytest.approx(0.02e-3)
+    assert loop.next_deadline(5.0) == pytest.approx(5.0 + 1.02e-3)
+    assert loop.next_deadline(5.0) == pytest.approx(5.001)  # once only
+    assert loop.shift_next(-1.0) == pytest.approx(-0.02e-3)
+    for bad in (math.nan, math.inf, -math.inf):
+        assert loop.shift_next(bad) == 0.0
+    assert loop.next_deadline(5.0) == pytest.approx(5.001)
+
+
+@pytest.mark.parametrize("lead, gain", [(0.0, 0.5), (P, 0.5), (-1e-4, 0.5), (2.5e-4, 0.0), (2.5e-4, 1.5)])
+def test_a_phase_lock_outside_its_range_is_refused(lead, gain):
+    with pytest.raises(ValueError):
+        PhaseLock(P, lead, gain)
