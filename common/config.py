@@ -111,7 +111,8 @@ class ControlConfig:
         if self.phase_lock_lead_ms >= 1e3 / self.rate_hz:
             raise ConfigError(
                 f"control.phase_lock_lead_ms ({self.phase_lock_lead_ms:g}) must be shorter than the cycle period "
-                f"({1e3 / self.rate_hz:g} ms at {self.rate_hz:g} Hz); 0 turns the phase lock off."
+                f"({1e3 / self.rate_hz:g} ms at {self.rate_hz:g} Hz): --set control.phase_lock_lead_ms=X "
+                "(0 turns the phase lock off)."
             )
 
     @property
