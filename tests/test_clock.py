@@ -13,6 +13,13 @@ import numpy as np
 import pytest
 
 from common.clock import PeriodicLoop, PhaseLock
+from common.config import load_config
+from common.kinematics import SherModel
+from common.modes import Mode
+from follower.core import FollowerCore
+from follower.node import FollowerNode
+from sim.live import LiveSimBackend
+from sim.scripted import ScriptedLeader
 
 P = 1e-3
 
@@ -100,3 +107,57 @@ def test_shift_next_is_clamped_applies_once_and_ignores_nonsense():
 def test_a_phase_lock_outside_its_range_is_refused(lead, gain):
     with pytest.raises(ValueError):
         PhaseLock(P, lead, gain)
+
+
+class _Link:
+    """The follower link's interface, fed by the test: newest sample per leader, with its arrival."""
+
+    def __init__(self) -> None:
+        self.held = None
+        self.measured = 0
+
+    def servo(self):
+        return () if self.held is None else (self.held,)
+
+    def mode_requests(self):
+        return []
+
+    def publish_measured(self, payload: bytes) -> None:
+        self.measured += 1
+
+
+def _drive_node(release_at: float, cycles: int = 400, phase_s: float = 0.63e-3, delay_s: float = 0.15e-3):
+    """A follower node on the simulated robot, cycled at the deadlines its own loop computes, with
+    a leader at the same rate whose samples arrive ``delay_s`` after they leave."""
+    config = load_config(["control.phase_lock_lead_ms=0.4"])
+    model = SherModel()
+    t0 = 100.0
+    node = FollowerNode(FollowerCore(model, config, Mode("teleoperation")), LiveSimBackend(config.sim, model, t0), 1e3)
+    link = _Link()
+    node.attach(link)
+    leader = ScriptedLeader(lambda tau: np.zeros(3), engage_at=t0, release_at=release_at)
+    t, send, starts = t0, t0 + phase_s, []
+    for _ in range(cycles):
+        while send + delay_s <= t:
+            sample = leader.sample(send)
+            link.held = ((sample, None), int(round((send + delay_s) * 1e9)))
+            send += P
+        starts.append(t)
+        node.cycle(t)
+        t = node.loop.next_deadline(t)
+    return node, np.array(starts)
+
+
+def test_the_follower_node_locks_its_cycles_to_the_engaged_leader():
+    node, _ = _drive_node(release_at=math.inf)
+    assert node.core.leader == "scripted"
+    loop = node.status()["loop"]
+    assert loop["phase_lock_lead_us"] == pytest.approx(400.0)
+    assert abs(loop["leader_sample_age_us_p50"] - 400.0) < 20.0
+    assert loop["fresh_sample_pct"] > 90.0
+
+
+def test_the_follower_node_does_not_lock_to_a_leader_that_is_not_engaged():
+    node, starts = _drive_node(release_at=0.0)
+    assert node.core.leader is None
+    assert np.allclose(np.diff(starts), P, rtol=0, atol=1e-12)

@@ -36,6 +36,8 @@ def test_override_changes_one_value():
         ("control.rate_hz=-5", "positive"),
         ("control.adaptive.release_N=0.06", "release_N must be below"),
         ("sim.eye.trocar_polar_deg=120", "trocar_polar_deg"),
+        ("control.phase_lock_lead_ms=-0.1", "phase_lock_lead_ms must be a finite number >= 0"),
+        ("control.phase_lock_lead_ms=1.0", "phase_lock_lead_ms .* must be shorter than the cycle period"),
         ("noequals", "dotted.key=value"),
     ],
 )
