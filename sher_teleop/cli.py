@@ -392,7 +392,7 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     elif args.bench == "loop":
         from bench import loop
 
-        loop.main(args.duration, args.realtime)
+        loop.main(args.duration, args.realtime, args.overrides)
     elif args.bench == "study":
         from bench import study
 
