@@ -53,6 +53,28 @@ class SequenceLoss:
         return 100.0 * (1.0 - sum(self._window) / len(self._window))
 
 
+class _Ring:
+    """The last ``size`` values in a preallocated array, for order-free statistics: taking
+    percentiles needs no copy out of a deque (100 times a second in the leader)."""
+
+    def __init__(self, size: int) -> None:
+        self._values = np.empty(max(int(size), 1))
+        self._n = 0
+        self._i = 0
+
+    def append(self, value: float) -> None:
+        self._values[self._i] = value
+        self._i = (self._i + 1) % self._values.size
+        self._n = min(self._n + 1, self._values.size)
+
+    def values(self) -> np.ndarray:
+        """The values held, in no particular order (a view: do not keep it)."""
+        return self._values[: self._n]
+
+    def __len__(self) -> int:
+        return self._n
+
+
 class LatencyWindow:
     """RTT, clock offset and one-way estimate from echoes over the last ``window`` echoes.
 
@@ -61,8 +83,8 @@ class LatencyWindow:
     """
 
     def __init__(self, window: int, loss: SequenceLoss | None = None) -> None:
-        self._rtt: deque[float] = deque(maxlen=window)  # ns
-        self._offset: deque[float] = deque(maxlen=window)
+        self._rtt = _Ring(window)  # ns
+        self._offset = _Ring(window)
         self._last_seq: int | None = None
         self.loss = loss if loss is not None else SequenceLoss(window)
 
@@ -80,16 +102,16 @@ class LatencyWindow:
 
     def summary(self) -> LeaderLatency:
         """p50 / p99 / max of the RTT, median one-way estimate and offset (ms), loss (%)."""
-        if not self._rtt:
+        if not len(self._rtt):
             return LeaderLatency(NAN, NAN, NAN, NAN, NAN, self.loss.loss_pct)
-        rtt = np.fromiter(self._rtt, dtype=float) * 1e-6
-        p50, p99 = np.percentile(rtt, [50, 99])
+        rtt = self._rtt.values()
+        p50, p99 = np.percentile(rtt, [50, 99]) * 1e-6
         return LeaderLatency(
             rtt_p50=float(p50),
             rtt_p99=float(p99),
-            rtt_max=float(rtt.max()),
+            rtt_max=float(rtt.max()) * 1e-6,
             one_way_p50=float(p50) / 2.0,
-            offset=float(np.median(np.fromiter(self._offset, dtype=float))) * 1e-6,
+            offset=float(np.median(self._offset.values())) * 1e-6,
             loss_pct=self.loss.loss_pct,
         )
 

@@ -23,9 +23,11 @@ import pinocchio as pin
 
 from common.config import LeaderConfig
 from common.latency import LatencyWindow
-from common.messages import SCALE_MAX, SCALE_MIN, Echo, FollowerMeasured, LeaderMeasured, ServoCr
+from common.messages import SCALE_MAX, SCALE_MIN, Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
 from common.vec import norm, rpy_matrix
 from leader.device import DeviceSample
+
+LATENCY_REFRESH_NS = 100_000_000  # leader/measured carries a latency summary at most this old
 
 
 class LeaderOutput(NamedTuple):
@@ -48,6 +50,7 @@ class LeaderCore:
         self.seq = 0
         self.transmitting = False
         self.latency = LatencyWindow(cfg.latency_window)
+        self._latency_published: tuple[int, LeaderLatency] | None = None  # (when, summary) for leader/measured
         self.follower: FollowerMeasured | None = None
         self.follower_rx_ns = 0
         self.refused: str | None = None  # why the follower does not take our samples
@@ -144,11 +147,20 @@ class LeaderCore:
             rot_device=tuple(rot.tolist()),
             buttons=(bool(d.engage), bool(d.clutch)) if d is not None else (False, False),
             haptic=tuple(self._haptic.tolist()),
-            latency=self.latency.summary(),
+            latency=self._latency_summary(t_ns),
             epoch=max(self.epoch, 0),
         )
 
     # ----------------------------------------------------------------- helpers
+    def _latency_summary(self, t_ns: int) -> LeaderLatency:
+        """The latency summary for ``leader/measured``, computed at most every
+        ``LATENCY_REFRESH_NS``: percentiles over the whole window 100 times a second would
+        cost the loop up to milliseconds with a large window (the status answers are fresh)."""
+        held = self._latency_published
+        if held is None or not 0 <= t_ns - held[0] < LATENCY_REFRESH_NS:
+            held = self._latency_published = (t_ns, self.latency.summary())
+        return held[1]
+
     def _zero_motion(self, p_anchor: np.ndarray, R_anchor: np.ndarray) -> None:
         """Nothing commanded yet in this epoch; the device is anchored at the given pose."""
         self._cp, self._cp_base, self._last_sent_p = np.zeros(3), np.zeros(3), np.zeros(3)

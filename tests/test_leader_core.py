@@ -121,6 +121,20 @@ def test_round_trip_and_offset_without_synchronised_clocks():
     assert s.offset == pytest.approx(5.0)
 
 
+def test_the_latency_window_forgets_echoes_older_than_its_size():
+    window = LatencyWindow(50)
+    for seq in range(1, 171):  # 100 slow round trips (9 ms), then 70 fast ones (1 ms)
+        rtt = 9 * MS if seq <= 100 else 1 * MS
+        window.add_echo(Echo(seq=seq, t_origin=seq * 10 * MS, t_rx=0, t_tx=0), seq * 10 * MS + rtt)
+    s = window.summary()
+    assert s.rtt_p50 == pytest.approx(1.0) and s.rtt_max == pytest.approx(1.0)
+    window = LatencyWindow(50)
+    for seq in range(1, 31):
+        window.add_echo(Echo(seq=seq, t_origin=0, t_rx=0, t_tx=0), seq * MS)
+    assert window.summary().rtt_max == pytest.approx(30.0)  # not full yet: all of them count
+    assert window.summary().rtt_p50 == pytest.approx(15.5)
+
+
 def test_sequence_loss_counts_gaps_and_forgives_late_samples():
     loss = SequenceLoss(100)
     for seq in (1, 2, 3, 6, 7):
@@ -138,3 +152,13 @@ def test_release_sample_lets_the_follower_hold_at_once():
     last = c.release_sample(2 * MS)
     assert last is not None and not last.engaged and last.cp[0] == pytest.approx(0.002)
     assert c.release_sample(3 * MS) is None
+
+
+def test_leader_measured_carries_a_latency_summary_at_most_100_ms_old():
+    c = core()
+    c.latency.add_echo(Echo(seq=1, t_origin=0, t_rx=0, t_tx=0), 2 * MS)
+    assert c.measured(10 * MS, 1).latency.rtt_p50 == pytest.approx(2.0)
+    c.latency.add_echo(Echo(seq=2, t_origin=0, t_rx=0, t_tx=0), 8 * MS)
+    assert c.measured(60 * MS, 2).latency.rtt_p50 == pytest.approx(2.0)  # 50 ms later: the held summary
+    assert c.measured(110 * MS, 3).latency.rtt_p50 == pytest.approx(5.0)  # 100 ms on: recomputed
+    assert c.latency.as_dict()["rtt_max_ms"] == pytest.approx(8.0)  # status: always fresh
