@@ -73,8 +73,9 @@ class PhaseLock:
     chance phase of the two loops (anywhere in [0, period)), and a phase near a cycle start
     makes samples fall alternately before and after it (cycles with no new sample, then two).
     ``correction`` is the shift of the next deadline that moves the phase a ``gain``
-    fraction of the way to the target; ``PeriodicLoop.shift_next`` bounds it, so the loop's
-    period changes by at most that bound per cycle and its average rate by nothing.
+    fraction of the way to the target; ``PeriodicLoop.shift_next`` bounds it, so no period
+    differs from the nominal one by more than that bound (2 %). Locked, the loop runs at the
+    stream's rate: the same as its own, or a few ppm off for a leader on another PC's clock.
     """
 
     def __init__(self, period_s: float, lead_s: float, gain: float = 0.5) -> None:

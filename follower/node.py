@@ -4,8 +4,9 @@ One ``common.clock.PeriodicLoop`` at ``rate_hz``: sync and read the backend, tak
 requests and the newest leader samples, step the core, send the command, publish
 ``measured``; deadline misses are counted by the loop. While a leader is engaged, the loop
 is phase-locked to its samples (``common.clock.PhaseLock``, ``control.phase_lock_lead_ms``):
-they arrive that long before a cycle starts, so each cycle takes a sample of a known, short
-age, and the Zenoh callback does not wait for the cycle's computation. Stopping (``stop`` event,
+they arrive that long before a cycle starts, so each cycle takes a sample of a known age,
+and, with the lead shorter than the period minus a cycle's computation, the Zenoh callback
+does not wait for that computation. Stopping (``stop`` event,
 SIGINT/SIGTERM in the CLI) commands zero velocity and puts the core in hold before the link
 is closed.
 """
