@@ -50,7 +50,12 @@ class FaultRelay:
             return
         self.connections += 1
         self._writers |= {writer, up_writer}
-        await asyncio.gather(self._pipe(reader, up_writer), self._pipe(up_reader, writer), return_exceptions=True)
+        try:
+            await asyncio.gather(self._pipe(reader, up_writer), self._pipe(up_reader, writer), return_exceptions=True)
+        except asyncio.CancelledError:
+            # close() cancels every task. Python 3.11's stream server asks a cancelled
+            # connection task for its exception and logs a traceback, so end it quietly.
+            return
 
     async def _pipe(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
