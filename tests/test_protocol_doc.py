@@ -71,6 +71,9 @@ def test_a_raw_client_drives_the_follower_from_the_doc_alone(follower):
             "sher/sher21/servo_cr", express=True, priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP,
         )  # fmt: skip
+        # an epoch first seen more than 50 ms after it began is ignored (protocol.md): begin it
+        # once the follower's subscription has reached this publisher, not before
+        wait_until(lambda: pub.matching_status.matching, 10, "the follower's servo_cr subscription")
         t0, epoch = time.monotonic_ns(), int(time.time() * 1000)
         for k in range(1200):  # 0.6 s ramp to 1 mm, then hold the value
             x = min(k / 600, 1.0) * 1e-3
