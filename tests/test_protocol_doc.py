@@ -74,18 +74,25 @@ def test_a_raw_client_drives_the_follower_from_the_doc_alone(follower):
         # an epoch first seen more than 50 ms after it began is ignored (protocol.md): begin it
         # once the follower's subscription has reached this publisher, not before
         wait_until(lambda: pub.matching_status.matching, 10, "the follower's servo_cr subscription")
-        t0, epoch = time.monotonic_ns(), int(time.time() * 1000)
-        for k in range(1200):  # 0.6 s ramp to 1 mm, then hold the value
-            x = min(k / 600, 1.0) * 1e-3
-            pub.put(msgpack.packb({n: value_for(n, spec, k, t0, epoch, x) for n, spec in servo_fields.items()}))
-            time.sleep(0.0005)
 
-        # keep the stream alive (same cumulative value) until the tip has arrived
-        def arrived():
-            nonlocal k
+        # As the doc asks of a client: 1 mm along x as a 0.3 s ramp of the cumulative value,
+        # then that value held; if the follower holds (its watchdog saw no sample for 50 ms:
+        # this process stalled), begin a new epoch from where the tip is and ramp the rest.
+        goal, k, engages, epoch = start[0] + 1e-3, 0, [], int(time.time() * 1000)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            if not engages or (got[-1]["state"] == "hold" and now - engages[-1][0] > 0.2):
+                assert len(engages) < 3, f"the follower held {len(engages)} times: {got[-1]}"
+                epoch += 1
+                engages.append((now, time.monotonic_ns(), got[-1]["tip"][0]))
+            t_engage, t0, x_engage = engages[-1]
+            x = min((now - t_engage) / 0.3, 1.0) * (goal - x_engage)
             k += 1
-            pub.put(msgpack.packb({n: value_for(n, spec, k, t0, epoch, 1e-3) for n, spec in servo_fields.items()}))
-            return got[-1]["state"] == "following" and abs(got[-1]["tip"][0] - start[0] - 1e-3) < 2e-5
-
-        wait_until(arrived, 10, "the tip to move 1 mm along x")
+            pub.put(msgpack.packb({n: value_for(n, spec, k, t0, epoch, x) for n, spec in servo_fields.items()}))
+            if got[-1]["state"] == "following" and abs(got[-1]["tip"][0] - goal) < 2e-5:
+                break
+            time.sleep(0.0005)
+        else:
+            raise AssertionError(f"the tip did not reach +1 mm along x in 15 s: {got[-1]}")
     assert got[-1]["leader"] == "raw-client"
