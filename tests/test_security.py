@@ -96,6 +96,8 @@ def test_only_the_leader_certificate_moves_the_robot(certs, tmp_path):
             # control: the very same samples sent with the leader's certificate are taken
             with session_with(certs / "leader.json5", endpoint) as trusted:
                 tpub = trusted.declare_publisher("sher/sher21/servo_cr")
+                # the epoch begins at the first sample: only once the route to the follower exists
+                wait_until(lambda: tpub.matching_status.matching, 10, "the follower's subscription over mTLS")
                 samples = intruder_samples(5000, count=2000)
 
                 def taken() -> bool:
