@@ -232,10 +232,13 @@ class FollowerNode:
         self._fresh.append(fresh)
         if not fresh:
             return
-        self._fresh_key = key
+        previous, self._fresh_key = self._fresh_key, key
         arrival = newest[1] * 1e-9
         self._sample_age_us.append(1e6 * (now - arrival))
-        if self.phase_lock is not None:
+        # lock only to a stream at this loop's rate: the next sample after the previous cycle's
+        # (a leader sending faster would otherwise drag every period to the bound)
+        in_step = previous is not None and previous[:2] == key[:2] and key[2] == previous[2] + 1
+        if self.phase_lock is not None and in_step:
             self.loop.shift_next(self.phase_lock.correction(now, arrival))
 
     def _link_loss(self, leader: str):

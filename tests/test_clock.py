@@ -126,7 +126,9 @@ class _Link:
         self.measured += 1
 
 
-def _drive_node(release_at: float, cycles: int = 400, phase_s: float = 0.63e-3, delay_s: float = 0.15e-3):
+def _drive_node(
+    release_at: float, cycles: int = 400, phase_s: float = 0.63e-3, delay_s: float = 0.15e-3, every=P, jitter_s=0.0
+):
     """A follower node on the simulated robot, cycled at the deadlines its own loop computes, with
     a leader at the same rate whose samples arrive ``delay_s`` after they leave."""
     config = load_config(["control.phase_lock_lead_ms=0.4"])
@@ -136,12 +138,15 @@ def _drive_node(release_at: float, cycles: int = 400, phase_s: float = 0.63e-3, 
     link = _Link()
     node.attach(link)
     leader = ScriptedLeader(lambda tau: np.zeros(3), engage_at=t0, release_at=release_at)
+    rng = np.random.default_rng(5)
     t, send, starts = t0, t0 + phase_s, []
+    arrival = send + delay_s + rng.uniform(0, jitter_s)
     for _ in range(cycles):
-        while send + delay_s <= t:
+        while arrival <= t:
             sample = leader.sample(send)
-            link.held = ((sample, None), int(round((send + delay_s) * 1e9)))
-            send += P
+            link.held = ((sample, None), int(round(arrival * 1e9)))
+            send += every
+            arrival = max(arrival, send + delay_s + rng.uniform(0, jitter_s))  # in order, like one TCP link
         starts.append(t)
         node.cycle(t)
         t = node.loop.next_deadline(t)
@@ -155,6 +160,20 @@ def test_the_follower_node_locks_its_cycles_to_the_engaged_leader():
     assert loop["phase_lock_lead_us"] == pytest.approx(400.0)
     assert abs(loop["leader_sample_age_us_p50"] - 400.0) < 20.0
     assert loop["fresh_sample_pct"] > 90.0
+
+
+def test_the_follower_node_locks_out_of_a_phase_where_samples_straddle_its_cycle_starts():
+    # arrivals 0.85 ms + 0.15 ms (+ up to 0.1 ms jitter) after the sends: right at the cycle starts
+    node, _ = _drive_node(release_at=math.inf, phase_s=0.85e-3, jitter_s=0.1e-3, cycles=600)
+    ages = list(node._sample_age_us)[-200:]
+    assert abs(np.median(ages) - 400.0) < 60.0
+    assert sum(node._fresh) / len(node._fresh) > 0.9
+
+
+def test_the_follower_node_does_not_lock_to_a_leader_sending_faster_than_it_runs():
+    node, starts = _drive_node(release_at=math.inf, every=P / 2)
+    assert node.core.leader == "scripted"
+    assert np.allclose(np.diff(starts), P, rtol=0, atol=1e-12)
 
 
 def test_the_follower_node_does_not_lock_to_a_leader_that_is_not_engaged():
