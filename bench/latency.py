@@ -52,8 +52,7 @@ def ours(seconds: float, realtime: bool = True, loaded_baseline: tuple[int, int]
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys("sher21")
     with Children() as kids:
-        sets = [a for o in overrides for a in ("--set", o)]
-        start_nodes(kids, endpoint, realtime, "--set", "leader.latency_window=100000", follower_extra=sets)
+        start_nodes(kids, endpoint, realtime, "--set", "leader.latency_window=100000", follower_overrides=overrides)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:

@@ -41,7 +41,7 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=()) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
     with Children() as kids:
-        start_nodes(kids, endpoint, realtime, follower_extra=[a for o in overrides for a in ("--set", o)])
+        start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:

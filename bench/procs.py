@@ -29,12 +29,13 @@ def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
     return c
 
 
-def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str, follower_extra=()) -> None:
-    """Follower (adaptive teleoperation, listening on ``endpoint``) and a simulated leader."""
+def start_nodes(kids: Children, endpoint: str, realtime: bool, *leader_extra: str, follower_overrides=()) -> None:
+    """Follower (adaptive teleoperation, listening on ``endpoint``, with ``--set`` for each of
+    ``follower_overrides``) and a simulated leader."""
     rt = () if realtime else ("--no-realtime",)
+    sets = [arg for override in follower_overrides for arg in ("--set", override)]
     kids.start(
-        "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt,
-        *follower_extra,
+        "follower", "follower", "--listen", endpoint, "--no-multicast", "--mode", "adaptive-teleoperation", *rt, *sets,
     )  # fmt: skip
     kids.start(
         "leader", "leader", "--device", "sim", "--leader-id", "bench", "--listen", "tcp/127.0.0.1:0",
