@@ -126,6 +126,14 @@ def measured_sample(
     )
 
 
+def _p50_p99(window: deque[float]) -> tuple[float, float]:
+    """Median and 99th percentile of a status window (NaN while it is empty)."""
+    if not window:
+        return math.nan, math.nan
+    p50, p99 = np.percentile(np.fromiter(window, dtype=float), [50, 99])
+    return float(p50), float(p99)
+
+
 class FollowerNode:
     def __init__(self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21") -> None:
         self.core = core
@@ -278,8 +286,8 @@ class FollowerNode:
     def status(self) -> dict:
         core = self.core
         out = self.last_output
-        cycle = np.fromiter(self._cycle_us, dtype=float) if self._cycle_us else np.array([math.nan])
-        age = np.fromiter(self._sample_age_us, dtype=float) if self._sample_age_us else np.array([math.nan])
+        cycle_p50, cycle_p99 = _p50_p99(self._cycle_us)
+        age_p50, age_p99 = _p50_p99(self._sample_age_us)
         fresh = 100.0 * sum(self._fresh) / len(self._fresh) if self._fresh else math.nan
         return {
             "role": "follower",
@@ -298,11 +306,11 @@ class FollowerNode:
                 "rate_hz": self.rate_hz,
                 "cycles": self.cycles,
                 "deadline_misses": self.misses,
-                "cycle_us_p50": float(np.percentile(cycle, 50)),
-                "cycle_us_p99": float(np.percentile(cycle, 99)),
+                "cycle_us_p50": cycle_p50,
+                "cycle_us_p99": cycle_p99,
                 "phase_lock_lead_us": None if self.phase_lock is None else 1e6 * self.phase_lock.lead,
-                "leader_sample_age_us_p50": float(np.percentile(age, 50)),
-                "leader_sample_age_us_p99": float(np.percentile(age, 99)),
+                "leader_sample_age_us_p50": age_p50,
+                "leader_sample_age_us_p99": age_p99,
                 "fresh_sample_pct": fresh,
             },
             "last_mode_request": self.last_mode_request,
