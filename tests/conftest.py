@@ -31,3 +31,19 @@ def config():
     from common.config import load_config
 
     return load_config()
+
+
+@pytest.fixture(autouse=True)
+def _network_tests_are_marked(request, monkeypatch):
+    """A test that opens a Zenoh session must be marked ``network``, so that the fast loop
+    (``-m "not slow and not network"``) really stays off the network."""
+    if request.node.get_closest_marker("network") is not None:
+        return
+    import zenoh
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError(
+            f"{request.node.nodeid} opens a Zenoh session but is not marked network: add @pytest.mark.network"
+        )
+
+    monkeypatch.setattr(zenoh, "open", refuse)

@@ -121,6 +121,7 @@ def test_split_trials_by_trial_and_mode():
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_analyze_command_writes_the_tables(recordings, tmp_path):
     paths, _, _ = recordings
     out = tmp_path / "out"

@@ -13,6 +13,8 @@ import zenoh
 
 from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh_config
 
+pytestmark = pytest.mark.network
+
 GARBAGE = [
     b"",
     b"\xc1\xc1",

@@ -103,6 +103,7 @@ values = st.recursive(
 )
 
 
+@pytest.mark.slow
 @given(st.dictionaries(st.sampled_from(sorted(msgpack.unpackb(encode_servo(SERVO)))), values, max_size=14))
 def test_arbitrary_maps_with_the_right_keys_raise_only_invalid_input(fields):
     payload = msgpack.packb({**msgpack.unpackb(encode_servo(SERVO)), **fields})

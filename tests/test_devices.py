@@ -54,6 +54,7 @@ def test_omni_without_the_sdk_says_what_is_missing():
     assert result.returncode == 2 and "OpenHaptics SDK" in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 def test_the_simulated_surgeon_brings_the_tip_onto_the_vessel_and_follows_it():
     rig = TeleopRig(load_config(), Mode.ADAPTIVE_TELEOPERATION)
     for _ in range(int(12.0 / rig.follower.dt)):
@@ -83,6 +84,8 @@ def test_tremor_has_the_configured_rms_in_its_band():
     assert spectrum[(freqs >= 7.9) & (freqs <= 12.1)].sum() > 0.99 * spectrum.sum()
 
 
+@pytest.mark.network
+@pytest.mark.slow
 def test_demo_runs_two_processes_and_prints_a_summary(tmp_path):
     rrd = tmp_path / "demo.rrd"
     result = subprocess.run(

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
+
 from bench import faults
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
 def test_every_fault_halts_within_the_watchdog_holds_still_and_resumes_without_a_jump():

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
+
 from bench import fuzz
+
+pytestmark = pytest.mark.slow
 
 
 def test_no_payload_on_any_key_crashes_the_decoders_or_breaks_a_limit(capsys):

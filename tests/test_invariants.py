@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from common.config import load_config
 from common.messages import MAX_CUMULATIVE_M, ServoCr
@@ -52,6 +53,7 @@ class Adversary:
                        (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tuple(self.cp), tuple(cr))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_limits_hold_on_every_cycle_whatever_valid_commands_arrive():
     rng = np.random.default_rng(2024)
     checked = 0

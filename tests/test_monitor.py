@@ -46,6 +46,7 @@ def procs(tmp_path):
     p.cleanup()
 
 
+@pytest.mark.network
 def test_rrd_holds_the_published_values(procs, tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

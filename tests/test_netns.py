@@ -13,6 +13,8 @@ import pytest
 
 from tests.processes import ROOT, Procs, wait_until
 
+pytestmark = pytest.mark.network
+
 ID = os.getpid() % 200 + 20
 NS_F, NS_L = f"sherf{os.getpid()}", f"sherl{os.getpid()}"
 ADDR_F, ADDR_L = f"10.231.{ID}.1", f"10.231.{ID}.2"

@@ -14,6 +14,8 @@ import zenoh
 
 from tests.processes import ROOT, Procs, Watcher, free_port, status, wait_until, zenoh_config
 
+pytestmark = pytest.mark.network
+
 LINE = ["--set", "sim.operator.task=line", "--set", "sim.operator.tremor_rms_m=0"]
 
 

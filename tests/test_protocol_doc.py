@@ -13,6 +13,8 @@ import zenoh
 
 from tests.processes import ROOT, Procs, free_port, wait_until, zenoh_config
 
+pytestmark = pytest.mark.network
+
 DOC = (ROOT / "docs" / "protocol.md").read_text()
 
 

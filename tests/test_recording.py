@@ -94,6 +94,7 @@ def start_recorder(procs, tmp_path, *extra):
     return p, session, pubs, out
 
 
+@pytest.mark.network
 def test_record_process_round_trip_and_gaps(procs, tmp_path):
     p, session, pubs, out = start_recorder(procs, tmp_path, "--trial", "3")
     try:
@@ -125,6 +126,7 @@ def test_record_process_round_trip_and_gaps(procs, tmp_path):
     assert (rtt[~np.isnan(rtt)] == LEADER.latency.rtt_p50 / 1e3).all() and np.isnan(rtt).sum() < 10
 
 
+@pytest.mark.network
 def test_record_survives_sigkill(procs, tmp_path):
     p, session, pubs, out = start_recorder(procs, tmp_path)
     try:

@@ -31,6 +31,7 @@ def push(mode: Mode, stiffness: float):
     return r, a, np.linalg.norm(a["fs_body"], axis=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stiffness", [100.0, 200.0, 400.0])
 @pytest.mark.parametrize("kind", ["cooperative", "teleoperation"])
 def test_adaptive_control_keeps_the_sclera_force_safe(kind, stiffness):

@@ -15,6 +15,8 @@ import zenoh
 from sher_teleop.certs import make_certs
 from tests.processes import Procs, Watcher, free_port, status, wait_until
 
+pytestmark = pytest.mark.network
+
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory):

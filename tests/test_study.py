@@ -20,6 +20,8 @@ from study.modes import DEFAULT_SEED, PAPER_MODES
 from study.runner import TrialSpec, run_study, run_trial, surgeon_params, trial_seed
 from tests.processes import ROOT
 
+pytestmark = pytest.mark.slow
+
 SHORT = ("study.vessels=1",)  # one vessel per trial keeps the suite short
 
 
