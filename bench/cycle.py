@@ -22,13 +22,12 @@ from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
 from follower.qp import CLOSED_FORM, build_problem, new_clarabel_solver
-from sher_teleop.simulate import _triangle
-from sim.scripted import ScriptedLeader
+from sim.scripted import ScriptedLeader, triangle_sweep
 from study.rigs import InProcessRig
 
 
 def main(config: Config, cycles: int) -> dict:
-    result = measure(config, cycles, lambda t: _triangle(t))
+    result = measure(config, cycles, triangle_sweep)
     limited = measure(config, cycles, lambda t: 0.01 * t, verbose=False)  # 10 mm/s asked: the 5 mm/s tip limit binds
     result["limited_ours_p50_us"] = limited["ours_p50_us"]
     result["limited_baseline_p50_us"] = limited["baseline_p50_us"]

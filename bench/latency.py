@@ -24,12 +24,11 @@ import numpy as np
 
 from bench.pingpong import ping
 from bench.procs import Children, free_port, start_nodes
-from bridge.session import build_config, open_session
+from bridge.session import build_config, open_session, query_status
 from common.clock import REALTIME_PRIORITY
 from common.codec import encode_measured, encode_servo
 from common.keys import Keys
 from common.messages import Echo, FollowerMeasured, ServoCr
-from sher_teleop.tools import query_status
 
 
 def payload_sizes() -> tuple[int, int]:

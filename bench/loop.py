@@ -17,10 +17,9 @@ import sys
 import time
 
 from bench.procs import Children, free_port, start_nodes
-from bridge.session import build_config, open_session
+from bridge.session import build_config, open_session, query_status
 from common.clock import PeriodicLoop
 from common.keys import Keys
-from sher_teleop.tools import query_status
 
 
 def bare_loop(seconds: float, rate_hz: float = 1000.0) -> tuple[int, int]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -12,12 +11,7 @@ from pathlib import Path
 
 import zenoh
 
-
-def free_port() -> int:
-    """A TCP port free on loopback now (bound and released)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from bridge.session import free_port  # noqa: F401  (the benches' and tests' loopback ports)
 
 
 def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:

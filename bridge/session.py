@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 from collections.abc import Iterable
 from pathlib import Path
 
 import zenoh
 
 from common.errors import SherTeleopError
+from common.keys import Keys
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "zenoh.json5"
 CONTROL_QOS = {
@@ -86,3 +88,27 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
             f"could not open the Zenoh session ({exc}); check that the listen endpoints are free "
             "and the certificates of a TLS configuration exist."
         ) from exc
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (bound and released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
+    """{"follower": {...} or None, "leaders": [...]} from the status queryables."""
+    found: dict = {"follower": None, "leaders": []}
+    for reply in session.get(keys.status_all, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            doc = json.loads(reply.ok.payload.to_string())
+        except ValueError:
+            continue
+        if doc.get("role") == "follower":
+            found["follower"] = doc
+        elif doc.get("role") == "leader":
+            found["leaders"].append(doc)
+    return found

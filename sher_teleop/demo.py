@@ -21,15 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.procs import free_port
 from bridge.monitor import attach
-from bridge.session import build_config, open_session
+from bridge.session import build_config, free_port, open_session, query_status
 from common.config import load_config
 from common.errors import SherTeleopError
 from common.keys import Keys
 from common.messages import FollowerMeasured
 from sher_teleop.monitor import make_logger, open_recording
-from sher_teleop.tools import query_status
 from study.metrics import SAFETY_N
 
 

@@ -15,20 +15,11 @@ import numpy as np
 
 from common.config import Config
 from common.modes import Mode
-from sim.scripted import ScriptedLeader
+from sim.scripted import ScriptedLeader, triangle_sweep
 from study.rigs import InProcessRig
 
-SWEEP_SPEED_M_S = 0.002  # teleoperation sweep speed of the tip
-SWEEP_AMPLITUDE_M = 0.003
 PUSH_N = 1.0  # cooperative hand force
 PUSH_PERIOD_S = 4.0
-
-
-def _triangle(t: float) -> float:
-    """0 -> +A -> 0 -> -A -> 0 ... at the sweep speed."""
-    period = 4.0 * SWEEP_AMPLITUDE_M / SWEEP_SPEED_M_S
-    phase = (t % period) / period
-    return SWEEP_AMPLITUDE_M * (4 * phase if phase < 0.25 else 2 - 4 * phase if phase < 0.75 else 4 * phase - 4)
 
 
 def _hand(t: float, world) -> np.ndarray:
@@ -39,7 +30,7 @@ def _hand(t: float, world) -> np.ndarray:
 def run(config: Config, mode: Mode, duration_s: float, progress: bool = True) -> dict:
     """Run the scenario for ``duration_s`` simulated seconds and return the summary."""
     rig = InProcessRig(config, mode, hand=None if mode.is_teleoperation else _hand)
-    leader = ScriptedLeader(lambda t: np.array([_triangle(t), 0.0, 0.0]), engage_at=0.01)
+    leader = ScriptedLeader(lambda t: np.array([triangle_sweep(t), 0.0, 0.0]), engage_at=0.01)
     n = int(round(duration_s / rig.dt))
     step = max(n // 20, 1)
     for k in range(n):

@@ -9,6 +9,7 @@ import time
 
 import zenoh
 
+from bridge.session import query_status
 from common.codec import decode_leader_measured, encode_mode, encode_scale
 from common.errors import InvalidInput, SherTeleopError
 from common.keys import Keys
@@ -21,23 +22,6 @@ log = logging.getLogger("sher")
 
 class CommandFailed(SherTeleopError):
     """The nodes did not do what was asked (exit status 1)."""
-
-
-def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
-    """{"follower": {...} or None, "leaders": [...]} from the status queryables."""
-    found: dict = {"follower": None, "leaders": []}
-    for reply in session.get(keys.status_all, timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        try:
-            doc = json.loads(reply.ok.payload.to_string())
-        except ValueError:
-            continue
-        if doc.get("role") == "follower":
-            found["follower"] = doc
-        elif doc.get("role") == "leader":
-            found["leaders"].append(doc)
-    return found
 
 
 def run_scale(args) -> int:

@@ -73,3 +73,14 @@ def constant_push(wrench_body: np.ndarray, start: float = 0.0, stop: float = np.
         return wrench if start <= t < stop else np.zeros(6)
 
     return hand
+
+
+SWEEP_AMPLITUDE_M = 0.003  # the scripted operator's lateral sweep: +-3 mm ...
+SWEEP_SPEED_M_S = 0.002  # ... at 2 mm/s of the tip
+
+
+def triangle_sweep(t: float, amplitude_m: float = SWEEP_AMPLITUDE_M, speed_m_s: float = SWEEP_SPEED_M_S) -> float:
+    """0 -> +A -> 0 -> -A -> 0 ... (m) at ``speed_m_s``: the scripted operator's lateral sweep."""
+    period = 4.0 * amplitude_m / speed_m_s
+    phase = (t % period) / period
+    return amplitude_m * (4 * phase if phase < 0.25 else 2 - 4 * phase if phase < 0.75 else 4 * phase - 4)

@@ -5,6 +5,7 @@ No sleeps as synchronisation: every wait polls for a condition with a deadline.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import signal
@@ -21,6 +22,24 @@ from bench.procs import bare_zenoh_config as zenoh_config  # noqa: F401  (raw se
 from bench.procs import free_port  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
+_STARTED: list[subprocess.Popen] = []  # every node a test started: none may outlive the test run
+
+
+def _kill(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait(5)
+
+
+@atexit.register
+def _kill_leftovers() -> None:
+    """Backstop for a fixture whose setup failed after starting nodes (its teardown never runs):
+    a leftover node would keep running at real-time priority and starve every later test."""
+    for p in _STARTED:
+        _kill(p)
 
 
 def wait_until(predicate, timeout_s: float, what: str, interval_s: float = 0.02):
@@ -52,6 +71,7 @@ class Procs:
             start_new_session=True,
         )
         self.procs.append((p, log))
+        _STARTED.append(p)
         return p
 
     def log(self, p: subprocess.Popen) -> str:
@@ -64,12 +84,7 @@ class Procs:
 
     def cleanup(self) -> None:
         for p, _ in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(5)
+            _kill(p)
 
 
 class Watcher:

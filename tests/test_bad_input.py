@@ -42,9 +42,11 @@ def nodes(tmp_path):
         "--no-multicast", "--set", "sim.operator.task=line", "--set", "sim.operator.line_speed_m_s=0.002",
         name="leader",
     )  # fmt: skip
-    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
-        yield procs, f, leader, session
-    procs.cleanup()
+    try:
+        with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+            yield procs, f, leader, session
+    finally:
+        procs.cleanup()
 
 
 def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
