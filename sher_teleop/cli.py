@@ -283,6 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("study-results"), metavar="DIR", help="output (default: "
                    "%(default)s)")  # fmt: skip
     p.add_argument("--jobs", type=int, default=None, metavar="J", help="worker processes (default: every core)")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", default=None,
+        help="run the trials on a Dask distributed cluster, e.g. tcp://10.0.0.5:8786 (workers need the same "
+        "sher-teleop installed; results are those of a local run, bit for bit)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _common(p)
 
@@ -450,8 +455,13 @@ def _option_overrides(args: argparse.Namespace) -> list[str]:
 def _cmd_study(args: argparse.Namespace, config: Config) -> int:
     from study.runner import format_summary, run_study
 
-    print(f"study: seed {args.seed}, {args.trials} trials x {len(args.modes)} modes -> {args.out}", file=sys.stderr)
-    summary = run_study(args.trials, args.modes, args.seed, args.overrides, args.out, args.jobs, progress=True)
+    where = f" on the cluster at {args.scheduler}" if args.scheduler else ""
+    print(
+        f"study: seed {args.seed}, {args.trials} trials x {len(args.modes)} modes{where} -> {args.out}", file=sys.stderr
+    )
+    summary = run_study(
+        args.trials, args.modes, args.seed, args.overrides, args.out, args.jobs, progress=True, scheduler=args.scheduler
+    )
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "results"}, indent=2))
     else:

@@ -27,7 +27,9 @@ import itertools
 import math
 import os
 import sys
+import tempfile
 import time
+import zlib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -40,6 +42,7 @@ from common.errors import SherTeleopError
 from common.modes import Mode
 from common.phantom import VESSEL_COLORS, eye_and_vessels
 from common.threads import single_threaded_math
+from study.cluster import connect
 from study.metrics import METRICS, trial_metrics
 from study.modes import HAPTIC, RECORDINGS, STUDY_MODES, recording_path
 
@@ -110,6 +113,16 @@ def run_trial(spec: TrialSpec) -> dict:
     metrics = trial_metrics(load(path), eye, vessels)
     return {"mode": spec.mode, "trial": spec.trial, "seed": spec.seed, **metrics, "completed": int(done),
             "simulated_s": t}  # fmt: skip
+
+
+def run_trial_shipped(spec: TrialSpec) -> tuple[dict, bytes]:
+    """``run_trial`` on a cluster worker, which need not share the client's disk: the recording
+    is written to a temporary directory and comes back zlib-compressed with the trial's row."""
+    single_threaded_math()
+    with tempfile.TemporaryDirectory(prefix="sher-trial-") as tmp:
+        result = run_trial(dataclasses.replace(spec, recordings=tmp))
+        data = recording_path(tmp, spec.mode, spec.trial).read_bytes()
+    return result, zlib.compress(data, 1)
 
 
 def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
@@ -194,9 +207,13 @@ class Progress:
 
 def run_study(
     trials: int, modes: Sequence[str], seed: int, overrides: Sequence[str], out: Path, jobs: int | None,
-    progress: bool = True,
+    progress: bool = True, scheduler: str | None = None,
 ) -> dict:  # fmt: skip
-    """Run every trial (on ``jobs`` processes), then write trials.csv, the tables and the figures."""
+    """Run every trial, then write trials.csv, the tables and the figures.
+
+    The trials run on ``jobs`` local processes, or, given the address of a Dask distributed
+    scheduler (``tcp://host:8786``), on that cluster's workers (``study.cluster``); each trial is
+    a pure function of its spec, so both give the same results, bit for bit."""
     from study.figures import write_figures
     from study.tables import write_csv, write_tables
 
@@ -207,9 +224,10 @@ def run_study(
         raise SherTeleopError("--trials must be at least 1.")
     load_config(overrides)  # a bad --set fails here, before any work starts
     single_threaded_math()  # (and in every worker): BLAS threads only spin against the other jobs
+    cluster = connect(scheduler) if scheduler else None  # an unreachable or mismatched cluster fails here
     out.mkdir(parents=True, exist_ok=True)
     specs = plan(trials, modes, seed, overrides, out)
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
+    jobs = cluster.workers if cluster else max(1, min(jobs or os.cpu_count() or 1, len(specs)))
     bar = Progress(len(specs)) if progress else None
     t0 = time.monotonic()
     results: list[dict] = []
@@ -224,8 +242,16 @@ def run_study(
         if bar:
             bar.update(result)
 
+    def shipped(spec: TrialSpec, result: dict, blob: bytes) -> None:
+        recording_path(spec.recordings, spec.mode, spec.trial).write_bytes(zlib.decompress(blob))
+        finished(result)
+
     try:
-        if jobs == 1:
+        if cluster:
+            with cluster:
+                for spec, (result, blob) in cluster.map_as_completed(run_trial_shipped, specs):
+                    shipped(spec, result, blob)
+        elif jobs == 1:
             for spec in specs:
                 finished(run_trial(spec))
         else:
@@ -248,6 +274,7 @@ def run_study(
         "modes": list(modes),
         "seed": seed,
         "jobs": jobs,
+        "scheduler": scheduler,
         "incomplete": sum(1 for r in results if not r["completed"]),
         "simulated_s": simulated,
         "wall_s": wall,
@@ -263,7 +290,8 @@ def format_summary(s: dict) -> str:
     from study.tables import table1, table1_markdown
 
     lines = [
-        f"study: {s['trials']} trials ({', '.join(s['modes'])}), seed {s['seed']}, {s['jobs']} jobs",
+        f"study: {s['trials']} trials ({', '.join(s['modes'])}), seed {s['seed']}, {s['jobs']} "
+        + (f"workers of {s['scheduler']}" if s.get("scheduler") else "jobs"),
         f"simulated {s['simulated_s']:.0f} s in {s['wall_s']:.0f} s wall: {s['speedup']:.1f} simulated s per wall s",
     ]
     if s["incomplete"]:

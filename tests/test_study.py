@@ -170,3 +170,39 @@ def test_bench_study_reports_a_speedup(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads(r.stdout.strip().splitlines()[-1])
     assert result["trials"] == 4 and result["speedup"] > 0 and math.isfinite(result["speedup"])
+
+
+def test_a_dask_cluster_gives_the_local_results_bit_for_bit(tmp_path):
+    from distributed import LocalCluster
+
+    modes, overrides = ["teleoperation", "adaptive-cooperative"], (*SHORT, "study.timeout_s=3")
+    local = run_study(2, modes, 11, overrides, tmp_path / "local", jobs=1, progress=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        remote = run_study(2, modes, 11, overrides, tmp_path / "dask", jobs=None, progress=False,
+                           scheduler=cluster.scheduler_address)  # fmt: skip
+    assert remote["jobs"] == 2 and remote["scheduler"] == cluster.scheduler_address
+    assert remote["results"] == local["results"]
+    assert (tmp_path / "dask" / "trials.csv").read_bytes() == (tmp_path / "local" / "trials.csv").read_bytes()
+    names = sorted(p.name for p in (tmp_path / "local" / "recordings").glob("*.csv"))
+    assert len(names) == 4
+    for name in names:
+        local_bytes = (tmp_path / "local" / "recordings" / name).read_bytes()
+        assert (tmp_path / "dask" / "recordings" / name).read_bytes() == local_bytes
+
+
+def test_a_cluster_without_workers_or_with_other_code_is_refused(tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    from common.errors import SherTeleopError
+    from study import cluster as study_cluster
+
+    with pytest.raises(SherTeleopError, match="could not reach the Dask scheduler"):
+        study_cluster.connect("tcp://127.0.0.1:1", timeout_s=1)
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as empty:
+        with pytest.raises(SherTeleopError, match="has no worker"):
+            study_cluster.connect(empty.scheduler_address, timeout_s=1)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        # this process (only) sees another library version than the worker
+        monkeypatch.setattr(study_cluster, "LIBRARIES", (*study_cluster.LIBRARIES, "a-library-the-worker-lacks"))
+        with pytest.raises(SherTeleopError, match="other sher-teleop code"):
+            study_cluster.connect(cluster.scheduler_address)
