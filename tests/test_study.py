@@ -172,6 +172,7 @@ def test_bench_study_reports_a_speedup(tmp_path):
     assert result["trials"] == 4 and result["speedup"] > 0 and math.isfinite(result["speedup"])
 
 
+@pytest.mark.network  # a Dask LocalCluster: worker processes on loopback ports
 def test_a_dask_cluster_gives_the_local_results_bit_for_bit(tmp_path):
     from distributed import LocalCluster
 
@@ -190,6 +191,7 @@ def test_a_dask_cluster_gives_the_local_results_bit_for_bit(tmp_path):
         assert (tmp_path / "dask" / "recordings" / name).read_bytes() == local_bytes
 
 
+@pytest.mark.network  # a Dask LocalCluster: worker processes on loopback ports
 def test_a_cluster_without_workers_or_with_other_code_is_refused(tmp_path, monkeypatch):
     from distributed import LocalCluster
 
