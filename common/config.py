@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
+from common.hardware_config import HardwareConfig
 
 DEFAULTS_PATH = Path(__file__).resolve().parent / "defaults.toml"
 
@@ -309,6 +310,7 @@ class Config:
     qp: QpConfig
     sim: SimConfig
     study: StudyConfig
+    hardware: HardwareConfig
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -50,6 +50,7 @@ class CycleInput:
     handle: WrenchReading
     servo: tuple[tuple[ServoCr, float], ...] = ()
     pedal: bool = False  # operator-present pedal of the cooperative modes
+    backend_fault: str | None = None  # a device's own fault (drive, limit switch, lost stream): faults the core
 
 
 class CycleOutput(NamedTuple):
@@ -144,6 +145,8 @@ class FollowerCore:
         tele = mode.is_teleoperation
         t = inp.t
 
+        if inp.backend_fault is not None:
+            self._fault(inp.backend_fault, events)
         joints, fbg, handle, bad = self._checked_readings(inp, events)
         if bad:
             self._bad_cycles += 1

@@ -197,6 +197,7 @@ class FollowerNode:
             handle=backend.read_wrench(),
             servo=servo,
             pedal=backend.pedal(),
+            backend_fault=backend.fault() if hasattr(backend, "fault") else None,
         )
         out = core.step(inp)
         backend.command_joint_velocity(out.q_dot)

@@ -147,8 +147,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--watchdog-ms", type=_positive, default=None, metavar="MS", help="leader sample age that stops motion (50)"
     )
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--robot", choices=("sim", "galil"), default="sim", help="joint backend (default: sim)")
+    p.add_argument("--fbg", choices=("sim",), default="sim", help="FBG tool backend (default: sim)")
+    p.add_argument("--handle", choices=("sim",), default="sim", help="handle sensor backend (default: sim)")
     _realtime(p)
     _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "emulate",
+        "the emulated lab: Galil, HYPERION and Net F/T emulators on the simulated world, on loopback",
+        "Run emulators of the Galil controller, the HYPERION interrogator and the Net F/T box, driven by the "
+        "simulated SHER, eye phantom and sensors; prints the follower options that connect to them.",
+    )
+    devices = ("galil",)
+    p.add_argument("--devices", nargs="+", choices=devices, default=list(devices), help="devices to emulate (all)")
+    p.add_argument("--galil-port", type=int, default=0, help="TCP and UDP port of the Galil (default: a free one)")
+    p.add_argument("--hyperion-port", type=int, default=0, help="HYPERION command port (default: a free one)")
+    p.add_argument("--hyperion-peaks-port", type=int, default=0, help="HYPERION peak stream port (default: a free one)")
+    p.add_argument("--netft-port", type=int, default=0, help="Net F/T RDT port (default: a free one)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     _common(p)
 
     p = _sub(
@@ -405,6 +424,14 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+def _cmd_emulate(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop.emulate import run_emulate
+    from sher_teleop.nodes import setup_logging
+
+    setup_logging(getattr(args, "verbose", False))
+    return run_emulate(args, config)
+
+
 def _cmd_demo(args: argparse.Namespace, config: Config) -> int:
     from sher_teleop.demo import run_demo
 
@@ -489,6 +516,7 @@ HANDLERS = {
     "config": _cmd_config,
     "bench": _cmd_bench,
     "demo": _cmd_demo,
+    "emulate": _cmd_emulate,
     "certs": _cmd_certs,
     "analyze": _cmd_analyze,
     "study": _cmd_study,

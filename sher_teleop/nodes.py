@@ -95,25 +95,63 @@ def default_leader_id() -> str:
     return f"{host}-{os.getpid()}"
 
 
-def run_follower(args, config: Config) -> int:
-    """``sher-teleop follower``: the SHER side, on the simulated robot."""
-    from sim.live import LiveSimBackend
+def make_follower_backend(args, config: Config, model: SherModel):
+    """The follower's backend for ``--robot``, ``--fbg`` and ``--handle`` (all ``sim`` by default).
+    Real devices are connected by its ``connect()``, which ``run_follower`` calls last."""
+    robot, fbg, handle = getattr(args, "robot", "sim"), getattr(args, "fbg", "sim"), getattr(args, "handle", "sim")
+    if robot == "sim":
+        if (fbg, handle) != ("sim", "sim"):
+            raise SherTeleopError(
+                "a real FBG interrogator or handle sensor needs the real robot: add --robot galil (for the "
+                "emulated lab, `sher-teleop emulate` prints the options)."
+            )
+        from sim.live import LiveSimBackend
 
+        return LiveSimBackend(config.sim, model, t_start=time.monotonic())
+    from follower.backends.galil import GalilRobot
+    from follower.backends.hardware import HardwareBackend
+
+    sensors = None
+    if "sim" in (fbg, handle):
+        from sim.kinematic import KinematicSensors
+
+        sensors = KinematicSensors(config.sim, model)
+    if fbg == "hyperion":
+        from follower.backends.hyperion import HyperionFbg
+
+        fbg_backend = HyperionFbg(config.hardware.hyperion)
+    else:
+        fbg_backend = sensors
+    if handle == "netft":
+        from follower.backends.netft import NetFtHandle
+
+        handle_backend = NetFtHandle(config.hardware.netft)
+    else:
+        handle_backend = sensors
+    return HardwareBackend(GalilRobot(config.hardware.galil, model.limits), fbg_backend, handle_backend)
+
+
+def run_follower(args, config: Config) -> int:
+    """``sher-teleop follower``: the SHER side, on the simulated robot or the real devices."""
     setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     model = SherModel()
     core = FollowerCore(model, config, Mode(args.mode))
-    backend = LiveSimBackend(config.sim, model, t_start=time.monotonic())
+    backend = make_follower_backend(args, config, model)
     node = FollowerNode(core, backend, config.control.rate_hz, keys.robot)
-    session = session_for(args)
+    session = None
     link = None
     try:
+        session = session_for(args)
         link = ZenohFollowerLink(session, keys, node.status)
         node.attach(link)
         log.info(
-            "follower %s up: simulated SHER 2.1, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",
-            keys.robot, core.mode, config.control.rate_hz, config.control.watchdog_ms, session.zid(),
+            "follower %s up: backend %s, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",
+            keys.robot, backend.name, core.mode, config.control.rate_hz, config.control.watchdog_ms, session.zid(),
         )  # fmt: skip
+        connect = getattr(backend, "connect", None)
+        if connect is not None:  # the devices last: the controller's watchdog wants a cycle soon after
+            connect()
         with stop_on_signals() as stop:
             node.run(stop, args.duration)
         log.info("follower stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)
@@ -121,7 +159,8 @@ def run_follower(args, config: Config) -> int:
         if link is not None:
             link.close()
         backend.close()
-        session.close()
+        if session is not None:
+            session.close()
     return 0
 
 

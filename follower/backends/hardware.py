@@ -1,0 +1,77 @@
+"""The follower's backend assembled from a robot backend and two sensor backends.
+
+``sher_teleop`` picks each (``--robot``, ``--fbg``, ``--handle``) and hands this object to
+the node. ``sync`` checks the devices (and moves simulated sensors along with the measured
+joints); ``fault`` is the first fault any device reports; ``close`` stops the robot first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.readings import FbgReading, JointReading, WrenchReading
+
+
+class HardwareBackend:
+    def __init__(self, robot, fbg, handle) -> None:
+        self.robot, self.fbg, self.handle = robot, fbg, handle
+        self.name = "+".join(dict.fromkeys(d.name for d in (robot, fbg, handle)))
+        self._devices = tuple(dict.fromkeys((robot, fbg, handle)))  # the same object once
+        self._joints: JointReading | None = None
+
+    def connect(self) -> None:
+        """Connect every real device (the robot first); on a failure, close those connected."""
+        opened = []
+        try:
+            for device in self._devices:
+                connect = getattr(device, "connect", None)
+                if connect is not None:
+                    connect()
+                    opened.append(device)
+        except Exception:
+            for device in reversed(opened):
+                device.close()
+            raise
+
+    def sync(self, t: float) -> None:
+        for device in self._devices:
+            sync = getattr(device, "sync", None)
+            if sync is not None:
+                sync(t)
+        self._joints = self.robot.read_joints()
+        for device in self._devices:
+            follow = getattr(device, "follow", None)
+            if follow is not None:
+                follow(self._joints)
+
+    def pedal(self) -> bool:
+        return False  # no pedal device on the real robot yet: the cooperative modes do not engage
+
+    def fault(self) -> str | None:
+        for device in self._devices:
+            fault = getattr(device, "fault", None)
+            reason = fault() if fault is not None else None
+            if reason is not None:
+                return f"{device.name}: {reason}"
+        return None
+
+    def read_joints(self) -> JointReading:
+        return self._joints if self._joints is not None else self.robot.read_joints()
+
+    def read_fbg(self) -> FbgReading:
+        return self.fbg.read_fbg()
+
+    def read_wrench(self) -> WrenchReading:
+        return self.handle.read_wrench()
+
+    def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
+        return self.robot.command_joint_velocity(q_dot)
+
+    def close(self) -> None:
+        for device in self._devices:  # the robot first: it stops the motion
+            try:
+                device.close()
+            except Exception:  # every device gets closed
+                import logging
+
+                logging.getLogger("sher.follower").exception("closing %s failed", device.name)

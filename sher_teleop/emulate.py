@@ -1,0 +1,36 @@
+"""``sher-teleop emulate``: the emulated lab (Galil, HYPERION, Net F/T on the simulated world).
+
+Prints one JSON line first: the devices' loopback ports and the ``--set`` overrides that
+point a follower at them; then runs until SIGINT/SIGTERM or ``--duration``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from common.config import Config
+from sher_teleop.nodes import stop_on_signals
+from sim.emulators.lab import EmulatedLab, LabPorts
+
+
+def run_emulate(args, config: Config) -> int:
+    ports = LabPorts(args.galil_port, args.hyperion_port, args.hyperion_peaks_port, args.netft_port)
+    lab = EmulatedLab(config, ports, tuple(args.devices))
+    with lab, stop_on_signals() as stop:
+        flags = [arg for o in lab.overrides() for arg in ("--set", o)]
+        robot = ["--robot", "galil"] if lab.galil is not None else []
+        fbg = ["--fbg", "hyperion"] if lab.hyperion is not None else []
+        handle = ["--handle", "netft"] if lab.netft is not None else []
+        print(json.dumps({"overrides": lab.overrides(), "follower_args": [*robot, *fbg, *handle, *flags]}), flush=True)
+        options = " ".join(robot + fbg + handle + flags)
+        print(
+            f"emulate: {', '.join(args.devices)} on 127.0.0.1; follower options: {options}", file=sys.stderr, flush=True
+        )
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+        if lab.loop.errors:
+            print(f"emulate: {lab.loop.errors} emulator callback errors (see the log)", file=sys.stderr)
+    return 0

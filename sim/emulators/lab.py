@@ -1,0 +1,90 @@
+"""The emulated lab: the simulated world behind emulators of the real devices' protocols.
+
+One ``SimWorld`` (SHER's joints, the eye phantom, the FBG tool, the handle sensor) advanced
+in real time by one ``EmulatorLoop``; an emulated Galil drives its joints, an emulated
+HYPERION streams FBG peaks made from its forces, an emulated Net F/T streams its handle
+wrench. ``sher-teleop emulate`` runs one; the follower connects with ``--robot galil --fbg
+hyperion --handle netft`` and the addresses it prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from common.config import Config
+from common.kinematics import SherModel
+from sim.emulators.galil import EmulatedGalil
+from sim.emulators.loop import EmulatorLoop
+from sim.world import SimWorld
+
+
+@dataclasses.dataclass(frozen=True)
+class LabPorts:
+    galil: int = 0
+    hyperion_command: int = 0
+    hyperion_peaks: int = 0
+    netft: int = 0
+
+
+class EmulatedLab:
+    def __init__(
+        self,
+        config: Config,
+        ports: LabPorts = LabPorts(),
+        devices: tuple[str, ...] = ("galil",),
+        model: SherModel | None = None,
+        period_s: float = 0.001,
+        host: str = "127.0.0.1",
+    ) -> None:
+        self.config = config
+        self.model = model if model is not None else SherModel()
+        self.world = SimWorld(config.sim, self.model)
+        self.loop = EmulatorLoop(period_s)
+        self.galil = self.hyperion = self.netft = None
+        if "galil" in devices:
+            self.galil = EmulatedGalil(self.loop, self.world.robot, config.hardware.galil, host=host, port=ports.galil)
+        self.loop.add_tick(lambda t, dt: self.world.advance(dt))
+        if self.galil is not None:
+            self.loop.add_tick(self.galil.stream)
+        if "hyperion" in devices:
+            from sim.emulators.hyperion import EmulatedHyperion
+
+            self.hyperion = EmulatedHyperion(
+                self.loop, self.world, config.hardware.hyperion, host=host,
+                command_port=ports.hyperion_command, peaks_port=ports.hyperion_peaks,
+            )  # fmt: skip
+        if "netft" in devices:
+            from sim.emulators.netft import EmulatedNetFt
+
+            self.netft = EmulatedNetFt(self.loop, self.world, config.hardware.netft, host=host, port=ports.netft)
+
+    def overrides(self) -> list[str]:
+        """``--set`` values that point a follower at this lab."""
+        out = []
+        if self.galil is not None:
+            out += ["hardware.galil.address=127.0.0.1", f"hardware.galil.port={self.galil.port}"]
+        if self.hyperion is not None:
+            out += [
+                "hardware.hyperion.address=127.0.0.1",
+                f"hardware.hyperion.command_port={self.hyperion.command_port}",
+                f"hardware.hyperion.peaks_port={self.hyperion.peaks_port}",
+            ]
+        if self.netft is not None:
+            out += ["hardware.netft.address=127.0.0.1", f"hardware.netft.port={self.netft.port}"]
+        return out
+
+    def start(self) -> EmulatedLab:
+        self.loop.start()
+        return self
+
+    def stop(self) -> None:
+        self.loop.stop()
+        for device in (self.galil, self.hyperion, self.netft):
+            if device is not None:
+                device.close()
+
+    def __enter__(self) -> EmulatedLab:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

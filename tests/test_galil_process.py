@@ -1,0 +1,61 @@
+"""A real follower process on the emulated Galil, frozen with SIGSTOP while the axes jog:
+the emulated controller's own watchdog program stops them within its bound."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+from common.config import load_config
+from sim.emulators.lab import EmulatedLab
+from tests.processes import Procs, free_port, wait_until
+
+
+def test_a_follower_frozen_mid_jog_is_stopped_by_the_controller(tmp_path):
+    cfg = load_config()
+    procs = Procs(tmp_path)
+    with EmulatedLab(cfg, devices=("galil",)) as lab:
+        galil = lab.galil
+        sets = [a for o in lab.overrides() for a in ("--set", o)]
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        follower = procs.start(
+            "follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation",
+            "--robot", "galil", *sets, "--set", "hardware.galil.record_timeout_ms=500", name="follower",
+        )  # fmt: skip
+        try:
+            procs.start(
+                "leader", "--device", "sim", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast",
+                "--set", "sim.operator.task=line", "--set", "sim.operator.line_m=[0.02, 0.0, 0.0]",
+                "--set", "sim.operator.line_speed_m_s=0.01", name="leader",
+            )  # fmt: skip
+            threshold = 0.5e-3 * galil.counts_per_si[0]  # 0.5 mm/s on a stage: clearly jogging
+
+            def jogging():
+                assert follower.poll() is None, procs.log(follower)
+                return max(abs(v) for v in galil.axis_speeds().values()) > threshold
+
+            wait_until(jogging, 60.0, "the follower to jog the axes", interval_s=0.0005)
+            os.kill(follower.pid, signal.SIGSTOP)
+            t_frozen = time.monotonic()
+            seen_at_freeze = len(galil.commands_seen)
+            speeds_at_freeze = galil.axis_speeds()
+            stopped_at = wait_until(
+                lambda: time.monotonic() if all(v == 0 for v in galil.axis_speeds().values()) else None,
+                5.0, "the controller to stop the axes", interval_s=0.0005,
+            )  # fmt: skip
+            watchdog_s = cfg.hardware.galil.watchdog_ms * 1e-3
+            # the program's bound: its timeout, plus one 2 ms wait of its loop, plus this machine's scheduling
+            # noise as the emulator loop saw it (two ticks: the program's check and the profiler's stop)
+            bound = watchdog_s + 0.002 + 2 * lab.loop.tick_gap_max + 0.002
+            print(f"stopped {1e3 * (stopped_at - t_frozen):.1f} ms after the freeze (bound {1e3 * bound:.1f} ms)")
+            assert max(abs(v) for v in speeds_at_freeze.values()) > threshold
+            assert stopped_at - t_frozen <= bound, (stopped_at - t_frozen, bound, lab.loop.tick_gap_max)
+            assert galil.axes["A"].za == -1  # the watchdog program aborted the motion
+            late = galil.commands_seen[seen_at_freeze + 3 :]  # (a line may still have been in flight)
+            assert not any(c.startswith(("ST", "AB", "MO")) for c in late)
+            assert all(galil.axes[a].servo for a in "ABCEF")  # AB 1 keeps the servo: the axes hold position
+        finally:
+            if follower.poll() is None:
+                os.kill(follower.pid, signal.SIGCONT)
+            procs.cleanup()
