@@ -25,6 +25,8 @@ from follower.backends.galil_protocol import (
 from sim.emulators.lab import EmulatedLab, LabPorts
 from tests.processes import free_port, wait_until
 
+pytestmark = pytest.mark.network  # loopback sockets
+
 RELAXED = ["hardware.galil.reply_timeout_ms=500", "hardware.galil.record_timeout_ms=500"]
 
 

@@ -7,11 +7,15 @@ import os
 import signal
 import time
 
+import pytest
+
 from common.config import load_config
 from sim.emulators.lab import EmulatedLab
 from tests.processes import Procs, free_port, wait_until
 
 
+@pytest.mark.network
+@pytest.mark.slow
 def test_a_follower_frozen_mid_jog_is_stopped_by_the_controller(tmp_path):
     cfg = load_config()
     procs = Procs(tmp_path)
