@@ -225,12 +225,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = _sub(
         sub,
         "record",
-        "record every follower sample (with the newest leader fields) to CSV",
+        "record every follower sample (with the newest leader fields) to CSV or a rosbag2 MCAP bag",
         "Record every measured sample of the follower, one CSV row each with the newest servo_cr and "
         "leader/measured fields, SI units in the column names; counts sequence gaps. Crash-safe: the file "
-        "holds everything up to the last 100 ms even after a kill.",
+        "holds everything up to the last 100 ms even after a kill. --format mcap writes the same samples as "
+        "a rosbag2 bag (MCAP storage) with CRTK topic names, for ros2 bag, PlotJuggler and Foxglove "
+        "(docs/ros2.md).",
     )
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="where to write")
+    p.add_argument("--out", type=Path, required=True, metavar="PATH", help="the CSV file, or the bag's directory")
+    p.add_argument("--format", choices=("csv", "mcap"), default="csv", help="csv (default) or mcap (rosbag2)")
+    p.add_argument(
+        "--ros-namespace", default=None, metavar="NS",
+        help="namespace of the bag's topics (default: the robot id upper-cased, e.g. SHER21)",
+    )  # fmt: skip
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--trial", default="1", metavar="LABEL", help="trial marker written in every row (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -360,6 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core)")
     _common(b)
     b = bench.add_parser(
+        "record",
+        help="a recorder's cost per follower sample: rosbag2 MCAP against CSV",
+        description="The same rows of a simulated run through the rosbag2 MCAP writer and the CSV writer "
+        "(the baseline): us per row, their ratio, the share of a core at 1 kHz.",
+    )
+    b.add_argument("--rows", type=int, default=5000, help="rows to write (default: %(default)s)")
+    _common(b)
+    b = bench.add_parser(
         "loop",
         help="deadline misses of the follower's 1 kHz loop against a bare sleep loop",
         description="Deadline misses of the follower's loop with the leader running, against a bare sleep "
@@ -417,6 +432,10 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
         from bench import loop
 
         loop.main(args.duration, args.realtime, args.overrides)
+    elif args.bench == "record":
+        from bench import record
+
+        record.main(args.rows)
     elif args.bench == "study":
         from bench import study
 

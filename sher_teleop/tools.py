@@ -142,7 +142,15 @@ def run_record(args) -> int:
     from bridge.recording import RowWriter
 
     keys = Keys(args.robot_id)
-    with RowWriter(args.out) as writer, session_for(args) as session:
+    if args.format == "mcap":
+        from bridge.rosbag import BagWriter, default_namespace
+
+        namespace = args.ros_namespace or default_namespace(keys.robot)
+        offset_ns = time.time_ns() - time.monotonic_ns()  # the bag's stamps in wall-clock time
+        writer = BagWriter(args.out, namespace=namespace, clock_offset_ns=offset_ns)
+    else:
+        writer = RowWriter(args.out)
+    with writer, session_for(args) as session:
         rec = recorder.Recorder(writer, trial=args.trial)
         subs = recorder.attach(session, keys, rec)
         log.info("recording sher/%s to %s; Ctrl-C to stop", keys.robot, args.out)
