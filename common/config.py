@@ -75,8 +75,14 @@ class AdaptiveConfig:
     release_N: float
     release_intent_m_s: float
     min_active_s: float
+    chase: bool  # in following, may the law move into the sclera to restore f_d (the paper's law)?
+    chase_margin_N: float  # without chase, a component releases once its force is this far below f_d
+    activation: str  # "axis" (per component, the paper's) or "norm" (on |F_s|, along its direction)
 
     def __post_init__(self) -> None:
+        if self.activation not in ("axis", "norm"):
+            raise ConfigError(f"control.adaptive.activation {self.activation!r} must be axis or norm.")
+        _non_negative(self, "chase_margin_N")
         _positive(self, "activation_N", "safety_N", "tau_s", "force_gain_m_s_per_N")
         _positive(self, "compliance_initial_m_per_N", "compliance_min_m_per_N")
         _positive(self, "compliance_max_m_per_N", "release_N", "release_intent_m_s")

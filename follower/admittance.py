@@ -1,8 +1,9 @@
 """Cooperative control: admittance V^b = K F_h^b (paper eq. 6), with noise filtering.
 
 The handle wrench is low-pass filtered (first order) and passed through a soft deadband
-(``deadband``), so sensor noise at rest gives no motion and the response is continuous
-above it.
+on the norm of the force and of the torque (``deadband``), so sensor noise at rest gives no
+motion, the response is continuous above it, and a small push moves along its own direction
+(a deadband per component would bend it towards the larger component).
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ import numpy as np
 from common.config import AdmittanceConfig
 
 
-def soft_deadband(x: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """sign(x) max(|x| - width, 0), elementwise: zero inside the band, continuous outside."""
-    return np.sign(x) * np.maximum(np.abs(x) - width, 0.0)
+def soft_deadband(x: np.ndarray, width: float) -> np.ndarray:
+    """x max(|x| - width, 0) / |x| on the Euclidean norm: zero inside the band, continuous
+    outside, and along x's own direction."""
+    size = float(np.linalg.norm(x))
+    return x * ((size - width) / size) if size > width else np.zeros_like(x)
 
 
 class Admittance:
@@ -24,7 +27,8 @@ class Admittance:
 
     def __init__(self, cfg: AdmittanceConfig, dt: float) -> None:
         self.gain = np.array([cfg.gain_linear_m_s_per_N] * 3 + [cfg.gain_angular_rad_s_per_Nm] * 3)
-        self.deadband = np.array([cfg.deadband_force_N] * 3 + [cfg.deadband_torque_Nm] * 3)
+        self.deadband_force_N = cfg.deadband_force_N
+        self.deadband_torque_Nm = cfg.deadband_torque_Nm
         self._blend = 1.0 - math.exp(-2.0 * math.pi * cfg.filter_hz * dt)
         self.filtered = np.zeros(6)  # N and Nm, at and in {B}
 
@@ -35,4 +39,6 @@ class Admittance:
 
     def twist(self) -> np.ndarray:
         """V^b = K deadband(F_filtered): (v m/s, w rad/s) in {B}."""
-        return self.gain * soft_deadband(self.filtered, self.deadband)
+        force = soft_deadband(self.filtered[:3], self.deadband_force_N)
+        torque = soft_deadband(self.filtered[3:], self.deadband_torque_Nm)
+        return self.gain * np.concatenate([force, torque])

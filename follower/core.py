@@ -115,8 +115,9 @@ class FollowerCore:
                 return False, f"refused: the follower is in fault ({self.fault_reason}); reset it first"
             return False, "refused: the operator is engaged; release (clutch) before changing mode"
         self.state = transition(self.state, Event.MODE_CHANGE)
+        if not (self.mode.is_adaptive and mode.is_adaptive):  # between adaptive modes a relief carries on
+            self._adaptive.deactivate()
         self.mode = mode
-        self._adaptive.deactivate()
         self._admittance.filtered[:] = 0.0
         self.leader = None
         return True, f"mode is now {mode}"
@@ -169,7 +170,8 @@ class FollowerCore:
             v_user = self._tracker.twist(kin, t) if tele else self._admittance.twist()
         v_des = v_user
         adaptive = None
-        if mode.is_adaptive and self.state in (State.FOLLOWING, State.HOLD):
+        engaged_or_held = self.state in (State.FOLLOWING, State.HOLD)
+        if mode.is_adaptive and (engaged_or_held or (self.state == State.IDLE and self._adaptive.relieving)):
             # The adaptive law acts on the lateral velocity of the shaft where it meets the
             # sclera, which is what changes F_s; the user's rotation is kept. With the shaft
             # point at (0, 0, -c) in {B}: v_sclera = v + w x (0, 0, -c), whose x, y parts are
@@ -179,7 +181,10 @@ class FollowerCore:
             vx, vy, _, wx, wy, _ = v_user.tolist()
             user_sclera_xy = (vx - c * wy, vy + c * wx)
             was_active = tuple(self._adaptive.active)
-            adaptive = self._adaptive.step(t, self.dt, fbg.fs_body, user_sclera_xy)
+            # Outside following it only relieves; in idle (a relief carried over a mode change) it
+            # only finishes that relief.
+            following = self.state == State.FOLLOWING
+            adaptive = self._adaptive.step(t, fbg.fs_body, user_sclera_xy, following, engaged_or_held)
             for i, axis in enumerate("xy"):
                 if adaptive.active[i] != was_active[i]:
                     word = "on" if adaptive.active[i] else "off"

@@ -43,6 +43,19 @@ def test_a_push_moves_the_handle_along_the_push_and_the_pedal_is_needed():
 
 
 def test_soft_deadband_is_zero_inside_and_continuous_outside():
-    x = np.array([-0.5, -0.01, 0.0, 0.005, 0.02, 1.0])
-    out = soft_deadband(x, np.full(6, 0.01))
-    assert np.allclose(out, [-0.49, 0.0, 0.0, 0.0, 0.01, 0.99])
+    assert not soft_deadband(np.array([0.006, -0.008, 0.0]), 0.01).any()  # |x| = 0.01: inside
+    out = soft_deadband(np.array([0.0, 0.03, -0.04]), 0.01)  # |x| = 0.05 -> 0.04, same direction
+    assert np.allclose(out, [0.0, 0.024, -0.032])
+
+
+def test_a_small_oblique_push_moves_along_its_own_direction():
+    """A deadband per component turned a push of 12 and 24 mN (deadband 10 mN) into motion at
+    2 : 14 instead of 1 : 2 (34 deg off); on the norm the direction is kept."""
+    push = np.array([0.012, 0.024, 0, 0, 0, 0])
+    quiet = ("sim.handle.force_noise_N=0", "sim.handle.torque_noise_Nm=0", "sim.eye.sclera_stiffness_N_m=1e-6")
+    r = rig(Mode.COOPERATIVE, *quiet, hand=constant_push(push))
+    run(r, 0.2)
+    out = r.cycle(pedal=True)
+    v = out.v_user_body[:3]
+    cosine = v @ push[:3] / np.linalg.norm(v) / np.linalg.norm(push[:3])
+    assert np.degrees(np.arccos(min(cosine, 1.0))) < 2.0
