@@ -6,10 +6,13 @@ cumulative value, a lost sample loses no motion, and a duplicated or reordered o
 not newer) adds none. The law is proportional, rate-limited, with the increment rate as
 feed-forward:
 
-    v_tip = ff_p + sat(Kp (p* - p_tip)),      w = ff_r + sat(Kr log(R* R^T))      (in {S})
+    v_tip = ff_p + sat(Kp (p* - p_tip)),      w = P (ff_r) + sat(Kr swing(R* R^T))      (in {S})
 
-converted to the body twist of {B}. The roll about the tool axis, which SHER cannot
-produce, is dropped.
+converted to the body twist of {B}. SHER cannot roll the tool about its own axis, so only
+reachable rotations enter: the orientation error is the swing of R* R^T about the tool axis
+z_B (the smallest rotation taking z_B to the target's z*; its twist about z_B, the stylus
+roll, is removed before the saturation, so it never eats the rate limit nor turns the
+pointing), and P drops the feed-forward's component along z_B.
 """
 
 from __future__ import annotations
@@ -114,13 +117,15 @@ class TeleopTracker:
         cfg = self.cfg
         ex, ey, ez = (self._anchor_p + self._cp - kin.p_spatial_tip).tolist()
         vx, vy, vz = _saturated(cfg.position_gain_per_s, ex, ey, ez, cfg.max_linear_m_s)
-        rx, ry, rz = pin.log3(self._target_R @ kin.R_spatial_body.T).tolist()
+        ax, ay, az = kin.R_spatial_body[:, 2].tolist()  # tool axis z_B in {S}
+        rx, ry, rz = swing(ax, ay, az, *self._target_R[:, 2].tolist())
         wx, wy, wz = _saturated(cfg.orientation_gain_per_s, rx, ry, rz, cfg.max_angular_rad_s)
         if t - self._rx_last <= cfg.feedforward_timeout_ms * 1e-3:
             fx, fy, fz = self._ff_p.tolist()
             vx, vy, vz = vx + fx, vy + fy, vz + fz
             fx, fy, fz = self._ff_r.tolist()
-            wx, wy, wz = wx + fx, wy + fy, wz + fz
+            along = fx * ax + fy * ay + fz * az  # roll rate of the stylus about the tool axis: not producible
+            wx, wy, wz = wx + fx - along * ax, wy + fy - along * ay, wz + fz - along * az
         # velocity of the handle origin: v_tip + w x (p_B - p_T), with p_B - p_T = L z_B
         lx, ly, lz = kin.p_spatial_body.tolist()
         tx, ty, tz = kin.p_spatial_tip.tolist()
@@ -129,6 +134,26 @@ class TeleopTracker:
         twist = (spatial @ kin.R_spatial_body).ravel()  # rows: R^T v, R^T w
         twist[5] = 0.0  # roll about the tool axis: not producible
         return twist
+
+
+def swing(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> tuple[float, float, float]:
+    """Rotation vector (rad, in {S}) of the smallest rotation taking unit vector a to unit vector b.
+
+    For a = z_B and b = R* e_z it is the swing of R* R^T about z_B (swing-twist decomposition
+    R* R^T = swing twist, twist about z_B). Perpendicular to a by construction; for opposite
+    vectors (an angle of pi, the axis undetermined) it turns about e_x x a (or e_z x a).
+    """
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    s = math.sqrt(cx * cx + cy * cy + cz * cz)
+    angle = math.atan2(s, ax * bx + ay * by + az * bz)
+    if s < 1e-12:
+        if angle < 1.0:  # aligned
+            return 0.0, 0.0, 0.0
+        px, py, pz = (0.0, -az, ay) if abs(ax) < 0.9 else (-ay, ax, 0.0)  # a x e_x or a x e_z
+        s = math.sqrt(px * px + py * py + pz * pz)
+        cx, cy, cz = px, py, pz
+    k = angle / s
+    return cx * k, cy * k, cz * k
 
 
 def _saturated(gain: float, x: float, y: float, z: float, limit: float) -> tuple[float, float, float]:

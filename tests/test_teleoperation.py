@@ -82,3 +82,52 @@ def test_rotation_increments_rotate_the_tool_about_its_tip():
     got = achieved - axis * (achieved @ axis)
     assert np.linalg.norm(got - want) < 0.05 * np.linalg.norm(want)
     assert np.linalg.norm(kin1.p_spatial_tip - kin0.p_spatial_tip) < 0.05e-3
+
+
+def pointing_after_roll_then_tilt(roll_deg: float, seconds: float = 4.5) -> float:
+    """Roll the stylus about the tool axis by ``roll_deg`` over 1 s, then tilt it 10 deg over 1 s;
+    returns the angle (deg) between the tool axis and the asked one ``seconds`` after engaging."""
+    import pinocchio as pin
+
+    r = rig(Mode.TELEOPERATION, "sim.eye.sclera_stiffness_N_m=1e-6", "sim.eye.retina_stiffness_N_m=1e-6")
+    kin, _ = r.world.truth()
+    z0 = kin.R_spatial_body[:, 2].copy()
+    tilt_axis = np.cross(z0, [0.0, 0.0, 1.0])
+    tilt_axis /= np.linalg.norm(tilt_axis)
+    roll, tilt = np.radians(roll_deg), np.radians(10.0)
+
+    def rotation(t):
+        rolled, tilted = min(t / 1.0, 1.0), min(max(t - 1.5, 0.0) / 1.0, 1.0)
+        return pin.log3(pin.exp3(tilt_axis * tilt * tilted) @ pin.exp3(z0 * roll * rolled))
+
+    leader = ScriptedLeader(lambda t: np.zeros(3), engage_at=0.01, rotation=rotation)
+    run_leader(r, leader, seconds)
+    kin, _ = r.world.truth()
+    asked = pin.exp3(tilt_axis * tilt) @ z0
+    return float(np.degrees(np.arccos(np.clip(kin.R_spatial_body[:, 2] @ asked, -1.0, 1.0))))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("roll_deg", [0.0, 90.0, 150.0])
+def test_stylus_roll_never_turns_the_pointing(roll_deg):
+    """SHER cannot roll the tool: a roll of the stylus must not enter the orientation error. It used
+    to eat the rate limit and bend the error: 2.2 deg (90 deg roll) and 3.7 deg (150) off after 6 s."""
+    assert pointing_after_roll_then_tilt(roll_deg) < 0.2
+
+
+def test_swing_is_the_smallest_rotation_between_the_axes():
+    import pinocchio as pin
+
+    from follower.teleoperation import swing
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a, b = rng.normal(size=(2, 3))
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+        r = np.array(swing(*a, *b))
+        assert abs(r @ a) < 1e-12  # no twist about a
+        assert np.allclose(pin.exp3(r) @ a, b, atol=1e-9)
+        assert np.linalg.norm(r) == pytest.approx(np.arccos(np.clip(a @ b, -1, 1)), abs=1e-9)
+    assert swing(0, 0, 1, 0, 0, 1) == (0.0, 0.0, 0.0)
+    r = np.array(swing(0, 0, 1, 0, 0, -1))
+    assert np.allclose(pin.exp3(r) @ [0, 0, 1], [0, 0, -1], atol=1e-9)
