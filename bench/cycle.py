@@ -6,9 +6,11 @@ adaptive controller, QP build, solve and clamp). The baseline is a bare Clarabel
 the very same QP data in the same run (update + solve, the cheapest way to solve it), timed
 right after each cycle; for reference, also a solver built and solved for that QP alone.
 Printed: medians and p99s; last line JSON (``ratio`` against update + solve). Our cycle
-calls Clarabel only when neither the unconstrained optimum nor the tip speed cone's exact
-solution lies strictly inside every other limit (either is then the exact answer); the
+calls Clarabel only when the (speed-scaled) unconstrained optimum leaves the box of the
+joint position limits (otherwise it is the exact answer); the
 share of cycles that needed Clarabel, and the median of those cycles alone, are printed too.
+The baseline solves the box least squares of the position limits, the problem Clarabel gets
+when a position limit binds; the speed limits scale the answer in closed form.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ import numpy as np
 from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
-from follower.qp import CLOSED_FORM, build_problem, new_clarabel_solver
+from follower.clarabel_box import ClarabelData, new_clarabel_solver
+from follower.qp import CLOSED_FORM, build_problem
 from sim.scripted import ScriptedLeader, triangle_sweep
 from study.rigs import InProcessRig
 
@@ -66,8 +69,8 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
         t1 = time.perf_counter()
         if out.qp is not None:
             problem = build_problem(out.kin, out.v_des_body, rig.model.limits, config.qp, rig.dt)
-            data = data or core._qp._data
-            P, q, A, b = data.fill(problem)  # the very numbers our solver was given
+            data = data or core._qp._data or ClarabelData(rig.model.limits.velocity, ClarabelData.nominal_scale(problem.H, rig.model.limits.velocity))
+            P, q, A, b = data.fill(problem.H, problem.g, problem.box)  # the box problem our solver would be given
             if bare is None:
                 bare = new_clarabel_solver(P, q, A, b)
             t2 = time.perf_counter()

@@ -77,30 +77,19 @@ def test_without_active_limits_the_solution_is_damped_weighted_least_squares(mod
 
 
 @given(v=twists, fraction=fractions)
-def test_skipping_clarabel_when_no_limit_can_be_active_changes_nothing(model, builder, v, fraction):
-    """The shortcuts (the unconstrained optimum, or the tip speed cone's exact solution, when strictly inside
-    every other limit) give Clarabel's answer, or a better one.
-
-    Both optimizers are new for each example, so that neither carries a solver built for another problem.
-    """
+def test_skipping_clarabel_when_no_position_limit_binds_changes_nothing(model, builder, v, fraction):
+    """The shortcut (the speed-scaled unconstrained optimum, when strictly inside the position box)
+    gives Clarabel's answer. Both optimizers are new for each example, so that neither carries a
+    solver built for another problem."""
     problem = builder.build(model.kinematics(configuration(model, fraction)), v)
     qp, clarabel_always = ClarabelQp(JOINT_NAMES, model.limits.velocity), ClarabelQp(JOINT_NAMES, model.limits.velocity)
     clarabel_always.use_shortcut = False
     fast, reference = qp.solve(problem), clarabel_always.solve(problem)
+    assert fast.ok and reference.ok
     scale = max(float(np.abs(reference.q_dot).max()), 1e-9)
-    if fast.status == "TipSpeed":  # the cone's exact solution, inside the box: at least as good as Clarabel's
-        assert fast.active == ("tip_speed",)
-        assert objective(problem, fast.q_dot) <= objective(problem, reference.q_dot) + 1e-12 * scale
-        assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-3 * scale  # Clarabel: within its tolerance
-        return
-    assert fast.active == reference.active
-    if fast.status == "Unconstrained":  # (otherwise both went through Clarabel)
-        assert not reference.active
-        assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-6 * scale + 1e-9  # Clarabel: within its tolerance
-
-
-def objective(problem, x):
-    return 0.5 * x @ problem.H @ x - problem.g @ x
+    assert np.abs(fast.q_dot - reference.q_dot).max() <= 1e-6 * scale + 1e-12
+    if fast.status == "Unconstrained":
+        assert not any(a.endswith(".position") for a in reference.active)
 
 
 def test_roll_alone_asks_for_nothing(model, qp, builder):
@@ -131,30 +120,66 @@ def test_the_problem_of_a_cycle_can_be_inspected_and_replayed(model, qp, builder
         assert np.allclose(first.q_dot, problem.unconstrained_solution(), atol=1e-6)
 
 
+def tip_and_twist(kin, q_dot):
+    return kin.J_tip_linear_spatial @ q_dot, kin.J_body @ q_dot
+
+
 @given(
-    v=st.lists(st.floats(-1, 1), min_size=6, max_size=6).map(np.array).filter(lambda v: np.abs(v).max() > 1e-3),
+    q_dot=st.lists(st.floats(-1, 1), min_size=5, max_size=5).map(np.array).filter(lambda x: np.abs(x).max() > 1e-3),
+    size=st.floats(-3, 3),
     fraction=st.lists(st.floats(-0.9, 0.9), min_size=5, max_size=5).map(np.array),
-    excess=st.floats(-6, 1),
 )
-def test_when_only_the_tip_speed_limit_binds_the_answer_is_on_it_and_optimal(model, builder, v, fraction, excess):
-    """A twist whose unconstrained optimum is just too fast for the tip: with no box bound active the
-    answer lies on the cone (reported active) and meets the KKT conditions g - H x = mu J^T J x, mu >= 0."""
+def test_speed_limits_shorten_the_motion_along_its_own_direction(model, config, qp, builder, q_dot, size, fraction):
+    """Any reachable twist, from 1e-3 to 1e3 times the limits, away from the position limits: the
+    applied motion is the asked one times s in [0, 1] (tip velocity and twist within 0.5 deg, in
+    fact to rounding), and s is the largest the limits allow (one of them is at its bound)."""
     kin = model.kinematics(configuration(model, fraction))
+    wanted = q_dot * model.limits.velocity * 10.0**size
+    v = kin.J_body @ wanted
     problem = builder.build(kin, v)
-    speed = np.linalg.norm(problem.J_tip @ problem.unconstrained_solution())
-    if speed < 1e-12:
-        return
-    problem = builder.build(kin, v * problem.tip_speed_max / speed * (1 + 10.0**excess))
-    result = ClarabelQp(JOINT_NAMES, model.limits.velocity).solve(problem)
-    if any(not name.startswith("tip") for name in result.active):
-        return  # a joint limit binds too
+    result = qp.solve(problem)
+    assert result.ok and not any(a.endswith(".position") for a in result.active)
+    assert 0.0 < result.scale <= 1.0
+    tip, twist = tip_and_twist(kin, result.q_dot)
+    tip_asked, _ = tip_and_twist(kin, wanted)
+    least_squares = problem.free / problem.prescale  # the damped least squares of v, unscaled
+    assert np.allclose(result.q_dot, result.scale * least_squares, rtol=1e-9, atol=1e-12 * np.abs(wanted).max())
+    cosine = tip @ tip_asked / (np.linalg.norm(tip) * np.linalg.norm(tip_asked))
+    assert np.degrees(np.arccos(min(cosine, 1.0))) <= 0.5
+    if result.scale < 1.0 - 1e-6:
+        assert result.active, "shortened, so some speed limit is at its bound"
+    assert not result.violations(problem)
+
+
+@pytest.mark.parametrize("speed_mm_s", [10.0, 20.0, 50.0])
+def test_a_fast_lateral_relief_never_moves_the_tip_along_the_shaft(model, config, qp, builder, speed_mm_s):
+    """A pure lateral velocity of the shaft (the adaptive relief) of 20 or 50 mm/s: with the tip speed
+    limit binding it gave -0.75 / -1.21 mm/s along the tool axis (deeper insertion); now ~0."""
+    from common.phantom import place_eye
+
+    _, q0 = place_eye(model, config.sim.eye, config.sim.start)
+    kin = model.kinematics(q0)
+    result = qp.solve(builder.build(kin, np.array([-speed_mm_s * 1e-3, 0, 0, 0, 0, 0])))
     assert "tip_speed" in result.active
-    x, A = result.q_dot, problem.J_tip
-    assert np.linalg.norm(A @ x) == pytest.approx(problem.tip_speed_max, rel=1e-9)
-    residual, direction = problem.g - problem.H @ x, A.T @ A @ x
-    mu = float(direction @ residual) / float(direction @ direction)
-    assert mu >= 0
-    assert np.linalg.norm(residual - mu * direction) <= 1e-7 * np.linalg.norm(problem.g)
+    tip = kin.R_spatial_body.T @ kin.J_tip_linear_spatial @ result.q_dot  # in {B}
+    assert abs(tip[2]) < 1e-7 and abs(tip[1]) < 1e-7
+    assert tip[0] == pytest.approx(-config.qp.tip_speed_max_m_s, rel=1e-6)
+
+
+@pytest.mark.parametrize("speed_mm_s", [6.0, 8.0, 10.0])
+def test_a_fast_spatial_move_never_turns_towards_the_retina(model, config, qp, builder, speed_mm_s):
+    """8 mm/s of tip motion along x_S asked: the tip went -0.55 mm/s along z_S (towards the retina)."""
+    from common.phantom import place_eye
+
+    _, q0 = place_eye(model, config.sim.eye, config.sim.start)
+    kin = model.kinematics(q0)
+    R = kin.R_spatial_body
+    v_tip = np.array([speed_mm_s * 1e-3, 0, 0])
+    v = np.concatenate([R.T @ v_tip, np.zeros(3)])  # no rotation: the handle moves as the tip
+    result = qp.solve(builder.build(kin, v))
+    tip = kin.J_tip_linear_spatial @ result.q_dot
+    assert np.abs(tip[1:]).max() < 1e-7  # 0.1 um/s: the damping's bias, against 0.55 mm/s
+    assert tip[0] == pytest.approx(config.qp.tip_speed_max_m_s, rel=1e-6)
 
 
 def test_a_binding_bound_that_clarabel_stops_short_of_is_still_found(model, builder):
