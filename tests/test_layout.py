@@ -50,3 +50,23 @@ def test_the_checker_sees_lazy_imports(tmp_path):
     module = tmp_path / "m.py"
     module.write_text("def f():\n    from sher_teleop.tools import x\n    import follower.core\n")
     assert project_imports(module) == {"sher_teleop", "follower"}
+
+
+def test_an_installed_copy_has_every_package_and_data_file():
+    """pyproject's package and data lists cover every package directory and every data file the
+    code reads (a non-editable install had lost common/vessels.json and the sub-packages)."""
+    import fnmatch
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    include = tool["packages"]["find"]["include"]
+    for init in ROOT.glob("*/**/__init__.py"):
+        name = ".".join(init.parent.relative_to(ROOT).parts)
+        if name.split(".")[0] in PACKAGES:
+            assert any(fnmatch.fnmatch(name, pattern) for pattern in include), name
+    for package in PACKAGES:
+        patterns = tool["package-data"].get(package, [])
+        for path in (ROOT / package).rglob("*"):
+            if path.suffix in (".json", ".toml", ".urdf", ".msg") and "__pycache__" not in path.parts:
+                relative = path.relative_to(ROOT / package).as_posix()
+                assert any(fnmatch.fnmatch(relative, p) for p in patterns), f"{package}/{relative}"
