@@ -132,6 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "%(default)s)")  # fmt: skip
     p.add_argument("--no-rrd", dest="rrd", action="store_const", const=None, help="do not write a rerun recording")
     p.add_argument("--viewer", action="store_true", help="open a rerun viewer and watch live")
+    p.add_argument(
+        "--emulated-hardware", action="store_true",
+        help="run the follower through the real Galil, HYPERION and Net F/T drivers against their emulators",
+    )  # fmt: skip
     _network(p, robot_only=True)
     _common(p)
 
@@ -148,10 +152,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--robot", choices=("sim", "galil"), default="sim", help="joint backend (default: sim)")
-    p.add_argument("--fbg", choices=("sim",), default="sim", help="FBG tool backend (default: sim)")
-    p.add_argument("--handle", choices=("sim",), default="sim", help="handle sensor backend (default: sim)")
+    p.add_argument("--fbg", choices=("sim", "hyperion"), default="sim", help="FBG tool backend (default: sim)")
+    p.add_argument("--handle", choices=("sim", "netft"), default="sim", help="handle sensor backend (default: sim)")
     _realtime(p)
     _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "fbg-tare",
+        "average the FBG tool's base wavelengths (tool free of contact) into its calibration file",
+        "Connect to the HYPERION interrogator ([hardware.hyperion]), average the peak wavelengths of the tool "
+        "held free of any contact, and write them as the base wavelengths of its calibration file.",
+    )
+    p.add_argument("--calibration", default=None, metavar="FILE", help="calibration to start from "
+                   "(default: hardware.hyperion.calibration_file)")  # fmt: skip
+    p.add_argument("--out", default=None, metavar="FILE", help="where to write (default: the calibration file)")
+    p.add_argument("--samples", type=int, default=200, help="peak frames averaged (default: %(default)s)")
     _common(p)
 
     p = _sub(
@@ -161,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Run emulators of the Galil controller, the HYPERION interrogator and the Net F/T box, driven by the "
         "simulated SHER, eye phantom and sensors; prints the follower options that connect to them.",
     )
-    devices = ("galil",)
+    devices = ("galil", "hyperion", "netft")
     p.add_argument("--devices", nargs="+", choices=devices, default=list(devices), help="devices to emulate (all)")
     p.add_argument("--galil-port", type=int, default=0, help="TCP and UDP port of the Galil (default: a free one)")
     p.add_argument("--hyperion-port", type=int, default=0, help="HYPERION command port (default: a free one)")
@@ -329,6 +346,10 @@ def build_parser() -> argparse.ArgumentParser:
         "Clarabel update+solve of the same QP, measured in the same run.",
     )
     b.add_argument("--cycles", type=int, default=5000, help="cycles to time (default: %(default)s)")
+    b.add_argument(
+        "--robot", choices=("sim", "galil"), default="sim",
+        help="galil: the real drivers (Galil, HYPERION, Net F/T) against their emulators, beside the simulated backend",
+    )  # fmt: skip
     _common(b)
     b = bench.add_parser(
         "latency",
@@ -415,7 +436,12 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
 
         if args.cycles < 100:
             raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
-        cycle.main(config, args.cycles)
+        if args.robot == "galil":
+            from bench import hardware
+
+            hardware.main(config, args.cycles, args.overrides)
+        else:
+            cycle.main(config, args.cycles)
     elif args.bench == "latency":
         from bench import latency
 
@@ -449,6 +475,14 @@ def _cmd_emulate(args: argparse.Namespace, config: Config) -> int:
 
     setup_logging(getattr(args, "verbose", False))
     return run_emulate(args, config)
+
+
+def _cmd_fbg_tare(args: argparse.Namespace, config: Config) -> int:
+    from sher_teleop.fbg_tare import run_fbg_tare
+
+    if args.samples < 1:
+        raise SherTeleopError("--samples must be at least 1.")
+    return run_fbg_tare(args, config)
 
 
 def _cmd_demo(args: argparse.Namespace, config: Config) -> int:
@@ -536,6 +570,7 @@ HANDLERS = {
     "bench": _cmd_bench,
     "demo": _cmd_demo,
     "emulate": _cmd_emulate,
+    "fbg-tare": _cmd_fbg_tare,
     "certs": _cmd_certs,
     "analyze": _cmd_analyze,
     "study": _cmd_study,

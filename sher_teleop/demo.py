@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import select
 import subprocess
 import sys
 import tempfile
@@ -28,6 +29,7 @@ from common.errors import SherTeleopError
 from common.keys import Keys
 from common.messages import FollowerMeasured
 from sher_teleop.monitor import make_logger, open_recording
+from sim.emulators.lab import SHARED_PC_BOUNDS as EMULATED_STALE_BOUNDS
 from study.metrics import SAFETY_N
 
 
@@ -72,6 +74,21 @@ def stop_children(children: list[subprocess.Popen], timeout_s: float = 5.0) -> N
             p.wait()
 
 
+def start_emulated_lab(overrides: list[str], logs: Path, children: list, timeout_s: float = 30.0) -> list[str]:
+    """``sher-teleop emulate`` as a child; returns the follower options it prints."""
+    sets = [a for o in overrides for a in ("--set", o)]
+    p = subprocess.Popen(
+        [sys.executable, "-m", "sher_teleop", "emulate", *sets], stdout=subprocess.PIPE,
+        stderr=open(logs / "emulate.log", "w"), start_new_session=True, text=True,
+    )  # fmt: skip
+    children.append(p)
+    ready, _, _ = select.select([p.stdout], [], [], timeout_s)
+    line = p.stdout.readline() if ready else ""
+    if not line:
+        raise SherTeleopError(f"the emulated lab did not start; see {logs / 'emulate.log'}")
+    return json.loads(line)["follower_args"]
+
+
 def run_demo(args, overrides: list[str]) -> int:
     keys = Keys(args.robot_id)
     port = args.port or free_port()
@@ -80,13 +97,18 @@ def run_demo(args, overrides: list[str]) -> int:
     common = ["--robot-id", keys.robot, "--no-multicast"]
     for o in overrides:
         common += ["--set", o]
-    follower_cmd = ["follower", "--listen", endpoint, "--mode", args.mode, *common]
+    children: list[subprocess.Popen] = []
+    hardware: list[str] = []
+    if getattr(args, "emulated_hardware", False):
+        hardware = start_emulated_lab(overrides, logs, children)
+        hardware += [a for o in EMULATED_STALE_BOUNDS for a in ("--set", o)]
+    follower_cmd = ["follower", "--listen", endpoint, "--mode", args.mode, *common, *hardware]
     leader_cmd = ["leader", "--device", "sim", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, *common]
     if args.scale is not None:
         leader_cmd += ["--scale", str(args.scale)]
-    children: list[subprocess.Popen] = []
     watch = Watch()
     try:
+        lab = children[:]
         children.append(child(follower_cmd, logs / "follower.log"))
         children.append(child(leader_cmd, logs / "leader.log"))
         config = build_config(args.config, [], [endpoint], multicast=False)
@@ -103,7 +125,7 @@ def run_demo(args, overrides: list[str]) -> int:
                 raise SherTeleopError(f"the follower did not start; see {logs / 'follower.log'}")
             t_run = time.monotonic()
             while time.monotonic() - t_run < args.duration:
-                for p, name in zip(children, ("follower", "leader")):
+                for p, name in zip(children, ("emulate",) * len(lab) + ("follower", "leader")):
                     if p.poll() is not None:
                         raise SherTeleopError(
                             f"the {name} exited early (status {p.returncode}); see {logs / (name + '.log')}"
@@ -119,10 +141,12 @@ def run_demo(args, overrides: list[str]) -> int:
                 rec.flush()
                 rec.disconnect()
         summary = _summary(watch, status, time.monotonic() - t_start)
+        summary["backend"] = (status.get("follower") or {}).get("backend")
+        summary["widened_bounds"] = list(EMULATED_STALE_BOUNDS) if hardware else []
         summary["logs"] = str(logs)
         summary["rrd"] = str(args.rrd) if args.rrd is not None else None
     finally:
-        stop_children(children)
+        stop_children(children[::-1])  # the emulated lab last: the follower stops its robot first
     print(format_summary(summary) if not args.json else json.dumps(summary, indent=2))
     return 0 if summary["engaged"] else 1
 
@@ -188,7 +212,8 @@ def format_summary(s: dict) -> str:
 
     return "\n".join(
         [
-            f"demo: follower mode {s['follower_mode']}, {s['samples']} follower samples watched",
+            f"demo: follower mode {s['follower_mode']}, backend {s.get('backend')}, "
+            f"{s['samples']} follower samples watched",
             f"round trip (leader -> follower -> leader)  p50 {f(s['rtt_p50_ms'])} ms   p99 {f(s['rtt_p99_ms'])} ms"
             f"   max {f(s['rtt_max_ms'])} ms",
             f"one-way estimate                          {f(s['one_way_ms'])} ms"
@@ -199,6 +224,11 @@ def format_summary(s: dict) -> str:
             f"   mean {f(s['mean_fs_mN'], 1)} mN",
             f"time above 120 mN                         {f(s['pct_time_above_120mN'], 1)} %",
             f"follower loop deadline misses             {s['follower_deadline_misses']}",
+            *(
+                [f"widened for the emulators (same PC)      {', '.join(s['widened_bounds'])}"]
+                if s.get("widened_bounds")
+                else []
+            ),
             f"logs                                      {s['logs']}",
             f"rerun recording                           {s['rrd'] or '-'}"
             + ("  (open it with: rerun " + s["rrd"] + ")" if s["rrd"] else ""),

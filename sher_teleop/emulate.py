@@ -17,7 +17,7 @@ from sim.emulators.lab import EmulatedLab, LabPorts
 
 def run_emulate(args, config: Config) -> int:
     ports = LabPorts(args.galil_port, args.hyperion_port, args.hyperion_peaks_port, args.netft_port)
-    lab = EmulatedLab(config, ports, tuple(args.devices))
+    lab = EmulatedLab(config, ports, tuple(args.devices), manage_gc=True)
     with lab, stop_on_signals() as stop:
         flags = [arg for o in lab.overrides() for arg in ("--set", o)]
         robot = ["--robot", "galil"] if lab.galil is not None else []
@@ -31,6 +31,7 @@ def run_emulate(args, config: Config) -> int:
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
+        print(f"emulate: worst gap between two emulator ticks {1e3 * lab.loop.tick_gap_max:.1f} ms", file=sys.stderr)
         if lab.loop.errors:
             print(f"emulate: {lab.loop.errors} emulator callback errors (see the log)", file=sys.stderr)
     return 0

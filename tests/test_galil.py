@@ -27,7 +27,13 @@ from tests.processes import free_port, wait_until
 
 pytestmark = pytest.mark.network  # loopback sockets
 
-RELAXED = ["hardware.galil.reply_timeout_ms=500", "hardware.galil.record_timeout_ms=500"]
+# Bounds for the tests that are not about them: this process hosts the emulator too, and a stall of
+# the shared machine stalls both (the watchdog test sets its own).
+RELAXED = [
+    "hardware.galil.reply_timeout_ms=500",
+    "hardware.galil.record_timeout_ms=500",
+    "hardware.galil.watchdog_ms=500",
+]
 
 
 def golden_record(n_axes=2, positions=(1000, -2000), variable=7) -> bytes:
@@ -308,7 +314,7 @@ def test_refused_jog_faults_with_the_code(lab):
 
 
 def test_the_controller_stops_a_jog_when_the_host_goes_silent(lab):
-    robot = robot_for(lab)
+    robot = robot_for(lab, "hardware.galil.watchdog_ms=50")
     robot.connect()
     run_cycles(robot, [0.003, 0.002, 0, 0, 0], 100)
     assert lab.galil.axis_speeds()["A"] > 0

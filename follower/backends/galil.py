@@ -127,6 +127,7 @@ class GalilRobot:
         self._jogging = False
         self._enabled = False
         self._armed = False
+        self._since: float | None = None
         self._fault: str | None = None
         self._wd_seen: tuple[int, float] | None = None  # (counter, time first seen)
         self._zero = np.zeros(5)
@@ -373,7 +374,9 @@ class GalilRobot:
 
     def _check(self, t: float) -> str | None:
         arrival, record = self._newest
-        age = t - arrival
+        if self._since is None:
+            self._since = t  # ages count from the first cycle (the node's start-up may pause the process)
+        age = t - max(arrival, self._since)
         if age > self.cfg.record_timeout_ms * 1e-3:
             return f"no Galil data record for {1e3 * age:.0f} ms (hardware.galil.record_timeout_ms)"
         watchdog = record.axes["A"].variable
@@ -421,7 +424,7 @@ class GalilRobot:
         if self._fault is not None or not self._enabled:
             return self._zero
         try:
-            self.channel.collect()  # the previous cycle's replies
+            self.channel.poll()  # the replies received so far; never waits
         except GalilError as exc:
             self._fail(str(exc))
             return self._zero

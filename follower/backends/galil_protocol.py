@@ -143,6 +143,7 @@ class CommandChannel:
         self.sock: socket.socket | None = None
         self._buffer = bytearray()
         self._pending: list[str] = []  # commands sent whose replies are not read yet
+        self._sent_at: list[float] = []  # when each pending command was sent (monotonic s)
 
     def connect(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -164,6 +165,7 @@ class CommandChannel:
         self.sock = sock
         self._buffer.clear()
         self._pending.clear()
+        self._sent_at.clear()
 
     def close(self) -> None:
         if self.sock is not None:
@@ -185,6 +187,8 @@ class CommandChannel:
         except OSError as exc:
             raise GalilError(f"the Galil command connection failed while sending ({exc}).") from exc
         self._pending.extend(commands)
+        now = time.monotonic()
+        self._sent_at.extend([now] * len(commands))
 
     def _send_blocking(self, line: bytes) -> None:
         deadline = time.monotonic() + self.reply_timeout_s
@@ -205,6 +209,7 @@ class CommandChannel:
         payload = ("DL\r" + "\r".join(lines) + "\r\\").encode("ascii")
         self._send_blocking(payload)
         self._pending.append("DL")
+        self._sent_at.append(time.monotonic())
         self.collect(max(timeout_s, self.reply_timeout_s))
 
     @property
@@ -223,15 +228,43 @@ class CommandChannel:
                 reply = self._take_binary(deadline)
             else:
                 reply = self._take_text(deadline)
-            self._pending.pop(0)
-            if reply is None:
-                failed = command
-                self._pending.clear()  # the rest of the line is not executed or answered reliably
-                self._drain()
-                code, text = self.tell_code()
-                raise GalilCommandError(failed, code, text)
+            self._pop(command, reply)
             replies.append(reply)
         return replies
+
+    def _pop(self, command: str, reply) -> None:
+        self._pending.pop(0)
+        self._sent_at.pop(0)
+        if reply is None:
+            self._pending.clear()  # the rest of the line is not executed or answered reliably
+            self._sent_at.clear()
+            self._drain()
+            code, text = self.tell_code()
+            raise GalilCommandError(command, code, text)
+
+    def poll(self) -> None:
+        """Without waiting: take the replies already received (a ``?`` raises, with ``TC1``'s code);
+        ``GalilError`` if the oldest command still unanswered was sent more than the reply timeout ago."""
+        try:
+            while True:
+                chunk = self.sock.recv(4096)
+                if not chunk:
+                    raise GalilError("the Galil closed the command connection.")
+                self._buffer += chunk
+        except BlockingIOError:
+            pass
+        except OSError as exc:
+            raise GalilError(f"the Galil command connection failed ({exc}).") from exc
+        while self._pending and self._pending[0] != "QR":
+            found = self._scan_text()
+            if found is False:
+                break
+            self._pop(self._pending[0], found)
+        if self._pending and time.monotonic() - self._sent_at[0] > self.reply_timeout_s:
+            raise GalilError(
+                f"the Galil did not answer {self._pending[0]!r} within {1e3 * self.reply_timeout_s:.0f} ms "
+                "(hardware.galil.reply_timeout_ms)."
+            )
 
     def command(self, command: str, timeout_s: float | None = None) -> str:
         """One command and its reply's data (stripped)."""
@@ -252,6 +285,7 @@ class CommandChannel:
                     break
         finally:
             self._pending.clear()
+            self._sent_at.clear()
         head, _, rest = text.strip().partition(" ")
         try:
             return int(float(head)), rest.strip()
@@ -276,14 +310,21 @@ class CommandChannel:
             raise GalilError("the Galil closed the command connection.")
         self._buffer += chunk
 
+    def _scan_text(self):
+        """The next complete text reply in the buffer: its data, None for ``?``, False if incomplete."""
+        for i, b in enumerate(self._buffer):
+            if b == 0x3A or b == 0x3F:  # ':' or '?'
+                data = bytes(c for c in self._buffer[:i] if c < 0x80)  # high bit: unsolicited output
+                del self._buffer[: i + 1]
+                return data.decode("ascii", "replace") if b == 0x3A else None
+        return False
+
     def _take_text(self, deadline: float) -> str | None:
         """Data of the next reply, or None for ``?``."""
         while True:
-            for i, b in enumerate(self._buffer):
-                if b == 0x3A or b == 0x3F:  # ':' or '?'
-                    data = bytes(c for c in self._buffer[:i] if c < 0x80)  # high bit: unsolicited output
-                    del self._buffer[: i + 1]
-                    return data.decode("ascii", "replace") if b == 0x3A else None
+            found = self._scan_text()
+            if found is not False:
+                return found
             self._fill(deadline)
 
     def _take_binary(self, deadline: float) -> bytes | None:

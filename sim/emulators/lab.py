@@ -17,6 +17,20 @@ from sim.emulators.galil import EmulatedGalil
 from sim.emulators.loop import EmulatorLoop
 from sim.world import SimWorld
 
+SHARED_PC_BOUNDS = (
+    # The emulated devices share the PC's cores with the nodes (and, on a shared machine, with other real-time
+    # processes: SCHED_FIFO throttling then stalls everything for up to ~50 ms). A real device does not stall
+    # with the PC; so the demo widens the staleness bounds and the controller's watchdog, and says so.
+    "hardware.galil.watchdog_ms=200",
+    "hardware.galil.record_timeout_ms=250",
+    "hardware.galil.reply_timeout_ms=250",
+    "hardware.hyperion.stale_ms=250",
+    "hardware.netft.stale_ms=250",
+    "control.fbg_stale_ms=100",
+)
+"""``--set`` values that widen the follower's staleness bounds and the controller's watchdog when the
+emulated lab runs on the follower's own PC (``demo --emulated-hardware``, ``bench cycle --robot galil``)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class LabPorts:
@@ -31,15 +45,16 @@ class EmulatedLab:
         self,
         config: Config,
         ports: LabPorts = LabPorts(),
-        devices: tuple[str, ...] = ("galil",),
+        devices: tuple[str, ...] = ("galil", "hyperion", "netft"),
         model: SherModel | None = None,
         period_s: float = 0.001,
         host: str = "127.0.0.1",
+        manage_gc: bool = False,
     ) -> None:
         self.config = config
         self.model = model if model is not None else SherModel()
         self.world = SimWorld(config.sim, self.model)
-        self.loop = EmulatorLoop(period_s)
+        self.loop = EmulatorLoop(period_s, manage_gc=manage_gc)
         self.galil = self.hyperion = self.netft = None
         if "galil" in devices:
             self.galil = EmulatedGalil(self.loop, self.world.robot, config.hardware.galil, host=host, port=ports.galil)
@@ -64,6 +79,10 @@ class EmulatedLab:
         if self.galil is not None:
             out += ["hardware.galil.address=127.0.0.1", f"hardware.galil.port={self.galil.port}"]
         if self.hyperion is not None:
+            if not self.config.hardware.hyperion.calibration_file:
+                from common.fbg_model import EXAMPLE_PATH
+
+                out.append(f"hardware.hyperion.calibration_file={EXAMPLE_PATH}")
             out += [
                 "hardware.hyperion.address=127.0.0.1",
                 f"hardware.hyperion.command_port={self.hyperion.command_port}",

@@ -7,6 +7,7 @@ Sockets are served as soon as they are readable (``selectors``); between reads, 
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import selectors
@@ -18,9 +19,10 @@ log = logging.getLogger("sher.emulator")
 
 
 class EmulatorLoop:
-    def __init__(self, period_s: float = 0.001, realtime_priority: int | None = 30) -> None:
+    def __init__(self, period_s: float = 0.001, realtime_priority: int | None = 30, manage_gc: bool = False) -> None:
         self.period_s = period_s
         self.realtime_priority = realtime_priority  # SCHED_FIFO for this thread if allowed: it plays hardware
+        self.manage_gc = manage_gc  # a process of its own: no automatic collections, young ones in the slack
         self.selector = selectors.DefaultSelector()
         self.ticks: list[Callable[[float, float], None]] = []  # (t, dt)
         self._stop = threading.Event()
@@ -56,6 +58,11 @@ class EmulatorLoop:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))  # this thread
             except (AttributeError, PermissionError, OSError):
                 pass  # the normal scheduler: the emulator is then as late as the machine makes it
+        if self.manage_gc:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        collected_at = time.monotonic()
         t_prev = time.monotonic()
         next_tick = t_prev + self.period_s
         while not self._stop.is_set():
@@ -70,6 +77,9 @@ class EmulatorLoop:
                 for tick in self.ticks:
                     self._call(tick, now, dt)
                 next_tick = max(next_tick + self.period_s, now + 0.2 * self.period_s)
+                if self.manage_gc and now - collected_at > 0.2 and next_tick - time.monotonic() > 0.5 * self.period_s:
+                    gc.collect(0)
+                    collected_at = now
 
     def _call(self, fn, *args) -> None:
         try:

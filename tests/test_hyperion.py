@@ -1,0 +1,205 @@
+"""The FBG force model, its calibration file, and the HYPERION backend against the emulator."""
+
+from __future__ import annotations
+
+import json
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.errors import ConfigError
+from common.fbg_model import EXAMPLE_PATH, FbgForceModel, example_calibration, load_calibration
+from follower.backends.hyperion import HyperionClient, HyperionError, HyperionFbg, _Stream, parse_peaks
+from sher_teleop.cli import main
+from sim.emulators.lab import EmulatedLab
+from tests.processes import wait_until
+
+
+def test_the_model_inverts_its_inverse_with_any_temperature():
+    cal = example_calibration()
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        fs, ft = rng.uniform(-0.3, 0.3, 2), rng.uniform(-0.05, 0.05, 2)
+        depth = rng.uniform(0.002, 0.019)
+        common = rng.uniform(-0.5, 0.5, 3)  # up to 0.5 nm of common mode per section (~50 K)
+        got_fs, got_ft, got_depth = FbgForceModel(cal).forces(FbgForceModel.inverse(cal, fs, ft, depth, common))
+        assert got_fs == pytest.approx(fs, abs=1e-9) and got_ft == pytest.approx(ft, abs=1e-9)
+        assert got_depth == pytest.approx(depth, abs=1e-7)
+
+
+def test_a_hand_computed_tool():
+    """Fibres seeing x, -x/2 +- y: C = pinv of that geometry; K = 0; d = 10 mm; sclera sections at 20/30 mm."""
+    doc = json.loads(EXAMPLE_PATH.read_text())
+    G = np.array([[1.0, 0.0], [-0.5, 0.8660254], [-0.5, -0.8660254]])  # nm per unit, zero-mean columns
+    C = np.linalg.pinv(G)
+    doc.update(C_tip_N_per_nm=C.tolist(), C_distal_Nm_per_nm=C.tolist(), C_proximal_Nm_per_nm=C.tolist(),
+               K_distal=np.zeros((3, 3)).tolist(), K_proximal=np.zeros((3, 3)).tolist(),
+               distal_from_tip_m=0.02, section_distance_m=0.01, base_wavelengths_nm=[1550.0] * 9)  # fmt: skip
+    cal = load_calibration(_write(doc))
+    # sclera force (0.1, 0) N at 15 mm from the tip: M_distal = 0.1 * 0.005, M_proximal = 0.1 * 0.015 (N m)
+    wl = np.full(9, 1550.0 + 0.007)  # a common 7 pm everywhere: temperature
+    wl[3:6] += G @ np.array([0.0005, 0.0])
+    wl[6:9] += G @ np.array([0.0015, 0.0])
+    fs, ft, depth = FbgForceModel(cal).forces(wl)
+    assert fs == pytest.approx([0.1, 0.0], abs=1e-9) and ft == pytest.approx([0, 0], abs=1e-9)  # 1550 nm +- 1e-13
+    assert depth == pytest.approx(0.015, abs=1e-9)
+
+
+def test_a_tip_force_alone_gives_no_sclera_force():
+    cal = example_calibration()
+    fs, ft, _ = FbgForceModel(cal).forces(FbgForceModel.inverse(cal, [0, 0], [0.04, -0.02], 0.01))
+    assert fs == pytest.approx([0, 0], abs=1e-12) and ft == pytest.approx([0.04, -0.02])
+
+
+def test_depth_is_kept_while_the_sclera_force_is_too_small():
+    cal = example_calibration()
+    model = FbgForceModel(cal)
+    model.forces(FbgForceModel.inverse(cal, [0.05, 0], [0, 0], 0.012))
+    assert model.forces(FbgForceModel.inverse(cal, [0.001, 0], [0, 0], 0.004))[2] == pytest.approx(0.012)
+
+
+_TMP: list = []
+
+
+def _write(doc) -> str:
+    import tempfile
+
+    f = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
+    json.dump(doc, f)
+    f.close()
+    _TMP.append(f.name)
+    return f.name
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"format": "x"}, "'format' must be"),
+        ({"gratings": [[1, 0]] * 9}, "9 different"),
+        ({"base_wavelengths_nm": [1550.0] * 8}, "fbg-tare"),
+        ({"C_tip_N_per_nm": [[1, 2, 3]]}, "2x3 matrix"),
+        ({"C_distal_Nm_per_nm": [[1, 1, 1], [2, 2, 2]]}, "less than 2 directions"),
+        ({"section_distance_m": 0}, "must be positive"),
+    ],
+)
+def test_bad_calibration_files_say_what_is_wrong(change, message):
+    doc = json.loads(EXAMPLE_PATH.read_text())
+    doc.update(change)
+    with pytest.raises(ConfigError, match=message):
+        load_calibration(_write(doc))
+    with pytest.raises(ConfigError, match="calibration_file"):
+        load_calibration("/nonexistent/tool.json")
+
+
+def peak_frame(counts, peaks, serial=9) -> bytes:
+    length = 24 + 2 * len(counts)
+    head = struct.pack("<HBBIQII", length, 0, 1, 0, serial, 12, 500_000_000)
+    return head + struct.pack(f"<{len(counts)}h", *counts) + struct.pack(f"<{len(peaks)}d", *peaks)
+
+
+def test_peak_frames_parse_and_bad_ones_are_refused():
+    serial, t, channels = parse_peaks(peak_frame([2, 0, 1, 0], [1530.1, 1545.2, 1560.3]))
+    assert serial == 9 and t == pytest.approx(12.5)
+    assert [c.tolist() for c in channels] == [[1530.1, 1545.2], [], [1560.3], []]
+    with pytest.raises(HyperionError, match="do not match"):
+        parse_peaks(peak_frame([2, 0, 2, 0], [1530.1, 1545.2, 1560.3]))
+    with pytest.raises(HyperionError, match="shorter than its 24-byte header"):
+        parse_peaks(b"\x00" * 10)
+
+
+def test_replies_are_framed_across_partial_reads():
+    a, b = socket.socketpair()
+    content = peak_frame([1], [1550.5])
+    message = struct.pack("<BBHI", 0, 0, 3, len(content)) + b"ok!" + content
+
+    def trickle():
+        for i in range(len(message)):
+            b.send(message[i : i + 1])
+            time.sleep(0.0002)
+
+    threading.Thread(target=trickle).start()
+    status, text, got = _Stream(a).reply(time.monotonic() + 5)
+    assert (status, text, got) == (0, "ok!", content)
+    a.close(), b.close()
+
+
+@pytest.fixture
+def lab():
+    with EmulatedLab(load_config(), devices=("hyperion",)) as lab:
+        yield lab
+
+
+def backend_for(lab, *overrides) -> HyperionFbg:
+    cfg = load_config([*lab.overrides(), *overrides])
+    return HyperionFbg(cfg.hardware.hyperion)
+
+
+@pytest.mark.network
+def test_refusals_carry_the_instruments_message(lab):
+    client = HyperionClient("127.0.0.1", lab.hyperion.command_port)
+    client.connect(2.0)
+    assert client.execute("#GetSerialNumber")[1] == b"HYP-EMU-0001"
+    with pytest.raises(HyperionError, match="Unknown command #Nope"):
+        client.execute("#Nope")
+    client.close()
+
+
+@pytest.mark.network
+def test_forces_follow_the_simulated_tool_after_the_tare(lab):
+    fbg = backend_for(lab)
+    fbg.connect()  # tares at start: the tool is free at the simulated start
+    robot = lab.world.robot
+    robot.q[0] += 0.0004  # push the shaft sideways at the trocar: about 80 mN at 200 N/m
+    lab.world._cache = None
+
+    def close_to_truth():
+        fbg.sync(time.monotonic())
+        truth = lab.world.read_fbg()
+        got = fbg.read_fbg()
+        return np.linalg.norm(truth.fs_body) > 0.05 and np.allclose(got.fs_body, truth.fs_body, atol=0.005)
+
+    wait_until(close_to_truth, 3.0, "the measured sclera force to match the simulated one")
+    assert abs(fbg.read_fbg().depth - lab.world.read_fbg().depth) < 0.001
+    assert fbg.fault() is None and fbg.frames > 100 and fbg.frames_lost == 0
+    lab.hyperion.frame_serial += 4  # four frames lost on the way
+    wait_until(lambda: fbg.frames_lost == 4, 2.0, "the gap to be counted")
+    fbg.close()
+
+
+@pytest.mark.network
+def test_a_missing_grating_and_a_stale_stream_are_faults(lab):
+    fbg = backend_for(lab, "hardware.hyperion.stale_ms=100")
+    fbg.connect()
+    lab.hyperion.drop_grating = (2, 1)
+    assert "are not all there" in wait_until(lambda: (fbg.sync(time.monotonic()), fbg.fault())[1], 2.0, "a fault")
+    fbg.close()
+    lab.hyperion.drop_grating = None
+    fbg = backend_for(lab, "hardware.hyperion.stale_ms=100")
+    fbg.connect()
+    lab.hyperion.streaming = False
+    assert "no peak frame for" in wait_until(lambda: (fbg.sync(time.monotonic()), fbg.fault())[1], 2.0, "a fault")
+    fbg.close()
+
+
+@pytest.mark.network
+def test_connect_fails_clearly(lab):
+    with pytest.raises(HyperionError, match="needs the tool's calibration"):
+        HyperionFbg(load_config().hardware.hyperion)
+    lab.hyperion.refuse_all = True
+    with pytest.raises(HyperionError, match="refused #GetSerialNumber"):
+        backend_for(lab).connect()
+
+
+@pytest.mark.network
+def test_fbg_tare_writes_the_base_wavelengths(lab, tmp_path, capsys):
+    out = tmp_path / "tool.json"
+    sets = [a for o in lab.overrides() for a in ("--set", o)]
+    assert main(["fbg-tare", "--samples", "50", "--out", str(out), *sets]) == 0
+    base = np.array(json.loads(out.read_text())["base_wavelengths_nm"])
+    assert np.abs(base - lab.hyperion.wavelengths()).max() < 0.001  # the free tool's wavelengths, within 1 pm
+    assert "base wavelengths written" in capsys.readouterr().out

@@ -1,0 +1,87 @@
+"""The Net F/T backend (RDT over UDP) against the emulated box."""
+
+from __future__ import annotations
+
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from follower.backends.netft import NetFtError, NetFtHandle, parse_rdt
+from sim.emulators.lab import EmulatedLab
+from sim.emulators.netft import RAW_OFFSET
+from tests.processes import free_port, wait_until
+
+
+def test_rdt_records_parse_big_endian():
+    data = struct.pack("!IIIiiiiii", 7, 70, 0, 1_000_000, -2_000_000, 3, -4, 5, -6)
+    seq, ft_seq, status, counts = parse_rdt(data)
+    assert (seq, ft_seq, status) == (7, 70, 0) and counts.tolist() == [1e6, -2e6, 3, -4, 5, -6]
+    with pytest.raises(NetFtError, match="36 expected"):
+        parse_rdt(data[:-1])
+
+
+@pytest.fixture
+def lab():
+    with EmulatedLab(load_config(), devices=("netft",)) as lab:
+        yield lab
+
+
+def handle_for(lab, *overrides) -> NetFtHandle:
+    return NetFtHandle(load_config([*lab.overrides(), *overrides]).hardware.netft)
+
+
+def close_to_truth(handle, lab, atol):
+    handle.sync(time.monotonic())
+    return np.allclose(handle.read_wrench().wrench_body, lab.world.read_wrench().wrench_body, atol=atol)
+
+
+@pytest.mark.network
+def test_bias_at_start_removes_the_gauge_offset_and_counts_scale_to_si(lab):
+    handle = handle_for(lab)
+    handle.connect()
+    wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the biased reading")  # noise 1.5 mN RMS
+    handle.close()
+    raw = handle_for(lab, "hardware.netft.bias_at_start=false", "hardware.netft.counts_per_force=2e6")
+    lab.netft.bias[:] = 0.0
+    lab.netft.scale[:3] = 2e6  # the box's cfgcpf
+    raw.connect()
+    time.sleep(0.02)
+    assert raw.read_wrench().wrench_body[:3] == pytest.approx(RAW_OFFSET[:3], abs=0.01)  # not biased: the offset
+    raw.close()
+
+
+@pytest.mark.network
+def test_the_sensor_frame_is_rotated_into_the_body_frame():
+    cfg = load_config(["hardware.netft.rotation_rpy_deg=[0.0, 0.0, 90.0]"])
+    with EmulatedLab(cfg, devices=("netft",)) as lab:  # the box is mounted turned by 90 deg about z
+        lab.netft.bias[:] = 0
+        handle = NetFtHandle(
+            load_config([*lab.overrides(), "hardware.netft.rotation_rpy_deg=[0.0, 0.0, 90.0]"]).hardware.netft
+        )
+        handle.connect()
+        wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the rotated reading")
+        handle.close()
+
+
+@pytest.mark.network
+def test_status_errors_stale_streams_and_gaps(lab):
+    handle = handle_for(lab, "hardware.netft.stale_ms=100")
+    handle.connect()
+    lab.netft.rdt_seq += 3
+    wait_until(lambda: handle.records_lost == 3, 2.0, "the gap to be counted")
+    lab.netft.status = 0x80010000
+    assert "status 0x80010000" in wait_until(lambda: (handle.sync(time.monotonic()), handle.fault())[1], 2.0, "fault")
+    handle.close()
+    handle = handle_for(lab, "hardware.netft.stale_ms=100")
+    lab.netft.status = 0
+    handle.connect()
+    lab.netft.remaining = 0  # the box stops streaming
+    assert "no RDT record" in wait_until(lambda: (handle.sync(time.monotonic()), handle.fault())[1], 2.0, "fault")
+    handle.close()
+    nobody = NetFtHandle(load_config(["hardware.netft.address=127.0.0.1", f"hardware.netft.port={free_port()}",
+                                      "hardware.netft.connect_timeout_s=0.3"]).hardware.netft)  # fmt: skip
+    with pytest.raises(NetFtError, match="RDT records from the Net F/T"):
+        nobody.connect()
