@@ -314,16 +314,20 @@ def test_refused_jog_faults_with_the_code(lab):
 
 
 def test_the_controller_stops_a_jog_when_the_host_goes_silent(lab):
-    robot = robot_for(lab, "hardware.galil.watchdog_ms=50")
-    robot.connect()
-    run_cycles(robot, [0.003, 0.002, 0, 0, 0], 100)
+    for _ in range(3):  # this process hosts the emulator: a stall of the machine while jogging trips it too
+        robot = robot_for(lab, "hardware.galil.watchdog_ms=100")
+        robot.connect()
+        run_cycles(robot, [0.003, 0.002, 0, 0, 0], 100)
+        if robot.fault() is None and lab.galil.axes["A"].za != -1:
+            break
+        robot.close()
     assert lab.galil.axis_speeds()["A"] > 0
-    t_silent = time.monotonic()  # the host stops: no heartbeat, no ST, nothing
-    stopped_at = wait_until(
-        lambda: time.monotonic() if all(v == 0 for v in lab.galil.axis_speeds().values()) else None, 2.0, "the stop"
-    )
-    bound = robot.cfg.watchdog_ms * 1e-3 + 0.002 + 2 * lab.loop.tick_gap_max + 0.005
-    assert stopped_at - t_silent <= bound, (stopped_at - t_silent, bound)
+    # the host stops: no heartbeat, no ST, nothing
+    wait_until(lambda: all(v == 0 for v in lab.galil.axis_speeds().values()), 2.0, "the stop")
+    galil = lab.galil
+    # the program's bound: the timeout, one 2 ms wait of its loop, a tick; plus the emulator's own lateness
+    bound = robot.cfg.watchdog_ms * 1e-3 + 0.002 + lab.loop.period_s + lab.loop.tick_gap_max
+    assert galil.stopped_at - galil.hb_changed_at <= bound, (galil.stopped_at - galil.hb_changed_at, bound)
     assert lab.galil.axes["A"].za == -1
     assert not any(c.startswith(("ST", "AB", "MO")) for c in lab.galil.commands_seen[-20:])
     robot.close()

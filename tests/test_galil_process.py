@@ -44,17 +44,21 @@ def test_a_follower_frozen_mid_jog_is_stopped_by_the_controller(tmp_path):
             t_frozen = time.monotonic()
             seen_at_freeze = len(galil.commands_seen)
             speeds_at_freeze = galil.axis_speeds()
-            stopped_at = wait_until(
-                lambda: time.monotonic() if all(v == 0 for v in galil.axis_speeds().values()) else None,
-                5.0, "the controller to stop the axes", interval_s=0.0005,
-            )  # fmt: skip
+            wait_until(
+                lambda: all(v == 0 for v in galil.axis_speeds().values()), 5.0, "the controller to stop the axes"
+            )
+            stopped_at, last_beat = galil.stopped_at, galil.hb_changed_at  # the emulator's own clock readings
             watchdog_s = cfg.hardware.galil.watchdog_ms * 1e-3
-            # the program's bound: its timeout, plus one 2 ms wait of its loop, plus this machine's scheduling
-            # noise as the emulator loop saw it (two ticks: the program's check and the profiler's stop)
-            bound = watchdog_s + 0.002 + 2 * lab.loop.tick_gap_max + 0.002
-            print(f"stopped {1e3 * (stopped_at - t_frozen):.1f} ms after the freeze (bound {1e3 * bound:.1f} ms)")
+            # the program's bound from the last heartbeat the controller saw: its timeout, one 2 ms wait of its
+            # loop, one tick, plus this machine's scheduling noise as the emulator loop saw it
+            bound = watchdog_s + 0.002 + lab.loop.period_s + lab.loop.tick_gap_max
+            print(
+                f"stopped {1e3 * (stopped_at - last_beat):.1f} ms after the last heartbeat, "
+                f"{1e3 * (stopped_at - t_frozen):.1f} ms after the freeze (bound {1e3 * bound:.1f} ms)"
+            )
             assert max(abs(v) for v in speeds_at_freeze.values()) > threshold
-            assert stopped_at - t_frozen <= bound, (stopped_at - t_frozen, bound, lab.loop.tick_gap_max)
+            assert last_beat <= t_frozen + 0.005 and stopped_at > t_frozen
+            assert stopped_at - last_beat <= bound, (stopped_at - last_beat, bound, lab.loop.tick_gap_max)
             assert galil.axes["A"].za == -1  # the watchdog program aborted the motion
             late = galil.commands_seen[seen_at_freeze + 3 :]  # (a line may still have been in flight)
             assert not any(c.startswith(("ST", "AB", "MO")) for c in late)

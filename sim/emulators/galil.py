@@ -28,6 +28,7 @@ import math
 import re
 import socket
 import struct
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,6 +131,7 @@ class EmulatedGalil:
         self.error_code = 0
         self.amplifier_status = 0
         self.t = 0.0
+        self._moving = False
         self.samples = 0
         self._dr: tuple[int, str] | None = None  # (samples between records, handle letter)
         self._next_record = 0
@@ -138,6 +140,8 @@ class EmulatedGalil:
         self.muted = False  # stop answering commands (the connection stays up)
         self.fragment = False  # send replies one byte per segment
         self.drop_next_records = 0
+        self.hb_changed_at: float | None = None  # monotonic time of the last change of the host's heartbeat
+        self.stopped_at: float | None = None  # monotonic time (tick) the configured axes last came to rest
         self.records_sent = 0
         self.commands_seen: list[str] = []
         self.tcp = socket.socket()
@@ -293,7 +297,10 @@ class EmulatedGalil:
             var = var.strip()
             if not re.fullmatch(r"[A-Za-z][A-Za-z0-9]{0,7}", var):
                 raise Refused(1)
-            self.variables[var] = self.evaluate(expr)
+            value = self.evaluate(expr)
+            if var == "hb" and self.variables.get(var) != value:
+                self.hb_changed_at = time.monotonic()
+            self.variables[var] = value
             return None
         if name == "TM":
             if arg in ("?", ""):
@@ -510,6 +517,10 @@ class EmulatedGalil:
                 ax.stop_code = 2 if forward else 3
             command[j] = ax.v_ref / (self.sign[j] * self.counts_per_si[j]) if ax.servo else 0.0
         self.robot.command_joint_velocity(command)
+        moving = any(self.axes[a].v_ref != 0.0 for a in self.joint_of)
+        if self._moving and not moving:
+            self.stopped_at = t
+        self._moving = moving
 
     def stream(self, t: float, dt: float) -> None:
         """Send the data records due (after the world advanced)."""
