@@ -110,7 +110,28 @@ class NetFtConfig:
 
 
 @dataclass(frozen=True)
+class GalilAnalogConfig:
+    cal_file: str
+    axes: str
+    volts_per_count: float
+    zero_count: float
+    bias_samples: int
+    rotation_rpy_deg: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        if len(self.axes) != 6 or len(set(self.axes)) != 6 or any(a not in GALIL_AXIS_LETTERS for a in self.axes):
+            raise ConfigError(
+                f"hardware.galil_analog.axes = {self.axes!r} must name the 6 Galil axes (A-H) whose analog inputs "
+                'carry the Nano17\'s gauges 0-5, e.g. "ABCDEF".'
+            )
+        _positive(self, "volts_per_count", "bias_samples")
+        if len(self.rotation_rpy_deg) != 3:
+            raise ConfigError("hardware.galil_analog.rotation_rpy_deg must hold roll, pitch, yaw (deg).")
+
+
+@dataclass(frozen=True)
 class HardwareConfig:
     galil: GalilConfig
     hyperion: HyperionConfig
     netft: NetFtConfig
+    galil_analog: GalilAnalogConfig

@@ -153,7 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--robot", choices=("sim", "galil"), default="sim", help="joint backend (default: sim)")
     p.add_argument("--fbg", choices=("sim", "hyperion"), default="sim", help="FBG tool backend (default: sim)")
-    p.add_argument("--handle", choices=("sim", "netft"), default="sim", help="handle sensor backend (default: sim)")
+    p.add_argument(
+        "--handle", choices=("sim", "netft", "galil-analog"), default="sim", help="handle sensor backend (default: sim)"
+    )
     _realtime(p)
     _network(p)
     _common(p)

@@ -122,13 +122,18 @@ def make_follower_backend(args, config: Config, model: SherModel):
         fbg_backend = HyperionFbg(config.hardware.hyperion)
     else:
         fbg_backend = sensors
+    robot_backend = GalilRobot(config.hardware.galil, model.limits)
     if handle == "netft":
         from follower.backends.netft import NetFtHandle
 
         handle_backend = NetFtHandle(config.hardware.netft)
+    elif handle == "galil-analog":
+        from follower.backends.galil_analog import GalilAnalogHandle
+
+        handle_backend = GalilAnalogHandle(config.hardware.galil_analog, robot_backend)
     else:
         handle_backend = sensors
-    return HardwareBackend(GalilRobot(config.hardware.galil, model.limits), fbg_backend, handle_backend)
+    return HardwareBackend(robot_backend, fbg_backend, handle_backend)
 
 
 def run_follower(args, config: Config) -> int:

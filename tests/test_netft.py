@@ -85,3 +85,34 @@ def test_status_errors_stale_streams_and_gaps(lab):
                                       "hardware.netft.connect_timeout_s=0.3"]).hardware.netft)  # fmt: skip
     with pytest.raises(NetFtError, match="RDT records from the Net F/T"):
         nobody.connect()
+
+
+def test_ati_cal_files_are_read_in_si_units(tmp_path):
+    from common.ati_cal import EXAMPLE_PATH, load_ati_calibration
+    from common.errors import ConfigError
+
+    cal = load_ati_calibration(EXAMPLE_PATH)
+    text = EXAMPLE_PATH.read_text()
+    first_tx = float(text.split('Name="Tx" values="')[1].split()[0])
+    assert cal.serial == "FT-EXAMPLE" and cal.matrix_si[3, 0] == pytest.approx(first_tx * 1e-3)  # N-mm -> N m
+    bad = tmp_path / "bad.cal"
+    bad.write_text(text.replace('Name="Tz"', 'Name="Tq"'))
+    with pytest.raises(ConfigError, match="needs UserAxis"):
+        load_ati_calibration(bad)
+
+
+@pytest.mark.network
+def test_the_analog_variant_reads_the_gauges_from_the_galil_record():
+    from follower.backends.galil import GalilRobot
+    from follower.backends.galil_analog import GalilAnalogHandle
+
+    with EmulatedLab(load_config(), devices=("galil",)) as lab:
+        cfg = load_config([*lab.overrides(), "hardware.galil.watchdog_ms=500", "hardware.galil.record_timeout_ms=500"])
+        robot = GalilRobot(cfg.hardware.galil, lab.model.limits)
+        handle = GalilAnalogHandle(cfg.hardware.galil_analog, robot)
+        robot.connect()
+        handle.connect()  # the bias: the unloaded gauges' voltages
+        # 16-bit quantisation of +-10 V through the example matrix: about 5 mN, 0.06 mN m
+        wait_until(lambda: np.allclose(handle.read_wrench().wrench_body, lab.world.read_wrench().wrench_body,
+                                       atol=[0.02] * 3 + [0.0005] * 3), 2.0, "the analog wrench")  # fmt: skip
+        robot.close()

@@ -57,7 +57,7 @@ log = logging.getLogger("sher.galil")
 FAMILY = re.compile(r"DMC\s*-?\s*(40|41|42|500)\d*")
 HEARTBEAT_WRAP = 1_000_000
 SETUP_REPLY_S = 1.0  # replies during connect and close
-WATCHDOG_ALIVE_S = 0.1  # the watchdog's loop counter must advance at least this often
+WATCHDOG_ALIVE_S = 0.1  # the watchdog's loop counter must advance at least this often (or twice its timeout)
 WATCHDOG_PROGRAM = """\
 #SHERWD
 wdn=0
@@ -384,7 +384,7 @@ class GalilRobot:
             return "the controller's watchdog aborted the motion (no heartbeat within hardware.galil.watchdog_ms)"
         if self._wd_seen is None or self._wd_seen[0] != watchdog:
             self._wd_seen = (watchdog, arrival)
-        elif arrival - self._wd_seen[1] > WATCHDOG_ALIVE_S:
+        elif arrival - self._wd_seen[1] > max(WATCHDOG_ALIVE_S, 2e-3 * self.cfg.watchdog_ms):
             return f"the controller's watchdog program stopped running (ZA of axis A frozen at {watchdog})"
         for joint, axis in zip(JOINT_NAMES, self.axes):
             a = record.axes[axis]

@@ -125,6 +125,7 @@ class EmulatedGalil:
                 raise ValueError(f"the emulated {model} has no axis {letter}")
             self.axes[letter].reference = self._counts(j)
         self.variables: dict[str, float] = {}
+        self.analog_counts = [0] * n_axes  # analog input per axis block (set by the lab's handle sensor model)
         self.program: list[str] = []
         self.labels: dict[str, int] = {}
         self.threads: dict[int, ProgramThread] = {}
@@ -567,6 +568,7 @@ class EmulatedGalil:
             struct.pack_into("<i", data, base + 8, position)
             struct.pack_into("<i", data, base + 12, round(ax.reference) - position)
             struct.pack_into("<i", data, base + 20, velocity)
+            struct.pack_into("<H", data, base + 28, self.analog_counts[i])
             struct.pack_into("<i", data, base + 32, ax.za)
         return bytes(data)
 

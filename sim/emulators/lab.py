@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from common.config import Config
 from common.kinematics import SherModel
 from sim.emulators.galil import EmulatedGalil
@@ -30,6 +32,9 @@ SHARED_PC_BOUNDS = (
 )
 """``--set`` values that widen the follower's staleness bounds and the controller's watchdog when the
 emulated lab runs on the follower's own PC (``demo --emulated-hardware``, ``bench cycle --robot galil``)."""
+
+
+GAUGE_OFFSET_V = np.array([0.12, -0.08, 0.05, 0.2, -0.15, 0.03])  # unloaded gauge voltages (ASSUMPTION)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +61,12 @@ class EmulatedLab:
         self.world = SimWorld(config.sim, self.model)
         self.loop = EmulatorLoop(period_s, manage_gc=manage_gc)
         self.galil = self.hyperion = self.netft = None
+        self._gauges = None
         if "galil" in devices:
             self.galil = EmulatedGalil(self.loop, self.world.robot, config.hardware.galil, host=host, port=ports.galil)
         self.loop.add_tick(lambda t, dt: self.world.advance(dt))
         if self.galil is not None:
+            self.loop.add_tick(self._analog_gauges)
             self.loop.add_tick(self.galil.stream)
         if "hyperion" in devices:
             from sim.emulators.hyperion import EmulatedHyperion
@@ -73,11 +80,35 @@ class EmulatedLab:
 
             self.netft = EmulatedNetFt(self.loop, self.world, config.hardware.netft, host=host, port=ports.netft)
 
+    def _analog_gauges(self, t: float, dt: float) -> None:
+        """The Nano17's six gauge voltages on the Galil's analog inputs: V = M^-1 wrench + offset."""
+        if self._gauges is None:
+            from common.ati_cal import EXAMPLE_PATH, load_ati_calibration
+
+            cfg = self.config.hardware.galil_analog
+            matrix = load_ati_calibration(cfg.cal_file or EXAMPLE_PATH).matrix_si
+            import pinocchio as pin
+
+            R = pin.rpy.rpyToMatrix(*np.radians(cfg.rotation_rpy_deg)).T
+            self._gauges = (np.linalg.inv(matrix), R, cfg)
+        inverse, R, cfg = self._gauges
+        w = self.world.read_wrench().wrench_body
+        volts = inverse @ np.concatenate([R @ w[:3], R @ w[3:]]) + GAUGE_OFFSET_V
+        counts = np.clip(np.round(volts / cfg.volts_per_count + cfg.zero_count), 0, 65535).astype(int)
+        for letter, c in zip(cfg.axes, counts.tolist()):
+            i = "ABCDEFGH".index(letter)
+            if i < len(self.galil.analog_counts):
+                self.galil.analog_counts[i] = c
+
     def overrides(self) -> list[str]:
         """``--set`` values that point a follower at this lab."""
         out = []
         if self.galil is not None:
             out += ["hardware.galil.address=127.0.0.1", f"hardware.galil.port={self.galil.port}"]
+            if not self.config.hardware.galil_analog.cal_file:
+                from common.ati_cal import EXAMPLE_PATH
+
+                out.append(f"hardware.galil_analog.cal_file={EXAMPLE_PATH}")
         if self.hyperion is not None:
             if not self.config.hardware.hyperion.calibration_file:
                 from common.fbg_model import EXAMPLE_PATH
