@@ -232,14 +232,15 @@ class MonitorLogger:
     def _series(self, m: FollowerMeasured, t: float) -> None:
         ft = m.t / 1e9
         put = self._put
-        fx, fy = m.fs
-        put("forces/sclera_mN/x", 1e3 * fx, t, ft)
-        put("forces/sclera_mN/y", 1e3 * fy, t, ft)
-        put("forces/sclera_mN/norm", 1e3 * m.fs_norm, t, ft)
+        if m.fs is not None:  # null: the FBG reading was refused this cycle (the gap shows)
+            fx, fy = m.fs
+            put("forces/sclera_mN/x", 1e3 * fx, t, ft)
+            put("forces/sclera_mN/y", 1e3 * fy, t, ft)
+            put("forces/sclera_mN/norm", 1e3 * m.fs_norm, t, ft)
+            put("forces/tip_mN", 1e3 * m.ftip, t, ft)
+            put("depth_mm", 1e3 * m.depth, t, ft)
         put("forces/sclera_mN/activation_100mN", ACTIVATION_mN, t, ft)
         put("forces/sclera_mN/safety_120mN", SAFETY_mN, t, ft)
-        put("forces/tip_mN", 1e3 * m.ftip, t, ft)
-        put("depth_mm", 1e3 * m.depth, t, ft)
         put("adaptive/f_des_x_mN", 1e3 * m.f_des[0], t, ft)
         put("adaptive/f_des_y_mN", 1e3 * m.f_des[1], t, ft)
         put("adaptive/alpha_x_mm_per_N", 1e3 * m.alpha[0], t, ft)
@@ -248,12 +249,14 @@ class MonitorLogger:
         put("follower/deadline_misses", float(m.misses), t, ft)
         put("follower/servo_lost", float(m.lost), t, ft)
         put("follower/rejected", float(m.rejected), t, ft)
-        for name, value in zip(JOINT_NAMES, m.q):
+        for name, value in zip(JOINT_NAMES, m.q or ()):
             put(f"joints/{name}", value, t, ft)
 
     def _scene(self, m: FollowerMeasured, t: float) -> None:
         """Link transforms are buffered and sent as columns; the strips and the arrow are logged."""
         log = self.rec.log
+        if m.q is None:  # the joint reading was refused: nothing to draw
+            return
         placements = self.model.link_placements(np.array(m.q))
         for link, g in placements.items():
             times, translations, rotations = self._transforms.setdefault(link, ([], [], []))
@@ -267,7 +270,7 @@ class MonitorLogger:
         self._frames += 1
         if len(self._trail) > 1 and self._frames % TRAIL_EVERY == 0:
             log("world/tip_trail", rr.LineStrips3D.from_fields(strips=[np.array(self._trail)]))
-        if self.eye is not None:
+        if self.eye is not None and m.fs is not None:
             R = pin.exp3(np.array(m.rot))
             f_spatial = R @ np.array([m.fs[0], m.fs[1], 0.0])
             color = (220, 30, 30) if 1e3 * m.fs_norm > SAFETY_mN else (240, 160, 20)

@@ -82,10 +82,18 @@ def _ms_to_s(x: float) -> float | str:
     return x / 1e3 if math.isfinite(x) else ""
 
 
+def _cells(value, n: int):
+    """A reading's field, or ``n`` empty cells when it was null (refused that cycle)."""
+    if value is None:
+        return ("",) * n
+    return value if isinstance(value, tuple) else (value,)
+
+
 def follower_cells(m: FollowerMeasured, trial: str) -> list:
     return [
-        m.t / 1e9, m.seq, trial, m.mode, m.state, *m.q, *m.q_dot, *m.tip, *m.rot, *m.fs, m.fs_norm, m.ftip, m.depth,
-        *m.wrench, int(m.adaptive[0]), int(m.adaptive[1]), *m.f_des, *m.alpha, m.rejected, m.lost,
+        m.t / 1e9, m.seq, trial, m.mode, m.state, *_cells(m.q, 5), *m.q_dot, *_cells(m.tip, 3), *_cells(m.rot, 3),
+        *_cells(m.fs, 2), *_cells(m.fs_norm, 1), *_cells(m.ftip, 1), *_cells(m.depth, 1), *_cells(m.wrench, 6),
+        int(m.adaptive[0]), int(m.adaptive[1]), *m.f_des, *m.alpha, m.rejected, m.lost,
         m.cycle_us / 1e6, m.misses, m.fault or "",
     ]  # fmt: skip
 

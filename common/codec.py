@@ -129,14 +129,23 @@ def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
     return _pack(
         {
             "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "mode": m.mode, "state": m.state,
-            "q": list(m.q), "q_dot": list(m.q_dot), "tip": list(m.tip), "rot": list(m.rot),
-            "fs": list(m.fs), "fs_norm": m.fs_norm, "ftip": m.ftip, "depth": m.depth,
-            "wrench": list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
+            "q": _list(m.q), "q_dot": list(m.q_dot), "tip": _list(m.tip), "rot": _list(m.rot),
+            "fs": _list(m.fs), "fs_norm": m.fs_norm, "ftip": m.ftip, "depth": m.depth,
+            "wrench": _list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
             "alpha": list(m.alpha), "echo": _echo_to_wire(m.echo, "t_leader"), "leader": m.leader,
             "rejected": m.rejected, "rejects": m.rejects, "lost": m.lost, "cycle_us": m.cycle_us,
             "misses": m.misses, "active": list(m.active), "fault": m.fault,
         }
     )  # fmt: skip
+
+
+def _list(value: tuple | None) -> list | None:
+    return None if value is None else list(value)
+
+
+def _nullable(check, kind: str, name: str, value: Any, *args):
+    """A reading's field: null when the reading was refused, else checked as usual."""
+    return None if value is None else check(kind, name, value, *args)
 
 
 def _bools(kind: str, name: str, value: Any, n: int) -> tuple[bool, ...]:
@@ -175,15 +184,15 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
         t=check_int(k, "t", f("t")),
         mode=mode,
         state=state,
-        q=check_vector(k, "q", f("q"), 5, BIG),
+        q=_nullable(check_vector, k, "q", f("q"), 5, BIG),
         q_dot=check_vector(k, "q_dot", d.get("q_dot", [0.0] * 5), 5, BIG),
-        tip=check_vector(k, "tip", f("tip"), 3, BIG),
-        rot=check_vector(k, "rot", d.get("rot", [0.0] * 3), 3, 4.0),
-        fs=check_vector(k, "fs", f("fs"), 2, BIG),
-        fs_norm=check_float(k, "fs_norm", f("fs_norm"), 0.0, BIG),
-        ftip=check_float(k, "ftip", f("ftip"), -BIG, BIG),
-        depth=check_float(k, "depth", f("depth"), -BIG, BIG),
-        wrench=check_vector(k, "wrench", d.get("wrench", [0.0] * 6), 6, BIG),
+        tip=_nullable(check_vector, k, "tip", f("tip"), 3, BIG),
+        rot=_nullable(check_vector, k, "rot", f("rot"), 3, 4.0),
+        fs=_nullable(check_vector, k, "fs", f("fs"), 2, BIG),
+        fs_norm=_nullable(check_float, k, "fs_norm", f("fs_norm"), 0.0, BIG),
+        ftip=_nullable(check_float, k, "ftip", f("ftip"), -BIG, BIG),
+        depth=_nullable(check_float, k, "depth", f("depth"), -BIG, BIG),
+        wrench=_nullable(check_vector, k, "wrench", f("wrench"), 6, BIG),
         adaptive=_bools(k, "adaptive", f("adaptive"), 2),
         f_des=check_vector(k, "f_des", d.get("f_des", [0.0, 0.0]), 2, BIG),
         alpha=check_vector(k, "alpha", d.get("alpha", [0.0, 0.0]), 2, BIG),

@@ -100,6 +100,40 @@ class AdaptiveConfig:
 
 
 @dataclass(frozen=True)
+class ReadingsConfig:
+    """Bounds of the per-cycle freshness and consistency checks (``follower.reading_health``)."""
+
+    joint_stale_ms: float
+    handle_stale_ms: float
+    encoder_frozen_m: float
+    encoder_frozen_rad: float
+    velocity_mismatch_m: float
+    velocity_mismatch_rad: float
+    tracking_error_m: float
+    tracking_error_rad: float
+    velocity_error_m_s: float
+    velocity_error_rad_s: float
+    velocity_error_cycles: int
+    drive_lag_s: float
+    drive_accel_m_s2: float
+    drive_accel_rad_s2: float
+    error_leak_s: float
+    resync_gap_ms: float
+    fbg_frozen_cycles: int
+    fbg_mismatch_N: float
+    fbg_mismatch_filter_s: float
+    handle_frozen_cycles: int
+    handle_saturation_N: tuple[float, float, float]
+    handle_saturation_Nm: float
+
+    def __post_init__(self) -> None:
+        names = [f.name for f in dataclasses.fields(self) if f.name != "handle_saturation_N"]
+        _positive(self, *names)
+        if len(self.handle_saturation_N) != 3 or min(self.handle_saturation_N) <= 0:
+            raise ConfigError("control.readings.handle_saturation_N must hold 3 positive forces (N).")
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float
     watchdog_ms: float
@@ -110,6 +144,7 @@ class ControlConfig:
     admittance: AdmittanceConfig
     teleoperation: TeleoperationConfig
     adaptive: AdaptiveConfig
+    readings: ReadingsConfig
 
     def __post_init__(self) -> None:
         _positive(self, "rate_hz", "watchdog_ms", "sensor_fault_cycles", "qp_fault_cycles")
@@ -275,6 +310,33 @@ class SimOperatorConfig:
             raise ConfigError("sim.operator.tremor_band_hz must be [low, high] with 0 < low < high.")
 
 
+SIM_FAULT_KINDS = (
+    "encoder-freeze", "encoder-jump", "drive-stall", "drive-runaway", "fbg-freeze", "fbg-nan", "fbg-drift",
+    "handle-freeze", "handle-saturate", "loop-stall", "cycle-exception",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SimFaultConfig:
+    """A simulated fault to inject (``sim.faults``); kind "none" injects nothing."""
+
+    kind: str
+    at_s: float
+    duration_s: float
+    every_s: float
+    magnitude: float
+    joint: int
+
+    def __post_init__(self) -> None:
+        if self.kind != "none" and self.kind not in SIM_FAULT_KINDS:
+            raise ConfigError(f"sim.fault.kind {self.kind!r} must be none or one of {', '.join(SIM_FAULT_KINDS)}.")
+        _non_negative(self, "at_s", "duration_s", "every_s", "magnitude")
+        if self.every_s and self.duration_s >= self.every_s:
+            raise ConfigError("sim.fault.duration_s must be shorter than sim.fault.every_s (or every_s 0: once).")
+        if not 0 <= self.joint <= 4:
+            raise ConfigError(f"sim.fault.joint {self.joint} must be a joint index 0-4 (x, y, z, rotation, tilt).")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     seed: int
@@ -285,6 +347,7 @@ class SimConfig:
     handle: SimHandleConfig
     omni: SimOmniConfig
     operator: SimOperatorConfig
+    fault: SimFaultConfig
 
 
 @dataclass(frozen=True)

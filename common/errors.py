@@ -27,5 +27,11 @@ class InvalidInput(SherTeleopError):
         self.reason = reason
 
 
+class SensorFault(InvalidInput):
+    """A sensor or drive found faulty by a check over several cycles (a frozen encoder, a
+    tracking error, a frozen FBG, ...): not one bad sample but a broken device. ``kind`` is
+    the fault's name (``encoder_frozen``, ``tracking_error``, ...)."""
+
+
 class ModelError(SherTeleopError):
     """The robot model (URDF) could not be loaded or is not what the controller expects."""

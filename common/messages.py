@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from common.errors import InvalidInput
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: measured carries null for a reading refused this cycle (no NaN on the wire)
 SCALE_MIN, SCALE_MAX = 0.01, 1.0
 MAX_INCREMENT_M = 0.01  # one sample never carries more than 10 mm of motion
 MAX_CUMULATIVE_M = 0.5  # far beyond the robot's workspace
@@ -132,21 +132,26 @@ class Echo:
 
 @dataclass(frozen=True, slots=True)
 class FollowerMeasured:
-    """``sher/<robot>/measured``: the follower's state, published every cycle."""
+    """``sher/<robot>/measured``: the follower's state, published every cycle.
+
+    A field read from a sensor is None (null on the wire) when that reading was refused
+    this cycle: ``q``, ``tip``, ``rot`` (joints), ``fs``, ``fs_norm``, ``ftip``, ``depth``
+    (FBG), ``wrench`` (handle sensor). Nothing on the wire is ever NaN.
+    """
 
     seq: int
     t: int  # ns, follower monotonic clock
     mode: str
     state: str
-    q: tuple[float, ...]  # 5 joint positions (m, m, m, rad, rad)
+    q: tuple[float, ...] | None  # 5 joint positions (m, m, m, rad, rad)
     q_dot: tuple[float, ...]  # 5 commanded joint rates
-    tip: tuple[float, float, float]  # m, tip position in {S}
-    rot: tuple[float, float, float]  # rad, rotation vector of R_spatial_body
-    fs: tuple[float, float]  # N, sclera force x, y in {B}
-    fs_norm: float  # N
-    ftip: float  # N
-    depth: float  # m
-    wrench: tuple[float, ...]  # 6: handle force (N) and torque (Nm) in {B}
+    tip: tuple[float, float, float] | None  # m, tip position in {S}
+    rot: tuple[float, float, float] | None  # rad, rotation vector of R_spatial_body
+    fs: tuple[float, float] | None  # N, sclera force x, y in {B}
+    fs_norm: float | None  # N
+    ftip: float | None  # N
+    depth: float | None  # m
+    wrench: tuple[float, ...] | None  # 6: handle force (N) and torque (Nm) in {B}
     adaptive: tuple[bool, bool]
     f_des: tuple[float, float]  # N, desired sclera force of the adaptive controller
     alpha: tuple[float, float]  # m/N, compliance estimate

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.config import Config
-from common.errors import InvalidInput
+from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.messages import ServoCr
 from common.modes import Mode
@@ -27,6 +27,7 @@ from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
 from follower.qp import ClarabelQp, QpBuilder, QpResult
+from follower.reading_health import ReadingHealth
 from follower.state_machine import Event, State, accepts_mode_change, transition
 from follower.teleoperation import TeleopTracker
 
@@ -92,6 +93,10 @@ class FollowerCore:
         self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
         self._qp_builder = QpBuilder(model.limits, config.qp, self.dt)
         self._checks = ReadingChecks(model.limits)
+        self._health = ReadingHealth(config.control.readings, model.limits)
+        self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
+        self._reported: set[str] = set()  # rejection kinds reported as events until that sensor is good again
+        self._bad_reason: str | None = None  # the newest rejection of a reading the cycle needed
         self._v_max_tol = (model.limits.velocity * (1 + 1e-9)).tolist()
         control = config.control
         self._watchdog_s = control.watchdog_ms * 1e-3
@@ -137,7 +142,17 @@ class FollowerCore:
         self.fault_reason = None
         self._bad_cycles = self._qp_failures = 0
         self._adaptive.deactivate()
+        self._health.reset()
+        self._reported.clear()
         return True
+
+    def fault(self, reason: str) -> tuple[str, ...]:
+        """Fault from outside the cycle (an exception in the node's cycle, a stalled loop):
+        nothing moves until ``reset_fault``. Returns the events."""
+        events: list[str] = []
+        self._fault(reason, events)
+        self._q_dot_sent = ZERO5
+        return tuple(events)
 
     # ----------------------------------------------------------------- the cycle
     def step(self, inp: CycleInput) -> CycleOutput:
@@ -152,7 +167,7 @@ class FollowerCore:
         if bad:
             self._bad_cycles += 1
             if self._bad_cycles >= self.config.control.sensor_fault_cycles:
-                self._fault(f"{self._bad_cycles} consecutive cycles with rejected sensor readings", events)
+                self._fault(f"{self._bad_reason} ({self._bad_cycles} consecutive cycles refused)", events)
             return self._idle_output(inp, joints, fbg, handle, events)
         self._bad_cycles = 0
 
@@ -216,6 +231,7 @@ class FollowerCore:
             q_dot = ZERO5
         if self.state == State.FAULT:
             q_dot = ZERO5
+        self._q_dot_sent = q_dot
         return CycleOutput(
             t=t,
             q_dot=q_dot,
@@ -235,36 +251,59 @@ class FollowerCore:
     def _checked_readings(
         self, inp: CycleInput, events: list[str]
     ) -> tuple[JointReading | None, FbgReading | None, WrenchReading | None, bool]:
-        """Validated readings (None where rejected) and whether a needed one was rejected."""
+        """Validated readings (None where rejected) and whether a needed one was rejected.
+
+        Every reading is checked in every mode (alone, then over time: ``ReadingHealth``);
+        the joints are needed in every mode, the FBG in the adaptive modes, the handle wrench
+        in the cooperative modes. A sensor fault of a needed reading faults the core at once;
+        of another, the reading is only refused (published as null) and counted."""
         mode = self.mode
-        checks = self._checks
+        tele, adaptive = mode.is_teleoperation, mode.is_adaptive
+        checks, health, t = self._checks, self._health, inp.t
         joints, fbg, handle = inp.joints, inp.fbg, inp.handle
         bad = False
         try:
             checks.joints(joints)
+            health.joints(t, joints, self._q_dot_sent)
+            self._good("joints")
         except InvalidInput as exc:
-            joints, bad = None, self._reject(exc, events, True)
+            joints, bad = None, self._reject("joints", exc, events, True)
         try:
             checks.fbg(fbg)
+            health.fbg(t, fbg, self._fbg_stale_s)
+            self._good("fbg")
         except InvalidInput as exc:
-            fbg, bad = None, self._reject(exc, events, mode.is_adaptive) or bad
+            fbg, bad = None, self._reject("fbg", exc, events, adaptive) or bad
         try:
             checks.wrench(handle)
+            health.handle(t, handle)
+            self._good("handle")
         except InvalidInput as exc:
-            handle, bad = None, self._reject(exc, events, not mode.is_teleoperation) or bad
-        if mode.is_adaptive and fbg is not None and inp.t - fbg.t > self._fbg_stale_s:
-            self.rejected["fbg_stale"] += 1
-            events.append(
-                f"rejected fbg: reading is {1e3 * (inp.t - fbg.t):.1f} ms old; adaptive control needs fresh forces"
-            )
-            bad = True
+            handle, bad = None, self._reject("handle", exc, events, not tele) or bad
+        if tele and fbg is not None and handle is not None:  # the hand is off the handle
+            try:
+                health.fbg_against_handle(t, fbg, handle)
+            except SensorFault as exc:
+                fbg, bad = None, self._reject("fbg", exc, events, adaptive) or bad
         return joints, fbg, handle, bad
 
-    def _reject(self, exc: InvalidInput, events: list[str], needed: bool) -> bool:
-        """Count and report a rejected reading; returns whether the cycle needed it."""
+    def _reject(self, sensor: str, exc: InvalidInput, events: list[str], needed: bool) -> bool:
+        """Count a rejected reading and report it (once until that sensor is good again); a
+        sensor fault of a needed reading faults the core. Returns whether the cycle needed it."""
         self.rejected[exc.kind] += 1
-        events.append(str(exc))
+        key = f"{sensor}:{exc.kind}"
+        if key not in self._reported:
+            self._reported.add(key)
+            events.append(str(exc))
+        if needed:
+            self._bad_reason = f"{exc.kind}: {exc.reason}"
+            if isinstance(exc, SensorFault):
+                self._fault(self._bad_reason, events)
         return needed
+
+    def _good(self, sensor: str) -> None:
+        if self._reported:
+            self._reported -= {k for k in self._reported if k.startswith(sensor + ":")}
 
     def _apply(self, event: Event, events: list[str], note: str) -> None:
         before = self.state
@@ -348,6 +387,7 @@ class FollowerCore:
 
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
         zero6 = np.zeros(6)
+        self._q_dot_sent = ZERO5
         return CycleOutput(
             t=inp.t,
             q_dot=ZERO5,

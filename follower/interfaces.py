@@ -31,6 +31,9 @@ class RobotBackend(Protocol):
         """Send a joint velocity command; returns what the backend actually applied."""
         ...
 
+    # optional: ``power(on: bool)``: drive amplifiers on or off (off in fault; must also be
+    # callable from the follower's loop guard thread, as must ``command_joint_velocity``)
+
 
 class FbgBackend(Protocol):
     def read_fbg(self) -> FbgReading: ...

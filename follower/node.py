@@ -32,6 +32,7 @@ from common.messages import Echo, FollowerMeasured, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
 from follower.interfaces import FbgBackend, HandleSensorBackend, RobotBackend
+from follower.state_machine import State
 
 log = logging.getLogger("sher.follower")
 
@@ -92,25 +93,25 @@ def measured_sample(
     out: CycleOutput, core: FollowerCore, seq: int, t_ns: int, echo: Echo | None = None,
     rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0,
 ) -> FollowerMeasured:  # fmt: skip
-    """The ``measured`` sample of one cycle (NaN where a reading was rejected this cycle)."""
+    """The ``measured`` sample of one cycle (None, null on the wire, where a reading was
+    refused this cycle)."""
     kin, fbg, handle, adaptive = out.kin, out.fbg, out.handle, out.adaptive
-    nan3 = (math.nan,) * 3
-    fs = tuple(fbg.fs_body.tolist()) if fbg is not None else (math.nan, math.nan)
+    fs = tuple(fbg.fs_body.tolist()) if fbg is not None else None
     rejects = dict(core.rejected) if rejects is None else rejects
     return FollowerMeasured(
         seq=seq,
         t=t_ns,
         mode=str(out.mode),
         state=str(out.state),
-        q=tuple(kin.q.tolist()) if kin is not None else (math.nan,) * 5,
+        q=tuple(kin.q.tolist()) if kin is not None else None,
         q_dot=tuple(out.q_dot.tolist()),
-        tip=tuple(kin.p_spatial_tip.tolist()) if kin is not None else nan3,
-        rot=tuple(pin.log3(kin.R_spatial_body).tolist()) if kin is not None else nan3,
+        tip=tuple(kin.p_spatial_tip.tolist()) if kin is not None else None,
+        rot=tuple(pin.log3(kin.R_spatial_body).tolist()) if kin is not None else None,
         fs=fs,
-        fs_norm=math.hypot(*fs),
-        ftip=fbg.ftip if fbg is not None else math.nan,
-        depth=fbg.depth if fbg is not None else math.nan,
-        wrench=tuple(handle.wrench_body.tolist()) if handle is not None else (math.nan,) * 6,
+        fs_norm=math.hypot(*fs) if fs is not None else None,
+        ftip=float(fbg.ftip) if fbg is not None else None,
+        depth=float(fbg.depth) if fbg is not None else None,
+        wrench=tuple(handle.wrench_body.tolist()) if handle is not None else None,
         adaptive=adaptive.active if adaptive is not None else (False, False),
         f_des=adaptive.f_des if adaptive is not None else (0.0, 0.0),
         alpha=tuple(core._adaptive.compliance),
@@ -157,6 +158,7 @@ class FollowerNode:
         self._echo_of: dict[str, tuple[int, int, int]] = {}  # leader -> (seq, t_leader, t_rx) newest
         self._scale_of: dict[str, float] = {}
         self._loss_leader: str | None = None
+        self._powered = True
 
     def attach(self, link: Link) -> None:
         self.link = link
@@ -200,6 +202,7 @@ class FollowerNode:
             backend_fault=backend.fault() if hasattr(backend, "fault") else None,
         )
         out = core.step(inp)
+        self._power(out.state != State.FAULT)
         backend.command_joint_velocity(out.q_dot)
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
@@ -210,6 +213,15 @@ class FollowerNode:
         for event in out.events:
             log.info("%s", event)
         return out
+
+    def _power(self, on: bool) -> None:
+        """Drives powered off in fault (as the dVRK does: a runaway drive stops too), on again after a reset."""
+        if on != self._powered:
+            self._powered = on
+            power = getattr(self.backend, "power", None)
+            if power is not None:
+                power(on)
+            log.warning("drives powered %s", "on" if on else "off")
 
     def _track_leaders(self, received) -> None:
         """Latency (from the echo each leader sample carries) and loss of the engaged leader's

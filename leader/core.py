@@ -187,6 +187,8 @@ class LeaderCore:
         m = self.follower
         if not self.transmitting or m is None or cfg.haptic_gain == 0.0 or m.leader != self.leader_id:
             return np.zeros(3)
+        if m.fs is None or m.rot is None:  # no valid sclera force this cycle: render nothing
+            return np.zeros(3)
         age_ms = (t_ns - self.follower_rx_ns) * 1e-6
         fade = 1.0 - (age_ms - cfg.haptic_stale_ms) / cfg.haptic_fade_ms
         fade = min(max(fade, 0.0), 1.0)

@@ -77,6 +77,10 @@ class KeyboardDevice:
     def render_force(self, force_device: np.ndarray) -> None:
         """A keyboard has no actuator: the force is only shown in status."""
 
+    def notify(self, text: str) -> None:
+        """Show a message to the operator on the terminal."""
+        print(f"\r\n*** {text} ***\r", file=sys.stderr, flush=True)
+
     def close(self) -> None:
         if self._fd is not None and self._saved is not None:
             import termios

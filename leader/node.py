@@ -46,6 +46,7 @@ class LeaderNode:
         self.loop = PeriodicLoop(rate_hz)
         self.started = time.monotonic()
         self.last_output: LeaderOutput | None = None
+        self.follower_fault: str | None = None  # the follower's fault reason while it is in fault
         self._measured_seq = 0
         self._t_measured = 0.0
 
@@ -78,6 +79,7 @@ class LeaderNode:
         newest = link.measured.get()
         if newest is not None:
             core.take_follower(*newest)
+            self._show_follower_fault(newest[0])
         request = link.scale_request.take()
         if request is not None:
             core.request_scale(request[0])
@@ -94,6 +96,19 @@ class LeaderNode:
             link.publish_measured(encode_leader_measured(core.measured(t_ns, self._measured_seq)))
         self.last_output = out
         return out
+
+    def _show_follower_fault(self, m) -> None:
+        """Tell the operator, on the console and on the device if it can show text, when the
+        follower enters or leaves a fault."""
+        fault = (m.fault or "no reason given") if m.state == "fault" else None
+        if fault == self.follower_fault:
+            return
+        self.follower_fault = fault
+        text = f"FOLLOWER FAULT: {fault}; nothing moves until it is reset" if fault else "follower fault cleared"
+        (log.warning if fault else log.info)("%s", text)
+        notify = getattr(self.device, "notify", None)
+        if notify is not None:
+            notify(text)
 
     def shutdown(self) -> None:
         try:
@@ -123,6 +138,7 @@ class LeaderNode:
             "refused": core.refused,
             "follower_alive": bool(getattr(self.link, "follower_alive", False)),
             "follower_state": m.state if m is not None else None,
+            "follower_fault": self.follower_fault,
             "follower_mode": m.mode if m is not None else None,
             "follower_leader": m.leader if m is not None else None,
             "latency": core.latency.as_dict(),

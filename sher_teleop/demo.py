@@ -50,7 +50,7 @@ class Watch:
             self.last = m
             self.states[m.state] = self.states.get(m.state, 0) + 1
             self.engaged_once = self.engaged_once or m.state == "following"
-            if self.engaged_once and math.isfinite(m.fs_norm):
+            if self.engaged_once and m.fs_norm is not None:
                 self.fs.append(m.fs_norm)
 
 
@@ -170,10 +170,11 @@ def _progress(watch: Watch, elapsed: float, total: float) -> None:
     if m is None or (not tty and int(elapsed * 2) % 10 != 0):
         return
     adaptive = ("x" if m.adaptive[0] else "-") + ("y" if m.adaptive[1] else "-")
-    line = (
-        f"{elapsed:5.1f}/{total:.0f} s  {m.state:9s}  |Fs| {1e3 * m.fs_norm:6.1f} mN  "
-        f"depth {1e3 * m.depth:5.1f} mm  adaptive {adaptive}"
-    )
+    fs = "   -  " if m.fs_norm is None else f"{1e3 * m.fs_norm:6.1f}"
+    depth = "  -  " if m.depth is None else f"{1e3 * m.depth:5.1f}"
+    line = f"{elapsed:5.1f}/{total:.0f} s  {m.state:9s}  |Fs| {fs} mN  depth {depth} mm  adaptive {adaptive}"
+    if m.fault:
+        line += f"  FAULT: {m.fault}"
     print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
 

@@ -8,6 +8,7 @@ Readings are stamped on the node's clock.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy as np
 from common.config import SimConfig
 from common.kinematics import SherModel
 from common.readings import FbgReading, JointReading, WrenchReading
+from sim.faults import SimulatedFault
 from sim.world import HandInput, SimWorld
 
 MAX_STEP_S = 0.002  # integrate the physics in steps no longer than this
@@ -34,12 +36,18 @@ class LiveSimBackend:
             step = min(remaining, MAX_STEP_S)
             self.world.advance(step)
             remaining -= step
+        faults = self.world.faults
+        if faults.kind == "loop-stall" and faults.once(self.world.t):
+            time.sleep(faults.magnitude * 1e-3)  # the control thread blocks (sim.fault.kind=loop-stall)
 
     def pedal(self) -> bool:
         """The simulated surgeon keeps a foot on the cooperative pedal."""
         return True
 
     def read_joints(self) -> JointReading:
+        faults = self.world.faults
+        if faults.kind == "cycle-exception" and faults.once(self.world.t):
+            raise SimulatedFault(f"simulated fault: cycle-exception at t = {self.world.t:.3f} s")
         r = self.world.read_joints()
         return replace(r, t=r.t + self._offset)
 
@@ -53,6 +61,10 @@ class LiveSimBackend:
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
         return self.world.command_joint_velocity(q_dot)
+
+    def power(self, on: bool) -> None:
+        """Drive amplifiers on or off (the follower powers them off on a fault)."""
+        self.world.power(on)
 
     def close(self) -> None:
         self.world.command_joint_velocity(np.zeros(5))

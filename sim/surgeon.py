@@ -135,6 +135,8 @@ class Surgeon:
     # ----------------------------------------------------------------- steering
     def steer(self, view: FollowerMeasured, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(tip velocity, angular velocity) in {S} the surgeon wants now; re-planned at plan_hz."""
+        if view.tip is None or view.rot is None:  # the follower could not say where the tip is: wait
+            return np.zeros(3), np.zeros(3)
         if t - self._t_plan < self._plan_period:
             return self.v_tip, self.w
         dt = min(t - self._t_plan, 0.05) if math.isfinite(self._t_plan) else 0.0

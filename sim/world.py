@@ -18,6 +18,7 @@ from common.kinematics import Kinematics, SherModel
 from common.phantom import place_eye
 from common.readings import FbgReading, JointReading, WrenchReading
 from sim.eye import Contact, tool_contact
+from sim.faults import FaultSchedule
 from sim.robot import SimRobot
 from sim.sensors import FbgTool, HandleSensor, tissue_wrench_body
 
@@ -35,6 +36,8 @@ class SimWorld:
         self.fbg_tool = FbgTool(cfg.fbg, rng)
         self.handle_sensor = HandleSensor(cfg.handle, rng)
         self.hand = hand
+        self.faults = FaultSchedule(cfg.fault, self.model.limits.prismatic)
+        self.powered = True
         self._cache: tuple[float, Kinematics, Contact] | None = None
         self._tissue: tuple[float, np.ndarray] | None = None
 
@@ -68,20 +71,34 @@ class SimWorld:
 
     # RobotBackend
     def read_joints(self) -> JointReading:
-        return self.robot.read_joints()
+        return self.faults.joints(self.t, self.robot.read_joints())
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
-        return self.robot.command_joint_velocity(q_dot)
+        if not self.powered:
+            return self.robot.command_joint_velocity(np.zeros(5))
+        return self.robot.command_joint_velocity(self.faults.command(self.t, q_dot, self.robot.v))
+
+    def power(self, on: bool) -> None:
+        """Drive amplifiers on or off; off, the stages stop at once (non-backdrivable lead screws)
+        and ignore commands."""
+        self.powered = bool(on)
+        if not on:
+            self.robot.command_joint_velocity(np.zeros(5))
+            self.robot.v[:] = 0.0
 
     # FbgBackend
     def read_fbg(self) -> FbgReading:
         kin, contact = self.truth()
-        return self.fbg_tool.measure(self.t, contact, kin.R_spatial_body)
+        return self.faults.fbg(self.t, self.fbg_tool.measure(self.t, contact, kin.R_spatial_body))
 
     # HandleSensorBackend
     def read_wrench(self) -> WrenchReading:
         hand = np.zeros(6) if self.hand is None else np.asarray(self.hand(self.t, self), dtype=float)
-        return self.handle_sensor.measure(self.t, self.tissue_wrench(), hand)
+        return self.faults.wrench(self.t, self.handle_sensor.measure(self.t, self.tissue_wrench(), hand))
 
     def advance(self, dt: float) -> None:
+        if not self.powered:
+            self.robot.v[:] = 0.0
+        elif self.faults.runaway(self.t):  # a runaway drive needs no command to keep going
+            self.command_joint_velocity(self.robot.command)
         self.robot.advance(dt)

@@ -90,6 +90,7 @@ class InProcessRig:
             pedal=pedal,
         )
         out = self.core.step(inp)
+        world.power(out.state != "fault")  # as the node does: drives off in fault
         world.command_joint_velocity(out.q_dot)
         if self._tracing:
             self._record(out)

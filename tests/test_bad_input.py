@@ -19,14 +19,14 @@ GARBAGE = [
     b"",
     b"\xc1\xc1",
     b"\x93\x01\x02",  # truncated array
-    msgpack.packb({"v": 1, "leader": "L1"})[:-3],  # truncated map
+    msgpack.packb({"v": 2, "leader": "L1"})[:-3],  # truncated map
     msgpack.packb([1, 2, 3]),
-    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1}),  # wrong schema version
-    msgpack.packb({"v": 1, "leader": "L1", "epoch": "x", "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 99, "leader": "L1", "epoch": 1}),  # wrong schema version
+    msgpack.packb({"v": 2, "leader": "L1", "epoch": "x", "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0], "dr": [0, 0, 0], "cp": [0, 0, 0], "cr": [0, 0, 0]}),  # wrong types and shapes
-    msgpack.packb({"v": 1, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [math.nan, 0, 0], "dr": [0, 0, 0], "cp": [math.inf, 0, 0], "cr": [0, 0, 0]}),
-    msgpack.packb({"v": 1, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [1e300, 0, 0], "cr": [0, 0, 0]}),  # huge
     bytes(range(256)) * 300,  # too large
 ]  # fmt: skip
@@ -64,7 +64,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     epoch = wait_until(lambda: watch.last("leader"), 5, "leader/measured")["epoch"]
     for seq, e in ((1, epoch), (2, epoch - 1)):
         session.put("sher/sher21/servo_cr", msgpack.packb({
-            "v": 1, "leader": "L1", "epoch": e, "seq": seq, "t": time.monotonic_ns(), "engaged": True,
+            "v": 2, "leader": "L1", "epoch": e, "seq": seq, "t": time.monotonic_ns(), "engaged": True,
             "scale": 0.2, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [0.01, 0, 0], "cr": [0, 0, 0],
         }))  # fmt: skip
 

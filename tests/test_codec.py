@@ -65,8 +65,8 @@ def test_third_party_servo_without_t0_or_echo_is_taken():
         (b"", "not valid msgpack"),
         (b"\xc1", "not valid msgpack"),
         (msgpack.packb([1, 2]), "must be a msgpack map"),
-        (msgpack.packb({"v": 2}), "schema version"),
-        (msgpack.packb({"v": 1}), "field 'leader' is missing"),
+        (msgpack.packb({"v": 99}), "schema version"),
+        (msgpack.packb({"v": 2}), "field 'leader' is missing"),
         (b"\x00" * 70000, "exceeds"),
     ],
 )
@@ -112,3 +112,57 @@ def test_arbitrary_maps_with_the_right_keys_raise_only_invalid_input(fields):
     except InvalidInput:
         return
     assert all(math.isfinite(x) for x in servo.cp + servo.cr + servo.dp + servo.dr)
+
+
+READINGS = ("q", "tip", "rot", "fs", "fs_norm", "ftip", "depth", "wrench")
+
+
+def test_a_refused_reading_is_null_on_the_wire_and_the_sample_still_decodes():
+    import dataclasses
+
+    faulted = dataclasses.replace(MEASURED, state="fault", fault="joints_stale: reading 13 ms old", q_dot=(0.0,) * 5,
+                                  **{name: None for name in READINGS})  # fmt: skip
+    raw = msgpack.unpackb(encode_measured(faulted))
+    assert all(raw[name] is None for name in READINGS) and raw["v"] == 2
+    assert decode_measured(encode_measured(faulted)) == faulted
+    for name in READINGS:  # a NaN is still refused: null is the only way to say "no reading"
+        bad = dict(raw)
+        bad[name] = math.nan if not isinstance(raw_value := msgpack.unpackb(encode_measured(MEASURED))[name], list) else [
+            math.nan
+        ] * len(raw_value)
+        with pytest.raises(InvalidInput):
+            decode_measured(msgpack.packb(bad))
+
+
+def test_every_cycle_with_a_refused_reading_publishes_a_sample_that_decodes():
+    """Found by injection: a refused reading was published as NaN, which every consumer refused, so the
+    fault never reached the leader, the recorder or the monitor."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from follower.core import CycleInput
+    from follower.node import measured_sample
+    from sim.scripted import ScriptedLeader
+    from tests.helpers import line, rig, run_leader
+
+    r = rig(Mode.TELEOPERATION)
+    run_leader(r, ScriptedLeader(line(np.array([1e-3, 0, 0]), 2.0), engage_at=0.0, leader_id="L1"), 0.1)
+    nan = np.nan
+    cases = {  # a corruption of the fresh readings of every cycle, and the fields it leaves null
+        "joints": (lambda j, f, h: (replace(j, q=np.full(5, nan)), f, h), ("q", "tip", "rot")),
+        "handle": (lambda j, f, h: (j, f, replace(h, wrench_body=np.full(6, nan))), ("wrench",)),
+        "fbg": (lambda j, f, h: (j, replace(f, fs_body=np.array([nan, 0.0])), h), ("fs", "fs_norm", "ftip", "depth")),
+    }
+    seq = 0
+    for name, (corrupt, nulls) in cases.items():
+        for _ in range(r.config.control.sensor_fault_cycles + 2 if name == "joints" else 1):
+            w = r.world
+            jj, ff, hh = corrupt(w.read_joints(), w.read_fbg(), w.read_wrench())
+            out = r.core.step(CycleInput(t=w.t, joints=jj, fbg=ff, handle=hh, servo=tuple(r._newest.values())))
+            w.advance(r.dt)
+            seq += 1
+            m = decode_measured(encode_measured(measured_sample(out, r.core, seq, int(w.t * 1e9))))
+            assert all(getattr(m, n) is None for n in nulls), (name, m)
+            assert all(getattr(m, n) is not None for n in READINGS if n not in nulls), (name, m)
+    assert m.state == "fault" and m.fault.startswith("joints:"), m.fault

@@ -28,7 +28,8 @@ def sample(t_s, p=(0.0, 0.0, 0.0), R=None, engage=True, clutch=False):
 
 def follower(seq=1, leader="L", fs=(0.1, 0.0), rot=(0.0, 0.0, 0.0), echo=None):
     return FollowerMeasured(
-        seq, 0, "teleoperation", "following", (0.0,) * 5, (0.0,) * 5, (0.0, 0.0, 0.0), rot, fs, math.hypot(*fs),
+        seq, 0, "teleoperation", "following", (0.0,) * 5, (0.0,) * 5, (0.0, 0.0, 0.0), rot, fs,
+        None if fs is None else math.hypot(*fs),
         0.0, 0.015, (0.0,) * 6, (False, False), (0.0, 0.0), (0.004, 0.004), echo, leader, 0, {}, 0, 0.0, 0, (), None,
     )  # fmt: skip
 
@@ -97,6 +98,15 @@ def test_haptic_force_is_the_sclera_reaction_clamped_and_faded():
     assert not c.step(gone, sample(gone * 1e-9)).haptic_device.any()
     c.take_follower(follower(seq=3, fs=(1.0, 0.0)), gone)
     assert not c.step(gone + MS, sample(0.1, clutch=True)).haptic_device.any()  # clutched: nothing
+
+
+def test_no_haptics_from_a_follower_sample_whose_fbg_reading_was_refused():
+    c = core("leader.haptic_gain=10.0")
+    c.step(0, sample(0.0))
+    c.take_follower(follower(fs=(0.05, 0.0)), 0)
+    assert c.step(MS, sample(0.001)).haptic_device.any()
+    c.take_follower(follower(seq=2, fs=None), MS)  # null on the wire: no valid sclera force
+    assert not c.step(2 * MS, sample(0.002)).haptic_device.any()
 
 
 def test_no_haptics_from_a_follower_engaged_with_another_leader_and_refusal_is_reported():

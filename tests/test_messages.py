@@ -39,7 +39,7 @@ def test_valid_sample_is_taken_and_vectors_become_float_tuples():
 @pytest.mark.parametrize(
     "changes, reason",
     [
-        (dict(v=2), "schema version"),
+        (dict(v=99), "schema version"),
         (dict(leader=""), "leader"),
         (dict(leader=5), "leader"),
         (dict(epoch=-1), "epoch"),

@@ -52,7 +52,7 @@ def value_for(name: str, spec: dict, k: int, t0: int, epoch: int, x: float):
     """A value for each documented required field (semantics as the doc describes them)."""
     now = time.monotonic_ns()
     known = {
-        "v": 1, "leader": "raw-client", "epoch": epoch, "seq": k + 1, "t": now, "t0": t0, "engaged": True,
+        "v": 2, "leader": "raw-client", "epoch": epoch, "seq": k + 1, "t": now, "t0": t0, "engaged": True,
         "scale": 1.0, "dp": [0.0, 0.0, 0.0], "dr": [0.0, 0.0, 0.0], "cp": [x, 0.0, 0.0], "cr": [0.0, 0.0, 0.0],
     }  # fmt: skip
     if name not in known:

@@ -149,3 +149,18 @@ def test_record_survives_sigkill(procs, tmp_path):
     seqs = [int(r[1]) for r in rows[1:]]
     assert seqs == list(range(1, len(seqs) + 1))  # contiguous prefix of what was sent
     assert len(seqs) >= 200, "samples older than 100 ms were lost"
+
+
+def test_null_readings_become_empty_cells(tmp_path):
+    path = tmp_path / "r.csv"
+    nulls = dict(q=None, tip=None, rot=None, fs=None, fs_norm=None, ftip=None, depth=None, wrench=None)
+    with RowWriter(path) as w:
+        w.write(row(measured(5, state="fault", fault="joints_stale: 13 ms", **nulls), SERVO, LEADER))
+    with open(path, newline="") as f:
+        header, cells = list(csv.reader(f))
+    got = dict(zip(header, cells))
+    assert len(cells) == len(COLUMNS)
+    assert all(got[c] == "" for c in ("q_x_m", "tip_z_m", "rot_x_rad", "fs_norm_N", "depth_m", "handle_tz_Nm"))
+    assert got["state"] == "fault" and got["fault"] == "joints_stale: 13 ms" and got["qdot_x_m_s"] == "0.0"
+    cols = load(path)
+    assert np.isnan(cols["tip_x_m"][0]) and cols["seq"][0] == 5

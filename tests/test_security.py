@@ -36,7 +36,7 @@ def intruder_samples(k0: int, count: int = 400):
     t0, epoch = time.monotonic_ns(), int(time.time() * 1000) + 10**9
     for k in range(k0, k0 + count):
         yield msgpack.packb({
-            "v": 1, "leader": "intruder", "epoch": epoch, "seq": k, "t": time.monotonic_ns(), "t0": t0,
+            "v": 2, "leader": "intruder", "epoch": epoch, "seq": k, "t": time.monotonic_ns(), "t0": t0,
             "engaged": True, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [0, 0.002, 0], "cr": [0, 0, 0],
         })  # fmt: skip
 

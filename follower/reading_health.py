@@ -1,0 +1,194 @@
+"""Freshness and consistency of the sensor readings, checked every cycle (pure, no clock).
+
+``ReadingChecks`` (``follower.interfaces``) looks at one reading alone (type, shape,
+finiteness, range). ``ReadingHealth`` looks at readings over time, against each other and
+against the commands the follower sent:
+
+- joints: age of the reading (``joints_stale``); a joint whose reading does not change
+  while the drive was commanded to move it (``encoder_frozen``: a frozen encoder or a
+  stalled drive); positions that disagree with the reading's own velocities
+  (``velocity_mismatch``: a jump, a counter reset); measured motion that departs from the
+  motion the commands predict through a model of the drive's velocity loop
+  (``tracking_error``, dVRK style: a runaway or stalled drive);
+- FBG: age (``fbg_stale``), a value that has not changed at all for a number of cycles
+  although the sensor's noise changes it every sample (``fbg_frozen``), and, while the hand
+  is off the handle (teleoperation), the sclera force against the handle sensor, which then
+  feels the same reaction (``fbg_mismatch``: a drifting or miscalibrated FBG);
+- handle sensor: age (``handle_stale``), frozen value (``handle_frozen``), saturation
+  (``handle_saturated``).
+
+A stale or saturated reading is a rejection of that cycle (``InvalidInput``: the cycle
+commands zero; a run of them faults); the other findings are accumulated over cycles and
+fault at once (``SensorFault``). Bounds: ``control.readings`` in common/defaults.toml.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import ReadingsConfig
+from common.errors import InvalidInput, SensorFault
+from common.kinematics import JOINT_NAMES, JointLimits
+from common.readings import FbgReading, JointReading, WrenchReading
+
+
+class ReadingHealth:
+    """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
+
+    def __init__(self, cfg: ReadingsConfig, limits: JointLimits) -> None:
+        self.cfg = cfg
+        p = limits.prismatic
+        self._frozen_bound = np.where(p, cfg.encoder_frozen_m, cfg.encoder_frozen_rad)
+        self._mismatch_bound = np.where(p, cfg.velocity_mismatch_m, cfg.velocity_mismatch_rad)
+        self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
+        self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
+        self._accel = np.where(p, cfg.drive_accel_m_s2, cfg.drive_accel_rad_s2)
+        self._units = ["m" if x else "rad" for x in p.tolist()]
+        self._joint_stale_s = cfg.joint_stale_ms * 1e-3
+        self._handle_stale_s = cfg.handle_stale_ms * 1e-3
+        self._gap_s = cfg.resync_gap_ms * 1e-3
+        self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: JointReading | None = None
+        self._v_pred = np.zeros(5)  # the drive's velocity predicted from the commands
+        self._tracking = np.zeros(5)  # measured minus predicted displacement (leaky)
+        self._mismatch = np.zeros(5)  # measured displacement minus the reading's integrated velocity (leaky)
+        self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last changed
+        self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
+        self._fbg_last: tuple | None = None
+        self._fbg_same = 0
+        self._handle_last: tuple | None = None
+        self._handle_same = 0
+        self._fbg_handle = np.zeros(2)  # low-passed fs + handle force, x and y of {B}
+        self._fbg_handle_t: float | None = None
+
+    # ----------------------------------------------------------------- joints
+    def joints(self, t: float, r: JointReading, q_dot_cmd: np.ndarray) -> None:
+        """Check the joint reading of the cycle at ``t``; ``q_dot_cmd`` is the command sent
+        after the previous reading (applied since). Raises ``InvalidInput`` (this reading is
+        not usable) or ``SensorFault`` (the joint sensing or drive is faulty)."""
+        age = t - r.t
+        if age > self._joint_stale_s:
+            raise InvalidInput(
+                "joints_stale",
+                f"joint reading is {1e3 * age:.1f} ms old (bound {self.cfg.joint_stale_ms:g} ms): the drive "
+                "or its encoders stopped reporting.",
+            )
+        prev, self._prev = self._prev, r
+        if prev is None:
+            return
+        dt = r.t - prev.t
+        if dt <= 0.0:  # the same sample again: nothing new to compare
+            self._prev = prev
+            return
+        if dt > self._gap_s:  # a long gap (stalled loop: the loop guard's business): start afresh
+            self._v_pred = r.q_dot.copy()
+            self._tracking[:] = self._mismatch[:] = self._unchanged[:] = 0.0
+            self._velocity_off = 0
+            return
+        cfg = self.cfg
+        dq = r.q - prev.q
+        # the drive's velocity loop: first order with lag tau and an acceleration limit
+        v0 = self._v_pred
+        blend = 1.0 - math.exp(-dt / cfg.drive_lag_s)
+        step = np.clip(blend * (q_dot_cmd - v0), -self._accel * dt, self._accel * dt)
+        v1 = v0 + step
+        self._v_pred = v1
+        leak = math.exp(-dt / cfg.error_leak_s)
+        predicted = 0.5 * (v0 + v1) * dt
+        self._tracking = leak * self._tracking + (dq - predicted)
+        self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt)
+        changed = dq != 0.0
+        self._unchanged = np.where(changed, 0.0, leak * self._unchanged + np.abs(predicted))
+        off = np.abs(r.q_dot - v1) > self._velocity_bound
+        self._velocity_off = self._velocity_off + 1 if off.any() else 0
+        if self._velocity_off >= cfg.velocity_error_cycles:
+            j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
+            unit = "mm/s" if self._units[j] == "m" else "mrad/s"
+            raise SensorFault(
+                "tracking_error",
+                f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
+                f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
+            )
+        for name, value, bound, what in (
+            ("encoder_frozen", self._unchanged, self._frozen_bound, "of motion commanded while its reading did not change"),
+            ("velocity_mismatch", self._mismatch, self._mismatch_bound, "between its positions and its velocities"),
+            ("tracking_error", self._tracking, self._tracking_bound, "between measured and commanded motion"),
+        ):
+            over = np.abs(value) > bound
+            if over.any():
+                j = int(np.argmax(over))
+                u = self._units[j]
+                scale, unit = (1e3, "mm") if u == "m" else (1e3, "mrad")
+                raise SensorFault(
+                    name,
+                    f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
+                    f"(bound {scale * bound[j]:.3f} {unit})",
+                )
+
+    # ----------------------------------------------------------------- FBG
+    def fbg(self, t: float, r: FbgReading, stale_s: float) -> None:
+        """Age and frozen value of the FBG reading (``stale_s``: its age bound)."""
+        age = t - r.t
+        if age > stale_s:
+            raise InvalidInput("fbg_stale", f"FBG reading is {1e3 * age:.1f} ms old (bound {1e3 * stale_s:g} ms).")
+        value = (*r.fs_body.tolist(), r.ftip, r.depth)
+        if value == self._fbg_last:
+            self._fbg_same += 1
+            if self._fbg_same >= self.cfg.fbg_frozen_cycles:
+                raise SensorFault(
+                    "fbg_frozen",
+                    f"FBG value unchanged for {self._fbg_same} cycles; its noise changes it every sample",
+                )
+        else:
+            self._fbg_same = 0
+            self._fbg_last = value
+
+    def fbg_against_handle(self, t: float, fbg: FbgReading, handle: WrenchReading) -> None:
+        """With the hand off the handle, the handle sensor feels the tissue's reaction: its
+        lateral force must cancel the FBG's sclera force, up to the tip force."""
+        cfg = self.cfg
+        dt = 0.0 if self._fbg_handle_t is None else max(t - self._fbg_handle_t, 0.0)
+        self._fbg_handle_t = t
+        a = 1.0 - math.exp(-dt / cfg.fbg_mismatch_filter_s) if dt > 0 else 1.0
+        self._fbg_handle += a * (fbg.fs_body + handle.wrench_body[:2] - self._fbg_handle)
+        gap = float(np.hypot(*self._fbg_handle)) - abs(fbg.ftip)
+        if gap > cfg.fbg_mismatch_N:
+            raise SensorFault(
+                "fbg_mismatch",
+                f"FBG sclera force and handle sensor disagree by {1e3 * gap:.1f} mN "
+                f"(bound {1e3 * cfg.fbg_mismatch_N:g} mN): a drifting or miscalibrated sensor",
+            )
+
+    # ----------------------------------------------------------------- handle
+    def handle(self, t: float, r: WrenchReading) -> None:
+        """Age, saturation and frozen value of the handle wrench."""
+        age = t - r.t
+        if age > self._handle_stale_s:
+            raise InvalidInput(
+                "handle_stale", f"handle wrench is {1e3 * age:.1f} ms old (bound {self.cfg.handle_stale_ms:g} ms)."
+            )
+        w = r.wrench_body
+        over = np.abs(w) >= self._saturation
+        if over.any():
+            i = int(np.argmax(over))
+            axis = ("fx", "fy", "fz", "tx", "ty", "tz")[i]
+            raise InvalidInput(
+                "handle_saturated",
+                f"handle sensor saturated on {axis} ({w[i]:.4g}, rated {self._saturation[i]:g}): the force is unknown.",
+            )
+        value = tuple(w.tolist())
+        if value == self._handle_last:
+            self._handle_same += 1
+            if self._handle_same >= self.cfg.handle_frozen_cycles:
+                raise SensorFault(
+                    "handle_frozen",
+                    f"handle wrench unchanged for {self._handle_same} cycles; its noise changes it every sample",
+                )
+        else:
+            self._handle_same = 0
+            self._handle_last = value

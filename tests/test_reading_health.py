@@ -1,0 +1,175 @@
+"""Every reading checked for freshness and consistency every cycle, with a named fault.
+
+Faults are injected into the simulated world (``sim.fault``, the same injector as
+``sher-teleop follower --set sim.fault.kind=K``); the true (simulated) motion after the
+fault began must stay below 0.1 mm, in teleoperation and in the cooperative modes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from common.modes import Mode
+from follower.core import CycleInput
+from sim.scripted import ScriptedLeader, constant_push
+from tests.helpers import line, rig, tip
+
+FAULT_AT = 0.3
+MAX_MOTION_M = 1e-4
+
+
+def _run(mode: Mode, kind: str, *extra: str, seconds: float = 1.0, push=(0.0, 1.0, 0, 0, 0, 0)):
+    """A 4 mm move along y of {S} over 0.8 s (5 mm/s, the tip speed limit) in teleoperation, a
+    1 N push (5 mm/s) in the cooperative modes; ``kind`` injected at 0.3 s. Returns the rig,
+    the cycles' outputs and the true tip position when the fault began."""
+    sets = [f"sim.fault.kind={kind}", f"sim.fault.at_s={FAULT_AT}", *extra]
+    hand = None if mode.is_teleoperation else constant_push(np.array(push))
+    r = rig(mode, *sets, hand=hand)
+    leader = ScriptedLeader(line(np.array([0.0, 0.004, 0.0]), 0.8), engage_at=0.0, leader_id="L1")
+    outs, p_fault = [], None
+    for _ in range(int(round(seconds / r.dt))):
+        if p_fault is None and r.world.t >= FAULT_AT:
+            p_fault = tip(r)
+        s = leader.sample(r.world.t) if mode.is_teleoperation else None
+        outs.append(r.cycle(s, pedal=True))
+    return r, outs, p_fault
+
+
+def _fault_kind(r) -> str:
+    assert r.core.state.value == "fault", (r.core.state, dict(r.core.rejected))
+    return r.core.fault_reason.split(":")[0]
+
+
+@pytest.mark.parametrize("mode", [Mode.TELEOPERATION, Mode.COOPERATIVE, Mode.ADAPTIVE_COOPERATIVE])
+def test_a_frozen_joint_reading_faults_and_the_stage_stops_within_a_tenth_of_a_millimetre(mode):
+    r, outs, p_fault = _run(mode, "encoder-freeze")
+    assert _fault_kind(r) == "joints_stale"
+    moved = np.linalg.norm(tip(r) - p_fault)
+    assert moved < MAX_MOTION_M, moved
+    # it was moving when the reading froze (the test is not trivially still)
+    k = int(FAULT_AT / r.dt)
+    assert np.abs(outs[k - 1].q_dot).max() > 1e-3
+    assert not outs[-1].q_dot.any()
+
+
+def test_the_frozen_encoder_of_the_report_no_longer_runs_away():
+    """The reproduction of the issue: the core fed the reading captured at 0.3 s, time stamp and all."""
+    for mode in (Mode.TELEOPERATION, Mode.COOPERATIVE):
+        r = rig(mode, hand=None if mode.is_teleoperation else constant_push(np.array([0.0, 1.0, 0, 0, 0, 0])))
+        leader = ScriptedLeader(line(np.array([0.0, 0.004, 0.0]), 0.8), engage_at=0.0, leader_id="L1")
+        frozen, p_fault = None, None
+        for k in range(1000):
+            w = r.world
+            if mode.is_teleoperation:
+                s = leader.sample(w.t)
+                if s is not None:
+                    r.receive(s)
+            j = w.read_joints()
+            if k == 300:
+                frozen, p_fault = j, tip(r)
+            out = r.core.step(CycleInput(t=w.t, joints=frozen or j, fbg=w.read_fbg(), handle=w.read_wrench(),
+                                         servo=tuple(r._newest.values()), pedal=True))  # fmt: skip
+            w.command_joint_velocity(out.q_dot)
+            w.advance(r.dt)
+        assert r.core.state.value == "fault" and r.core.fault_reason.startswith("joints_stale"), r.core.fault_reason
+        assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+
+
+def test_an_encoder_stuck_with_fresh_time_stamps_while_motion_is_commanded_faults():
+    """The counts stop changing but the driver keeps stamping them: only the commanded motion tells."""
+    for mode in (Mode.TELEOPERATION, Mode.COOPERATIVE):
+        r = rig(mode, hand=None if mode.is_teleoperation else constant_push(np.array([0.0, 1.0, 0, 0, 0, 0])))
+        leader = ScriptedLeader(line(np.array([0.0, 0.004, 0.0]), 0.8), engage_at=0.0, leader_id="L1")
+        stuck, p_fault = None, None
+        for k in range(1000):
+            w = r.world
+            if mode.is_teleoperation and (s := leader.sample(w.t)) is not None:
+                r.receive(s)
+            j = w.read_joints()
+            if k == 300:
+                stuck, p_fault = j, tip(r)
+            if stuck is not None:
+                j = replace(stuck, t=j.t, q_dot=np.zeros(5))  # counts and velocity stuck, time fresh
+            out = r.core.step(CycleInput(t=w.t, joints=j, fbg=w.read_fbg(), handle=w.read_wrench(),
+                                         servo=tuple(r._newest.values()), pedal=True))  # fmt: skip
+            w.command_joint_velocity(out.q_dot)
+            w.advance(r.dt)
+        assert r.core.state.value == "fault", mode
+        assert r.core.fault_reason.split(":")[0] in ("encoder_frozen", "tracking_error"), r.core.fault_reason
+        assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+
+
+def test_positions_that_disagree_with_the_readings_velocities_fault():
+    r, _, p_fault = _run(Mode.TELEOPERATION, "encoder-jump")
+    assert _fault_kind(r) == "velocity_mismatch"
+    assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+
+
+@pytest.mark.parametrize("mode", [Mode.TELEOPERATION, Mode.COOPERATIVE])
+def test_a_stalled_drive_faults_and_a_runaway_drive_faults_and_is_powered_off(mode):
+    r, _, p_fault = _run(mode, "drive-stall")
+    assert _fault_kind(r) in ("encoder_frozen", "tracking_error")
+    assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+    r, _, p_fault = _run(mode, "drive-runaway", "sim.fault.joint=1")
+    assert _fault_kind(r) == "tracking_error"
+    assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+    assert not r.world.powered
+
+
+@pytest.mark.parametrize("kind, reason", [("fbg-freeze", "fbg_frozen"), ("fbg-nan", "fbg"), ("fbg-drift", "fbg_mismatch")])
+def test_fbg_faults_fault_the_adaptive_modes_and_are_only_refused_where_the_fbg_is_not_used(kind, reason):
+    r, _, p_fault = _run(Mode.ADAPTIVE_TELEOPERATION, kind)
+    assert _fault_kind(r) == reason
+    assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+    r, outs, _ = _run(Mode.TELEOPERATION, kind)
+    assert r.core.state.value == "following" and r.core.rejected[reason] > 0
+    assert outs[-1].fbg is None  # refused: published as null, not used
+
+
+def test_an_fbg_reading_that_stops_arriving_faults_the_adaptive_modes():
+    r = rig(Mode.ADAPTIVE_COOPERATIVE)
+    w = r.world
+    for _ in range(50):
+        r.cycle(pedal=True)
+    old = w.read_fbg()
+    for _ in range(100):
+        out = r.core.step(CycleInput(t=w.t, joints=w.read_joints(), fbg=old, handle=w.read_wrench(), pedal=True))
+        w.advance(r.dt)
+    assert out.state.value == "fault" and r.core.fault_reason.startswith("fbg_stale")
+
+
+@pytest.mark.parametrize("kind, reason", [("handle-freeze", "handle_frozen"), ("handle-saturate", "handle_saturated")])
+def test_handle_sensor_faults_fault_the_cooperative_modes_only(kind, reason):
+    for mode in (Mode.COOPERATIVE, Mode.ADAPTIVE_COOPERATIVE):
+        r, _, p_fault = _run(mode, kind)
+        assert _fault_kind(r) == reason
+        assert np.linalg.norm(tip(r) - p_fault) < MAX_MOTION_M
+    r, outs, _ = _run(Mode.TELEOPERATION, kind)
+    assert r.core.state.value == "following" and r.core.rejected[reason] > 0 and outs[-1].handle is None
+
+
+def test_a_handle_wrench_that_stops_arriving_faults_the_cooperative_modes():
+    r = rig(Mode.COOPERATIVE, hand=constant_push(np.array([0.0, 1.0, 0, 0, 0, 0])))
+    w = r.world
+    for _ in range(50):
+        r.cycle(pedal=True)
+    old = w.read_wrench()
+    for _ in range(100):
+        out = r.core.step(CycleInput(t=w.t, joints=w.read_joints(), fbg=w.read_fbg(), handle=old, pedal=True))
+        w.command_joint_velocity(out.q_dot)
+        w.advance(r.dt)
+    assert out.state.value == "fault" and r.core.fault_reason.startswith("handle_stale")
+
+
+def test_a_reset_clears_the_checks_and_the_follower_runs_again():
+    r, _, _ = _run(Mode.TELEOPERATION, "drive-stall", "sim.fault.duration_s=0.2")
+    assert r.core.state.value == "fault"
+    assert r.core.reset_fault()
+    leader = ScriptedLeader(line(np.array([0.0, 0.002, 0.0]), 0.5), engage_at=r.world.t, epoch=99, leader_id="L1")
+    r.world.power(True)
+    for _ in range(600):
+        r.cycle(leader.sample(r.world.t))
+    assert r.core.state.value == "following", r.core.fault_reason
