@@ -1,4 +1,13 @@
-"""``sher-teleop bench faults``: fault injection with real processes and a TCP relay.
+"""``sher-teleop bench faults``: fault injection with real processes and a TCP relay, and the
+simulated sensor, drive and loop faults (``sim.fault``) on real follower processes.
+
+Simulated kinds (``SIM_KINDS``): one follower per kind started with ``--set
+sim.fault.kind=K`` injecting every 3 s, a leader moving the tip in the teleoperation modes
+(an injection that finds the leader re-engaging is not counted and the next one is taken).
+Per injection: every ``measured`` sample decoded by the project's decoder; the first one in
+``fault`` must name the expected kind within the kind's bound (its checks' cycle counts,
+plus 5 ms for late scheduling); the true simulated tip motion from the injection (the
+follower's status, ``sim_fault``) must stay under 0.1 mm; then ``follower/reset``.
 
 Follower (teleoperation: no adaptive relief, so any motion in hold is a fault) listening on
 loopback; the leader (simulated surgeon on a straight line back and forth) reaches it only
@@ -35,6 +44,7 @@ import zenoh
 
 from bench.procs import Children, free_port
 from bridge.relay import FaultRelay
+from common.config import load_config
 
 KINDS = ("leader_killed", "leader_frozen", "link_stalled", "link_cut", "delay_spike", "follower_restarted")
 WATCHDOG_MS = 50.0
@@ -245,11 +255,18 @@ def one(rig: Rig, kind: str) -> dict:
     return result
 
 
-def main(injections: int = 20, kinds: tuple[str, ...] = KINDS) -> dict:
+def main(injections: int = 20, kinds: tuple[str, ...] = KINDS, sim_kinds: tuple[str, ...] | None = None) -> dict:
+    """The fault kinds of the network and processes (``kinds``) and the simulated ones
+    (``sim_kinds``, default all of ``SIM_KINDS``), ``injections`` each; last line JSON."""
+    sim_kinds = tuple(SIM_KINDS) if sim_kinds is None else sim_kinds
     results: dict[str, list[dict]] = {k: [] for k in kinds}
     started = time.monotonic()
     hung = 0
     retried: dict[str, int] = {}
+    sim_results: dict[str, list[dict]] = {}
+    with Children() as kids:
+        for kind in sim_kinds:
+            sim_results[kind] = sim_kind(kids, kind, injections)
     with Children() as kids:
         rig = Rig(kids)
         try:
@@ -299,6 +316,11 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS) -> dict:
         print(f"{kind:20s} {s['ok']:3d}/{s['injections']} ok, halted within {WATCHDOG_MS:.0f}+2 ms: "
               f"{s['halted_within_bound']}, max trip age {s['max_trip_age_ms']} ms, "
               f"max motion in hold {s['max_hold_motion_um']:.2f} um, jumps {s['jumps']}")  # fmt: skip
+    for kind, rs in sim_results.items():
+        summary[kind] = s = sim_summary(kind, rs, injections)
+        print(f"{kind:20s} {s['ok']:3d}/{s['asked']} ok ({s['mode']}), in fault {s['ended_in_fault']}, "
+              f"worst detection {s['max_detect_ms']} ms (bound {s['bound_ms']:g} + {SCHEDULING_MS:g}), "
+              f"worst true motion {s['max_true_motion_um']} um")  # fmt: skip
     out = {
         "bench": "faults",
         "kinds": summary,
@@ -309,3 +331,168 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS) -> dict:
     }
     print(json.dumps(out))
     return out
+
+
+# ----------------------------------------------------------------------------- simulated faults
+# kind -> (mode, fault kinds that may answer it, bound on the time from the injection to the
+# first sample in fault, ms, at 1 kHz: the checks' own cycle counts and bounds, see docs/faults.md)
+GUARD_MS = load_config().control.loop_guard_ms
+SIM_KINDS: dict[str, tuple[str, tuple[str, ...], float]] = {
+    "encoder-freeze": ("teleoperation", ("joints_stale",), 3.0 + 10 + 2),
+    "encoder-jump": ("teleoperation", ("velocity_mismatch",), 2.0),
+    "drive-stall": ("teleoperation", ("tracking_error", "encoder_frozen"), 100.0),
+    "drive-runaway": ("teleoperation", ("tracking_error",), 5 + 3.0),
+    "fbg-freeze": ("adaptive-teleoperation", ("fbg_frozen",), 20 + 2.0),
+    "fbg-nan": ("adaptive-teleoperation", ("fbg",), 10 + 2.0),
+    "fbg-drift": ("adaptive-teleoperation", ("fbg_mismatch",), 80.0),
+    "handle-freeze": ("cooperative", ("handle_frozen",), 20 + 2.0),
+    "handle-saturate": ("cooperative", ("handle_saturated",), 10 + 2.0),
+    "loop-stall": ("teleoperation", ("loop_stalled",), 1.25 * GUARD_MS + 2.0),  # the guard looks every bound / 4
+    "cycle-exception": ("teleoperation", ("exception",), 2.0),
+}
+SIM_EVERY_S = 3.0  # one injection every 3 s ...
+SIM_DURATION_S = 1.0  # ... lasting 1 s (the one-shot kinds act once)
+SCHEDULING_MS = 5.0  # allowance for the operating system running the cycles late (a shared 2-core machine)
+MAX_TRUE_MOTION_M = 1e-4
+
+
+class Decoded:
+    """Every ``measured`` sample, through the project's decoder (a sample that does not decode
+    is counted: a fault must always be visible on the wire)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        from common.codec import decode_measured
+
+        self._decode = decode_measured
+        self.lock = threading.Lock()
+        self.samples: list = []
+        self.undecodable = 0
+        self._sub = session.declare_subscriber(key, self._add)
+
+    def _add(self, sample: zenoh.Sample) -> None:
+        try:
+            m = self._decode(sample.payload.to_bytes())
+        except Exception:
+            with self.lock:
+                self.undecodable += 1
+            return
+        with self.lock:
+            self.samples.append(m)
+            if len(self.samples) > 100_000:
+                del self.samples[:50_000]
+
+    def between(self, t0_ns: int, t1_ns: int) -> list:
+        with self.lock:
+            return [m for m in self.samples if t0_ns <= m.t < t1_ns]
+
+    def last(self):
+        with self.lock:
+            return self.samples[-1] if self.samples else None
+
+
+def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
+    """``injections`` of a simulated fault kind on a follower process started with
+    ``--set sim.fault.kind=...`` (a leader moving the tip in the teleoperation modes)."""
+    mode, reasons, bound_ms = SIM_KINDS[kind]
+    port = free_port()
+    robot = f"bench-{kind}"
+    timing = [f"sim.fault.kind={kind}", "sim.fault.at_s=2.0", f"sim.fault.every_s={SIM_EVERY_S}"]
+    if kind not in ("loop-stall", "cycle-exception"):
+        timing.append(f"sim.fault.duration_s={SIM_DURATION_S}")
+    sets = [arg for s in timing for arg in ("--set", s)]
+    follower = kids.start(f"follower-{kind}", "follower", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast",
+                          "--mode", mode, "--robot-id", robot, *sets)  # fmt: skip
+    leader = None
+    if mode.endswith("teleoperation"):
+        leader = kids.start(f"leader-{kind}", "leader", "--connect", f"tcp/127.0.0.1:{port}", "--listen",
+                            "tcp/127.0.0.1:0", "--no-multicast", "--device", "sim", "--leader-id", "B1",
+                            "--robot-id", robot)  # fmt: skip
+    c = zenoh.Config()
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    results: list[dict] = []
+    try:
+        with zenoh.open(c) as session:
+            stream = Decoded(session, f"sher/{robot}/measured")
+
+            def doc():
+                for reply in session.get(f"sher/{robot}/status/follower", timeout=2.0):
+                    if reply.ok is not None:
+                        return json.loads(reply.ok.payload.to_string())
+                return None
+
+            seen = 0
+            deadline = time.monotonic() + 60 + injections * SIM_EVERY_S * 3
+            while len(results) < injections and time.monotonic() < deadline:
+                d = doc()
+                done = d["sim_fault"]["injections"] if d else []
+                if len(done) <= seen:  # wait for the next injection
+                    time.sleep(0.05)
+                    continue
+                k = seen
+                seen = len(done)
+                at_ns = int(done[k]["at_s"] * 1e9)
+                before = stream.between(at_ns - 200_000_000, at_ns)
+                moving = bool(before) and all(m.state == "following" for m in before)
+                wait(lambda: stream.last() is not None and stream.last().t > at_ns + 1e9 * SIM_EVERY_S / 2, 30)
+                if (leader is not None and not moving) or not before or before[-1].state == "fault":
+                    # the leader was re-engaging, or the last fault not yet cleared: not a fair test
+                    session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
+                    continue
+                window = stream.between(at_ns, at_ns + int(1e9 * SIM_EVERY_S / 2))
+                first = next((m for m in window if m.state == "fault"), None)
+                d = doc()
+                motion = d["sim_fault"]["injections"][k]["max_true_motion_m"] if d else None
+                detect_ms = None if first is None else (first.t - at_ns) * 1e-6
+                r = {
+                    "kind": kind,
+                    "fault": first.fault if first is not None else None,
+                    "detect_ms": detect_ms,
+                    "true_motion_um": None if motion is None else 1e6 * motion,
+                    "moving_before": moving,
+                }
+                named = first is not None and first.fault.split(":")[0] in reasons
+                in_time = detect_ms is not None and detect_ms <= bound_ms + SCHEDULING_MS
+                still = motion is not None and motion < MAX_TRUE_MOTION_M
+                r["ok"] = named and in_time and still
+                r["why"] = None if r["ok"] else (
+                    f"fault {r['fault']!r} after {detect_ms} ms (bound {bound_ms} + {SCHEDULING_MS}), "
+                    f"true motion {r['true_motion_um']} um"
+                )  # fmt: skip
+                results.append(r)
+                print(f"\r{kind:20s} {len(results):3d}/{injections}  {'ok' if r['ok'] else r['why']}",
+                      end="", file=sys.stderr, flush=True)  # fmt: skip
+                # clear it once the injection is over (the one-shot kinds at once)
+                session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
+            if stream.undecodable:
+                for r in results:
+                    r["ok"] = False
+                    r["why"] = f"{stream.undecodable} measured samples did not decode"
+    finally:
+        for p in (leader, follower):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    print(file=sys.stderr)
+    return results
+
+
+def sim_summary(kind: str, rs: list[dict], injections: int) -> dict:
+    mode, reasons, bound_ms = SIM_KINDS[kind]
+    detects = [r["detect_ms"] for r in rs if r.get("detect_ms") is not None]
+    motions = [r["true_motion_um"] for r in rs if r.get("true_motion_um") is not None]
+    return {
+        "injections": len(rs),
+        "asked": injections,
+        "mode": mode,
+        "ok": sum(r["ok"] for r in rs),
+        "ended_in_fault": sum(r.get("fault") is not None for r in rs),
+        "bound_ms": bound_ms,
+        "max_detect_ms": max(detects) if detects else None,
+        "max_true_motion_um": max(motions) if motions else None,
+        "failures": [r.get("why") for r in rs if not r["ok"]][:5],
+    }

@@ -3,7 +3,7 @@
 Subscribes ``servo_cr`` (decoded and validated in the callback, newest per leader kept: an
 older (epoch, seq) never displaces a newer one, it is counted as ``old_epoch`` or
 ``stale_seq``) and
-``follower/mode`` (queued); publishes ``measured`` with the control QoS; answers the
+``follower/mode`` and ``follower/reset`` (queued); publishes ``measured`` with the control QoS; answers the
 ``status/follower`` queryable with JSON; holds the ``alive/follower`` liveliness token.
 A payload that fails validation is dropped, counted by kind and logged once per kind.
 """
@@ -21,7 +21,7 @@ import zenoh
 
 from bridge.receivers import NewestPerSender, Rejections
 from bridge.session import CONTROL_QOS
-from common.codec import decode_mode, decode_servo
+from common.codec import decode_mode, decode_reset, decode_servo
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
@@ -42,6 +42,7 @@ class ZenohFollowerLink:
         self.rejections = Rejections(log)
         self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender()
         self._modes: deque[Mode] = deque(maxlen=8)
+        self._resets: deque[str] = deque(maxlen=4)
         self._status = status
         self._lock = threading.Lock()
         self.loss: dict[str, SequenceLoss] = {}  # per leader, counted on every sample received
@@ -49,6 +50,7 @@ class ZenohFollowerLink:
         self._subscribers = [
             session.declare_subscriber(keys.servo_cr, self._on_servo),
             session.declare_subscriber(keys.follower_mode, self._on_mode),
+            session.declare_subscriber(keys.follower_reset, self._on_reset),
         ]
         self._queryable = session.declare_queryable(keys.status_follower, self._on_status)
         self._token = session.liveliness().declare_token(keys.alive_follower)  # keep a reference
@@ -88,6 +90,15 @@ class ZenohFollowerLink:
         with self._lock:
             self._modes.append(mode)
 
+    def _on_reset(self, sample: zenoh.Sample) -> None:
+        try:
+            note = decode_reset(sample.payload.to_bytes())
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        with self._lock:
+            self._resets.append(note)
+
     def _on_status(self, query: zenoh.Query) -> None:
         try:
             body = json.dumps(self._status(), default=str, allow_nan=True)
@@ -103,6 +114,12 @@ class ZenohFollowerLink:
         with self._lock:
             out = list(self._modes)
             self._modes.clear()
+        return out
+
+    def reset_requests(self) -> list[str]:
+        with self._lock:
+            out = list(self._resets)
+            self._resets.clear()
         return out
 
     def publish_measured(self, payload: bytes) -> None:

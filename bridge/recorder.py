@@ -17,11 +17,13 @@ from dataclasses import dataclass, field
 import zenoh
 
 from bridge.receivers import Rejections
-from bridge.recording import RowWriter, row
+from bridge.recording import RecordingWriteError, RowWriter, row
 from common.codec import decode_leader_measured, decode_measured, decode_servo
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.messages import LeaderMeasured, ServoCr
+
+log = logging.getLogger("sher.record")
 
 
 @dataclass
@@ -62,7 +64,7 @@ class Recorder:
         self.writer = writer
         self.trial = trial
         self.counts = RecorderCounts()
-        self.rejections = Rejections(logging.getLogger("sher.record"))
+        self.rejections = Rejections(log)
         self._servo: ServoCr | None = None
         self._leader: LeaderMeasured | None = None
         self._lock = threading.Lock()
@@ -80,7 +82,10 @@ class Recorder:
             return
         with self._lock:
             self.counts.measured.add(m.seq)
-            self.writer.write(row(m, self._servo, self._leader, self.trial))
+            try:
+                self.writer.write(row(m, self._servo, self._leader, self.trial))
+            except RecordingWriteError as exc:  # on a Zenoh thread: the main loop reports it and stops
+                log.error("%s", exc)
 
     def on_servo(self, payload: bytes) -> None:
         decoded = self._decode(decode_servo, payload)
@@ -102,15 +107,23 @@ class Recorder:
             self._leader = lm
 
     def flush(self) -> None:
+        """Flush the writer; raises ``RecordingWriteError`` if writing failed (now or on a Zenoh thread)."""
         with self._lock:
             self.writer.flush()
+            error = getattr(self.writer, "error", None)  # the CSV writer's; a bag writer raises at once
+            if error is not None:
+                raise error
 
     def summary(self) -> dict:
         with self._lock:
-            c = self.counts
+            c, w = self.counts, self.writer
             return {
                 "file": str(self.writer.path),
-                "rows": self.writer.rows,
+                "rows": getattr(w, "rows_written", w.rows),  # complete rows in the file
+                "rows_received": w.rows,
+                "rows_synced": getattr(w, "rows_synced", None),  # confirmed on the disk by fsync
+                "rows_lost": getattr(w, "rows_lost", 0),
+                "error": None if getattr(w, "error", None) is None else str(w.error),
                 "measured": c.measured.as_dict(),
                 "servo_cr": {k: v.as_dict() for k, v in c.servo.items()},
                 "leader_measured": {k: v.as_dict() for k, v in c.leader.items()},
@@ -130,7 +143,8 @@ def attach(session: zenoh.Session, keys: Keys, recorder: Recorder) -> list:
 def format_summary(s: dict) -> str:
     m = s["measured"]
     lines = [
-        f"recorded {s['rows']} rows to {s['file']}",
+        f"recorded {s['rows']} rows to {s['file']}" + (f" ({s['rows_lost']} received but not written)"
+                                                       if s.get("rows_lost") else ""),
         f"measured   {m['received']} received, {m['gaps']} gaps ({m['missing']} samples missing),"
         f" {m['out_of_order']} out of order",
     ]
@@ -144,7 +158,8 @@ def format_summary(s: dict) -> str:
 
 
 def wait(stop: threading.Event, duration_s: float | None, recorder: Recorder, tick_s: float = 0.05) -> None:
-    """Until ``stop`` or ``duration_s``; flushes every ``tick_s`` even when the stream pauses."""
+    """Until ``stop`` or ``duration_s``; flushes every ``tick_s`` even when the stream pauses.
+    Raises ``RecordingWriteError`` as soon as writing fails."""
     t_end = time.monotonic() + duration_s if duration_s is not None else None
     while not stop.wait(tick_s):
         recorder.flush()

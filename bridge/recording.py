@@ -13,7 +13,9 @@ complete up to at most the last ``flush_s`` plus one row being written.
 
 from __future__ import annotations
 
+import bisect
 import csv
+import errno
 import io
 import math
 import os
@@ -114,49 +116,144 @@ def row(m: FollowerMeasured, servo: ServoCr | None, lm: LeaderMeasured | None, t
     return follower_cells(m, trial) + servo_cells(servo) + leader_cells(lm)
 
 
-class RowWriter:
-    """Appends rows to a CSV file crash-safely (see the module docstring)."""
+class RecordingWriteError(SherTeleopError):
+    """Writing a recording failed (disk full, I/O error): says which file, why, and how many
+    rows are in it."""
 
-    def __init__(self, path: str | Path, flush_s: float = 0.05, clock=time.monotonic) -> None:
+
+class RowWriter:
+    """Appends rows to a CSV file crash-safely (see the module docstring), and never lies about
+    what it kept.
+
+    ``rows`` counts the rows handed to ``write``, ``rows_written`` the complete rows handed to
+    the operating system, ``rows_synced`` those it confirmed on the disk (``os.fsync`` at least
+    every ``fsync_s``, and on close; None: only on close). On a write error (``ENOSPC``, ``EIO``)
+    the file is cut back to its last complete row, ``error`` holds a ``RecordingWriteError``
+    naming the file, the error and the rows in it, and that error is raised once; later rows
+    are counted in ``rows_lost`` and dropped (nothing piles up in memory). ``close`` always
+    closes the file.
+    """
+
+    def __init__(
+        self, path: str | Path, flush_s: float = 0.05, clock=time.monotonic, fsync_s: float | None = 1.0
+    ) -> None:
         self.path = Path(path)
         if self.path.parent and not self.path.parent.is_dir():
             raise SherTeleopError(f"cannot write {self.path}: the directory {self.path.parent} does not exist.")
         try:
-            self._file = open(self.path, "w", newline="", encoding="utf-8", buffering=1 << 16)
+            self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as exc:
             raise SherTeleopError(f"cannot write {self.path}: {exc.strerror}.") from exc
         self._buffer = io.StringIO()
         self._csv = csv.writer(self._buffer, lineterminator="\n")
+        self._ends: list[int] = []  # character offset in the buffer where each pending row ends
         self.flush_s = flush_s
+        self.fsync_s = fsync_s
         self._clock = clock
         self.rows = 0
-        self._csv.writerow(COLUMNS)
+        self.rows_written = 0
+        self.rows_synced = 0
+        self.rows_lost = 0
+        self.error: RecordingWriteError | None = None
+        self._offset = 0  # bytes of the header and the complete rows in the file
         self._last_flush = -math.inf
+        self._last_sync = clock()
+        header = io.StringIO()
+        csv.writer(header, lineterminator="\n").writerow(COLUMNS)
+        try:
+            self._write_all(header.getvalue().encode("utf-8"), [])
+        except RecordingWriteError:
+            os.close(self._fd)
+            self._fd = None
+            raise
         self.flush()
 
     def write(self, cells: Iterable) -> None:
+        if self.error is not None:
+            self.rows += 1
+            self.rows_lost += 1
+            return
         # csv writes floats (numpy's too) with repr, which round-trips exactly; NaN (x != x) is a missing value
         self._csv.writerow([x if x == x else "" for x in cells])
+        self._ends.append(self._buffer.tell())
         self.rows += 1
         if self._clock() - self._last_flush >= self.flush_s:
             self.flush()
 
     def flush(self) -> None:
-        """Hand every complete row to the operating system (survives a SIGKILL of this process)."""
+        """Hand every complete row to the operating system (survives a SIGKILL of this process),
+        and fsync when ``fsync_s`` has passed. Raises ``RecordingWriteError`` on the first failure."""
+        if self.error is not None or self._fd is None:
+            return
         text = self._buffer.getvalue()
+        ends = self._ends
+        self._buffer.seek(0)
+        self._buffer.truncate()
+        self._ends = []
         if text:
-            self._file.write(text)
-            self._buffer.seek(0)
-            self._buffer.truncate()
-        self._file.flush()
+            data = text.encode("utf-8")
+            if len(data) != len(text):  # not ASCII: byte offsets of the row ends
+                ends = [len(text[:e].encode("utf-8")) for e in ends]
+            self._write_all(data, ends)
         self._last_flush = self._clock()
+        if self.fsync_s is not None and self._last_flush - self._last_sync >= self.fsync_s:
+            self.sync()
+
+    def _write_all(self, data: bytes, ends: list[int]) -> None:
+        """Write ``data``, rows ending at byte offsets ``ends``; on an error keep the complete rows only."""
+        done = 0
+        view = memoryview(data)
+        try:
+            while done < len(data):
+                done += os.write(self._fd, view[done:])
+        except OSError as exc:
+            complete = bisect.bisect_right(ends, done)
+            self._cut(self._offset + (ends[complete - 1] if complete else 0))
+            self.rows_written += complete
+            self.rows_lost += len(ends) - complete
+            self._fail(exc)
+        self._offset += done
+        self.rows_written += len(ends)
+
+    def _cut(self, size: int) -> None:
+        """Drop a partly written row at the end of the file."""
+        try:
+            os.ftruncate(self._fd, size)
+            os.lseek(self._fd, size, os.SEEK_SET)
+            self._offset = size
+        except OSError:  # a device (/dev/full) or a broken disk: nothing more to do
+            pass
+
+    def _fail(self, exc: OSError) -> None:
+        self.error = RecordingWriteError(
+            f"writing {self.path} failed: {exc.strerror or exc} ({self.rows_written} rows are in the file, "
+            f"{self.rows_synced} confirmed on disk; {self.rows_lost} rows received were not written)."
+        )
+        raise self.error from exc
+
+    def sync(self) -> None:
+        """Ask the operating system to put what it holds on the disk (``os.fsync``)."""
+        if self.error is not None or self._fd is None:
+            return
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:
+            if exc.errno != errno.EINVAL:  # a device that cannot sync (a pipe, /dev/null) holds nothing to lose
+                self._fail(exc)
+        self.rows_synced = self.rows_written
+        self._last_sync = self._clock()
 
     def close(self) -> None:
-        if self._file.closed:
+        """Flush and sync what is left, then close the file, whatever happened before (a write
+        error is raised only once: the first time it happens)."""
+        if self._fd is None:
             return
-        self.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        try:
+            self.flush()
+            self.sync()
+        finally:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self) -> RowWriter:
         return self

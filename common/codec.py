@@ -282,15 +282,29 @@ def decode_mode(payload: bytes) -> Mode:
     return Mode(value)
 
 
+def encode_reset(note: str = "") -> bytes:
+    return _pack(str(note))
+
+
+def decode_reset(payload: bytes) -> str:
+    """``follower/reset``: a msgpack string, the operator's note (may be empty, at most 200 printable characters)."""
+    value = unpack(payload, "follower/reset")
+    if not isinstance(value, str) or len(value) > 200 or not value.isprintable():
+        raise InvalidInput("follower/reset", f"{value!r:.40} must be a printable string of at most 200 characters.")
+    return value
+
+
 __all__ = [
     "decode_leader_measured",
     "decode_measured",
     "decode_mode",
+    "decode_reset",
     "decode_scale",
     "decode_servo",
     "encode_leader_measured",
     "encode_measured",
     "encode_mode",
+    "encode_reset",
     "encode_scale",
     "encode_servo",
     "unpack",

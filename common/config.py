@@ -141,6 +141,7 @@ class ControlConfig:
     qp_fault_cycles: int
     fbg_stale_ms: float
     phase_lock_lead_ms: float
+    loop_guard_ms: float
     admittance: AdmittanceConfig
     teleoperation: TeleoperationConfig
     adaptive: AdaptiveConfig
@@ -148,7 +149,7 @@ class ControlConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "rate_hz", "watchdog_ms", "sensor_fault_cycles", "qp_fault_cycles")
-        _positive(self, "fbg_stale_ms")
+        _positive(self, "fbg_stale_ms", "loop_guard_ms")
         _non_negative(self, "phase_lock_lead_ms")
         if self.phase_lock_lead_ms >= 1e3 / self.rate_hz:
             raise ConfigError(

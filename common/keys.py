@@ -49,6 +49,10 @@ class Keys:
         return f"{self.root}/follower/mode"
 
     @property
+    def follower_reset(self) -> str:
+        return f"{self.root}/follower/reset"
+
+    @property
     def status_follower(self) -> str:
         return f"{self.root}/status/follower"
 

@@ -69,6 +69,56 @@ def collect_in_slack(every: int = 200, min_slack_s: float = 4e-4):
             gc.enable()
 
 
+class LoopGuard:
+    """Watches the control loop from a thread of its own, on the monotonic clock: if no cycle
+    has completed for ``bound_s`` once the loop runs, calls ``on_stall(seconds)`` (once per
+    stall). It needs the interpreter lock to run: a stall inside C code that holds it is seen
+    only when the lock is released (the drive's own command timeout covers that)."""
+
+    def __init__(self, bound_s: float, on_stall) -> None:
+        self.bound_s = bound_s
+        self.on_stall = on_stall
+        self.trips = 0
+        self.longest_s = 0.0  # longest time without a completed cycle seen while armed
+        self._t_beat: float | None = None
+        self._tripped = False
+
+    def beat(self) -> None:
+        """A cycle completed."""
+        self._t_beat = time.monotonic()
+        self._tripped = False
+
+    @contextmanager
+    def running(self):
+        """The guard thread while the loop runs; armed by the loop's first completed cycle."""
+        self._t_beat, self._tripped = None, False
+        stop = threading.Event()
+        thread = threading.Thread(target=self._watch, args=(stop,), name="loop-guard", daemon=True)
+        thread.start()
+        try:
+            yield self
+        finally:
+            stop.set()
+            thread.join(1.0)
+
+    def _watch(self, stop: threading.Event) -> None:
+        tick = self.bound_s / 4
+        while not stop.wait(tick):
+            t_beat = self._t_beat
+            if t_beat is None:
+                continue
+            gap = time.monotonic() - t_beat
+            if gap > self.longest_s:
+                self.longest_s = gap
+            if gap > self.bound_s and not self._tripped and not stop.is_set():
+                self._tripped = True
+                self.trips += 1
+                try:
+                    self.on_stall(gap)
+                except Exception:
+                    log.exception("loop guard: handling the stall failed")
+
+
 class Backend(RobotBackend, FbgBackend, HandleSensorBackend, Protocol):
     name: str
 
@@ -84,6 +134,8 @@ class Link(Protocol):
 
     def mode_requests(self) -> list[Mode]: ...
 
+    def reset_requests(self) -> list[str]: ...
+
     def publish_measured(self, payload: bytes) -> None: ...
 
     def close(self) -> None: ...
@@ -91,7 +143,7 @@ class Link(Protocol):
 
 def measured_sample(
     out: CycleOutput, core: FollowerCore, seq: int, t_ns: int, echo: Echo | None = None,
-    rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0,
+    rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0, fault: str | None = None,
 ) -> FollowerMeasured:  # fmt: skip
     """The ``measured`` sample of one cycle (None, null on the wire, where a reading was
     refused this cycle)."""
@@ -123,7 +175,7 @@ def measured_sample(
         cycle_us=cycle_us,
         misses=misses,
         active=out.qp.active if out.qp is not None else (),
-        fault=core.fault_reason,
+        fault=fault or core.fault_reason,
     )
 
 
@@ -159,6 +211,12 @@ class FollowerNode:
         self._scale_of: dict[str, float] = {}
         self._loss_leader: str | None = None
         self._powered = True
+        self.last_reset_request: dict | None = None
+        self.exceptions = 0  # cycles that raised since start
+        self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled)
+        self._guard_fault: str | None = None  # set by the guard thread, applied by the next cycle
+        self._publish_lock = threading.Lock()
+        self._guard_lock = threading.Lock()
 
     def attach(self, link: Link) -> None:
         self.link = link
@@ -167,7 +225,7 @@ class FollowerNode:
     # ----------------------------------------------------------------- loop
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         assert self.link is not None, "attach a link first"
-        with collect_in_slack() as collect:
+        with collect_in_slack() as collect, self.guard.running():
             try:
                 self.loop.run(self.cycle, stop, duration_s, slack=collect)
             finally:
@@ -181,10 +239,24 @@ class FollowerNode:
     def misses(self) -> int:
         return self.loop.misses
 
-    def cycle(self, now: float) -> CycleOutput:
-        """One cycle at node time ``now`` (s)."""
+    def cycle(self, now: float) -> CycleOutput | None:
+        """One cycle at node time ``now`` (s). An exception in it faults the follower (zero
+        velocity, drives off, the fault published, the traceback logged once); the loop goes on
+        and only a reset clears the fault."""
+        try:
+            return self._cycle(now)
+        except Exception as exc:
+            self._cycle_failed(now, exc)
+            return None
+        finally:
+            self.guard.beat()
+
+    def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
         t0 = time.perf_counter()
+        for note in link.reset_requests() if hasattr(link, "reset_requests") else ():
+            self._reset(note)
+        self._take_guard_fault()
         for mode in link.mode_requests():
             ok, reason = core.request_mode(mode)
             self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
@@ -202,17 +274,107 @@ class FollowerNode:
             backend_fault=backend.fault() if hasattr(backend, "fault") else None,
         )
         out = core.step(inp)
+        if self._take_guard_fault():  # the guard tripped while this cycle was stalled: it commands nothing
+            out = out._replace(state=core.state, q_dot=np.zeros(5))
         self._power(out.state != State.FAULT)
         backend.command_joint_velocity(out.q_dot)
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)
         self.last_output = out
-        measured = self.measured(out)
-        link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
+        with self._publish_lock:
+            measured = self.measured(out)
+            link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
         for event in out.events:
             log.info("%s", event)
         return out
+
+    def _take_guard_fault(self) -> bool:
+        """Fault the core with what the loop guard found (if it did)."""
+        if self._guard_fault is None:
+            return False
+        with self._guard_lock:
+            reason, self._guard_fault = self._guard_fault, None
+        if reason is None:
+            return False
+        for event in self.core.fault(reason):
+            log.error("%s", event)
+        return True
+
+    def _reset(self, note: str) -> None:
+        """A ``follower/reset`` request: clears a fault (then idle: a new engage is needed)."""
+        core = self.core
+        was = core.fault_reason
+        ok = core.reset_fault()
+        reason = f"fault cleared ({was})" if ok else f"refused: the follower is not in fault (state {core.state})"
+        n = 1 + (self.last_reset_request or {"n": 0})["n"]
+        self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
+        log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
+        if ok:
+            self._power(True)
+
+    def _stop_drives(self) -> None:
+        """Zero velocity and drives off; never raises (it runs when something already went wrong)."""
+        try:
+            self.backend.command_joint_velocity(np.zeros(5))
+        except Exception:
+            log.exception("could not command zero joint velocity")
+        try:
+            self._power(False)
+        except Exception:
+            log.exception("could not power the drives off")
+
+    def _fault_sample(self, now: float, reason: str | None = None) -> None:
+        """Publish a ``measured`` sample saying fault (``reason``: one the core has not taken
+        yet), with no readings (none is known valid)."""
+        core = self.core
+        state = State.FAULT if reason is not None else core.state
+        base = self.last_output
+        zero6 = np.zeros(6)
+        out = CycleOutput(
+            t=now, q_dot=np.zeros(5), state=state, mode=core.mode, v_user_body=zero6, v_des_body=zero6,
+            kin=None, fbg=None, handle=None, adaptive=None, qp=None,
+        ) if base is None else base._replace(
+            t=now, q_dot=np.zeros(5), state=state, kin=None, fbg=None, handle=None, adaptive=None, qp=None,
+            events=(),
+        )  # fmt: skip
+        if reason is None:
+            self.last_output = out
+        self.link.publish_measured(encode_measured(self.measured(out, reason), t_send=time.monotonic_ns()))
+
+    def _cycle_failed(self, now: float, exc: Exception) -> None:
+        self._stop_drives()
+        self.exceptions += 1
+        reason = f"exception: {type(exc).__name__}: {exc}"[:400]
+        for event in self.core.fault(reason):
+            log.error("%s", event)
+        if self.exceptions == 1:
+            log.exception("the control cycle raised; the follower is in fault until reset (only the first "
+                          "traceback is logged, later ones are counted in status)")  # fmt: skip
+        try:
+            with self._publish_lock:
+                self._fault_sample(now)
+        except Exception:
+            if self.exceptions == 1:
+                log.exception("could not publish the fault")
+
+    def _loop_stalled(self, stalled_s: float) -> None:
+        """The loop guard (its own thread): no cycle completed for ``stalled_s``: stop, say so."""
+        self._stop_drives()
+        reason = (
+            f"loop_stalled: no control cycle completed for {1e3 * stalled_s:.1f} ms "
+            f"(bound {self.core.config.control.loop_guard_ms:g} ms)"
+        )
+        with self._guard_lock:
+            self._guard_fault = reason
+        log.error("%s; zero velocity commanded, drives off", reason)
+        if self._publish_lock.acquire(timeout=0.1):  # the stalled cycle may be publishing
+            try:
+                self._fault_sample(time.monotonic(), reason)
+            except Exception:
+                log.exception("the loop guard could not publish the fault")
+            finally:
+                self._publish_lock.release()
 
     def _power(self, on: bool) -> None:
         """Drives powered off in fault (as the dVRK does: a runaway drive stops too), on again after a reset."""
@@ -266,7 +428,7 @@ class FollowerNode:
         loss = getattr(self.link, "loss", {})
         return loss.get(leader)
 
-    def measured(self, out: CycleOutput) -> FollowerMeasured:
+    def measured(self, out: CycleOutput, fault: str | None = None) -> FollowerMeasured:
         self._seq += 1
         echo = None
         holder = self.core.leader or next(iter(self._echo_of), None)
@@ -279,7 +441,7 @@ class FollowerNode:
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,
-            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0, misses=self.misses,
+            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0, misses=self.misses, fault=fault,
         )  # fmt: skip
 
     def shutdown(self) -> None:
@@ -307,10 +469,10 @@ class FollowerNode:
             "robot": self.robot_id,
             "backend": self.backend.name,
             "mode": str(core.mode),
-            "state": str(core.state),
+            "state": "fault" if self._guard_fault is not None else str(core.state),
             "leader": core.leader,
             "scale": self._scale_of.get(core.leader or self._loss_leader),  # engaged (else last heard) leader
-            "fault": core.fault_reason,
+            "fault": core.fault_reason or self._guard_fault,
             "uptime_s": time.monotonic() - self.started,
             "rejected": dict(core.rejected),
             "wire_rejected": self.rejections.as_dict() if self.rejections is not None else {},
@@ -327,6 +489,11 @@ class FollowerNode:
                 "fresh_sample_pct": fresh,
             },
             "last_mode_request": self.last_mode_request,
+            "last_reset_request": self.last_reset_request,
+            "exceptions": self.exceptions,
+            "loop_guard": {"bound_ms": 1e3 * self.guard.bound_s, "trips": self.guard.trips,
+                           "longest_gap_ms": 1e3 * self.guard.longest_s},  # fmt: skip
+            "drives_powered": self._powered,
             "watchdog": {
                 "timeout_ms": core.config.control.watchdog_ms,
                 "trips": core.watchdog_trips,
@@ -336,4 +503,5 @@ class FollowerNode:
             "sclera_force_mN": None if out is None or out.fbg is None else 1e3 * float(np.hypot(*out.fbg.fs_body)),
             "adaptive": None if out is None or out.adaptive is None else list(out.adaptive.active),
             "leaders_seen": sorted(self._echo_of),
+            "sim_fault": self.backend.fault_report() if hasattr(self.backend, "fault_report") else None,
         }

@@ -8,7 +8,7 @@ subject alternative names are localhost, 127.0.0.1 and every ``--host``. Each
 carries the same access control on every node, so a message is filtered at the first node
 it reaches:
 
-- ``servo_cr``, ``leader/scale`` and ``follower/mode`` may be put only by the leader;
+- ``servo_cr``, ``leader/scale``, ``follower/mode`` and ``follower/reset`` may be put only by the leader;
 - the monitor may only subscribe and query (no put, delete, queryable or token);
 - a peer without a certificate from this CA cannot complete the TLS handshake.
 
@@ -31,7 +31,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from common.errors import SherTeleopError
 
 ROLES = ("follower", "leader", "monitor")
-COMMAND_KEYS = ["sher/*/servo_cr", "sher/*/leader/scale", "sher/*/follower/mode"]
+COMMAND_KEYS = ["sher/*/servo_cr", "sher/*/leader/scale", "sher/*/follower/mode", "sher/*/follower/reset"]
 
 
 def _name(common_name: str) -> x509.Name:

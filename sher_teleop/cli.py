@@ -215,6 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     _network(p)
     _common(p)
 
+    p = _sub(sub, "reset", "clear the follower's fault", "Clear the follower's fault (then idle: engage anew).")
+    p.add_argument("--note", default="", metavar="TEXT", help="why it is safe to reset (logged by the follower)")
+    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
+    _network(p)
+    _common(p)
+
     p = _sub(sub, "status", "query both nodes' status", "Query the status queryables of the follower and leaders.")
     p.add_argument("--json", action="store_true", help="print the status documents as JSON")
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
@@ -259,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--trial", default="1", metavar="LABEL", help="trial marker written in every row (default 1)")
+    p.add_argument("--fsync-s", type=_positive, default=1.0, metavar="S",
+                   help="confirm the rows on the disk (fsync) at least this often: what a power loss can take "
+                   "(default %(default)s s)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _network(p)
     _common(p)
@@ -504,6 +513,7 @@ def _cmd_network(args: argparse.Namespace, config: Config) -> int:
         "leader": lambda: nodes.run_leader(args, config),
         "scale": lambda: tools.run_scale(args),
         "mode": lambda: tools.run_mode(args),
+        "reset": lambda: tools.run_reset(args),
         "status": lambda: tools.run_status(args),
         "router": lambda: tools.run_router(args),
         "record": lambda: tools.run_record(args),
@@ -579,7 +589,7 @@ HANDLERS = {
 }
 
 
-QUICK_COMMANDS = frozenset({"scale", "mode", "status", "router", "certs", "config"})  # no control math
+QUICK_COMMANDS = frozenset({"scale", "mode", "reset", "status", "router", "certs", "config"})  # no control math
 
 
 def main(argv: list[str] | None = None) -> int:

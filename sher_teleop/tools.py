@@ -10,7 +10,7 @@ import time
 import zenoh
 
 from bridge.session import query_status
-from common.codec import decode_leader_measured, encode_mode, encode_scale
+from common.codec import decode_leader_measured, encode_mode, encode_reset, encode_scale
 from common.errors import InvalidInput, SherTeleopError
 from common.keys import Keys
 from common.messages import SCALE_MAX, SCALE_MIN
@@ -83,6 +83,34 @@ def run_mode(args) -> int:
     )
 
 
+def run_reset(args) -> int:
+    """``sher-teleop reset``: clear the follower's fault; waits for its status to confirm."""
+    keys = Keys(args.robot_id)
+    with session_for(args) as session:
+        deadline = time.monotonic() + args.timeout
+        before, sent = 0, False
+        while time.monotonic() < deadline:
+            status = query_status(session, keys, 0.5)["follower"]
+            if status is None:
+                time.sleep(0.1)
+                continue
+            request = status.get("last_reset_request") or {"n": 0}
+            if not sent:
+                before = request["n"]
+                session.put(keys.follower_reset, encode_reset(args.note))
+                sent = True
+            elif request["n"] > before:
+                if request["accepted"]:
+                    print(f"follower {keys.robot}: {request['reason']}; state {status.get('state')}")
+                    return 0
+                raise CommandFailed(f"the follower refused the reset: {request['reason']}")
+            time.sleep(0.05)
+    raise CommandFailed(
+        f"no follower of robot {keys.robot} confirmed the reset within {args.timeout:g} s; "
+        "is it running and reachable (--connect)?"
+    )
+
+
 def _fmt(value, unit: str = "", digits: int = 2) -> str:
     if value is None:
         return "-"
@@ -108,6 +136,8 @@ def run_status(args) -> int:
                 f"follower {keys.robot}: mode {f['mode']}, state {f['state']}, leader {f.get('leader') or '-'}, "
                 f"scale {_fmt(f.get('scale'))}, sclera force {_fmt(f.get('sclera_force_mN'), ' mN', 1)}"
             )
+            if f.get("fault"):
+                print(f"  FAULT: {f['fault']} (clear it with `sher-teleop reset`)")
             rtt = f"RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}, p99 {_fmt(lat.get('rtt_p99_ms'), ' ms', 3)}"
             print(
                 f"  latency {rtt}, "
@@ -120,6 +150,7 @@ def run_status(args) -> int:
                 f"leader {leader['leader']}: device {leader['device']}, engaged {leader['engaged']}, "
                 f"scale {_fmt(leader['scale'], '', 3)}, RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}"
                 + (f", REFUSED: {leader['refused']}" if leader.get("refused") else "")
+                + (f", follower FAULT: {leader['follower_fault']}" if leader.get("follower_fault") else "")
             )
         if not found["leaders"]:
             print("no leader answering")
@@ -139,27 +170,43 @@ def run_router(args) -> int:
 def run_record(args) -> int:
     """``sher-teleop record``: every follower sample to CSV until --duration or Ctrl-C."""
     from bridge import recorder
-    from bridge.recording import RowWriter
+    from bridge.recording import RecordingWriteError, RowWriter
 
     keys = Keys(args.robot_id)
-    if args.format == "mcap":
-        from bridge.rosbag import BagWriter, default_namespace
+    try:
+        if args.format == "mcap":
+            from bridge.rosbag import BagWriter, default_namespace
 
-        namespace = args.ros_namespace or default_namespace(keys.robot)
-        offset_ns = time.time_ns() - time.monotonic_ns()  # the bag's stamps in wall-clock time
-        writer = BagWriter(args.out, namespace=namespace, clock_offset_ns=offset_ns)
-    else:
-        writer = RowWriter(args.out)
-    with writer, session_for(args) as session:
-        rec = recorder.Recorder(writer, trial=args.trial)
-        subs = recorder.attach(session, keys, rec)
-        log.info("recording sher/%s to %s; Ctrl-C to stop", keys.robot, args.out)
-        with stop_on_signals() as stop:
-            recorder.wait(stop, args.duration, rec)
-        for s in subs:
-            s.undeclare()
-        summary = rec.summary()
+            namespace = args.ros_namespace or default_namespace(keys.robot)
+            offset_ns = time.time_ns() - time.monotonic_ns()  # the bag's stamps in wall-clock time
+            writer = BagWriter(args.out, namespace=namespace, clock_offset_ns=offset_ns)
+        else:
+            writer = RowWriter(args.out, fsync_s=args.fsync_s)
+    except RecordingWriteError as exc:
+        raise CommandFailed(str(exc)) from None
+    failed = None
+    rec = recorder.Recorder(writer, trial=args.trial)
+    try:
+        with session_for(args) as session:
+            subs = recorder.attach(session, keys, rec)
+            log.info("recording sher/%s to %s; Ctrl-C to stop", keys.robot, args.out)
+            with stop_on_signals() as stop:
+                try:
+                    recorder.wait(stop, args.duration, rec)
+                except RecordingWriteError as exc:
+                    failed = exc
+            for s in subs:  # no sample is taken after this ...
+                s.undeclare()
+    finally:
+        try:
+            writer.close()  # ... and everything received is written, synced and the file closed
+        except RecordingWriteError as exc:
+            failed = failed or exc
+    summary = rec.summary()
     print(json.dumps(summary) if args.json else recorder.format_summary(summary))
+    error = failed or getattr(writer, "error", None)
+    if error is not None:
+        raise CommandFailed(str(error))
     if summary["rows"] == 0:
         raise CommandFailed(f"no follower samples of robot {keys.robot} arrived; is it running and reachable?")
     return 0

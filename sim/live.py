@@ -8,6 +8,7 @@ Readings are stamped on the node's clock.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
@@ -28,6 +29,8 @@ class LiveSimBackend:
     def __init__(self, cfg: SimConfig, model: SherModel, t_start: float, hand: HandInput | None = None) -> None:
         self.world = SimWorld(cfg, model, hand)
         self._offset = t_start  # node time at world time 0
+        self._injections: list[dict] = []  # per injection of sim.fault: when, and the true tip motion since
+        self._tip_at_injection: np.ndarray | None = None
 
     def sync(self, t: float) -> None:
         """Advance the world to node time ``t`` (s)."""
@@ -37,8 +40,35 @@ class LiveSimBackend:
             self.world.advance(step)
             remaining -= step
         faults = self.world.faults
+        if faults.kind != "none":
+            self._watch_truth(faults)
         if faults.kind == "loop-stall" and faults.once(self.world.t):
             time.sleep(faults.magnitude * 1e-3)  # the control thread blocks (sim.fault.kind=loop-stall)
+
+    def _watch_truth(self, faults) -> None:
+        """The true tip motion while each injection lasts (one-shot kinds: until the next one;
+        what the fault tests and benchmark report)."""
+        n_before = faults.injections
+        faults.episode(self.world.t)
+        kin, _ = self.world.truth()
+        if faults.injections > n_before and len(self._injections) < 1000:
+            k = faults.injections - 1
+            start = faults.cfg.at_s + k * faults.cfg.every_s
+            cfg = faults.cfg
+            length = cfg.duration_s or cfg.every_s or math.inf
+            self._injections.append({"at_s": self._offset + start, "max_true_motion_m": 0.0})
+            self._tip_at_injection = kin.p_spatial_tip.copy()
+            self._window_end = start + length
+        if self._tip_at_injection is not None and self.world.t <= self._window_end:
+            moved = float(np.linalg.norm(kin.p_spatial_tip - self._tip_at_injection))
+            last = self._injections[-1]
+            last["max_true_motion_m"] = max(last["max_true_motion_m"], moved)
+
+    def fault_report(self) -> dict:
+        """The simulated fault: kind, and per injection its start (node clock, s) and the
+        largest true tip motion from its start while it lasted (m)."""
+        f = self.world.faults
+        return {"kind": f.kind, "magnitude": f.magnitude, "injections": list(self._injections)}
 
     def pedal(self) -> bool:
         """The simulated surgeon keeps a foot on the cooperative pedal."""

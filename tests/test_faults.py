@@ -8,10 +8,18 @@ from bench import faults
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
+# the simulated kinds are each tried once on a real follower by test_fault_injection.py; here the
+# bench's own path for them, on the two whose bound is the tightest in time and in motion
+SIM_KINDS = ("drive-runaway", "loop-stall")
+
 
 def test_every_fault_halts_within_the_watchdog_holds_still_and_resumes_without_a_jump():
-    result = faults.main(injections=2)
+    result = faults.main(injections=2, sim_kinds=SIM_KINDS)
     for kind, s in result["kinds"].items():
+        if kind in SIM_KINDS:
+            assert s["ok"] == s["asked"] == 2, (kind, s["failures"], s)
+            assert s["max_true_motion_um"] < 100 and s["max_detect_ms"] <= s["bound_ms"] + faults.SCHEDULING_MS
+            continue
         assert s["ok"] == s["injections"] == 2, (kind, s["failures"], s)
         assert s["jumps"] == 0 and s["max_hold_motion_um"] < 10, (kind, s)
         if kind != "follower_restarted":  # tripped on the first cycle after the deadline

@@ -17,6 +17,8 @@ from follower.core import CycleInput
 from sim.scripted import ScriptedLeader, constant_push
 from tests.helpers import line, rig, tip
 
+pytestmark = pytest.mark.slow  # a second of simulation per case
+
 FAULT_AT = 0.3
 MAX_MOTION_M = 1e-4
 

@@ -164,3 +164,85 @@ def test_null_readings_become_empty_cells(tmp_path):
     assert got["state"] == "fault" and got["fault"] == "joints_stale: 13 ms" and got["qdot_x_m_s"] == "0.0"
     cols = load(path)
     assert np.isnan(cols["tip_x_m"][0]) and cols["seq"][0] == 5
+
+
+def test_a_write_error_is_reported_with_the_rows_really_in_the_file_and_nothing_piles_up(tmp_path):
+    """Found with the disk full: the buffer grew on every call, the counter counted rows that never
+    reached the disk, close() failed. Here the file's descriptor is swapped for /dev/full mid-way."""
+    import os
+
+    from bridge.recording import RecordingWriteError
+
+    path = tmp_path / "r.csv"
+    now = [0.0]
+    w = RowWriter(path, flush_s=0.05, clock=lambda: now[0])
+    for k in range(100):
+        now[0] = k * 0.001
+        w.write(row(measured(k), None, None))
+    w.flush()
+    assert w.rows_written == 100
+    full = os.open("/dev/full", os.O_WRONLY)
+    os.dup2(full, w._fd)
+    os.close(full)
+    errors = []
+    for k in range(100, 3000):
+        now[0] = k * 0.001
+        try:
+            w.write(row(measured(k), None, None))
+        except RecordingWriteError as exc:
+            errors.append(exc)
+    assert len(errors) == 1  # raised once, when it happened
+    message = str(errors[0])
+    assert str(path) in message and "No space left on device" in message and "100 rows are in the file" in message
+    assert w.rows == 3000 and w.rows_written == 100 and w.rows_lost == 2900
+    assert w._buffer.tell() == 0 and not w._ends  # nothing piles up in memory
+    w.close()  # closes without raising again
+    assert w._fd is None
+    cols = load(path)
+    assert cols["seq"].tolist() == list(range(100))  # exactly what it says is there
+
+
+def test_a_partly_written_row_is_cut_from_the_file(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from bridge import recording
+    from bridge.recording import RecordingWriteError
+
+    path = tmp_path / "r.csv"
+    w = RowWriter(path, flush_s=1e9, clock=lambda: 0.0)
+    for k in range(10):
+        w.write(row(measured(k), None, None))
+    real_write, calls = os.write, [0]
+
+    def short_then_full(fd, data):  # the disk fills in the middle of the 8th row
+        calls[0] += 1
+        if calls[0] == 1:
+            ends = [i for i, c in enumerate(bytes(data)) if c == ord("\n")]
+            return real_write(fd, bytes(data)[: ends[6] + 1 + 10])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recording.os, "write", short_then_full)
+    with pytest.raises(RecordingWriteError, match="7 rows are in the file"):
+        w.flush()
+    monkeypatch.setattr(recording.os, "write", real_write)
+    w.close()
+    assert load(path)["seq"].tolist() == list(range(7))
+    assert path.read_text().endswith("\n")
+
+
+def test_rows_are_confirmed_on_disk_every_fsync_period(tmp_path, monkeypatch):
+    import os
+
+    from bridge import recording
+
+    synced = []
+    monkeypatch.setattr(recording.os, "fsync", lambda fd: synced.append(fd) or os.fstat(fd))
+    now = [0.0]
+    w = RowWriter(tmp_path / "r.csv", flush_s=0.05, clock=lambda: now[0], fsync_s=1.0)
+    for k in range(3000):  # 3 s
+        now[0] = k * 0.001
+        w.write(row(measured(k), None, None))
+    assert 2 <= len(synced) <= 3 and w.rows_synced >= 1900
+    w.close()
+    assert w.rows_synced == 3000

@@ -1,0 +1,116 @@
+"""The follower node's shell: an exception in the cycle and a stalled loop fault the follower
+visibly, and only a reset clears it (real time, in one process, with a recording link)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.codec import decode_measured
+from common.config import load_config
+from common.kinematics import SherModel
+from common.modes import Mode
+from follower.core import FollowerCore
+from follower.node import FollowerNode
+from sim.live import LiveSimBackend
+
+pytestmark = pytest.mark.slow  # real time, threads
+
+
+class RecordingLink:
+    def __init__(self) -> None:
+        self.published: list = []
+        self.resets: list[str] = []
+
+    def servo(self):
+        return ()
+
+    def mode_requests(self):
+        return []
+
+    def reset_requests(self):
+        out, self.resets = self.resets, []
+        return out
+
+    def publish_measured(self, payload: bytes) -> None:
+        self.published.append(decode_measured(payload))  # every sample must decode
+
+    def close(self) -> None:
+        pass
+
+
+def node_for(*overrides: str, mode=Mode.ADAPTIVE_COOPERATIVE):
+    cfg = load_config(list(overrides))
+    model = SherModel()
+    core = FollowerCore(model, cfg, mode)
+    backend = LiveSimBackend(cfg.sim, model, t_start=time.monotonic())
+    commands: list[np.ndarray] = []
+    command = backend.command_joint_velocity
+    backend.command_joint_velocity = lambda q: (commands.append(np.array(q)), command(q))[1]
+    node = FollowerNode(core, backend, cfg.control.rate_hz)
+    link = RecordingLink()
+    node.attach(link)
+    return node, link, commands
+
+
+def run_until(node, predicate, timeout_s: float = 30.0) -> None:
+    stop = threading.Event()
+    thread = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not predicate():
+            assert time.monotonic() < deadline, "timed out"
+            time.sleep(0.01)
+    finally:
+        stop.set()
+        thread.join(10)
+
+
+def test_an_exception_in_the_cycle_faults_the_follower_publishes_why_and_the_loop_goes_on(caplog):
+    """Found by injection: the QP raising at cycle 200 ended the loop with the last sample saying
+    state hold, fault None."""
+    node, link, commands = node_for()
+    solve, n = node.core._qp.solve, [0]
+
+    def failing_solve(problem):
+        n[0] += 1
+        if n[0] == 200:
+            raise RuntimeError("simulated solver panic")
+        return solve(problem)
+
+    node.core._qp.solve = failing_solve
+    node.core._admittance.twist = lambda: np.array([1e-3, 0, 0, 0, 0, 0])  # some motion, so the QP runs
+    run_until(node, lambda: node.cycles > 0 and n[0] >= 200 and node.cycles > 400)
+    faults = [m for m in link.published if m.state == "fault"]
+    assert faults and faults[0].fault == "exception: RuntimeError: simulated solver panic"
+    assert faults[0].q_dot == (0.0,) * 5 and faults[0].q is None  # no reading vouched for
+    i = link.published.index(faults[0])
+    assert all(m.state == "fault" for m in link.published[i:-1])  # stays faulted; the loop went on
+    assert node.status()["state"] == "fault" and node.status()["exceptions"] == 1
+    assert not node.backend.world.powered
+    assert sum("Traceback" in r.exc_text for r in caplog.records if r.exc_text) == 1
+    # a reset clears it
+    link.resets.append("checked")
+    run_until(node, lambda: node.last_reset_request is not None)
+    assert node.last_reset_request["accepted"] and node.core.state.value == "idle"
+
+
+def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
+    bound_ms = 10.0
+    stall_ms = 10 * bound_ms
+    node, link, commands = node_for(
+        f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=0.3",
+        f"sim.fault.magnitude={stall_ms}",
+    )  # fmt: skip
+    run_until(node, lambda: node.guard.trips > 0 and node.core.state.value == "fault")
+    faults = [m for m in link.published if m.state == "fault"]
+    assert faults[0].fault.startswith("loop_stalled: no control cycle completed for")
+    # the guard published it while the loop was stalled: the next cycle's sample comes after it
+    # and the core has taken the fault
+    assert node.core.fault_reason.startswith("loop_stalled")
+    assert not node.backend.world.powered
+    assert node.status()["loop_guard"]["trips"] == 1
