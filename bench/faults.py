@@ -336,17 +336,19 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS, sim_kinds: tuple[
 # ----------------------------------------------------------------------------- simulated faults
 # kind -> (mode, fault kinds that may answer it, bound on the time from the injection to the
 # first sample in fault, ms, at 1 kHz: the checks' own cycle counts and bounds, see docs/faults.md)
-GUARD_MS = load_config().control.loop_guard_ms
+_CONTROL = load_config().control
+GUARD_MS = _CONTROL.loop_guard_ms
+_RUN_MS = _CONTROL.sensor_fault_cycles * 1e3 / _CONTROL.rate_hz  # a run of refused readings
 SIM_KINDS: dict[str, tuple[str, tuple[str, ...], float]] = {
-    "encoder-freeze": ("teleoperation", ("joints_stale",), 3.0 + 10 + 2),
+    "encoder-freeze": ("teleoperation", ("joints_stale",), _CONTROL.readings.joint_stale_ms + _RUN_MS + 2),
     "encoder-jump": ("teleoperation", ("velocity_mismatch",), 2.0),
     "drive-stall": ("teleoperation", ("tracking_error", "encoder_frozen"), 100.0),
     "drive-runaway": ("teleoperation", ("tracking_error",), 5 + 3.0),
     "fbg-freeze": ("adaptive-teleoperation", ("fbg_frozen",), 20 + 2.0),
-    "fbg-nan": ("adaptive-teleoperation", ("fbg",), 10 + 2.0),
+    "fbg-nan": ("adaptive-teleoperation", ("fbg",), _RUN_MS + 2.0),
     "fbg-drift": ("adaptive-teleoperation", ("fbg_mismatch",), 80.0),
     "handle-freeze": ("cooperative", ("handle_frozen",), 20 + 2.0),
-    "handle-saturate": ("cooperative", ("handle_saturated",), 10 + 2.0),
+    "handle-saturate": ("cooperative", ("handle_saturated",), _RUN_MS + 2.0),
     "loop-stall": ("teleoperation", ("loop_stalled",), 1.25 * GUARD_MS + 2.0),  # the guard looks every bound / 4
     "cycle-exception": ("teleoperation", ("exception",), 2.0),
 }
@@ -358,36 +360,42 @@ MAX_TRUE_MOTION_M = 1e-4
 
 class Decoded:
     """Every ``measured`` sample, through the project's decoder (a sample that does not decode
-    is counted: a fault must always be visible on the wire)."""
+    is counted: a fault must always be visible on the wire). The Zenoh callback only keeps the
+    bytes; they are decoded, all of them, when looked at."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         from common.codec import decode_measured
 
-        self._decode = decode_measured
+        self._decode_one = decode_measured
         self.lock = threading.Lock()
+        self._raw: list[bytes] = []
         self.samples: list = []
         self.undecodable = 0
         self._sub = session.declare_subscriber(key, self._add)
 
     def _add(self, sample: zenoh.Sample) -> None:
-        try:
-            m = self._decode(sample.payload.to_bytes())
-        except Exception:
-            with self.lock:
-                self.undecodable += 1
-            return
+        payload = sample.payload.to_bytes()
         with self.lock:
-            self.samples.append(m)
-            if len(self.samples) > 100_000:
-                del self.samples[:50_000]
+            self._raw.append(payload)
+
+    def _decode(self) -> None:
+        with self.lock:
+            raw, self._raw = self._raw, []
+        for payload in raw:
+            try:
+                self.samples.append(self._decode_one(payload))
+            except Exception:
+                self.undecodable += 1
+        if len(self.samples) > 100_000:
+            del self.samples[:50_000]
 
     def between(self, t0_ns: int, t1_ns: int) -> list:
-        with self.lock:
-            return [m for m in self.samples if t0_ns <= m.t < t1_ns]
+        self._decode()
+        return [m for m in self.samples if t0_ns <= m.t < t1_ns]
 
     def last(self):
-        with self.lock:
-            return self.samples[-1] if self.samples else None
+        self._decode()
+        return self.samples[-1] if self.samples else None
 
 
 def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
@@ -465,6 +473,7 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                       end="", file=sys.stderr, flush=True)  # fmt: skip
                 # clear it once the injection is over (the one-shot kinds at once)
                 session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
+            stream.last()
             if stream.undecodable:
                 for r in results:
                     r["ok"] = False

@@ -494,6 +494,7 @@ class FollowerNode:
             "loop_guard": {"bound_ms": 1e3 * self.guard.bound_s, "trips": self.guard.trips,
                            "longest_gap_ms": 1e3 * self.guard.longest_s},  # fmt: skip
             "drives_powered": self._powered,
+            "reading_checks_peak": dict(core._health.peaks),  # largest value / bound of the joint checks so far
             "watchdog": {
                 "timeout_ms": core.config.control.watchdog_ms,
                 "trips": core.watchdog_trips,

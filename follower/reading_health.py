@@ -10,8 +10,8 @@ against the commands the follower sent:
   (``velocity_mismatch``: a jump, a counter reset); measured motion that departs from the
   motion the commands predict through a model of the drive's velocity loop
   (``tracking_error``, dVRK style: a runaway or stalled drive);
-- FBG: age (``fbg_stale``), a value that has not changed at all for a number of cycles
-  although the sensor's noise changes it every sample (``fbg_frozen``), and, while the hand
+- FBG: age (``fbg_stale``), a value that has not changed at all for a number of new samples
+  (time stamps advancing) although the sensor's noise changes it every sample (``fbg_frozen``), and, while the hand
   is off the handle (teleoperation), the sclera force against the handle sensor, which then
   feels the same reaction (``fbg_mismatch``: a drifting or miscalibrated FBG);
 - handle sensor: age (``handle_stale``), frozen value (``handle_frozen``), saturation
@@ -50,6 +50,7 @@ class ReadingHealth:
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
         self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])
+        self.peaks = {"encoder_frozen": 0.0, "velocity_mismatch": 0.0, "tracking_error": 0.0, "velocity_error": 0.0}
         self.reset()
 
     def reset(self) -> None:
@@ -60,6 +61,8 @@ class ReadingHealth:
         self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last changed
         self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
         self._fbg_last: tuple | None = None
+        self._fbg_t: float | None = None
+        self._handle_t: float | None = None
         self._fbg_same = 0
         self._handle_last: tuple | None = None
         self._handle_same = 0
@@ -104,7 +107,9 @@ class ReadingHealth:
         self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt)
         changed = dq != 0.0
         self._unchanged = np.where(changed, 0.0, leak * self._unchanged + np.abs(predicted))
-        off = np.abs(r.q_dot - v1) > self._velocity_bound
+        ratio = np.abs(r.q_dot - v1) / self._velocity_bound
+        self.peaks["velocity_error"] = max(self.peaks["velocity_error"], float(ratio.max()))
+        off = ratio > 1.0
         self._velocity_off = self._velocity_off + 1 if off.any() else 0
         if self._velocity_off >= cfg.velocity_error_cycles:
             j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
@@ -119,7 +124,9 @@ class ReadingHealth:
             ("velocity_mismatch", self._mismatch, self._mismatch_bound, "between its positions and its velocities"),
             ("tracking_error", self._tracking, self._tracking_bound, "between measured and commanded motion"),
         ):
-            over = np.abs(value) > bound
+            ratio = np.abs(value) / bound
+            self.peaks[name] = max(self.peaks[name], float(ratio.max()))
+            over = ratio > 1.0
             if over.any():
                 j = int(np.argmax(over))
                 u = self._units[j]
@@ -137,6 +144,9 @@ class ReadingHealth:
         if age > stale_s:
             raise InvalidInput("fbg_stale", f"FBG reading is {1e3 * age:.1f} ms old (bound {1e3 * stale_s:g} ms).")
         value = (*r.fs_body.tolist(), r.ftip, r.depth)
+        if r.t == self._fbg_t:  # the same sample again (the interrogator had no new one): not new, not frozen
+            return
+        self._fbg_t = r.t
         if value == self._fbg_last:
             self._fbg_same += 1
             if self._fbg_same >= self.cfg.fbg_frozen_cycles:
@@ -182,6 +192,9 @@ class ReadingHealth:
                 f"handle sensor saturated on {axis} ({w[i]:.4g}, rated {self._saturation[i]:g}): the force is unknown.",
             )
         value = tuple(w.tolist())
+        if r.t == self._handle_t:  # the same sample again
+            return
+        self._handle_t = r.t
         if value == self._handle_last:
             self._handle_same += 1
             if self._handle_same >= self.cfg.handle_frozen_cycles:

@@ -15,7 +15,7 @@ end), again every ``every_s`` (0: once), with ``magnitude`` (0: the kind's defau
 | ``fbg-drift`` | the FBG sclera force x drifts at M | N/s (1 N/s) |
 | ``handle-freeze`` | the handle wrench stops changing (fresh time stamps) | |
 | ``handle-saturate`` | the handle sensor's fx sticks at M | N (12 N, the Nano17's range) |
-| ``loop-stall`` | the control thread blocks for M once per injection | ms (100 ms) |
+| ``loop-stall`` | the control thread blocks for M once per injection | ms (300 ms) |
 | ``cycle-exception`` | reading the joints raises ``RuntimeError`` (once per injection, or every cycle for ``duration_s``) | |
 
 A drive that is powered off (``power(False)``, what the follower does on a fault, as the
@@ -53,7 +53,7 @@ class FaultSchedule:
             "drive-runaway": 2e-3 if p else 0.05,
             "fbg-drift": 1.0,
             "handle-saturate": 12.0,
-            "loop-stall": 100.0,
+            "loop-stall": 300.0,
         }
         self.magnitude = cfg.magnitude or defaults.get(cfg.kind, 0.0)
         self.injections = 0  # injections begun so far

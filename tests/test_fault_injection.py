@@ -41,32 +41,38 @@ MAX_TRUE_MOTION_M = 1e-4
 
 
 class Decoded:
-    """Every measured sample, decoded by the project's decoder; counts what fails."""
+    """Every measured sample, decoded by the project's decoder; counts what fails. The Zenoh
+    callback only keeps the bytes (a slow callback delays the status replies behind it on a
+    loaded machine); they are decoded, all of them, when the test looks."""
 
     def __init__(self, session: zenoh.Session, robot: str) -> None:
         self.lock = threading.Lock()
+        self._raw: list[bytes] = []
         self.samples = []
         self.failures: list[str] = []
         self._sub = session.declare_subscriber(f"sher/{robot}/measured", self._add)
 
     def _add(self, sample) -> None:
         payload = sample.payload.to_bytes()
-        try:
-            m = decode_measured(payload)
-        except InvalidInput as exc:
-            with self.lock:
-                self.failures.append(f"{exc}: {msgpack.unpackb(payload)!r:.300}")
-            return
         with self.lock:
-            self.samples.append(m)
+            self._raw.append(payload)
+
+    def _decode(self) -> None:
+        with self.lock:
+            raw, self._raw = self._raw, []
+        for payload in raw:
+            try:
+                self.samples.append(decode_measured(payload))
+            except InvalidInput as exc:
+                self.failures.append(f"{exc}: {msgpack.unpackb(payload)!r:.300}")
 
     def since(self, seq: int):
-        with self.lock:
-            return [m for m in self.samples if m.seq > seq]
+        self._decode()
+        return [m for m in self.samples if m.seq > seq]
 
     def last(self):
-        with self.lock:
-            return self.samples[-1] if self.samples else None
+        self._decode()
+        return self.samples[-1] if self.samples else None
 
 
 @pytest.mark.parametrize("kind", sorted(KINDS))
@@ -78,9 +84,9 @@ def test_each_simulated_fault_from_the_command_line_faults_the_follower_visibly(
     # the fault begins 1 s after the follower started and comes back every 2 s (0.5 s each), so
     # that one injection comes after this test's subscriber sees the follower running normally
     # (and, with a leader, finds the tip moving), however slow the start
-    timing = ["sim.fault.at_s=1.0", "sim.fault.every_s=2.0"]
+    timing = ["sim.fault.at_s=1.0", f"sim.fault.every_s={EVERY_S}"]
     if kind not in ("loop-stall", "cycle-exception"):  # these act once per injection
-        timing.append("sim.fault.duration_s=0.5")
+        timing.append(f"sim.fault.duration_s={LASTS_S}")
     sets = [arg for s in (f"sim.fault.kind={kind}", *timing, *extra) for arg in ("--set", s)]
     try:
         follower = procs.start(
@@ -96,8 +102,7 @@ def test_each_simulated_fault_from_the_command_line_faults_the_follower_visibly(
             seen = Decoded(session, robot)
             wait_until(seen.last, 60, "the follower's samples")
             if seen.last().state == "fault":  # an injection came before this subscriber: clear it
-                wait_until(lambda: _over(session, robot), 30, "the injection to end")
-                session.put(f"sher/{robot}/follower/reset", msgpack.packb("test"))
+                _reset_when_quiet(session, robot)
             healthy = wait_until(lambda: (m := seen.last()) is not None and m.state != "fault" and m, 30, "no fault")
             m = wait_until(lambda: next((x for x in seen.since(healthy.seq) if x.state == "fault"), None), 60,
                            f"the follower in fault after {kind}")  # fmt: skip
@@ -109,15 +114,13 @@ def test_each_simulated_fault_from_the_command_line_faults_the_follower_visibly(
             assert doc["drives_powered"] is False
             injections = doc["sim_fault"]["injections"]
             assert injections and all(i["max_true_motion_m"] < MAX_TRUE_MOTION_M for i in injections), injections
-            # once the injected fault is over, a reset clears the fault (the process's own clock:
-            # wait for the status to show the injection is over, not for a time)
-            wait_until(lambda: _over(session, robot), 30, "the injection to end")
-            session.put(f"sher/{robot}/follower/reset", msgpack.packb("test"))
-            doc = wait_until(lambda: _reset_seen(session, robot), 10, "the reset")
+            # once the injected fault is over, a reset clears the fault
+            doc = _reset_when_quiet(session, robot)
             assert doc["last_reset_request"]["accepted"], doc["last_reset_request"]
             if not moving:
                 wait_until(lambda: (seen.last() or m).state != "fault", 10, "a sample out of fault")
             time.sleep(0.2)  # samples in flight
+            seen.last()
             assert not seen.failures, seen.failures[:3]
         assert procs.stop(follower) == 0
         if kind == "cycle-exception":
@@ -127,16 +130,26 @@ def test_each_simulated_fault_from_the_command_line_faults_the_follower_visibly(
         procs.cleanup()
 
 
-def _over(session, robot) -> bool:
-    doc = status(session, robot)["follower"]
-    if doc is None:
-        return False
-    if not doc["sim_fault"]["injections"]:
-        return False
-    cfg_end = doc["sim_fault"]["injections"][-1]["at_s"] + 0.5
-    return doc["uptime_s"] is not None and time.monotonic() > cfg_end  # same host, same monotonic clock
+EVERY_S, LASTS_S = 2.0, 0.5
 
 
-def _reset_seen(session, robot):
-    doc = status(session, robot)["follower"]
-    return doc if doc is not None and doc.get("last_reset_request") else None
+def _reset_when_quiet(session, robot) -> dict:
+    """Put a reset between two injections (the schedule is known: from the first injection's
+    start on the follower's clock, the same monotonic clock as this host's), and return the
+    status that shows it taken."""
+
+    def quiet():
+        doc = status(session, robot)["follower"]
+        if doc is None or not doc["sim_fault"]["injections"]:
+            return None
+        phase = (time.monotonic() - doc["sim_fault"]["injections"][0]["at_s"]) % EVERY_S
+        return doc if LASTS_S + 0.2 < phase < EVERY_S - 0.6 else None
+
+    before = wait_until(quiet, 30, "a pause between injections")
+    n = (before.get("last_reset_request") or {"n": 0})["n"]
+    session.put(f"sher/{robot}/follower/reset", msgpack.packb("test"))
+    return wait_until(
+        lambda: (d := status(session, robot)["follower"]) is not None
+        and (d.get("last_reset_request") or {"n": 0})["n"] > n and d,
+        10, "the reset",
+    )  # fmt: skip

@@ -29,6 +29,19 @@ SHARED_PC_BOUNDS = (
     "hardware.hyperion.stale_ms=250",
     "hardware.netft.stale_ms=250",
     "control.fbg_stale_ms=100",
+    "control.readings.joint_stale_ms=250",
+    "control.readings.handle_stale_ms=250",
+    # the follower's drive model has no dead time; the emulated Galil's pipeline (commands over TCP, a data
+    # record every 2 ms) lags it: measured peaks 48 um of tracking error, 3.2 mm/s of velocity error, 10 um
+    # between positions and velocities. About 3-4x those (a real robot: measure, then set):
+    "control.readings.tracking_error_m=2e-4",
+    "control.readings.tracking_error_rad=8e-3",
+    "control.readings.velocity_error_m_s=0.01",
+    "control.readings.velocity_error_rad_s=0.3",
+    "control.readings.encoder_frozen_m=5e-5",
+    "control.readings.encoder_frozen_rad=2e-3",
+    "control.readings.velocity_mismatch_m=1e-4",
+    "control.readings.velocity_mismatch_rad=5e-3",
 )
 """``--set`` values that widen the follower's staleness bounds and the controller's watchdog when the
 emulated lab runs on the follower's own PC (``demo --emulated-hardware``, ``bench cycle --robot galil``)."""
