@@ -100,8 +100,13 @@ def test_an_exception_in_the_cycle_faults_the_follower_publishes_why_and_the_loo
 
 
 def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
-    bound_ms = 10.0
-    stall_ms = 10 * bound_ms
+    # the bound and the stall from this run's own scheduling noise: the longest time without a
+    # completed cycle over half a second of a healthy loop (a spurious trip would be a test error)
+    quiet, _, _ = node_for("control.loop_guard_ms=10000")
+    t_end = time.monotonic() + 0.5
+    run_until(quiet, lambda: time.monotonic() > t_end)
+    bound_ms = max(10.0, 4e3 * quiet.guard.longest_s)
+    stall_ms = 5 * bound_ms
     node, link, commands = node_for(
         f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=0.3",
         f"sim.fault.magnitude={stall_ms}",
@@ -109,8 +114,8 @@ def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
     run_until(node, lambda: node.guard.trips > 0 and node.core.state.value == "fault")
     faults = [m for m in link.published if m.state == "fault"]
     assert faults[0].fault.startswith("loop_stalled: no control cycle completed for")
-    # the guard published it while the loop was stalled: the next cycle's sample comes after it
-    # and the core has taken the fault
+    # the guard published it while the loop was stalled; the loop took the fault when it came back
     assert node.core.fault_reason.startswith("loop_stalled")
     assert not node.backend.world.powered
     assert node.status()["loop_guard"]["trips"] == 1
+    assert node.backend.world.t >= 0.3  # it was the injected stall that tripped it
