@@ -196,8 +196,15 @@ class RowMessages:
         body = self.frame_body
         out.append(("sclera/measured_cf", self._wrench(t_ns, body, (num("fs_x_N"), num("fs_y_N"), 0.0))))
         out.append(("sclera/desired_cf", self._wrench(t_ns, body, (num("fdes_x_N"), num("fdes_y_N"), 0.0))))
-        out.append(("sclera/compliance", T["geometry_msgs/msg/Vector3Stamped"](
-            header=self._header(t_ns, body), vector=self._vector(num("alpha_x_m_per_N"), num("alpha_y_m_per_N"), 0.0))))
+        out.append(
+            (
+                "sclera/compliance",
+                T["geometry_msgs/msg/Vector3Stamped"](
+                    header=self._header(t_ns, body),
+                    vector=self._vector(num("alpha_x_m_per_N"), num("alpha_y_m_per_N"), 0.0),
+                ),
+            )
+        )
         out.append(("tip/measured_cf", self._wrench(t_ns, body, (0.0, 0.0, num("ftip_N")))))
         h = [num(f"handle_{c}_{u}") for c, u in (("fx", "N"), ("fy", "N"), ("fz", "N"), ("tx", "Nm"), ("ty", "Nm"),
                                                   ("tz", "Nm"))]  # fmt: skip

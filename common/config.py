@@ -372,6 +372,25 @@ class StudyConfig:
 
 
 @dataclass(frozen=True)
+class RosConfig:
+    domain_id: int
+    view_rate_hz: float
+    view_nice: int
+    crtk_stale_ms: float
+    operator_present_topic: str
+    clutch_topic: str
+
+    def __post_init__(self) -> None:
+        _positive(self, "view_rate_hz", "crtk_stale_ms")
+        if not 0 <= self.domain_id <= 232:
+            raise ConfigError(f"ros.domain_id = {self.domain_id} must be in [0, 232] (ROS 2 domain ids).")
+        if self.view_rate_hz > 1000.0:
+            raise ConfigError(f"ros.view_rate_hz = {self.view_rate_hz}: the follower sends 1000 samples a second.")
+        if not 0 <= self.view_nice <= 19:
+            raise ConfigError(f"ros.view_nice = {self.view_nice} must be in [0, 19].")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of one sher-teleop process."""
 
@@ -381,6 +400,7 @@ class Config:
     sim: SimConfig
     study: StudyConfig
     hardware: HardwareConfig
+    ros: RosConfig
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -130,6 +130,7 @@ class LeaderNode:
             "robot": self.robot_id,
             "leader": core.leader_id,
             "device": self.device.name,
+            **({"device_status": self.device.status()} if hasattr(self.device, "status") else {}),
             "engaged": core.transmitting,
             "operator_present": bool(d.engage) if d is not None else False,
             "clutch": bool(d.clutch) if d is not None else False,

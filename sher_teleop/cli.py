@@ -195,7 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
         "the Omni side: the leader node with an input device",
         "Run the leader node: input device, clutch and engage, motion scaling, haptic feedback.",
     )
-    p.add_argument("--device", choices=("sim", "keyboard", "omni"), default="sim", help="input device (default: sim)")
+    p.add_argument("--device", choices=("sim", "keyboard", "omni", "crtk"), default="sim",
+                   help="input device (default: sim; crtk: a ROS 2 CRTK device over rmw_zenoh, docs/ros2.md)")
+    p.add_argument("--ros-topic", default=None, metavar="NS", help="--device crtk: the device's topics' namespace, "
+                   "e.g. /MTMR (measured_cp, operating_state, servo_cf)")
+    p.add_argument("--ros-domain", type=int, default=None, metavar="N", help="--device crtk: ROS domain id "
+                   "(default: $ROS_DOMAIN_ID, else ros.domain_id = 0)")  # fmt: skip
     p.add_argument("--scale", type=float, default=None, metavar="S", help="motion scale in [0.01, 1] (default 0.2)")
     p.add_argument("--leader-id", default=None, metavar="ID", help="this leader's id (default: host-pid)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
@@ -268,6 +273,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fsync-s", type=_positive, default=1.0, metavar="S",
                    help="confirm the rows on the disk (fsync) at least this often: what a power loss can take "
                    "(default %(default)s s)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _network(p)
+    _common(p)
+
+    p = _sub(
+        sub,
+        "ros",
+        "a live ROS 2 view of the follower over rmw_zenoh (no ROS installed): /SHER21/measured_cp and the rest",
+        "Publish the follower's state as ROS 2 topics in rmw_zenoh's format (keys, CDR, attachments, liveliness "
+        "tokens), the same topics as record --format mcap, at --rate HZ (the newest sample). A separate process "
+        "beside the nodes: connect it to the ROS 2 system's rmw_zenoh router (docs/ros2.md).",
+    )
+    p.add_argument("--rate", type=_positive, default=None, metavar="HZ", help="samples per second (default 100, "
+                   "at most 1000)")  # fmt: skip
+    p.add_argument(
+        "--ros-namespace", default=None, metavar="NS",
+        help="namespace of the topics (default: the robot id upper-cased, e.g. SHER21)",
+    )  # fmt: skip
+    p.add_argument("--ros-domain", type=int, default=None, metavar="N", help="ROS domain id (default: "
+                   "$ROS_DOMAIN_ID, else ros.domain_id = 0)")  # fmt: skip
+    p.add_argument("--node-name", default="sher_teleop", metavar="NAME", help="ROS node name (default: %(default)s)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _network(p)
     _common(p)
@@ -517,6 +544,7 @@ def _cmd_network(args: argparse.Namespace, config: Config) -> int:
         "status": lambda: tools.run_status(args),
         "router": lambda: tools.run_router(args),
         "record": lambda: tools.run_record(args),
+        "ros": lambda: tools.run_ros(args, config),
         "monitor": lambda: _monitor(args, config),
     }
     try:
@@ -541,6 +569,8 @@ def _option_overrides(args: argparse.Namespace) -> list[str]:
         extra.append(f"control.watchdog_ms={args.watchdog_ms}")
     if args.command == "leader" and args.scale is not None:
         extra.append(f"leader.scale={args.scale}")
+    if args.command == "ros" and args.rate is not None:
+        extra.append(f"ros.view_rate_hz={args.rate}")
     return extra
 
 

@@ -188,7 +188,25 @@ def make_device(kind: str, config: Config, node_holder: dict):
         from leader.omni import OmniDevice
 
         return OmniDevice()
-    raise SherTeleopError(f"unknown device {kind!r}; choose sim, keyboard or omni.")
+    raise SherTeleopError(f"unknown device {kind!r}; choose sim, keyboard, omni or crtk.")
+
+
+def make_crtk_device(args, config: Config, session, leader_id: str):
+    """``--device crtk``: a CRTK device of a ROS 2 system over rmw_zenoh, on the leader's session."""
+    from bridge.rmw_zenoh import RosNode
+    from leader.crtk import CrtkDevice
+    from sher_teleop.tools import ros_domain
+
+    if not args.ros_topic:
+        raise SherTeleopError("--device crtk needs --ros-topic, the device's namespace (e.g. /MTMR).")
+    node_name = "sher_teleop_leader_" + re.sub(r"[^A-Za-z0-9_]", "_", leader_id)
+    node = RosNode(session, node_name, "/", ros_domain(args, config))
+    try:
+        r = config.ros
+        return CrtkDevice(node, args.ros_topic, r.crtk_stale_ms / 1e3, r.operator_present_topic, r.clutch_topic)
+    except Exception:
+        node.close()
+        raise
 
 
 def run_leader(args, config: Config) -> int:
@@ -198,13 +216,16 @@ def run_leader(args, config: Config) -> int:
     leader_id = check_id("leader id", args.leader_id or default_leader_id())
     core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000))
     holder: dict = {}
-    device = make_device(args.device, config, holder)
-    node = LeaderNode(core, device, config.leader.rate_hz, keys.robot)
-    holder["node"] = node
+    crtk = args.device == "crtk"
+    device = None if crtk else make_device(args.device, config, holder)  # crtk: on the session, below
     session = None
     link = None
     try:
         session = session_for(args)
+        if crtk:
+            device = make_crtk_device(args, config, session, leader_id)
+        node = LeaderNode(core, device, config.leader.rate_hz, keys.robot)
+        holder["node"] = node
         link = ZenohLeaderLink(session, keys, leader_id, node.status)
         node.attach(link)
         log.info(
@@ -215,7 +236,7 @@ def run_leader(args, config: Config) -> int:
             node.run(stop, args.duration)
         log.info("leader stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)
     finally:
-        if link is None:
+        if link is None and device is not None:
             device.close()
         if link is not None:
             link.close()

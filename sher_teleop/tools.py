@@ -1,9 +1,10 @@
-"""``scale``, ``mode``, ``status`` and ``router``: small clients of the running nodes."""
+"""``scale``, ``mode``, ``status``, ``router``, ``record``, ``ros``: small clients of the running nodes."""
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 
@@ -207,6 +208,53 @@ def run_record(args) -> int:
     error = failed or getattr(writer, "error", None)
     if error is not None:
         raise CommandFailed(str(error))
+    if summary["rows"] == 0:
+        raise CommandFailed(f"no follower samples of robot {keys.robot} arrived; is it running and reachable?")
+    return 0
+
+
+def ros_domain(args, config) -> int:
+    """--ros-domain, else $ROS_DOMAIN_ID (as ROS 2 tools read it), else ros.domain_id."""
+    if getattr(args, "ros_domain", None) is not None:
+        return args.ros_domain
+    env = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    if env:
+        try:
+            return int(env)
+        except ValueError:
+            raise CommandFailed(f"ROS_DOMAIN_ID={env!r} is not an integer; unset it or pass --ros-domain N.") from None
+    return config.ros.domain_id
+
+
+def run_ros(args, config) -> int:
+    """``sher-teleop ros``: the follower's state as ROS 2 topics over rmw_zenoh until --duration or Ctrl-C."""
+    from bridge.ros_messages import default_namespace
+    from bridge.ros_view import RosView
+
+    keys = Keys(args.robot_id)
+    namespace = args.ros_namespace or default_namespace(keys.robot)
+    domain = ros_domain(args, config)
+    if config.ros.view_nice:
+        os.nice(config.ros.view_nice)  # before the session: Zenoh's threads inherit it
+    offset_ns = time.time_ns() - time.monotonic_ns()  # stamps in wall-clock time, as ROS 2 nodes stamp
+    with session_for(args) as session:
+        view = RosView(session, keys, namespace, domain, config.ros.view_rate_hz, offset_ns, args.node_name)
+        try:
+            log.info(
+                "ROS 2 view of sher/%s: node %s, domain %d, %d topics under /%s at %g Hz, zenoh id %s; Ctrl-C to stop",
+                keys.robot, view.node.fully_qualified_name, domain, len(view.publishers), view.mapping.namespace,
+                config.ros.view_rate_hz, session.zid(),
+            )  # fmt: skip
+            with stop_on_signals() as stop:
+                view.run(stop, args.duration)
+        finally:
+            summary = view.summary()
+            view.close()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        rejected = f"; rejected {summary['rejected']}" if summary["rejected"] else ""
+        print(f"ros: {summary['rows']} follower samples published as {summary['node']}'s topics{rejected}")
     if summary["rows"] == 0:
         raise CommandFailed(f"no follower samples of robot {keys.robot} arrived; is it running and reachable?")
     return 0

@@ -1,0 +1,105 @@
+"""``sher-teleop ros``: a live ROS 2 view of the follower over rmw_zenoh, a tap on the bus.
+
+Subscribes ``measured``, ``servo_cr`` and ``leader/measured`` like the recorder (best effort:
+the nodes never wait for it) and keeps only the newest payload of each, undecoded. At
+``rate_hz`` it decodes the newest follower sample (if a new one came), builds the same ROS 2
+messages as the rosbag2 recording (``bridge.ros_messages.RowMessages``) and publishes them in
+rmw_zenoh's format (``bridge.rmw_zenoh``) under ``/<namespace>/``, with the liveliness tokens
+of a node ``/<namespace>/<node_name>`` and of one publisher per topic: a ROS 2 system on
+rmw_zenoh lists and echoes them. It runs in its own process, beside the nodes: the control
+loops never do any of this work.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+
+from bridge.receivers import Rejections
+from bridge.recording import row
+from bridge.rmw_zenoh import SENSOR_DATA, QoS, RosNode
+from bridge.ros_messages import RowMessages
+from common.clock import PeriodicLoop
+from common.codec import decode_leader_measured, decode_measured, decode_servo
+from common.errors import InvalidInput
+from common.keys import Keys
+
+log = logging.getLogger("sher.ros")
+
+
+class RosView:
+    """The follower's state as ROS 2 topics, at most ``rate_hz`` samples a second (the newest)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, namespace: str, domain: int = 0,
+                 rate_hz: float = 100.0, clock_offset_ns: int = 0, node_name: str = "sher_teleop",
+                 qos: QoS = SENSOR_DATA) -> None:  # fmt: skip
+        self.mapping = RowMessages(namespace, clock_offset_ns)
+        ns = self.mapping.namespace
+        self.rate_hz = rate_hz
+        self.node = RosNode(session, node_name, f"/{ns}", domain)
+        store = self.mapping.store
+        self.publishers = {
+            topic: self.node.publisher(f"/{ns}/{topic}", ros_type, store.hash_rihs01(ros_type), qos)
+            for topic, ros_type in self.mapping.topics().items()
+        }
+        self.rejections = Rejections(log)
+        self.rows = 0
+        self._lock = threading.Lock()
+        self._raw = {"measured": None, "servo": None, "leader": None}
+        self._last_seq = None
+        self._subs = [
+            session.declare_subscriber(keys.measured, lambda s: self._keep("measured", s)),
+            session.declare_subscriber(keys.servo_cr, lambda s: self._keep("servo", s)),
+            session.declare_subscriber(keys.leader_measured, lambda s: self._keep("leader", s)),
+        ]
+
+    def _keep(self, which: str, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self._raw[which] = payload
+
+    def _decode(self, decode, payload: bytes | None):
+        if payload is None:
+            return None
+        try:
+            return decode(payload)
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return None
+
+    def tick(self) -> bool:
+        """Publish the newest follower sample if it is new; True if it did."""
+        with self._lock:
+            raw = dict(self._raw)
+        m = self._decode(decode_measured, raw["measured"])
+        if m is None or m.seq == self._last_seq:
+            return False
+        self._last_seq = m.seq
+        servo = self._decode(decode_servo, raw["servo"])
+        leader = self._decode(decode_leader_measured, raw["leader"])
+        cells = row(m, servo[0] if servo is not None else None, leader)
+        for topic, _, msg in self.mapping.messages(cells):
+            self.publishers[topic].publish(self.mapping.serialize(msg))
+        self.rows += 1
+        return True
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        PeriodicLoop(self.rate_hz).run(lambda now: self.tick(), stop, duration_s)
+
+    def summary(self) -> dict:
+        return {
+            "node": self.node.fully_qualified_name,
+            "rows": self.rows,
+            "published": {p.topic: p.published for p in self.publishers.values()},
+            "rejected": self.rejections.as_dict(),
+        }
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        self.node.close()

@@ -1,0 +1,277 @@
+"""ROS 2 over rmw_zenoh with real processes, seen and driven from raw Zenoh sessions that know only
+rmw_zenoh's format as its source writes it (keys, CDR, 33-byte attachment, liveliness tokens).
+Nothing here imports the project's rmw_zenoh module: the format is spelled out again below."""
+
+from __future__ import annotations
+
+import re
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import xxhash
+import zenoh
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from tests.processes import Procs, Watcher, free_port, wait_until, zenoh_config
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
+STORE = get_typestore(Stores.ROS2_JAZZY)
+STORE.register(
+    get_types_from_msg(
+        "std_msgs/Header header\nstring state\nbool is_homed\nbool is_busy\n", "crtk_msgs/msg/OperatingState"
+    )
+)
+VIEW_TOPICS = {  # docs/ros2.md
+    "measured_js": "sensor_msgs/msg/JointState",
+    "setpoint_js": "sensor_msgs/msg/JointState",
+    "measured_cp": "geometry_msgs/msg/PoseStamped",
+    "measured_cv": "geometry_msgs/msg/TwistStamped",
+    "sclera/measured_cf": "geometry_msgs/msg/WrenchStamped",
+    "sclera/desired_cf": "geometry_msgs/msg/WrenchStamped",
+    "sclera/compliance": "geometry_msgs/msg/Vector3Stamped",
+    "tip/measured_cf": "geometry_msgs/msg/WrenchStamped",
+    "handle/measured_cf": "geometry_msgs/msg/WrenchStamped",
+    "operating_state": "crtk_msgs/msg/OperatingState",
+    "servo_cr": "geometry_msgs/msg/TransformStamped",
+    "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+
+def dds(ros_type: str) -> str:
+    pkg, _, name = ros_type.split("/")
+    return f"{pkg}::msg::dds_::{name}_"
+
+
+def key(domain: int, topic: str, ros_type: str) -> str:
+    return f"{domain}/{topic.strip('/')}/{dds(ros_type)}/{STORE.hash_rihs01(ros_type)}"
+
+
+def attachment(seq: int, gid: bytes) -> bytes:
+    return struct.pack("<qqB", seq, time.time_ns(), 16) + gid
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.cleanup()
+
+
+class Collector:
+    def __init__(self, session: zenoh.Session, selector: str) -> None:
+        self.lock = threading.Lock()
+        self.samples: dict[str, list] = {}
+        self.sub = session.declare_subscriber(selector, self._add)
+
+    def _add(self, s: zenoh.Sample) -> None:
+        a = s.attachment.to_bytes() if s.attachment is not None else None
+        with self.lock:
+            self.samples.setdefault(str(s.key_expr), []).append((time.time_ns(), s.payload.to_bytes(), a))
+
+    def keys(self) -> set[str]:
+        with self.lock:
+            return set(self.samples)
+
+    def get(self, k: str) -> list:
+        with self.lock:
+            return list(self.samples.get(k, ()))
+
+
+def tokens(session: zenoh.Session, prefix: str = "@ros2_lv/0/**") -> list[str]:
+    return sorted(str(r.ok.key_expr) for r in session.liveliness().get(prefix, timeout=2.0) if r.ok is not None)
+
+
+def test_the_ros_view_in_rmw_zenoh_format(procs):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    procs.start("leader", "--device", "sim", "--leader-id", "L1", "--connect", endpoint, "--listen",
+                "tcp/127.0.0.1:0", "--no-multicast", name="leader")  # fmt: skip
+    view = procs.start(
+        "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast", "--rate", "100", name="ros"
+    )
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        watch = Watcher(session)
+        col = Collector(session, "0/SHER21/**")
+        expected = {key(0, f"/SHER21/{t}", ty): (t, ty) for t, ty in VIEW_TOPICS.items()}
+        wait_until(lambda: set(expected) <= col.keys(), 60, "every topic of the view")
+        t0 = time.monotonic()
+        wait_until(lambda: all(len(col.get(k)) >= 20 for k in expected if "servo_cr" not in k) and
+                   time.monotonic() - t0 > 0.5, 30, "20 samples per topic")  # fmt: skip
+        assert col.keys() == set(expected)  # nothing else under the namespace
+        for k, (topic, ros_type) in expected.items():
+            got = col.get(k)
+            seqs = []
+            for t_rx, payload, att in got:
+                assert payload[:4] == b"\x00\x01\x00\x00"
+                STORE.deserialize_cdr(payload, ros_type)
+                assert att is not None and len(att) == 33 and att[16] == 16
+                seq, stamp = struct.unpack_from("<qq", att)
+                assert 0 < t_rx - stamp < 5_000_000_000  # the source timestamp is the wall clock, ns
+                seqs.append(seq)
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), topic  # from one publisher, one by one
+        # values: the pose is the follower's tip, stamped in wall-clock time, in the robot's base frame
+        k = key(0, "/SHER21/measured_cp", "geometry_msgs/msg/PoseStamped")
+        pose = STORE.deserialize_cdr(col.get(k)[-1][1], "geometry_msgs/msg/PoseStamped")
+        assert pose.header.frame_id == "sher21_base"
+        assert abs(pose.header.stamp.sec + pose.header.stamp.nanosec * 1e-9 - time.time()) < 5
+        p = np.array([pose.pose.position.x, pose.pose.position.y, pose.pose.position.z])
+
+        def seen_by_the_watcher():  # one of the follower's samples, exactly (the watcher may lag behind the view)
+            tips = np.array([m["tip"] for m in watch.since(0)])
+            return np.min(np.linalg.norm(tips - p, axis=1)) < 1e-12
+
+        wait_until(seen_by_the_watcher, 10, "the view's pose among the follower's samples")
+        state = STORE.deserialize_cdr(col.get(key(0, "/SHER21/operating_state", VIEW_TOPICS["operating_state"]))[-1][1],
+                                      "crtk_msgs/msg/OperatingState")  # fmt: skip
+        assert state.state in ("ENABLED", "PAUSED") and state.is_homed
+
+        # the liveliness tokens: one node, one publisher per topic, parsed as rmw_zenoh's Entity::make does
+        toks = [t for t in tokens(session) if "sher_teleop" in t]
+        node = [t for t in toks if t.split("/")[5] == "NN"]
+        assert len(node) == 1
+        a, domain, zid, nid, eid, kind, enclave, ns, name = node[0].split("/")
+        assert (a, domain, kind, enclave, ns, name) == ("@ros2_lv", "0", "NN", "%", "%SHER21", "sher_teleop")
+        assert nid == eid and re.fullmatch(r"[0-9a-f]{1,32}", zid)
+        assert zid in procs.log(view)  # the view's own session id, as it logs it
+        pubs = {}
+        for t in toks:
+            parts = t.split("/")
+            if parts[5] != "MP":
+                continue
+            assert len(parts) == 13 and all(parts)
+            assert parts[1:4] == ["0", zid, nid] and parts[6:9] == ["%", "%SHER21", "sher_teleop"]
+            qos = parts[12].split(":")
+            assert len(qos) == 6 and [len(q.split(",")) for q in qos[2:]] == [2, 2, 2, 3]
+            pubs[parts[9].replace("%", "/")] = (parts[10], parts[11], t)
+        assert set(pubs) == {f"/SHER21/{t}" for t in VIEW_TOPICS}
+        for topic, (dds_name, type_hash, token) in pubs.items():
+            ros_type = VIEW_TOPICS[topic.removeprefix("/SHER21/")]
+            assert (dds_name, type_hash) == (dds(ros_type), STORE.hash_rihs01(ros_type))
+            gid = xxhash.xxh3_128_intdigest(token.encode()).to_bytes(16, "little")
+            att = col.get(key(0, topic, ros_type))[-1][2]
+            assert att[17:] == gid  # each publisher's GID is its token's hash
+    procs.stop(view)
+    assert "follower samples published" in procs.log(view)
+
+
+class FakeMtm:
+    """A CRTK device on ROS 2, as rmw_zenoh would put it: measured_cp, operating_state and the foot pedals."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.lock = threading.Lock()
+        self.p = np.array([0.01, -0.02, 0.03])
+        self.seqs: dict[str, int] = {}
+        self.publishing = True
+        self.stop = threading.Event()
+        self.forces: list = []
+        self._sub = session.declare_subscriber(
+            f"0/MTMR/servo_cf/{dds('geometry_msgs/msg/WrenchStamped')}/*", lambda s: self.forces.append(s)
+        )
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def put(self, topic: str, ros_type: str, msg) -> None:
+        k = key(0, topic, ros_type)
+        self.seqs[k] = self.seqs.get(k, 0) + 1
+        gid = xxhash.xxh3_128_intdigest(k.encode()).to_bytes(16, "little")
+        self.session.put(k, bytes(STORE.serialize_cdr(msg, ros_type)), attachment=attachment(self.seqs[k], gid))
+
+    def header(self):
+        T = STORE.types
+        sec, ns = divmod(time.time_ns(), 1_000_000_000)
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns), frame_id="MTMR")
+
+    def state(self, state: str) -> None:
+        T = STORE.types
+        msg = T["crtk_msgs/msg/OperatingState"](header=self.header(), state=state, is_homed=True, is_busy=False)
+        self.put("/MTMR/operating_state", "crtk_msgs/msg/OperatingState", msg)
+
+    def button(self, topic: str, pressed: bool) -> None:
+        T = STORE.types
+        msg = T["sensor_msgs/msg/Joy"](header=self.header(), axes=np.zeros(0, np.float32),
+                                       buttons=np.array([1 if pressed else 0], np.int32))  # fmt: skip
+        self.put(topic, "sensor_msgs/msg/Joy", msg)
+
+    def _run(self) -> None:
+        T = STORE.types
+        while not self.stop.wait(0.005):  # 200 Hz
+            with self.lock:
+                if not self.publishing:
+                    continue
+                p = self.p.copy()
+            pose = T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            )
+            self.put("/MTMR/measured_cp", "geometry_msgs/msg/PoseStamped",
+                     T["geometry_msgs/msg/PoseStamped"](header=self.header(), pose=pose))  # fmt: skip
+
+    def move(self, dp, seconds: float = 1.0) -> None:
+        """Move by ``dp`` (m) in a straight line over ``seconds`` (slow: the follower's tip speed limit)."""
+        start = self.p.copy()
+        n = int(seconds / 0.01)
+        for i in range(1, n + 1):
+            with self.lock:
+                self.p = start + np.asarray(dp) * i / n
+            time.sleep(0.01)
+
+
+def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    leader = procs.start(
+        "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",
+        "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast", name="leader",
+    )  # fmt: skip
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        watch = Watcher(session)
+        mtm = FakeMtm(session)
+        try:
+            # the leader's subscriptions are visible to ROS 2 (and we wait for them before pressing anything)
+            wait_until(lambda: any("/MS/" in t and "%MTMR%measured_cp" in t for t in tokens(session)), 30,
+                       "the leader's ROS 2 subscriptions")  # fmt: skip
+            wait_until(lambda: watch.last() is not None, 30, "the follower")
+            tip0 = np.array(watch.last()["tip"])
+            mtm.button("/footpedals/operatorpresent", True)
+            time.sleep(0.3)
+            assert watch.last()["state"] == "idle"  # present, but the device is not ENABLED: nothing moves
+
+            mtm.state("ENABLED")
+            mtm.button("/footpedals/operatorpresent", False)
+            mtm.button("/footpedals/operatorpresent", True)
+            wait_until(lambda: watch.last()["state"] == "following" and watch.last()["leader"] == "mtm", 10,
+                       "the follower to follow the CRTK leader")  # fmt: skip
+            mtm.move((0.004, 0.0, 0.0), 1.0)
+            wait_until(lambda: abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5, 10, "the tip 2 mm along x")
+
+            mtm.button("/footpedals/clutch", True)  # clutch: move back, the tip stays
+            wait_until(lambda: watch.last()["state"] == "hold", 5, "the follower to hold while clutched")
+            mtm.move((-0.006, 0.0, 0.0), 0.5)
+            time.sleep(0.2)
+            assert abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5
+            mtm.button("/footpedals/clutch", False)  # a new epoch from where the tip is
+            wait_until(lambda: watch.last()["state"] == "following", 5, "following again after the clutch")
+            mtm.move((0.0, 0.002, 0.0), 0.5)
+            wait_until(lambda: abs(watch.last()["tip"][1] - tip0[1] - 0.001) < 5e-5, 10, "the tip 1 mm along y")
+            assert abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5
+
+            assert mtm.forces, "no servo_cf from the leader"
+            f = mtm.forces[-1]
+            assert f.attachment is not None and len(f.attachment.to_bytes()) == 33
+            STORE.deserialize_cdr(f.payload.to_bytes(), "geometry_msgs/msg/WrenchStamped")
+
+            with mtm.lock:  # the device goes quiet: the leader disengages, the follower holds
+                mtm.publishing = False
+            wait_until(lambda: watch.last()["state"] == "hold", 5, "the follower to hold on a stale device")
+            with mtm.lock:
+                mtm.publishing = True
+            time.sleep(0.3)
+            assert watch.last()["state"] == "hold"  # fresh again, but no new press: still holding
+        finally:
+            mtm.stop.set()
+    procs.stop(leader)
