@@ -6,7 +6,9 @@ way and resynchronise after a stall). The three processes (follower, leader, bar
 share this machine's cores for the same ``--duration``, under the same scheduling policy
 (the nodes' default: all three SCHED_FIFO at priority 20; ``--no-realtime``: all three on
 the normal scheduler); last line JSON with ``ratio`` = our
-miss rate / the bare loop's miss rate.
+miss rate / the bare loop's miss rate. ``--ros-view HZ`` alternates runs without and with
+``sher-teleop ros`` publishing at HZ beside the nodes (``--rounds`` pairs) and reports the
+follower's miss rate with the view on over off.
 """
 
 from __future__ import annotations
@@ -36,13 +38,17 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "bare":
     sys.exit(0)
 
 
-def main(seconds: float = 30.0, realtime: bool = True, overrides=()) -> dict:
+def measure(seconds: float, realtime: bool, overrides=(), ros_view_hz: float | None = None) -> dict:
+    """One run: the nodes (and, with ``ros_view_hz``, ``sher-teleop ros`` beside them) and the bare loop."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
     with Children() as kids:
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
+        if ros_view_hz is not None:
+            kids.start("ros", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast",
+                       "--rate", str(ros_view_hz))  # fmt: skip
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 90  # a loaded machine takes long to import and connect
             while time.monotonic() < deadline:
                 f = query_status(session, keys, 1.0)["follower"]
                 if f and f["state"] == "following":
@@ -72,9 +78,50 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=()) -> dict:
     result["ratio"] = (
         result["ours_miss_pct"] / result["baseline_miss_pct"] if result["baseline_misses"] else float("inf")
     )
-    print(f"follower loop   {misses} misses in {cycles} cycles ({result['ours_miss_pct']:.3f} %)")
-    bare_misses, bare_cycles = bare_result["misses"], bare_result["cycles"]
-    print(f"bare sleep loop {bare_misses} misses in {bare_cycles} cycles ({result['baseline_miss_pct']:.3f} %)")
-    print(f"ratio           {result['ratio']:.2f}  (target <= 2)")
+    return result
+
+
+def _print(result: dict, label: str = "") -> None:
+    print(f"{label}follower loop   {result['ours_misses']} misses in {result['ours_cycles']} cycles "
+          f"({result['ours_miss_pct']:.3f} %)")  # fmt: skip
+    print(f"{label}bare sleep loop {result['baseline_misses']} misses in {result['baseline_cycles']} cycles "
+          f"({result['baseline_miss_pct']:.3f} %)")  # fmt: skip
+    print(f"{label}ratio           {result['ratio']:.2f}  (target <= 2)")
+
+
+def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz: float | None = None,
+         rounds: int = 2) -> dict:  # fmt: skip
+    """The follower's deadline misses against the bare loop; with ``ros_view_hz``, ``rounds`` runs
+    without and with the ROS 2 view beside the nodes, alternating, and the ratio of their miss rates."""
+    if ros_view_hz is None:
+        result = measure(seconds, realtime, overrides)
+        _print(result)
+        print(json.dumps(result))
+        return result
+    runs = {"off": [], "on": []}
+    for i in range(rounds):
+        for which in ("off", "on"):
+            r = measure(seconds, realtime, overrides, ros_view_hz if which == "on" else None)
+            runs[which].append(r)
+            _print(r, f"round {i + 1} ROS view {which:3} ")
+
+    def pct(rs, kind):
+        return 100.0 * sum(r[f"{kind}_misses"] for r in rs) / max(sum(r[f"{kind}_cycles"] for r in rs), 1)
+
+    result = {"bench": "loop", "realtime": realtime, "seconds": seconds, "rounds": rounds, "ros_view_hz": ros_view_hz}
+    for which, rs in runs.items():
+        result[f"{which}_miss_pct"] = pct(rs, "ours")
+        result[f"{which}_baseline_miss_pct"] = pct(rs, "baseline")
+    off = result["off_miss_pct"]
+    result["ros_view_ratio"] = result["on_miss_pct"] / off if off > 0 else float("inf")
+    # the same, each against the bare loop of its own runs (the machine's load changes between runs)
+    rel = {w: result[f"{w}_miss_pct"] / result[f"{w}_baseline_miss_pct"] if result[f"{w}_baseline_miss_pct"] else
+           float("inf") for w in ("off", "on")}  # fmt: skip
+    result["ros_view_ratio_vs_bare"] = rel["on"] / rel["off"] if rel["off"] > 0 else float("inf")
+    on, bare_off, bare_on = result["on_miss_pct"], result["off_baseline_miss_pct"], result["on_baseline_miss_pct"]
+    print(f"follower misses, ROS view off {off:.3f} % (bare loop {bare_off:.3f} %), "
+          f"on at {ros_view_hz:g} Hz {on:.3f} % (bare loop {bare_on:.3f} %)")  # fmt: skip
+    print(f"ratio on / off  {result['ros_view_ratio']:.2f}  (target <= 1.2); each against its bare loop "
+          f"{result['ros_view_ratio_vs_bare']:.2f}")  # fmt: skip
     print(json.dumps(result))
     return result

@@ -443,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--no-realtime", dest="realtime", action="store_false", help="nodes and baseline on the normal scheduler"
     )
+    b.add_argument("--ros-view", type=_positive, default=None, metavar="HZ", help="alternate runs without and with "
+                   "`sher-teleop ros --rate HZ` beside the nodes; report the miss rate on / off")  # fmt: skip
+    b.add_argument("--rounds", type=int, default=2, help="--ros-view: pairs of runs (default: %(default)s)")
     _common(b)
     return parser
 
@@ -495,7 +498,7 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
     elif args.bench == "loop":
         from bench import loop
 
-        loop.main(args.duration, args.realtime, args.overrides)
+        loop.main(args.duration, args.realtime, args.overrides, args.ros_view, args.rounds)
     elif args.bench == "record":
         from bench import record
 
