@@ -19,6 +19,7 @@ again: nothing resumes by itself. A refused pose is never used.
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import threading
@@ -34,6 +35,7 @@ from common.readings import DeviceSample
 
 MAX_POSITION_M = 1.0  # a haptic device's stylus stays within this of its base; more is a unit error (mm as m)
 UNIT_QUATERNION_TOL = 1e-3
+log = logging.getLogger("sher.leader")
 SERVO_CF_KEEPALIVE_S = 0.1  # an unchanged force is sent again at least this often
 POSE, STATE, JOY, WRENCH = (
     "geometry_msgs/msg/PoseStamped",
@@ -117,9 +119,8 @@ class CrtkInput:
         """Why the device may not engage at ``t``, apart from the latch (None: it may)."""
         if self.t_pose is None:
             return "no measured_cp received"
-        age = t - self.t_pose
-        if age > self.stale_s:
-            return f"measured_cp stale ({age * 1e3:.0f} ms old)"
+        if t - self.t_pose > self.stale_s:
+            return f"measured_cp stale (none newer for {self.stale_s * 1e3:.0f} ms)"
         if self.state != "ENABLED":
             return f"operating_state {self.state or 'not received'}"
         return None
@@ -182,6 +183,7 @@ class CrtkDevice:
         self.servo_cf = node.publisher(f"{self.prefix}/servo_cf", WRENCH, store.hash_rihs01(WRENCH), SENSOR_DATA)
         self._last_force: tuple | None = None
         self._t_force = -math.inf
+        self._logged: str | None = None
 
     def _decoded(self, ros_type: str, handler):
         def on_sample(payload: bytes, seq: int, stamp: int) -> None:
@@ -200,7 +202,13 @@ class CrtkDevice:
         self.input.on_pose(self.clock(), stamp_ns, msg.header.frame_id, (p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
 
     def read(self, t: float) -> DeviceSample:
-        return self.input.sample(t)
+        sample = self.input.sample(t)
+        latched = self.input.latched
+        if latched != self._logged:
+            self._logged = latched
+            if latched is not None:
+                log.warning("CRTK device %s: %s; release and press operator-present to engage", self.prefix, latched)
+        return sample
 
     def render_force(self, force_device: np.ndarray) -> None:
         """``servo_cf`` with this force (N, in the frame of ``measured_cp``); a force that did not

@@ -90,10 +90,11 @@ def test_the_ros_view_in_rmw_zenoh_format(procs):
     procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
     procs.start("leader", "--device", "sim", "--leader-id", "L1", "--connect", endpoint, "--listen",
                 "tcp/127.0.0.1:0", "--no-multicast", name="leader")  # fmt: skip
+    view_endpoint = f"tcp/127.0.0.1:{free_port()}"
     view = procs.start(
-        "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast", "--rate", "100", name="ros"
+        "ros", "--connect", endpoint, "--listen", view_endpoint, "--no-multicast", "--rate", "100", name="ros"
     )
-    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+    with zenoh.open(zenoh_config(connect=[endpoint, view_endpoint])) as session:
         watch = Watcher(session)
         col = Collector(session, "0/SHER21/**")
         expected = {key(0, f"/SHER21/{t}", ty): (t, ty) for t, ty in VIEW_TOPICS.items()}
@@ -164,6 +165,7 @@ class FakeMtm:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
         self.lock = threading.Lock()
+        self.put_lock = threading.Lock()
         self.p = np.array([0.01, -0.02, 0.03])
         self.seqs: dict[str, int] = {}
         self.publishing = True
@@ -177,9 +179,15 @@ class FakeMtm:
 
     def put(self, topic: str, ros_type: str, msg) -> None:
         k = key(0, topic, ros_type)
-        self.seqs[k] = self.seqs.get(k, 0) + 1
         gid = xxhash.xxh3_128_intdigest(k.encode()).to_bytes(16, "little")
-        self.session.put(k, bytes(STORE.serialize_cdr(msg, ros_type)), attachment=attachment(self.seqs[k], gid))
+        with self.put_lock:  # one thread at a time on the session
+            self.seqs[k] = self.seqs.get(k, 0) + 1
+            self.session.put(k, bytes(STORE.serialize_cdr(msg, ros_type)), attachment=attachment(self.seqs[k], gid))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self._sub.undeclare()
 
     def header(self):
         T = STORE.types
@@ -221,14 +229,21 @@ class FakeMtm:
             time.sleep(0.01)
 
 
+# this test process (the device) runs on the normal scheduler beside SCHED_FIFO nodes: a generous bound here,
+# test_crtk_device checks the default one
+STALE_MS = 1000
+
+
 def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
     leader = procs.start(
         "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",
-        "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast", name="leader",
+        "--connect", endpoint, "--listen", leader_endpoint, "--no-multicast",
+        "--set", f"ros.crtk_stale_ms={STALE_MS}", name="leader",
     )  # fmt: skip
-    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+    with zenoh.open(zenoh_config(connect=[endpoint, leader_endpoint])) as session:
         watch = Watcher(session)
         mtm = FakeMtm(session)
         try:
@@ -268,10 +283,14 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             with mtm.lock:  # the device goes quiet: the leader disengages, the follower holds
                 mtm.publishing = False
             wait_until(lambda: watch.last()["state"] == "hold", 5, "the follower to hold on a stale device")
+            assert "measured_cp stale" in procs.log(leader)
             with mtm.lock:
                 mtm.publishing = True
-            time.sleep(0.3)
+            time.sleep(2 * STALE_MS / 1e3)
             assert watch.last()["state"] == "hold"  # fresh again, but no new press: still holding
+        except AssertionError as exc:
+            crtk = [line for line in procs.log(leader).splitlines() if "CRTK" in line or "engage" in line]
+            raise AssertionError(f"{exc}; the leader said: {crtk[-10:]}") from exc
         finally:
-            mtm.stop.set()
+            mtm.close()
     procs.stop(leader)
