@@ -202,11 +202,17 @@ def test_units_signs_and_offsets(units):
         assert record.axes["A"].position == round(cfg.hardware.galil.offset_counts[0] + robot.sign[0]
                                                   * own.world.robot.q[0] * robot.counts_per_si[0])  # fmt: skip
         q_dot = np.array([0.002, -0.001, 0.003, 0.05, -0.05])
-        run_cycles(robot, q_dot, 200)
-        speeds = own.galil.axis_speeds()
         expected = np.round(q_dot * robot.sign * robot.counts_per_si)
-        assert [speeds[a] for a in "ABCEF"] == pytest.approx(expected.tolist())  # JG in signed counts/s
-        wait_until(lambda: np.allclose(robot.read_joints().q_dot, q_dot, rtol=0.05, atol=1e-9), 2.0, "the velocity")
+
+        def jogging_as_asked():  # keeps the heartbeat going while it waits
+            run_cycles(robot, q_dot, 10)
+            assert robot.fault() is None, robot.fault()
+            speeds = own.galil.axis_speeds()
+            return [speeds[a] for a in "ABCEF"] == pytest.approx(expected.tolist()) and np.allclose(
+                robot.read_joints().q_dot, q_dot, rtol=0.05, atol=1e-9
+            )  # JG in signed counts/s, and the measured velocity back in SI
+
+        wait_until(jogging_as_asked, 5.0, "the jog and its measured velocity")
         robot.close()
 
 
@@ -280,7 +286,7 @@ def test_amplifier_fault_and_motor_off_are_faults(lab):
 
 
 def test_a_dead_watchdog_program_and_a_stale_stream_are_faults(lab):
-    robot = robot_for(lab, "hardware.galil.record_timeout_ms=100")
+    robot = robot_for(lab)
     robot.connect()
     run_cycles(robot, np.zeros(5), 5)
     lab.galil.threads.clear()  # the program died

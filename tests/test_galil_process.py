@@ -10,7 +10,7 @@ import time
 import pytest
 
 from common.config import load_config
-from sim.emulators.lab import EmulatedLab
+from sim.emulators.lab import SHARED_PC_BOUNDS, EmulatedLab
 from tests.processes import Procs, free_port, wait_until
 
 
@@ -21,7 +21,9 @@ def test_a_follower_frozen_mid_jog_is_stopped_by_the_controller(tmp_path):
     procs = Procs(tmp_path)
     with EmulatedLab(cfg, devices=("galil",)) as lab:
         galil = lab.galil
-        sets = [a for o in lab.overrides() for a in ("--set", o)]
+        # the emulated lab's widened reading bounds (it shares this PC), but the controller's watchdog as configured
+        widened = [o for o in SHARED_PC_BOUNDS if not o.startswith("hardware.galil.watchdog_ms")]
+        sets = [a for o in [*lab.overrides(), *widened] for a in ("--set", o)]
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         follower = procs.start(
             "follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation",
