@@ -33,6 +33,7 @@ RELAXED = [
     "hardware.galil.reply_timeout_ms=500",
     "hardware.galil.record_timeout_ms=500",
     "hardware.galil.watchdog_ms=500",
+    "hardware.galil.connect_timeout_s=20",
 ]
 
 
