@@ -127,9 +127,11 @@ def test_a_refused_reading_is_null_on_the_wire_and_the_sample_still_decodes():
     assert decode_measured(encode_measured(faulted)) == faulted
     for name in READINGS:  # a NaN is still refused: null is the only way to say "no reading"
         bad = dict(raw)
-        bad[name] = math.nan if not isinstance(raw_value := msgpack.unpackb(encode_measured(MEASURED))[name], list) else [
+        bad[name] = (
             math.nan
-        ] * len(raw_value)
+            if not isinstance(raw_value := msgpack.unpackb(encode_measured(MEASURED))[name], list)
+            else [math.nan] * len(raw_value)
+        )
         with pytest.raises(InvalidInput):
             decode_measured(msgpack.packb(bad))
 

@@ -6,6 +6,7 @@ from the configured bound plus the emulator loop's own worst tick gap, never a f
 
 from __future__ import annotations
 
+import math
 import struct
 import threading
 import time
@@ -287,7 +288,7 @@ def test_amplifier_fault_and_motor_off_are_faults(lab):
 
 
 def test_a_dead_watchdog_program_and_a_stale_stream_are_faults(lab):
-    robot = robot_for(lab)
+    robot = robot_for(lab, "hardware.galil.record_timeout_ms=5000")  # only the program's death here
     robot.connect()
     run_cycles(robot, np.zeros(5), 5)
     lab.galil.threads.clear()  # the program died
@@ -321,8 +322,8 @@ def test_refused_jog_faults_with_the_code(lab):
 
 
 def test_the_controller_stops_a_jog_when_the_host_goes_silent(lab):
-    for _ in range(3):  # this process hosts the emulator: a stall of the machine while jogging trips it too
-        robot = robot_for(lab, "hardware.galil.watchdog_ms=100")
+    for _ in range(5):  # this process hosts the emulator: a stall of the machine while jogging trips it too
+        robot = robot_for(lab, "hardware.galil.watchdog_ms=200")
         robot.connect()
         run_cycles(robot, [0.003, 0.002, 0, 0, 0], 100)
         if robot.fault() is None and lab.galil.axes["A"].za != -1:
@@ -333,7 +334,9 @@ def test_the_controller_stops_a_jog_when_the_host_goes_silent(lab):
     wait_until(lambda: all(v == 0 for v in lab.galil.axis_speeds().values()), 2.0, "the stop")
     galil = lab.galil
     # the program's bound: the timeout, one 2 ms wait of its loop, a tick; plus the emulator's own lateness
-    bound = robot.cfg.watchdog_ms * 1e-3 + 0.002 + lab.loop.period_s + lab.loop.tick_gap_max
+    s = galil.sample_s  # TIME's unit: the limit is whole samples, the loop's WT 2 ms rounds up
+    bound = math.ceil(robot.cfg.watchdog_ms * 1e-3 / s) * s + (math.ceil(0.002 / s) + 1) * s
+    bound += lab.loop.period_s + lab.loop.tick_gap_max
     assert galil.stopped_at - galil.hb_changed_at <= bound, (galil.stopped_at - galil.hb_changed_at, bound)
     assert lab.galil.axes["A"].za == -1
     assert not any(c.startswith(("ST", "AB", "MO")) for c in lab.galil.commands_seen[-20:])

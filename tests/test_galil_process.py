@@ -3,6 +3,7 @@ the emulated controller's own watchdog program stops them within its bound."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import time
@@ -53,13 +54,15 @@ def test_a_follower_frozen_mid_jog_is_stopped_by_the_controller(tmp_path):
             watchdog_s = cfg.hardware.galil.watchdog_ms * 1e-3
             # the program's bound from the last heartbeat the controller saw: its timeout, one 2 ms wait of its
             # loop, one tick, plus this machine's scheduling noise as the emulator loop saw it
-            bound = watchdog_s + 0.002 + lab.loop.period_s + lab.loop.tick_gap_max
+            sample_s = galil.sample_s  # TIME's unit: the limit is whole samples, the loop's WT 2 ms rounds up
+            limit_s = math.ceil(watchdog_s / sample_s) * sample_s
+            bound = limit_s + (math.ceil(0.002 / sample_s) + 1) * sample_s + lab.loop.period_s + lab.loop.tick_gap_max
             print(
                 f"stopped {1e3 * (stopped_at - last_beat):.1f} ms after the last heartbeat, "
                 f"{1e3 * (stopped_at - t_frozen):.1f} ms after the freeze (bound {1e3 * bound:.1f} ms)"
             )
             assert max(abs(v) for v in speeds_at_freeze.values()) > threshold
-            assert last_beat <= t_frozen + 0.005 and stopped_at > t_frozen
+            assert stopped_at > t_frozen  # (the last heartbeat may be read after the freeze: it was in flight)
             assert stopped_at - last_beat <= bound, (stopped_at - last_beat, bound, lab.loop.tick_gap_max)
             assert galil.axes["A"].za == -1  # the watchdog program aborted the motion
             late = galil.commands_seen[seen_at_freeze + 3 :]  # (a line may still have been in flight)

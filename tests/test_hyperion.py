@@ -173,7 +173,7 @@ def test_forces_follow_the_simulated_tool_after_the_tare(lab):
 
 @pytest.mark.network
 def test_a_missing_grating_and_a_stale_stream_are_faults(lab):
-    fbg = backend_for(lab, "hardware.hyperion.stale_ms=100")
+    fbg = backend_for(lab, "hardware.hyperion.stale_ms=5000")  # only the missing grating here
     fbg.connect()
     lab.hyperion.drop_grating = (2, 1)
     assert "are not all there" in wait_until(lambda: (fbg.sync(time.monotonic()), fbg.fault())[1], 2.0, "a fault")

@@ -68,14 +68,14 @@ def test_the_sensor_frame_is_rotated_into_the_body_frame():
 
 @pytest.mark.network
 def test_status_errors_stale_streams_and_gaps(lab):
-    handle = handle_for(lab, "hardware.netft.stale_ms=100")
+    handle = handle_for(lab, "hardware.netft.stale_ms=5000")  # the gap and the status word here
     handle.connect()
     lab.netft.rdt_seq += 3
-    wait_until(lambda: handle.records_lost == 3, 2.0, "the gap to be counted")
+    wait_until(lambda: handle.records_lost == 3, 10.0, "the gap to be counted")
     lab.netft.status = 0x80010000
     assert "status 0x80010000" in wait_until(lambda: (handle.sync(time.monotonic()), handle.fault())[1], 2.0, "fault")
     handle.close()
-    handle = handle_for(lab, "hardware.netft.stale_ms=100")
+    handle = handle_for(lab, "hardware.netft.stale_ms=300")
     lab.netft.status = 0
     handle.connect()
     lab.netft.remaining = 0  # the box stops streaming

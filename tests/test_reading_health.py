@@ -121,7 +121,9 @@ def test_a_stalled_drive_faults_and_a_runaway_drive_faults_and_is_powered_off(mo
     assert not r.world.powered
 
 
-@pytest.mark.parametrize("kind, reason", [("fbg-freeze", "fbg_frozen"), ("fbg-nan", "fbg"), ("fbg-drift", "fbg_mismatch")])
+@pytest.mark.parametrize(
+    "kind, reason", [("fbg-freeze", "fbg_frozen"), ("fbg-nan", "fbg"), ("fbg-drift", "fbg_mismatch")]
+)
 def test_fbg_faults_fault_the_adaptive_modes_and_are_only_refused_where_the_fbg_is_not_used(kind, reason):
     r, _, p_fault = _run(Mode.ADAPTIVE_TELEOPERATION, kind)
     assert _fault_kind(r) == reason
