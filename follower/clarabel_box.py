@@ -101,7 +101,11 @@ def in_box(box: np.ndarray, x: np.ndarray) -> bool:
 
 
 def polish(
-    H: np.ndarray, g: np.ndarray, box: np.ndarray, x_solver: np.ndarray, candidates: Sequence[np.ndarray],
+    H: np.ndarray,
+    g: np.ndarray,
+    box: np.ndarray,
+    x_solver: np.ndarray,
+    candidates: Sequence[np.ndarray],
     unconstrained: np.ndarray,
 ) -> np.ndarray:
     """Refine an interior-point solution near a bound to the exact optimum of its active set.

@@ -491,8 +491,11 @@ class FollowerNode:
             "last_mode_request": self.last_mode_request,
             "last_reset_request": self.last_reset_request,
             "exceptions": self.exceptions,
-            "loop_guard": {"bound_ms": 1e3 * self.guard.bound_s, "trips": self.guard.trips,
-                           "longest_gap_ms": 1e3 * self.guard.longest_s},  # fmt: skip
+            "loop_guard": {
+                "bound_ms": 1e3 * self.guard.bound_s,
+                "trips": self.guard.trips,
+                "longest_gap_ms": 1e3 * self.guard.longest_s,
+            },  # fmt: skip
             "drives_powered": self._powered,
             "reading_checks_peak": dict(core._health.peaks),  # largest value / bound of the joint checks so far
             "watchdog": {

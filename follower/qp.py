@@ -169,7 +169,9 @@ class QpResult(NamedTuple):
         for j in np.flatnonzero(np.abs(qd) > problem.v_max + tol):
             out.append(f"joint {j}: |{qd[j]:.6g}| exceeds its velocity limit {problem.v_max[j]:.6g}")
         for j in np.flatnonzero((qd < problem.lower - tol) | (qd > problem.upper + tol)):
-            out.append(f"joint {j}: {qd[j]:.6g} leaves its position-limit box [{problem.lower[j]:.6g}, {problem.upper[j]:.6g}]")
+            out.append(
+                f"joint {j}: {qd[j]:.6g} leaves its position-limit box [{problem.lower[j]:.6g}, {problem.upper[j]:.6g}]"
+            )
         speed = norm(problem.J_tip @ qd)
         if speed > problem.tip_speed_max * (1 + rel):
             out.append(f"tip speed {speed:.6g} m/s exceeds {problem.tip_speed_max:.6g}")
@@ -224,7 +226,12 @@ class ClarabelQp:
             status = str(solution.status)
         y = solution.x
         if status not in self._OK or not math.isfinite(sum(y)):
-            return None, status if status not in self._OK else f"{status} (non-finite solution)", solution.iterations, None
+            return (
+                None,
+                status if status not in self._OK else f"{status} (non-finite solution)",
+                solution.iterations,
+                None,
+            )
         box = problem.box
         x = np.clip(np.array(self._data.joint_rates(y)), box[0], box[1])  # the solver's tolerance-sized violations
         # Guesses of the active set: the bounds the answer sits on, then those together with the

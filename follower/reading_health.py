@@ -120,7 +120,12 @@ class ReadingHealth:
                 f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
             )
         for name, value, bound, what in (
-            ("encoder_frozen", self._unchanged, self._frozen_bound, "of motion commanded while its reading did not change"),
+            (
+                "encoder_frozen",
+                self._unchanged,
+                self._frozen_bound,
+                "of motion commanded while its reading did not change",
+            ),
             ("velocity_mismatch", self._mismatch, self._mismatch_bound, "between its positions and its velocities"),
             ("tracking_error", self._tracking, self._tracking_bound, "between measured and commanded motion"),
         ):

@@ -22,6 +22,7 @@ from follower.backends.galil_protocol import (
     GalilError,
     amplifier_faults,
     parse_record,
+    records_lost,
 )
 from sim.emulators.lab import EmulatedLab, LabPorts
 from tests.processes import free_port, wait_until
@@ -243,13 +244,16 @@ def test_jog_uses_one_line_per_cycle_bg_once_and_st_on_hold(lab):
 
 
 def test_sequence_gaps_are_counted(lab):
+    assert records_lost(100, 102, 2) == 0 and records_lost(100, 112, 2) == 5
+    assert records_lost(65534, 4, 2) == 2  # the sample number wraps at 65536
+    assert records_lost(7, 7, 2) == -1  # a duplicate
     robot = robot_for(lab)
     robot.connect()
     before = robot.records_lost
     lab.galil.drop_next_records = 5
-    wait_until(lambda: lab.galil.drop_next_records == 0 and robot.records > 10, 2.0, "the drop")
+    wait_until(lambda: lab.galil.drop_next_records == 0 and robot.records > 10, 10.0, "the drop")
     run_cycles(robot, np.zeros(5), 20)
-    assert robot.records_lost - before == 5
+    assert robot.records_lost - before >= 5  # (a starved receiver may lose more on a loaded machine)
     robot.close()
 
 

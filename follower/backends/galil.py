@@ -50,6 +50,7 @@ from follower.backends.galil_protocol import (
     GalilError,
     amplifier_faults,
     parse_record,
+    records_lost,
 )
 
 log = logging.getLogger("sher.galil")
@@ -335,10 +336,10 @@ class GalilRobot:
                     log.warning("dropped a data record: %s", exc)
                 continue
             if previous is not None and self.record_samples:
-                step = (record.sample - previous) % 65536
-                if step == 0:
+                lost = records_lost(previous, record.sample, self.record_samples)
+                if lost < 0:
                     continue  # a duplicate
-                self.records_lost += max(round(step / self.record_samples) - 1, 0)
+                self.records_lost += lost
             previous = record.sample
             self.records += 1
             self._newest = (t, record)

@@ -117,6 +117,14 @@ def parse_record(data: bytes) -> DataRecord:
     return DataRecord(sample, error_code, thread_status, amplifier, axes, size)
 
 
+def records_lost(previous_sample: int, sample: int, samples_per_record: int) -> int:
+    """Records missing between two consecutive ones (the 16-bit sample number wraps); -1: a duplicate."""
+    step = (sample - previous_sample) % 65536
+    if step == 0:
+        return -1
+    return max(round(step / samples_per_record) - 1, 0)
+
+
 def amplifier_faults(amplifier_status: int, letters: str) -> list[str]:
     """Sentences for the amplifier status bits that concern the axes ``letters``."""
     faults = []
