@@ -68,6 +68,13 @@ class Recorder:
         self._servo: ServoCr | None = None
         self._leader: LeaderMeasured | None = None
         self._lock = threading.Lock()
+        self._stopped = False
+
+    def stop(self) -> None:
+        """Take no more samples (a callback already under way when the subscribers were undeclared
+        would otherwise add rows after the file was closed)."""
+        with self._lock:
+            self._stopped = True
 
     def _decode(self, decode, payload: bytes):
         try:
@@ -81,6 +88,8 @@ class Recorder:
         if m is None:
             return
         with self._lock:
+            if self._stopped:
+                return
             self.counts.measured.add(m.seq)
             try:
                 self.writer.write(row(m, self._servo, self._leader, self.trial))

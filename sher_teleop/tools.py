@@ -199,6 +199,7 @@ def run_record(args) -> int:
             for s in subs:  # no sample is taken after this ...
                 s.undeclare()
     finally:
+        rec.stop()
         try:
             writer.close()  # ... and everything received is written, synced and the file closed
         except RecordingWriteError as exc:

@@ -246,3 +246,57 @@ def test_rows_are_confirmed_on_disk_every_fsync_period(tmp_path, monkeypatch):
     assert 2 <= len(synced) <= 3 and w.rows_synced >= 1900
     w.close()
     assert w.rows_synced == 3000
+
+
+@pytest.mark.network
+def test_record_on_sigterm_writes_everything_it_received_and_says_so(procs, tmp_path):
+    p, session, pubs, out = start_recorder(procs, tmp_path, "--fsync-s", "0.2")
+    try:
+        for seq in range(1, 2001):  # a stream, then SIGTERM in mid-stream: no pause to flush in
+            pubs["measured"].put(encode_measured(measured(seq)))
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(20) == 0
+    finally:
+        session.close()
+    summary = json.loads(procs.log(p).strip().splitlines()[-1])
+    cols = load(out)
+    assert summary["rows"] == summary["rows_received"] == summary["measured"]["received"] == len(cols["seq"])
+    assert summary["rows_synced"] == summary["rows"] and summary["rows_lost"] == 0 and summary["error"] is None
+    assert cols["seq"].tolist() == list(range(1, len(cols["seq"]) + 1))
+
+
+@pytest.mark.network
+def test_record_on_a_full_disk_names_the_file_and_the_error_reports_the_rows_kept_and_exits_1(procs, tmp_path):
+    """A 64 KiB tmpfs (root only: skipped where mounting is not permitted) fills after some rows."""
+    import subprocess
+
+    disk = tmp_path / "small"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        out = disk / "rec.csv"
+        p = procs.start("record", "--out", str(out), "--listen", endpoint, "--no-multicast", "--json", name="record")
+        with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+            pub = session.declare_publisher("sher/sher21/measured", congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_until(lambda: pub.matching_status.matching, 30, "the recorder's subscriber")
+            seq = 0
+            while p.poll() is None and seq < 100_000:  # about 450 bytes a row: 64 KiB hold about 140
+                seq += 1
+                pub.put(encode_measured(measured(seq)))
+                if seq % 50 == 0:
+                    time.sleep(0.01)
+            assert p.wait(20) == 1
+        log = procs.log(p)
+        assert f"writing {out} failed: No space left on device" in log, log[-2000:]
+        summary = json.loads(next(line for line in log.splitlines() if line.startswith("{")))
+        cols = load(out)
+        assert summary["rows"] == len(cols["seq"]) > 0  # what it says is in the file is in the file
+        assert cols["seq"].tolist() == list(range(1, len(cols["seq"]) + 1))
+        assert summary["rows_lost"] > 0 and summary["rows_received"] == summary["rows"] + summary["rows_lost"]
+        assert out.read_text().endswith("\n")
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
