@@ -16,6 +16,7 @@ from study.rigs import InProcessRig
 
 CYCLES = 100_000
 SEGMENT = 5_000  # cycles per random scenario (a new rig, mode and tissue each time)
+HAND_MAX = np.array([10.0] * 3 + [0.1] * 3)  # N, Nm: inside the Nano17's 12 N / 0.12 Nm
 
 
 class Adversary:
@@ -68,9 +69,17 @@ def test_limits_hold_on_every_cycle_whatever_valid_commands_arrive():
             "sim.fbg.force_noise_N=0.002", "sim.handle.force_noise_N=0.005",
             f"sim.start.stages_m=[{stages[0]}, {stages[1]}, {stages[2]}]",
         ])  # fmt: skip
-        rig = InProcessRig(
-            cfg, mode, hand=lambda t, w: np.concatenate([rng.normal(size=3) * 2.0, rng.normal(size=3) * 0.05])
-        )
+        holder = {}
+
+        def hand(t, w):
+            # a random push within the handle sensor's range (a saturated reading is refused), and only
+            # in the cooperative modes: in teleoperation a force on the handle that the FBG does not see
+            # faults the follower (a drifting FBG, or a hand on the robot)
+            if holder["rig"].core.mode.is_teleoperation:
+                return np.zeros(6)
+            return np.clip(np.concatenate([rng.normal(size=3) * 2.0, rng.normal(size=3) * 0.05]), -HAND_MAX, HAND_MAX)
+
+        rig = holder["rig"] = InProcessRig(cfg, mode, hand=hand)
         lim, horizon = rig.model.limits, rig.dt + cfg.qp.lag_allowance_s
         lo_hard = lim.lower - np.where(
             lim.prismatic, cfg.sim.robot.hard_stop_margin_m, cfg.sim.robot.hard_stop_margin_rad
