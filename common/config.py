@@ -107,6 +107,10 @@ class ReadingsConfig:
     handle_stale_ms: float
     encoder_frozen_m: float
     encoder_frozen_rad: float
+    encoder_moved_m: float
+    encoder_moved_rad: float
+    rest_drift_m: float
+    rest_drift_rad: float
     velocity_mismatch_m: float
     velocity_mismatch_rad: float
     tracking_error_m: float
@@ -131,6 +135,11 @@ class ReadingsConfig:
         _positive(self, *names)
         if len(self.handle_saturation_N) != 3 or min(self.handle_saturation_N) <= 0:
             raise ConfigError("control.readings.handle_saturation_N must hold 3 positive forces (N).")
+        if self.resync_gap_ms <= self.joint_stale_ms:
+            raise ConfigError(
+                f"control.readings.resync_gap_ms ({self.resync_gap_ms:g}) must exceed joint_stale_ms "
+                f"({self.joint_stale_ms:g}): readings further apart than the gap are never checked against each other."
+            )
 
 
 @dataclass(frozen=True)

@@ -274,10 +274,13 @@ class FollowerNode:
             backend_fault=backend.fault() if hasattr(backend, "fault") else None,
         )
         out = core.step(inp)
-        if self._take_guard_fault():  # the guard tripped while this cycle was stalled: it commands nothing
+        with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
+            tripped = self._guard_fault is not None
+            if not tripped:
+                self._power(out.state != State.FAULT)
+                backend.command_joint_velocity(out.q_dot)
+        if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
-        self._power(out.state != State.FAULT)
-        backend.command_joint_velocity(out.q_dot)
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)
@@ -359,14 +362,23 @@ class FollowerNode:
                 log.exception("could not publish the fault")
 
     def _loop_stalled(self, stalled_s: float) -> None:
-        """The loop guard (its own thread): no cycle completed for ``stalled_s``: stop, say so."""
-        self._stop_drives()
+        """The loop guard (its own thread): no cycle completed for ``stalled_s``: stop, say so.
+
+        The fault is set before the drives stop, under the lock a cycle holds from its check of
+        the fault to its command: a cycle that resumes now either commanded already (and is
+        stopped here) or sees the fault and commands nothing. If the cycle is stuck inside the
+        backend holding the lock, the drives are stopped without it after a bounded wait."""
         reason = (
             f"loop_stalled: no control cycle completed for {1e3 * stalled_s:.1f} ms "
             f"(bound {self.core.config.control.loop_guard_ms:g} ms)"
         )
-        with self._guard_lock:
-            self._guard_fault = reason
+        self._guard_fault = reason  # a single assignment: seen by the cycle's check even without the lock
+        locked = self._guard_lock.acquire(timeout=0.01)
+        try:
+            self._stop_drives()
+        finally:
+            if locked:
+                self._guard_lock.release()
         log.error("%s; zero velocity commanded, drives off", reason)
         if self._publish_lock.acquire(timeout=0.1):  # the stalled cycle may be publishing
             try:

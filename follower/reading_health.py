@@ -33,6 +33,17 @@ from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
 
+FUTURE_TOLERANCE_S = 1e-3  # readings are stamped on the follower's clock; more than this ahead is a bad stamp
+
+
+def _check_not_future(kind: str, age: float) -> None:
+    """A reading stamped after the cycle that reads it: its age, and so every check on it, is meaningless."""
+    if age < -FUTURE_TOLERANCE_S:
+        raise InvalidInput(
+            f"{kind}_future_stamp",
+            f"{kind} reading is stamped {-1e3 * age:.1f} ms in the future: its clock is not the follower's.",
+        )
+
 
 class ReadingHealth:
     """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
@@ -49,8 +60,11 @@ class ReadingHealth:
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
+        self._moved = np.where(p, cfg.encoder_moved_m, cfg.encoder_moved_rad)
+        self._rest_bound = np.where(p, cfg.rest_drift_m, cfg.rest_drift_rad)
         self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])
-        self.peaks = {"encoder_frozen": 0.0, "velocity_mismatch": 0.0, "tracking_error": 0.0, "velocity_error": 0.0}
+        self.peaks = {"encoder_frozen": 0.0, "velocity_mismatch": 0.0, "tracking_error": 0.0, "velocity_error": 0.0,
+                      "drift_at_rest": 0.0}  # fmt: skip
         self.reset()
 
     def reset(self) -> None:
@@ -58,7 +72,9 @@ class ReadingHealth:
         self._v_pred = np.zeros(5)  # the drive's velocity predicted from the commands
         self._tracking = np.zeros(5)  # measured minus predicted displacement (leaky)
         self._mismatch = np.zeros(5)  # measured displacement minus the reading's integrated velocity (leaky)
-        self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last changed
+        self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last moved
+        self._q_moved: np.ndarray | None = None  # each joint's reading when it last moved by encoder_moved
+        self._q_rest: np.ndarray | None = None  # the positions when the drive came to rest (zero commanded)
         self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
         self._fbg_last: tuple | None = None
         self._fbg_t: float | None = None
@@ -81,17 +97,27 @@ class ReadingHealth:
                 f"joint reading is {1e3 * age:.1f} ms old (bound {self.cfg.joint_stale_ms:g} ms): the drive "
                 "or its encoders stopped reporting.",
             )
+        _check_not_future("joints", age)
         prev, self._prev = self._prev, r
         if prev is None:
+            self._q_moved = r.q.copy()
             return
         dt = r.t - prev.t
-        if dt <= 0.0:  # the same sample again: nothing new to compare
+        if dt <= 0.0:  # the same sample again: nothing new to compare, unless it is not the same
             self._prev = prev
+            if dt < 0.0 or not np.array_equal(r.q, prev.q):
+                raise SensorFault(
+                    "joint_stamp",
+                    f"joint reading stamped {1e3 * (r.t - prev.t):.3f} ms after the previous one but with other "
+                    "positions: its time stamps cannot be trusted",
+                )
             return
         if dt > self._gap_s:  # a long gap (stalled loop: the loop guard's business): start afresh
             self._v_pred = r.q_dot.copy()
             self._tracking[:] = self._mismatch[:] = self._unchanged[:] = 0.0
             self._velocity_off = 0
+            self._q_moved = r.q.copy()
+            self._q_rest = None
             return
         cfg = self.cfg
         dq = r.q - prev.q
@@ -105,8 +131,17 @@ class ReadingHealth:
         predicted = 0.5 * (v0 + v1) * dt
         self._tracking = leak * self._tracking + (dq - predicted)
         self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt)
-        changed = dq != 0.0
-        self._unchanged = np.where(changed, 0.0, leak * self._unchanged + np.abs(predicted))
+        # a joint "moved" once its reading is encoder_moved away from where it last moved: a frozen
+        # encoder that dithers by a count or two does not count as moving
+        moved = np.abs(r.q - self._q_moved) >= self._moved
+        self._q_moved = np.where(moved, r.q, self._q_moved)
+        self._unchanged = np.where(moved, 0.0, leak * self._unchanged + np.abs(predicted))
+        # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put
+        at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
+        if not at_rest:
+            self._q_rest = None
+        elif self._q_rest is None:
+            self._q_rest = r.q.copy()
         ratio = np.abs(r.q_dot - v1) / self._velocity_bound
         self.peaks["velocity_error"] = max(self.peaks["velocity_error"], float(ratio.max()))
         off = ratio > 1.0
@@ -119,7 +154,9 @@ class ReadingHealth:
                 f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
                 f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
             )
+        drift = np.zeros(5) if self._q_rest is None else r.q - self._q_rest
         for name, value, bound, what in (
+            ("drift_at_rest", drift, self._rest_bound, "of motion while nothing was commanded"),
             (
                 "encoder_frozen",
                 self._unchanged,
@@ -148,6 +185,7 @@ class ReadingHealth:
         age = t - r.t
         if age > stale_s:
             raise InvalidInput("fbg_stale", f"FBG reading is {1e3 * age:.1f} ms old (bound {1e3 * stale_s:g} ms).")
+        _check_not_future("fbg", age)
         value = (*r.fs_body.tolist(), r.ftip, r.depth)
         if r.t == self._fbg_t:  # the same sample again (the interrogator had no new one): not new, not frozen
             return
@@ -187,6 +225,7 @@ class ReadingHealth:
             raise InvalidInput(
                 "handle_stale", f"handle wrench is {1e3 * age:.1f} ms old (bound {self.cfg.handle_stale_ms:g} ms)."
             )
+        _check_not_future("handle", age)
         w = r.wrench_body
         over = np.abs(w) >= self._saturation
         if over.any():
