@@ -112,7 +112,19 @@ class ReadingHealth:
                     "positions: its time stamps cannot be trusted",
                 )
             return
-        if dt > self._gap_s:  # a long gap (stalled loop: the loop guard's business): start afresh
+        if dt > self._gap_s:  # a long gap (stalled loop: the loop guard's business): start afresh, but
+            # not across a jump: positions must still agree with the velocities at both ends, give or take
+            # what the acceleration limit allows in between (a dt^2 / 4)
+            drift = np.abs(r.q - prev.q - 0.5 * (prev.q_dot + r.q_dot) * dt)
+            allowed = self._mismatch_bound + 0.25 * self._accel * dt * dt
+            if (drift > allowed).any():
+                j = int(np.argmax(drift / allowed))
+                scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
+                raise SensorFault(
+                    "velocity_mismatch",
+                    f"joint {JOINT_NAMES[j]}: {scale * drift[j]:.3f} {unit} between its positions and its velocities "
+                    f"over a {1e3 * dt:.0f} ms gap (bound {scale * allowed[j]:.3f} {unit})",
+                )
             self._v_pred = r.q_dot.copy()
             self._tracking[:] = self._mismatch[:] = self._unchanged[:] = 0.0
             self._velocity_off = 0

@@ -177,3 +177,23 @@ def test_a_reset_clears_the_checks_and_the_follower_runs_again():
     for _ in range(600):
         r.cycle(leader.sample(r.world.t))
     assert r.core.state.value == "following", r.core.fault_reason
+
+
+def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
+    """Found by bench faults: a jump that came with a 5+ ms stall of the loop was taken as the new position."""
+    from follower.reading_health import ReadingHealth
+    from common.config import load_config
+    from common.errors import SensorFault
+    from common.kinematics import SherModel
+    from common.readings import JointReading
+
+    cfg = load_config().control.readings
+    health = ReadingHealth(cfg, SherModel().limits)
+    v = np.array([0.002, 0, 0, 0, 0])
+    q = np.zeros(5)
+    health.joints(0.0, JointReading(0.0, q, v), np.zeros(5))
+    gap = 0.02  # 4 x the resync gap
+    health.joints(gap, JointReading(gap, q + v * gap, v), v)  # consistent: taken
+    with pytest.raises(SensorFault, match="velocity_mismatch"):
+        jumped = q + v * 2 * gap + np.array([5e-4, 0, 0, 0, 0])
+        health.joints(2 * gap, JointReading(2 * gap, jumped, v), v)
