@@ -1,16 +1,22 @@
 """The follower's side of the wire over Zenoh (keys and rules: docs/protocol.md).
 
-Subscribes ``servo_cr`` (decoded and validated in the callback, newest per leader kept: an
-older (epoch, seq) never displaces a newer one, it is counted as ``old_epoch`` or
-``stale_seq``) and
-``follower/mode`` and ``follower/reset`` (queued); publishes ``measured`` with the control QoS; answers the
-``status/follower`` queryable with JSON; holds the ``alive/follower`` liveliness token.
-A payload that fails validation is dropped, counted by kind and logged once per kind.
+Subscribes ``servo_cr/*``, ``follower/mode`` (queued, at most a few taken per cycle) and
+``follower/reset`` (queued);
+publishes ``measured`` with the control QoS; answers the ``status/follower`` queryable from a
+document rebuilt at most every ``security.status_refresh_ms``; holds the ``alive/follower``
+liveliness token.
+
+A ``servo_cr`` sample is taken only from a key that is exactly ``servo_cr/<leader id>``
+(not a wildcard put that happens to reach the subscriber) and whose payload names that same
+leader: the id the follower acts on is the key's, which the access control of ``sher-teleop
+certs`` binds to one leader's certificate. The newest sample per leader is kept (a ring of
+one; at most ``security.max_senders`` leaders, least recently heard out, the engaged one
+never); the core decides what to do with it. A payload that fails validation, a wrong key
+or an id mismatch is dropped, counted by kind and logged once per kind.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -19,36 +25,40 @@ from collections.abc import Callable
 
 import zenoh
 
-from bridge.receivers import NewestPerSender, Rejections
+from bridge.receivers import CachedDocument, NewestPerSender, Rejections
 from bridge.session import CONTROL_QOS
-from common.codec import decode_mode, decode_reset, decode_servo
+from common.codec import MAX_PAYLOAD_BYTES, decode_mode, decode_reset, decode_servo
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
+from common.lru import LruDict
 from common.messages import Echo, ServoCr
 from common.modes import Mode
 
 log = logging.getLogger("sher.follower")
 
 
-def _order(item: tuple[ServoCr, Echo | None]) -> tuple[int, int]:
-    return item[0].epoch, item[0].seq
-
-
 class ZenohFollowerLink:
-    def __init__(self, session: zenoh.Session, keys: Keys, status: Callable[[], dict]) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, status: Callable[[], dict], max_senders: int = 16,
+        mode_requests_per_cycle: int = 2, status_refresh_s: float = 0.1,
+    ) -> None:  # fmt: skip
         self.session = session
         self.keys = keys
         self.rejections = Rejections(log)
-        self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender()
+        self.engaged: str | None = None  # set by the node each cycle: its ring and loss are never dropped
+        self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender(max_senders, lambda: self.engaged)
+        self._servo_prefix = keys.root + "/servo_cr"
         self._modes: deque[Mode] = deque(maxlen=8)
         self._resets: deque[str] = deque(maxlen=4)
-        self._status = status
+        self._modes_per_cycle = mode_requests_per_cycle
+        self._status = CachedDocument(status, status_refresh_s)
         self._lock = threading.Lock()
-        self.loss: dict[str, SequenceLoss] = {}  # per leader, counted on every sample received
+        # per leader, counted on every sample received
+        self.loss: LruDict[str, SequenceLoss] = LruDict(max_senders, lambda: self.engaged)
         self._publisher = session.declare_publisher(keys.measured, **CONTROL_QOS)
         self._subscribers = [
-            session.declare_subscriber(keys.servo_cr, self._on_servo),
+            session.declare_subscriber(keys.servo_cr_all, self._on_servo),
             session.declare_subscriber(keys.follower_mode, self._on_mode),
             session.declare_subscriber(keys.follower_reset, self._on_reset),
         ]
@@ -58,6 +68,14 @@ class ZenohFollowerLink:
     # Zenoh threads -------------------------------------------------------------
     def _on_servo(self, sample: zenoh.Sample) -> None:
         t_rx = time.monotonic_ns()
+        key = str(sample.key_expr)
+        leader = self.keys.leader_of(key, self._servo_prefix)
+        if leader is None:
+            self.rejections.add("servo_cr_key", f"rejected servo_cr on key {key[:120]!r}: not servo_cr/<leader id>")
+            return
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:  # before copying it out of Zenoh's buffer
+            self.rejections.add("servo_cr", f"rejected servo_cr: payload of {len(sample.payload)} bytes")
+            return
         try:
             servo, echo = decode_servo(sample.payload.to_bytes())
         except InvalidInput as exc:
@@ -66,22 +84,25 @@ class ZenohFollowerLink:
         except Exception as exc:  # never let a payload kill the callback thread
             self.rejections.add("servo_cr", f"rejected servo_cr: {exc!r}")
             return
-        loss = self.loss.get(servo.leader)
-        if loss is None:
-            if len(self.loss) >= 16:
-                self.loss.pop(next(iter(self.loss)))
-            loss = self.loss[servo.leader] = SequenceLoss(2000)
-        loss.add(servo.seq)
-        held = self._servo.put_if_newer(servo.leader, (servo, echo), t_rx, _order)
-        if held is not None:
-            kind = "old_epoch" if servo.epoch < held[0].epoch else "stale_seq"
+        if servo.leader != leader:
             self.rejections.add(
-                kind,
-                f"rejected servo_cr: {kind.replace('_', ' ')} from leader {servo.leader!r} "
-                f"(epoch {servo.epoch}, seq {servo.seq}) behind the newest sample held",
+                "leader_mismatch", f"rejected servo_cr on {key!r}: its payload names leader {servo.leader!r}"
             )
+            return
+        loss = self.loss.get(leader)
+        if loss is None:
+            loss = self.loss[leader] = SequenceLoss(2000)
+        loss.add(servo.seq)
+        self._servo.put(leader, (servo, echo), t_rx)
 
     def _on_mode(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.keys.follower_mode:
+            self.rejections.add("follower/mode_key", f"rejected follower/mode on key {key[:120]!r}")
+            return
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:
+            self.rejections.add("follower/mode", f"rejected follower/mode: payload of {len(sample.payload)} bytes")
+            return
         try:
             mode = decode_mode(sample.payload.to_bytes())
         except InvalidInput as exc:
@@ -91,6 +112,13 @@ class ZenohFollowerLink:
             self._modes.append(mode)
 
     def _on_reset(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.keys.follower_reset:
+            self.rejections.add("follower/reset_key", f"rejected follower/reset on key {key[:120]!r}")
+            return
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:
+            self.rejections.add("follower/reset", f"rejected follower/reset: payload of {len(sample.payload)} bytes")
+            return
         try:
             note = decode_reset(sample.payload.to_bytes())
         except InvalidInput as exc:
@@ -100,21 +128,17 @@ class ZenohFollowerLink:
             self._resets.append(note)
 
     def _on_status(self, query: zenoh.Query) -> None:
-        try:
-            body = json.dumps(self._status(), default=str, allow_nan=True)
-        except Exception as exc:  # report rather than leave the querier waiting
-            body = json.dumps({"role": "follower", "error": f"status failed: {exc!r}"})
-        query.reply(self.keys.status_follower, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.reply(self.keys.status_follower, self._status.get("follower"), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # control loop --------------------------------------------------------------
     def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
         return self._servo.snapshot()
 
     def mode_requests(self) -> list[Mode]:
+        """The oldest few queued mode requests (a flood of them is taken a few per cycle)."""
         with self._lock:
-            out = list(self._modes)
-            self._modes.clear()
-        return out
+            n = min(self._modes_per_cycle, len(self._modes))
+            return [self._modes.popleft() for _ in range(n)]
 
     def reset_requests(self) -> list[str]:
         with self._lock:

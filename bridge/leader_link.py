@@ -1,22 +1,24 @@
 """The leader's side of the wire over Zenoh (docs/protocol.md).
 
-Publishes ``servo_cr`` with the control QoS and ``leader/measured``; subscribes ``measured``
-(newest kept) and ``leader/scale`` (newest request kept); watches the follower's liveliness
-token; answers ``status/leader``; holds ``alive/leader/<id>``.
+Publishes ``servo_cr/<id>`` with the control QoS and ``leader/measured/<id>``; subscribes
+``measured`` (newest kept) and ``leader/scale`` (newest request kept), each taken only from
+exactly that key (a wildcard put that reaches the subscriber is dropped and counted); watches
+the follower's liveliness token; answers ``status/leader/<id>`` from a document rebuilt at
+most every ``status_refresh_s``; holds ``alive/leader/<id>``. Which ``measured`` samples reach
+the haptic rendering is the core's decision (ordering by seq, force plausibility).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
 
 import zenoh
 
-from bridge.receivers import Newest, Rejections
+from bridge.receivers import CachedDocument, Newest, Rejections
 from bridge.session import CONTROL_QOS
-from common.codec import decode_measured, decode_scale
+from common.codec import MAX_PAYLOAD_BYTES, decode_measured, decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
@@ -26,7 +28,10 @@ log = logging.getLogger("sher.leader")
 
 
 class ZenohLeaderLink:
-    def __init__(self, session: zenoh.Session, keys: Keys, leader_id: str, status: Callable[[], dict]) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, leader_id: str, status: Callable[[], dict],
+        status_refresh_s: float = 0.1,
+    ) -> None:  # fmt: skip
         self.session = session
         self.keys = keys
         self.rejections = Rejections(log)
@@ -34,19 +39,33 @@ class ZenohLeaderLink:
         self.scale_request: Newest[float] = Newest()
         self.follower_alive = False
         self.loss = SequenceLoss(2000)  # of the follower's measured stream, counted on every sample
-        self._status = status
-        self._servo = session.declare_publisher(keys.servo_cr, **CONTROL_QOS)
-        self._measured_pub = session.declare_publisher(keys.leader_measured)
+        self._status = CachedDocument(status, status_refresh_s)
+        self._servo = session.declare_publisher(keys.servo_cr_of(leader_id), **CONTROL_QOS)
+        self._measured_pub = session.declare_publisher(keys.leader_measured_of(leader_id))
         self._subscribers = [
             session.declare_subscriber(keys.measured, self._on_measured),
             session.declare_subscriber(keys.leader_scale, self._on_scale),
             session.liveliness().declare_subscriber(keys.alive_follower, self._on_alive, history=True),
         ]
-        self._queryable = session.declare_queryable(keys.status_leader, self._on_status)
+        self._status_key = keys.status_leader_of(leader_id)
+        self._queryable = session.declare_queryable(self._status_key, self._on_status)
         self._token = session.liveliness().declare_token(keys.alive_leader(leader_id))
+
+    def _exact(self, sample: zenoh.Sample, key: str, kind: str) -> bool:
+        """Whether ``sample`` was put on exactly ``key`` with a payload of a possible size."""
+        got = str(sample.key_expr)
+        if got != key:
+            self.rejections.add(f"{kind}_key", f"rejected {kind} on key {got[:120]!r}: only {key!r} is taken")
+            return False
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:
+            self.rejections.add(kind, f"rejected {kind}: payload of {len(sample.payload)} bytes")
+            return False
+        return True
 
     def _on_measured(self, sample: zenoh.Sample) -> None:
         t_rx = time.monotonic_ns()
+        if not self._exact(sample, self.keys.measured, "measured"):
+            return
         try:
             measured = decode_measured(sample.payload.to_bytes())
         except InvalidInput as exc:
@@ -59,6 +78,8 @@ class ZenohLeaderLink:
         self.measured.put(measured, t_rx)
 
     def _on_scale(self, sample: zenoh.Sample) -> None:
+        if not self._exact(sample, self.keys.leader_scale, "leader/scale"):
+            return
         try:
             self.scale_request.put(decode_scale(sample.payload.to_bytes()), time.monotonic_ns())
         except InvalidInput as exc:
@@ -70,11 +91,7 @@ class ZenohLeaderLink:
         log.info("follower %s", "present" if self.follower_alive else "gone")
 
     def _on_status(self, query: zenoh.Query) -> None:
-        try:
-            body = json.dumps(self._status(), default=str)
-        except Exception as exc:
-            body = json.dumps({"role": "leader", "error": f"status failed: {exc!r}"})
-        query.reply(self.keys.status_leader, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.reply(self._status_key, self._status.get("leader"), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def publish_servo(self, payload: bytes) -> None:
         self._servo.put(payload)

@@ -32,6 +32,7 @@ import zenoh
 from common.codec import decode_leader_measured, decode_measured, decode_mode, decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
+from common.lru import LruDict
 from common.kinematics import JOINT_NAMES, SherModel
 from common.messages import FollowerMeasured, LeaderMeasured, ServoCr
 from common.phantom import EyeGeometry
@@ -102,7 +103,7 @@ class MonitorLogger:
         self._frames = 0
         self._last: FollowerMeasured | None = None
         self._trail: deque[tuple[float, float, float]] = deque(maxlen=TRAIL)
-        self._leader_state: dict[str, tuple] = {}
+        self._leader_state: LruDict[str, tuple] = LruDict(16)  # per leader id (the senders' choice): bounded
         self.counts = {"measured": 0, "servo_cr": 0, "leader_measured": 0, "rejected": 0}
 
     # ------------------------------------------------------------------ static
@@ -348,7 +349,13 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
 
     def callback(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        handler = handlers.get(key[len(root) :]) if key.startswith(root) else None
+        name = key[len(root) :] if key.startswith(root) else ""
+        if name in ("servo_cr", "leader/measured"):  # these streams are per leader: <stream>/<leader id>
+            name = ""
+        for stream in ("servo_cr", "leader/measured"):  # per-leader keys: <stream>/<leader id>
+            if keys.leader_of(key, root + stream) is not None:
+                name = stream
+        handler = handlers.get(name)
         if handler is None:  # liveliness, status replies and other keys: not logged
             return
         decode, handle = handler

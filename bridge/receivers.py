@@ -6,10 +6,14 @@ control loop under a lock, newest only (a ring of one, per sender where that mat
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
+import time
 from collections import Counter
 from typing import Generic, TypeVar
+
+from common.lru import LruDict
 
 T = TypeVar("T")
 
@@ -37,37 +41,49 @@ class Newest(Generic[T]):
 
 
 class NewestPerSender(Generic[T]):
-    """A ring of one per sender id, at most ``limit`` senders (the oldest is dropped)."""
+    """A ring of one per sender id, at most ``limit`` senders: the least recently heard is
+    dropped, never the one ``protected()`` names (the engaged leader)."""
 
-    def __init__(self, limit: int = 16) -> None:
+    def __init__(self, limit: int = 16, protected=None) -> None:
         self._lock = threading.Lock()
-        self._values: dict[str, tuple[T, int]] = {}
+        self._values: LruDict[str, tuple[T, int]] = LruDict(limit, protected)
         self.limit = limit
 
     def put(self, sender: str, value: T, t_rx_ns: int) -> None:
         with self._lock:
-            if sender not in self._values and len(self._values) >= self.limit:
-                oldest = min(self._values, key=lambda k: self._values[k][1])
-                del self._values[oldest]
             self._values[sender] = (value, t_rx_ns)
-
-    def put_if_newer(self, sender: str, value: T, t_rx_ns: int, order) -> T | None:
-        """Put unless the held value of this sender is newer or the same by ``order(value)``
-        (e.g. (epoch, seq)): an old sample never displaces a newer one. Returns None when
-        put, else the held value that stays."""
-        with self._lock:
-            held = self._values.get(sender)
-            if held is not None and order(value) <= order(held[0]):
-                return held[0]
-            if held is None and len(self._values) >= self.limit:
-                oldest = min(self._values, key=lambda k: self._values[k][1])
-                del self._values[oldest]
-            self._values[sender] = (value, t_rx_ns)
-            return None
 
     def snapshot(self) -> tuple[tuple[T, int], ...]:
         with self._lock:
             return tuple(self._values.values())
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+
+class CachedDocument:
+    """A JSON status document rebuilt at most every ``refresh_s`` (a flood of queries costs
+    the control loop one rebuild per period, not one per query)."""
+
+    def __init__(self, build, refresh_s: float) -> None:
+        self._build = build
+        self.refresh_s = refresh_s
+        self._lock = threading.Lock()
+        self._body: str | None = None
+        self._t = -float("inf")
+        self.builds = 0
+
+    def get(self, role: str) -> str:
+        with self._lock:
+            now = time.monotonic()
+            if self._body is None or now - self._t >= self.refresh_s:
+                try:
+                    self._body = json.dumps(self._build(), default=str, allow_nan=True)
+                except Exception as exc:  # report rather than leave the querier waiting
+                    self._body = json.dumps({"role": role, "error": f"status failed: {exc!r}"})
+                self._t = now
+                self.builds += 1
+            return self._body
 
 
 class Rejections:

@@ -21,6 +21,7 @@ from bridge.recording import RecordingWriteError, RowWriter, row
 from common.codec import decode_leader_measured, decode_measured, decode_servo
 from common.errors import InvalidInput
 from common.keys import Keys
+from common.lru import LruDict
 from common.messages import LeaderMeasured, ServoCr
 
 log = logging.getLogger("sher.record")
@@ -53,8 +54,9 @@ class GapCounter:
 @dataclass
 class RecorderCounts:
     measured: GapCounter = field(default_factory=GapCounter)
-    servo: dict[str, GapCounter] = field(default_factory=dict)  # per leader (its seq runs on across epochs)
-    leader: dict[str, GapCounter] = field(default_factory=dict)  # per leader
+    # per leader (its seq runs on across epochs), the 16 most recently heard (ids are the senders' choice)
+    servo: LruDict[str, GapCounter] = field(default_factory=lambda: LruDict(16))
+    leader: LruDict[str, GapCounter] = field(default_factory=lambda: LruDict(16))
 
 
 class Recorder:
@@ -144,8 +146,8 @@ def attach(session: zenoh.Session, keys: Keys, recorder: Recorder) -> list:
     """Subscribe the recorder to the robot's streams; undeclare the returned subscribers to stop."""
     return [
         session.declare_subscriber(keys.measured, lambda s: recorder.on_measured(s.payload.to_bytes())),
-        session.declare_subscriber(keys.servo_cr, lambda s: recorder.on_servo(s.payload.to_bytes())),
-        session.declare_subscriber(keys.leader_measured, lambda s: recorder.on_leader(s.payload.to_bytes())),
+        session.declare_subscriber(keys.servo_cr_all, lambda s: recorder.on_servo(s.payload.to_bytes())),
+        session.declare_subscriber(keys.leader_measured_all, lambda s: recorder.on_leader(s.payload.to_bytes())),
     ]
 
 

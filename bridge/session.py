@@ -8,6 +8,7 @@ dropped rather than queued on congestion.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import re
 import socket
@@ -77,6 +78,96 @@ def build_config(
     except Exception as exc:
         raise TransportError(f"could not apply the endpoints to the Zenoh configuration: {exc}") from exc
     return config
+
+
+INSECURE_WARNING = (
+    "INSECURE: no certificates, and the node is reachable from the network: anyone on the network can "
+    "command the robot (sher-teleop certs makes mutual-TLS configurations; see docs/security.md)"
+)
+
+
+def _host(endpoint: str) -> str | None:
+    """The host of ``proto/host:port[#...|?...]`` (None for a local socket such as unixsock-stream)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock") or proto == "unixpipe":
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    if rest.startswith("["):
+        return rest[1:].split("]", 1)[0]
+    return rest.rsplit(":", 1)[0]
+
+
+def is_loopback(endpoint: str) -> bool:
+    host = _host(endpoint)
+    if host is None:
+        return True
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve anywhere
+
+
+def _all_endpoints(config: zenoh.Config, key: str) -> list[str]:
+    try:
+        value = json.loads(config.get_json(key))
+    except Exception:
+        return []
+    if isinstance(value, dict):  # per mode: {"router": [...], "peer": [...], "client": [...]}
+        mode = json.loads(config.get_json("mode") or '"peer"') or "peer"
+        value = value.get(mode, [])
+    return [e for e in value if isinstance(e, str)] if isinstance(value, list) else []
+
+
+def _mutual_tls(config: zenoh.Config) -> bool:
+    def get(key: str):
+        try:
+            return json.loads(config.get_json(key))
+        except Exception:
+            return None
+
+    return bool(
+        get("transport/link/tls/enable_mtls")
+        and get("transport/link/tls/connect_certificate")
+        and get("transport/link/tls/root_ca_certificate")
+        and (get("access_control/enabled") is True)
+    )
+
+
+def exposure(config: zenoh.Config) -> list[str]:
+    """What makes a node reachable from the network without authentication: non-loopback
+    endpoints that are not mutual TLS with access control, and multicast scouting."""
+    found = []
+    tls = _mutual_tls(config)
+    for key in ("listen/endpoints", "connect/endpoints"):
+        for e in _all_endpoints(config, key):
+            if not is_loopback(e) and not (tls and e.startswith("tls/")):
+                found.append(f"{key.split('/')[0]} {e}")
+    try:
+        multicast = json.loads(config.get_json("scouting/multicast/enabled"))
+    except Exception:
+        multicast = True
+    if multicast and not tls:
+        found.append("multicast scouting")
+    return found
+
+
+def guard(config: zenoh.Config, insecure: bool, log=None) -> None:
+    """Protected mode: refuse to expose a node without certificates unless ``insecure``, and
+    then say so in one line."""
+    exposed = exposure(config)
+    if not exposed:
+        return
+    if not insecure:
+        raise TransportError(
+            f"refusing to start: {', '.join(exposed)} would let anyone on the network command the robot "
+            "without authentication. Make certificates with `sher-teleop certs DIR` and pass "
+            "--config DIR/<node>.json5 with tls/ endpoints, or stay on loopback (127.0.0.1); --insecure "
+            "overrides this."
+        )
+    if log is not None:
+        log.warning("%s (%s)", INSECURE_WARNING, ", ".join(exposed))
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:

@@ -112,9 +112,8 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
     """A validated ``ServoCr`` and the echo it carries (None if absent)."""
     k = "servo_cr"
     d = _map(payload, k)
-    names = ("leader", "epoch", "seq", "t", "engaged", "scale", "dp", "dr", "cp", "cr")
+    names = ("leader", "epoch", "seq", "t", "t0", "engaged", "scale", "dp", "dr", "cp", "cr")
     values = {n: _field(d, k, n) for n in names}
-    values["t0"] = d.get("t0", values["t"])  # optional: third-party clients may omit it
     for n in ("dp", "dr", "cp", "cr"):
         if isinstance(values[n], list):
             values[n] = tuple(values[n])

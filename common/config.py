@@ -400,6 +400,25 @@ class RosConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Plausibility bounds on what senders claim, and the sizes of per-sender tables
+    (docs/security.md)."""
+
+    max_sample_rate_hz: float  # a leader's seq may advance at most this fast in its own time
+    clock_slack_ms: float  # its send times may run ahead of their arrival times by at most this
+    cp_jump_margin_m: float  # cp may move by the tip speed limit over the samples' interval plus this
+    max_senders: int  # entries in every per-sender table (least recently used out)
+    mode_requests_per_cycle: int  # mode requests taken per follower cycle (a flood waits its turn)
+    status_refresh_ms: float  # the status document is rebuilt at most this often
+    force_max_N: float  # a measured sclera force above this is not rendered (not physical for the tool)
+    force_rate_N_s: float  # nor one that changed faster than this since the previous sample ...
+    force_margin_N: float  # ... plus this
+
+    def __post_init__(self) -> None:
+        _positive(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of one sher-teleop process."""
 
@@ -410,6 +429,7 @@ class Config:
     study: StudyConfig
     hardware: HardwareConfig
     ros: RosConfig
+    security: SecurityConfig
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -28,17 +28,25 @@ class Keys:
     def root(self) -> str:
         return f"sher/{self.robot}"
 
+    def servo_cr_of(self, leader_id: str) -> str:
+        """The command stream of one leader: its id is the last key segment (the access
+        control lets each leader certificate put only under its own id)."""
+        return f"{self.root}/servo_cr/{check_id('leader id', leader_id)}"
+
     @property
-    def servo_cr(self) -> str:
-        return f"{self.root}/servo_cr"
+    def servo_cr_all(self) -> str:
+        return f"{self.root}/servo_cr/*"
 
     @property
     def measured(self) -> str:
         return f"{self.root}/measured"
 
+    def leader_measured_of(self, leader_id: str) -> str:
+        return f"{self.root}/leader/measured/{check_id('leader id', leader_id)}"
+
     @property
-    def leader_measured(self) -> str:
-        return f"{self.root}/leader/measured"
+    def leader_measured_all(self) -> str:
+        return f"{self.root}/leader/measured/*"
 
     @property
     def leader_scale(self) -> str:
@@ -56,13 +64,12 @@ class Keys:
     def status_follower(self) -> str:
         return f"{self.root}/status/follower"
 
-    @property
-    def status_leader(self) -> str:
-        return f"{self.root}/status/leader"
+    def status_leader_of(self, leader_id: str) -> str:
+        return f"{self.root}/status/leader/{check_id('leader id', leader_id)}"
 
     @property
     def status_all(self) -> str:
-        return f"{self.root}/status/*"
+        return f"{self.root}/status/**"
 
     @property
     def alive_follower(self) -> str:
@@ -78,3 +85,12 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.root}/**"
+
+    def leader_of(self, key: str, prefix: str) -> str | None:
+        """The leader id of ``key`` if it is exactly ``<prefix>/<valid id>`` (e.g. ``prefix`` =
+        ``self.root + "/servo_cr"``), else None: a wildcard, a ``$*`` chunk or a longer key is
+        never taken for a leader's stream."""
+        if not key.startswith(prefix) or key[len(prefix) : len(prefix) + 1] != "/":
+            return None
+        leader = key[len(prefix) + 1 :]
+        return leader if _ID.match(leader) else None

@@ -13,12 +13,15 @@ from dataclasses import dataclass
 
 from common.errors import InvalidInput
 
-SCHEMA_VERSION = 2  # 2: measured carries null for a reading refused this cycle (no NaN on the wire)
+SCHEMA_VERSION = 2  # 2: measured carries null for a reading refused this cycle (no NaN on the wire);
+# servo_cr, leader/measured and the leader's status keyed by the leader id, t0 required
 SCALE_MIN, SCALE_MAX = 0.01, 1.0
 MAX_INCREMENT_M = 0.01  # one sample never carries more than 10 mm of motion
 MAX_CUMULATIVE_M = 0.5  # far beyond the robot's workspace
 MAX_ROTATION_RAD = math.pi + 1e-6  # rotation vectors from a logarithm have norm <= pi
 MAX_INT = 2**63 - 1
+MAX_EPOCH = 2**53  # epochs count from a millisecond wall clock: one reaches 2^53 in 285,000 years
+MAX_TIME_NS = 2**62  # a monotonic clock in ns reaches 2^62 after 146 years of uptime
 MAX_ID_LENGTH = 64
 
 
@@ -75,7 +78,7 @@ def check_id(kind: str, name: str, value: object) -> str:
 
 @dataclass(frozen=True, slots=True)
 class ServoCr:
-    """``sher/<robot>/servo_cr``: one scaled pose increment from the leader (CRTK servo_cr).
+    """``sher/<robot>/servo_cr/<leader>``: one scaled pose increment from the leader (CRTK servo_cr).
 
     ``dp``/``dr`` are this sample's translation (m) and rotation vector (rad) in the
     follower's spatial frame {S}; ``cp``/``cr`` are the cumulative increment since the epoch
@@ -102,10 +105,10 @@ class ServoCr:
         if self.v != SCHEMA_VERSION:
             raise InvalidInput(k, f"schema version {self.v!r} is not the supported {SCHEMA_VERSION}.")
         check_id(k, "leader", self.leader)
-        check_int(k, "epoch", self.epoch)
+        check_int(k, "epoch", self.epoch, high=MAX_EPOCH)
         check_int(k, "seq", self.seq)
-        check_int(k, "t", self.t)
-        check_int(k, "t0", self.t0, high=self.t if isinstance(self.t, int) else MAX_INT)
+        check_int(k, "t", self.t, high=MAX_TIME_NS)
+        check_int(k, "t0", self.t0, high=self.t if isinstance(self.t, int) else MAX_TIME_NS)
         check_bool(k, "engaged", self.engaged)
         object.__setattr__(self, "scale", check_float(k, "scale", self.scale, SCALE_MIN, SCALE_MAX))
         object.__setattr__(self, "dp", check_vector(k, "dp", self.dp, 3, MAX_INCREMENT_M))

@@ -21,6 +21,7 @@ import numpy as np
 from common.config import Config
 from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
+from common.lru import LruDict
 from common.messages import ServoCr
 from common.modes import Mode
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
@@ -31,7 +32,6 @@ from follower.reading_health import ReadingHealth
 from follower.state_machine import Event, State, accepts_mode_change, transition
 from follower.teleoperation import TeleopTracker
 
-MAX_LEADERS_TRACKED = 16
 ZERO5 = np.zeros(5)
 ZERO5.setflags(write=False)
 
@@ -102,8 +102,12 @@ class FollowerCore:
         self._watchdog_s = control.watchdog_ms * 1e-3
         self._engage_window_s = control.teleoperation.engage_window_ms * 1e-3
         self._fbg_stale_s = control.fbg_stale_ms * 1e-3
-        self._last_epoch: dict[str, int] = {}  # per leader, newest epoch engaged: a new engage needs a newer one
-        self._last_seen: dict[str, tuple[int, int]] = {}  # leader -> (epoch, seq) of its newest sample
+        senders = config.security.max_senders
+        # per leader (bounded, the engaged one never dropped): (epoch, follower time of its last
+        # accepted sample) of the epoch it last engaged; and (epoch, seq) of its newest sample
+        self._engaged_epochs: LruDict[str, tuple[int, float]] = LruDict(senders, lambda: self.leader)
+        self._last_seen: LruDict[str, tuple[int, int]] = LruDict(senders, lambda: self.leader)
+        self._engaged_t0 = 0  # sender time at which the followed epoch began
         self._refused: str | None = None  # the leader last told it is refused
         self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
         self._pedal = False
@@ -310,6 +314,8 @@ class FollowerCore:
         self.state = transition(self.state, event)
         events.append(f"{event}: {note} ({before} -> {self.state})")
         if self.state != State.FOLLOWING:
+            if self.leader is not None:  # the epoch it followed ended with its last accepted sample
+                self._engaged_epochs[self.leader] = (self._tracker.epoch, self._tracker.last_rx)
             self.leader = None
 
     def _fault(self, reason: str, events: list[str]) -> None:
@@ -331,43 +337,129 @@ class FollowerCore:
                 self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
 
     def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
-        new = self._last_seen.get(s.leader) != (s.epoch, s.seq)
-        if new:
-            if len(self._last_seen) >= MAX_LEADERS_TRACKED:
-                self._last_seen.clear()
-            self._last_seen[s.leader] = (s.epoch, s.seq)
-        last_epoch = self._last_epoch.get(s.leader, -1)
+        """One leader's newest sample. Its id is the one its key carries (the link drops a
+        sample whose payload id differs; under TLS the access control lets only that
+        leader's certificate put there). Rules (docs/protocol.md, "Rules the follower applies";
+        docs/security.md): nothing a sender claims outlives the watchdog window unless it is
+        followed, and a stream that cannot be the engaged one puts the follower in hold."""
+        key = (s.epoch, s.seq)
+        if self._last_seen.get(s.leader) == key:
+            return  # the same sample as last cycle (a ring of one is read every cycle)
+        self._last_seen[s.leader] = key
         if self.state == State.FOLLOWING and s.leader != self.leader:
-            if new:
-                self.rejected["foreign_leader"] += 1
-                if self._refused != s.leader:
-                    self._refused = s.leader
-                    events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
-        elif s.epoch > last_epoch and s.engaged and self.state != State.FAULT:
-            if (s.t - s.t0) * 1e-9 <= self._engage_window_s:
-                self._tracker.engage(s, kin, t_rx)
-                if len(self._last_epoch) >= MAX_LEADERS_TRACKED and s.leader not in self._last_epoch:
-                    self._last_epoch.pop(next(iter(self._last_epoch)))
-                self._last_epoch[s.leader] = s.epoch
-                self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
-                self.leader = s.leader
-                self._refused = None
-            elif (s.leader, s.epoch) != self._ignored_epoch:
+            self.rejected["foreign_leader"] += 1
+            if self._refused != s.leader:
+                self._refused = s.leader
+                events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
+            return
+        if self.state == State.FOLLOWING:
+            self._engaged_sample(s, t_rx, kin, events)
+        elif s.engaged and self.state != State.FAULT:
+            self._try_engage(s, t_rx, kin, events)
+
+    def _engaged_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+        """A sample carrying the engaged leader's id: its stream, a new epoch of it, or another
+        stream under the same id (then hold, naming both)."""
+        tr = self._tracker
+        t_last, seq_last = tr.last_t_ns, tr.last_seq
+        if s.epoch == tr.epoch and s.t0 == self._engaged_t0:
+            if s.seq <= seq_last:
+                if s.t > t_last:  # older seq but a later send time: not this stream
+                    self._conflict(s, "an older seq with a later send time", events)
+                else:
+                    self.rejected["stale_seq"] += 1  # reordered or replayed: takes no effect anyway
+                return
+            reason = self._implausible(s, t_rx)
+            if reason is not None:
+                self._conflict(s, reason, events)
+                return
+            if not self._cp_plausible(s.cp, tr.cp, (s.t - t_last) * 1e-9):
+                self.rejected["cp_jump"] += 1
+                return
+            tr.update(s, t_rx)
+            if not s.engaged:
+                self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
+            return
+        if s.epoch > tr.epoch and s.engaged:
+            if s.t0 < t_last:  # a new epoch begins after the current one's last sample, in its clock
+                self._conflict(s, f"a new epoch that began {(t_last - s.t0) * 1e-6:.1f} ms before "
+                               "the followed stream's last sample", events)  # fmt: skip
+                return
+            self._try_engage(s, t_rx, kin, events)
+            return
+        if s.epoch == tr.epoch:
+            self._conflict(s, f"the followed epoch with another start time (t0 {s.t0}, not {self._engaged_t0})", events)
+        elif s.epoch < tr.epoch and s.t > t_last:
+            self._conflict(s, "an older epoch with a later send time", events)
+        elif s.epoch < tr.epoch:
+            self.rejected["old_epoch"] += 1
+        # a newer epoch that is not engaged: nothing to follow, nothing recorded
+
+    def _implausible(self, s: ServoCr, t_rx: float) -> str | None:
+        """Why ``s`` cannot be the next sample of the followed stream (None if it can): its
+        send time must not go back, nor run ahead of the arrival times by more than the
+        clock slack, and its seq cannot advance faster than ``max_sample_rate_hz``."""
+        tr = self._tracker
+        sec = self.config.security
+        dt_sender_s = (s.t - tr.last_t_ns) * 1e-9
+        if dt_sender_s < 0.0:
+            return f"its send time is {-dt_sender_s * 1e3:.3f} ms before the followed stream's last"
+        ahead_s = dt_sender_s - (t_rx - tr.last_rx)
+        if ahead_s > sec.clock_slack_ms * 1e-3:
+            return f"its send time runs {ahead_s * 1e3:.1f} ms ahead of its arrival"
+        if s.seq - tr.last_seq > 1 + dt_sender_s * sec.max_sample_rate_hz:
+            return f"seq advanced by {s.seq - tr.last_seq} in {dt_sender_s * 1e3:.3f} ms of its clock"
+        return None
+
+    def _cp_plausible(self, cp, cp_last, dt_s: float) -> bool:
+        """``cp`` moved from ``cp_last`` by at most the tip speed limit over ``dt_s`` plus the margin."""
+        bound = self.config.qp.tip_speed_max_m_s * max(dt_s, 0.0) + self.config.security.cp_jump_margin_m
+        dx, dy, dz = cp[0] - cp_last[0], cp[1] - cp_last[1], cp[2] - cp_last[2]
+        return dx * dx + dy * dy + dz * dz <= bound * bound
+
+    def _conflict(self, s: ServoCr, reason: str, events: list[str]) -> None:
+        """Two streams claim the engaged leader's id: hold, and say which two."""
+        tr = self._tracker
+        self.rejected["conflicting_stream"] += 1
+        self._apply(
+            Event.RELEASE,
+            events,
+            f"two streams claim leader {s.leader!r}: the followed one (epoch {tr.epoch}, seq {tr.last_seq}, "
+            f"t {tr.last_t_ns}) and another (epoch {s.epoch}, seq {s.seq}, t {s.t}): {reason}; holding, "
+            "re-engage to resume",
+        )
+
+    def _try_engage(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+        """Engage ``s``'s epoch if it is new: newer than the epoch this leader last engaged, or
+        any other one once that epoch has had no accepted sample for the watchdog window (so
+        no packet, whatever epoch it claims, keeps a leader out for longer than that)."""
+        held = self._engaged_epochs.get(s.leader)
+        if held is not None:
+            epoch, rx_last = held
+            if self.leader == s.leader:
+                rx_last = self._tracker.last_rx
+            if not (s.epoch > epoch or (s.epoch != epoch and t_rx - rx_last > self._watchdog_s)):
+                if s.epoch < epoch:
+                    self.rejected["old_epoch"] += 1
+                return
+        if (s.t - s.t0) * 1e-9 > self._engage_window_s:
+            if (s.leader, s.epoch) != self._ignored_epoch:
                 self._ignored_epoch = (s.leader, s.epoch)
                 self.rejected["stale_engage"] += 1
                 events.append(
                     f"ignored epoch {s.epoch} of leader {s.leader!r}: it began "
                     f"{(s.t - s.t0) * 1e-6:.0f} ms before its first sample seen here; re-engage"
                 )
-        elif s.epoch < last_epoch:
-            if new:
-                self.rejected["old_epoch"] += 1
-        elif self.state == State.FOLLOWING:
-            if self._tracker.update(s, t_rx):
-                if not s.engaged:
-                    self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
-            elif new and s.epoch == self._tracker.epoch:  # replayed or reordered: takes no effect
-                self.rejected["stale_seq"] += 1
+            return
+        if not self._cp_plausible(s.cp, (0.0, 0.0, 0.0), (s.t - s.t0) * 1e-9):
+            self.rejected["cp_jump"] += 1  # an epoch begins at zero motion
+            return
+        self._tracker.engage(s, kin, t_rx)
+        self._engaged_t0 = s.t0
+        self._engaged_epochs[s.leader] = (s.epoch, t_rx)
+        self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
+        self.leader = s.leader
+        self._refused = None
 
     def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[str]) -> None:
         """Cooperative modes: the pedal engages and releases; a stale wrench is a timeout."""

@@ -28,6 +28,7 @@ import pinocchio as pin
 from common.clock import PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.latency import LatencyWindow
+from common.lru import LruDict
 from common.messages import Echo, FollowerMeasured, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
@@ -130,6 +131,8 @@ class Backend(RobotBackend, FbgBackend, HandleSensorBackend, Protocol):
 
 
 class Link(Protocol):
+    engaged: str | None  # the node sets it every cycle: the engaged leader's ring is never dropped
+
     def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]: ...
 
     def mode_requests(self) -> list[Mode]: ...
@@ -207,8 +210,9 @@ class FollowerNode:
         self.started = time.monotonic()
         self._cycle_us: deque[float] = deque(maxlen=2000)
         self._seq = 0
-        self._echo_of: dict[str, tuple[int, int, int]] = {}  # leader -> (seq, t_leader, t_rx) newest
-        self._scale_of: dict[str, float] = {}
+        senders = core.config.security.max_senders  # per-sender tables: bounded, the engaged leader kept
+        self._echo_of: LruDict[str, tuple[int, int, int]] = LruDict(senders, lambda: core.leader)  # (seq, t, t_rx)
+        self._scale_of: LruDict[str, float] = LruDict(senders, lambda: core.leader)
         self._loss_leader: str | None = None
         self._powered = True
         self.last_reset_request: dict | None = None
@@ -281,6 +285,7 @@ class FollowerNode:
                 backend.command_joint_velocity(out.q_dot)
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
+        link.engaged = core.leader  # the link never drops the engaged leader's ring
         self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)
@@ -404,8 +409,6 @@ class FollowerNode:
             newest = self._echo_of.get(s.leader)
             if newest is not None and newest[0] == s.seq:
                 continue
-            if newest is None and len(self._echo_of) >= 16:
-                self._echo_of.pop(next(iter(self._echo_of)))
             self._echo_of[s.leader] = (s.seq, s.t, t_rx)
             self._scale_of[s.leader] = s.scale
             if s.leader != (self.core.leader or s.leader):
@@ -444,8 +447,8 @@ class FollowerNode:
         self._seq += 1
         echo = None
         holder = self.core.leader or next(iter(self._echo_of), None)
-        if holder in self._echo_of:
-            seq, t_leader, t_rx = self._echo_of[holder]
+        if holder is not None and holder in self._echo_of:
+            seq, t_leader, t_rx = self._echo_of.peek(holder)
             echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=time.monotonic_ns())
         rejects = dict(self.core.rejected)
         if self.rejections is not None:
@@ -483,7 +486,7 @@ class FollowerNode:
             "mode": str(core.mode),
             "state": "fault" if self._guard_fault is not None else str(core.state),
             "leader": core.leader,
-            "scale": self._scale_of.get(core.leader or self._loss_leader),  # engaged (else last heard) leader
+            "scale": self._scale_of.peek(core.leader or self._loss_leader),  # engaged (else last heard) leader
             "fault": core.fault_reason or self._guard_fault,
             "uptime_s": time.monotonic() - self.started,
             "rejected": dict(core.rejected),

@@ -92,6 +92,16 @@ class TeleopTracker:
         return True
 
     @property
+    def last_t_ns(self) -> int:
+        """Sender time (ns) of the newest accepted sample."""
+        return self._t_last_ns
+
+    @property
+    def cp(self) -> tuple[float, float, float]:
+        """The newest accepted cumulative translation (m, {S})."""
+        return self._cp_tuple
+
+    @property
     def last_rx(self) -> float:
         """Follower time (s) at which the newest accepted sample was received."""
         return self._rx_last

@@ -11,17 +11,23 @@ Every engage and clutch release starts a new epoch (the follower re-anchors); a 
 re-anchors the device without a new epoch (``cp_base``/``R_base`` take the value reached),
 so the commanded motion is continuous: nothing jumps. The returned sclera force is rendered
 on the device, clamped to the Omni's continuous force, faded out when the follower's
-samples are stale and zero unless engaged.
+samples are stale and zero unless engaged. Only a plausible force is rendered: follower
+samples are taken in seq order (a lower seq only once the held one is older than the fade),
+and a sclera force above ``security.force_max_N``, or one that changed faster than
+``security.force_rate_N_s`` (plus a margin) since the previous rendered one, is not rendered:
+a spoofed ``measured`` cannot push the surgeon's hand (docs/security.md).
 """
 
 from __future__ import annotations
 
+import math
+from collections import Counter
 from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
-from common.config import LeaderConfig
+from common.config import LeaderConfig, SecurityConfig, load_config
 from common.latency import LatencyWindow
 from common.messages import SCALE_MAX, SCALE_MIN, Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
 from common.vec import norm, rpy_matrix
@@ -39,10 +45,16 @@ class LeaderOutput(NamedTuple):
 
 
 class LeaderCore:
-    def __init__(self, cfg: LeaderConfig, leader_id: str, epoch_base: int) -> None:
+    def __init__(
+        self, cfg: LeaderConfig, leader_id: str, epoch_base: int, security: SecurityConfig | None = None
+    ) -> None:
         """``epoch_base``: first epoch number minus one; take it from the wall clock (ms) so a
-        restarted leader's epochs are always newer than the ones the follower has seen."""
+        restarted leader's epochs are always newer than the ones the follower has seen.
+        ``security``: the force plausibility bounds (default: those of the defaults file)."""
         self.cfg = cfg
+        self.security = security if security is not None else load_config().security
+        self.rejected: Counter[str] = Counter()
+        self._force: tuple[tuple[float, float], tuple[float, float, float], str | None, int] | None = None
         self.leader_id = leader_id
         self.scale = cfg.scale
         self.R_reg = rpy_matrix(cfg.registration_rpy_deg)
@@ -69,10 +81,34 @@ class LeaderCore:
 
     def take_follower(self, measured: FollowerMeasured, t_rx_ns: int) -> None:
         """The newest follower sample, received at ``t_rx_ns`` (leader clock)."""
-        if self.follower is None or measured.seq != self.follower.seq:
-            if measured.echo is not None and measured.echo.seq <= self.seq:
-                self.latency.add_echo(measured.echo, t_rx_ns)
+        held = self.follower
+        if held is not None and measured.seq == held.seq:
+            return
+        expiry_ns = (self.cfg.haptic_stale_ms + self.cfg.haptic_fade_ms) * 1e6
+        if held is not None and measured.seq < held.seq and t_rx_ns - self.follower_rx_ns < expiry_ns:
+            self.rejected["measured_order"] += 1  # reordered, or behind a spoofed seq until it fades
+            return
+        if measured.echo is not None and measured.echo.seq <= self.seq:
+            self.latency.add_echo(measured.echo, t_rx_ns)
         self.follower, self.follower_rx_ns = measured, t_rx_ns
+        if measured.fs is None or measured.rot is None:  # no valid sclera force this cycle: render nothing
+            self._force = None
+        elif self._force_plausible(measured, t_rx_ns, expiry_ns):
+            self._force = (measured.fs, measured.rot, measured.leader, t_rx_ns)
+        else:
+            self.rejected["measured_force"] += 1
+
+    def _force_plausible(self, m: FollowerMeasured, t_rx_ns: int, expiry_ns: float) -> bool:
+        sec = self.security
+        fx, fy = m.fs
+        size = math.hypot(fx, fy)
+        if not size <= sec.force_max_N:  # NaN (a rejected reading) fails too
+            return False
+        held = self._force
+        if held is None or t_rx_ns - held[3] >= expiry_ns:
+            return True  # nothing recent to compare with: the fade-in is the bound
+        (hx, hy), dt_s = held[0], max(t_rx_ns - held[3], 0) * 1e-9
+        return math.hypot(fx - hx, fy - hy) <= sec.force_rate_N_s * dt_s + sec.force_margin_N
 
     # ----------------------------------------------------------------- the cycle
     def step(self, t_ns: int, device: DeviceSample) -> LeaderOutput:
@@ -184,18 +220,17 @@ class LeaderCore:
     def _haptic_force(self, t_ns: int) -> np.ndarray:
         """Reaction of the sclera on the tool, in the device frame, clamped and faded."""
         cfg = self.cfg
-        m = self.follower
-        if not self.transmitting or m is None or cfg.haptic_gain == 0.0 or m.leader != self.leader_id:
+        force = self._force
+        if not self.transmitting or force is None or cfg.haptic_gain == 0.0 or force[2] != self.leader_id:
             return np.zeros(3)
-        if m.fs is None or m.rot is None:  # no valid sclera force this cycle: render nothing
-            return np.zeros(3)
-        age_ms = (t_ns - self.follower_rx_ns) * 1e-6
+        fs, rot, _, rx_ns = force
+        age_ms = (t_ns - rx_ns) * 1e-6
         fade = 1.0 - (age_ms - cfg.haptic_stale_ms) / cfg.haptic_fade_ms
         fade = min(max(fade, 0.0), 1.0)
         if fade == 0.0:
             return np.zeros(3)
-        R_tip = pin.exp3(np.array(m.rot))
-        reaction_spatial = -(R_tip @ np.array([m.fs[0], m.fs[1], 0.0]))
+        R_tip = pin.exp3(np.array(rot))
+        reaction_spatial = -(R_tip @ np.array([fs[0], fs[1], 0.0]))
         force = cfg.haptic_gain * (self.R_reg.T @ reaction_spatial)
         size = norm(force)
         if size > cfg.haptic_max_N:

@@ -146,6 +146,7 @@ class LeaderNode:
             "haptic_N": list(core._haptic.tolist()),
             "device_pose": None if d is None else {"p_m": d.p_device.tolist(), "rot": pin.log3(d.R_device).tolist()},
             "rejected": self.link.rejections.as_dict() if self.link is not None else {},
+            "measured_rejected": dict(core.rejected),  # follower samples not taken (order) or not rendered (force)
             "loop": {"rate_hz": self.rate_hz, "cycles": self.cycles, "deadline_misses": self.misses},
             "uptime_s": time.monotonic() - self.started,
         }

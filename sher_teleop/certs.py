@@ -1,17 +1,27 @@
-"""``sher-teleop certs DIR``: a CA, certificates for follower, leader and monitor, and Zenoh
-configurations with mutual TLS and access control.
+"""``sher-teleop certs DIR``: a CA, certificates for the follower, each leader and the
+monitor, and Zenoh configurations with mutual TLS and deny-by-default access control.
 
-Written with the ``cryptography`` package: EC P-256 keys, a self-signed CA, and per role a
-certificate whose common name is the role (the access control matches on it) and whose
+Written with the ``cryptography`` package: EC P-256 keys, a self-signed CA, and per node a
+certificate whose common name the access control matches on (``follower``, ``monitor``,
+``leader-<NAME>`` for each ``--leader NAME``, default one leader named ``leader``) and whose
 subject alternative names are localhost, 127.0.0.1 and every ``--host``. Each
-``DIR/<role>.json5`` allows TLS links only, requires the peer's certificate (mutual TLS) and
-carries the same access control on every node, so a message is filtered at the first node
-it reaches:
+``DIR/<name>.json5`` allows TLS links only, requires the peer's certificate (mutual TLS) and
+carries the same access control, so a message is filtered at the first node it reaches.
 
-- ``servo_cr``, ``leader/scale``, ``follower/mode`` and ``follower/reset`` may be put only by the leader;
-- the monitor may only subscribe and query (no put, delete, queryable or token);
-- a peer without a certificate from this CA cannot complete the TLS handshake.
+The access control starts from deny. What a certificate may *send* is listed per role on
+exact keys of one robot (``--robot-id``); a key expression that is broader than an allowed key
+(``**``, ``sher/<robot>/*``, ``$*`` chunks) is not inside it, so it stays denied:
 
+- follower: put ``measured``; subscribe ``servo_cr/*``, ``follower/mode`` and ``follower/reset``; answer
+  ``status/follower``; hold the ``alive/follower`` token;
+- leader NAME: put ``servo_cr/NAME`` (its own command stream: the follower takes the id from
+  this key), ``leader/measured/NAME``, and the operator's ``leader/scale`` and ``follower/mode``;
+  subscribe ``measured``, ``leader/scale``, ``leader/measured/*``; answer
+  ``status/leader/NAME``; hold ``alive/leader/NAME``; query ``status/**``; watch ``alive/follower``;
+- monitor: subscribe and query under ``sher/<robot>/**``, watch liveliness; nothing else.
+
+What a certificate may *receive* is everything under ``sher/<robot>/**`` (the monitor reads it
+all). A peer without a certificate from this CA cannot complete the TLS handshake.
 Keep ``ca.key`` offline: whoever holds it can make certificates the nodes accept.
 """
 
@@ -29,9 +39,20 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from common.errors import SherTeleopError
+from common.keys import Keys, check_id
 
-ROLES = ("follower", "leader", "monitor")
-COMMAND_KEYS = ["sher/*/servo_cr", "sher/*/leader/scale", "sher/*/follower/mode", "sher/*/follower/reset"]
+RESERVED_NAMES = ("follower", "monitor", "ca")
+DEFAULT_LEADER = "leader"
+MAX_MESSAGE_BYTES = 66560  # the protocol's largest payload (64 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
+ALL_MESSAGES = [
+    "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+]  # fmt: skip
+
+
+def leader_common_name(name: str) -> str:
+    """The certificate common name of leader ``name`` (the access control matches it)."""
+    return f"leader-{name}"
 
 
 def _name(common_name: str) -> x509.Name:
@@ -62,39 +83,55 @@ def _alt_names(hosts: list[str]) -> list[x509.GeneralName]:
     return list(dict.fromkeys(names))
 
 
-def access_control() -> dict:
-    """The same rules on every node: commands from the leader only, a read-only monitor."""
-    return {
-        "enabled": True,
-        "default_permission": "allow",
-        "rules": [
-            {
-                "id": "commands",
-                "permission": "deny",
-                "flows": ["ingress"],
-                "messages": ["put", "delete"],
-                "key_exprs": COMMAND_KEYS,
-            },
-            {
-                "id": "read-only",
-                "permission": "deny",
-                "flows": ["ingress"],
-                "messages": ["put", "delete", "declare_queryable", "liveliness_token"],
-                "key_exprs": ["sher/**"],
-            },
-        ],
-        "subjects": [
-            {"id": "not-leader", "cert_common_names": ["follower", "monitor"]},
-            {"id": "monitor", "cert_common_names": ["monitor"]},
-        ],
-        "policies": [
-            {"rules": ["commands"], "subjects": ["not-leader"]},
-            {"rules": ["read-only"], "subjects": ["monitor"]},
-        ],
-    }
+def _allow(rule_id: str, messages: list[str], keys: list[str], flow: str = "ingress") -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
 
 
-def zenoh_config(directory: Path, role: str) -> dict:
+def access_control(leaders: list[str], robot: str = "sher21") -> dict:
+    """Deny by default; per role, what it may send on exact keys (see the module docstring)."""
+    k = Keys(robot)
+    rules = [
+        _allow("receive", ALL_MESSAGES, [k.everything], flow="egress"),
+        _allow("follower-put", ["put"], [k.measured]),
+        _allow("follower-subscribe", ["declare_subscriber"], [k.servo_cr_all, k.follower_mode, k.follower_reset]),
+        _allow("follower-status", ["declare_queryable", "reply"], [k.status_follower]),
+        _allow("follower-token", ["liveliness_token"], [k.alive_follower]),
+        _allow("leader-commands", ["put"], [k.leader_scale, k.follower_mode, k.follower_reset]),
+        _allow("leader-subscribe", ["declare_subscriber"], [k.measured, k.leader_scale, k.leader_measured_all]),
+        _allow("leader-watch", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_follower]),
+        _allow("query-status", ["query"], [k.status_all]),
+        _allow("monitor-read", ["declare_subscriber"], [k.everything]),
+        _allow("monitor-watch", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_all]),
+    ]
+    subjects = [
+        {"id": "follower", "cert_common_names": ["follower"]},
+        {"id": "monitor", "cert_common_names": ["monitor"]},
+        {"id": "every-node", "cert_common_names": ["follower", "monitor", *map(leader_common_name, leaders)]},
+    ]
+    policies = [
+        {"id": "receive", "rules": ["receive"], "subjects": ["every-node"]},
+        {"id": "follower", "rules": ["follower-put", "follower-subscribe", "follower-status", "follower-token"],
+         "subjects": ["follower"]},
+        {"id": "monitor", "rules": ["monitor-read", "monitor-watch", "query-status"], "subjects": ["monitor"]},
+    ]  # fmt: skip
+    for name in leaders:
+        own = f"leader-{name}"
+        rules += [
+            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name)]),
+            _allow(f"{own}-status", ["declare_queryable", "reply"], [k.status_leader_of(name)]),
+            _allow(f"{own}-token", ["liveliness_token"], [k.alive_leader(name)]),
+        ]
+        subjects.append({"id": own, "cert_common_names": [leader_common_name(name)]})
+        policies.append(
+            {"id": own, "subjects": [own], "rules": [
+                f"{own}-put", f"{own}-status", f"{own}-token", "leader-commands", "leader-subscribe",
+                "leader-watch", "query-status",
+            ]}
+        )  # fmt: skip
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "sher21") -> dict:
     d = directory.resolve()
     return {
         "mode": "peer",
@@ -103,25 +140,40 @@ def zenoh_config(directory: Path, role: str) -> dict:
         "transport": {
             "link": {
                 "protocols": ["tls"],  # no plain TCP or UDP link can be opened
+                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
                 "tls": {
                     "root_ca_certificate": str(d / "ca.pem"),
-                    "listen_private_key": str(d / f"{role}.key"),
-                    "listen_certificate": str(d / f"{role}.pem"),
+                    "listen_private_key": str(d / f"{name}.key"),
+                    "listen_certificate": str(d / f"{name}.pem"),
                     "enable_mtls": True,
-                    "connect_private_key": str(d / f"{role}.key"),
-                    "connect_certificate": str(d / f"{role}.pem"),
+                    "connect_private_key": str(d / f"{name}.key"),
+                    "connect_certificate": str(d / f"{name}.pem"),
                     "verify_name_on_connect": True,
                 },
             }
         },
-        "access_control": access_control(),
+        "access_control": access_control(leaders, robot),
     }
 
 
-def make_certs(directory: Path, hosts: list[str], days: int = 825) -> list[Path]:
-    """Write the CA, the three role certificates and keys, and the three configurations."""
+def _check_leaders(leaders: list[str]) -> list[str]:
+    names = list(dict.fromkeys(leaders or [DEFAULT_LEADER]))
+    for name in names:
+        check_id("leader name", name)
+        if name in RESERVED_NAMES:
+            raise SherTeleopError(f"--leader {name!r} is reserved (its files would clash); choose another name.")
+    return names
+
+
+def make_certs(
+    directory: Path, hosts: list[str], days: int = 825, leaders: list[str] | None = None, robot: str = "sher21"
+) -> list[Path]:
+    """Write the CA, a certificate, key and configuration for the follower, the monitor and each
+    leader (``DIR/<leader name>.*``; the common name is ``leader-<name>``)."""
     if days < 1:
         raise SherTeleopError("--days must be at least 1.")
+    leaders = _check_leaders(leaders or [])
+    Keys(robot)
     directory.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
@@ -155,11 +207,13 @@ def make_certs(directory: Path, hosts: list[str], days: int = 825) -> list[Path]
     written[0].write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     _write_key(written[1], ca_key)
     alt = x509.SubjectAlternativeName(_alt_names(hosts))
-    for role in ROLES:
+    names = [("follower", "follower"), ("monitor", "monitor")]
+    names += [(name, leader_common_name(name)) for name in leaders]
+    for role, common_name in names:
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (
             x509.CertificateBuilder()
-            .subject_name(_name(role))
+            .subject_name(_name(common_name))
             .issuer_name(ca_cert.subject)
             .public_key(key.public_key())
             .serial_number(x509.random_serial_number())
@@ -177,8 +231,9 @@ def make_certs(directory: Path, hosts: list[str], days: int = 825) -> list[Path]
         _write_key(directory / f"{role}.key", key)
         config = directory / f"{role}.json5"
         config.write_text(
-            f"// Zenoh configuration of the {role}, written by `sher-teleop certs`: mutual TLS and access control.\n"
-            + json.dumps(zenoh_config(directory, role), indent=2)
+            f"// Zenoh configuration of {common_name}, written by `sher-teleop certs`: mutual TLS and "
+            "deny-by-default access control.\n"
+            + json.dumps(zenoh_config(directory, role, leaders, robot), indent=2)
             + "\n"
         )
         written += [directory / f"{role}.pem", directory / f"{role}.key", config]

@@ -69,6 +69,15 @@ def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
+def _insecure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow non-loopback endpoints and multicast scouting without TLS certificates: anyone on the "
+        "network can then command the robot (use `sher-teleop certs` instead)",
+    )
+
+
 def _realtime(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument(
@@ -158,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _realtime(p)
     _network(p)
+    _insecure(p)
     _common(p)
 
     p = _sub(
@@ -206,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     _realtime(p)
     _network(p)
+    _insecure(p)
     _common(p)
 
     p = _sub(sub, "scale", "set the leader's motion scale live", "Set the leader's motion scale; waits for it.")
@@ -324,11 +335,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = _sub(
         sub,
         "certs",
-        "make a CA, certificates and mutual-TLS Zenoh configurations for follower, leader and monitor",
-        "Write DIR/ca.pem, DIR/<role>.pem and .key, and DIR/<role>.json5 (mutual TLS, access control: only the "
-        "leader may put servo_cr, leader/scale and follower/mode; the monitor may only subscribe and query).",
+        "make a CA, certificates and mutual-TLS Zenoh configurations for follower, leaders and monitor",
+        "Write DIR/ca.pem, and DIR/<name>.pem, .key and .json5 for follower, monitor and each leader (mutual "
+        "TLS; access control that starts from deny: the follower alone publishes measured, each leader only "
+        "its own servo_cr/<name> stream, the monitor only subscribes and queries; docs/security.md).",
     )
     p.add_argument("directory", type=Path, metavar="DIR", help="where to write them")
+    p.add_argument("--leader", action="append", default=[], metavar="NAME",
+                   help="a leader (repeatable; default one named 'leader'): run it with --leader-id NAME")  # fmt: skip
+    p.add_argument("--robot-id", default="sher21", metavar="ID", help="robot id the rules name (default: %(default)s)")
     p.add_argument("--host", action="append", default=[], metavar="NAME", help="robot PC name or address (repeatable)")
     p.add_argument("--days", type=int, default=825, help="validity (default: %(default)s days)")
     _common(p)
@@ -604,7 +619,7 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
 def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
     from sher_teleop.certs import make_certs
 
-    for path in make_certs(args.directory, args.host, args.days):
+    for path in make_certs(args.directory, args.host, args.days, leaders=args.leader, robot=args.robot_id):
         print(path)
     return 0
 

@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 from bridge.follower_link import ZenohFollowerLink
 from bridge.leader_link import ZenohLeaderLink
-from bridge.session import build_config, open_session
+from bridge.session import build_config, guard, open_session
 from common.config import Config
 from common.errors import SherTeleopError
 from common.keys import Keys, check_id
@@ -79,7 +79,9 @@ def stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(sig, old)
 
 
-def session_for(args, mode: str | None = None):
+def session_for(args, mode: str | None = None, protected: bool = False):
+    """The node's Zenoh session; ``protected`` (follower, leader): refuse endpoints reachable
+    from the network without certificates unless ``--insecure`` (bridge.session.guard)."""
     if mode is None and getattr(args, "client", False):
         if not args.connect:
             raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
@@ -87,6 +89,8 @@ def session_for(args, mode: str | None = None):
     config = build_config(
         args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
     )
+    if protected:
+        guard(config, getattr(args, "insecure", False), log)
     return open_session(config)
 
 
@@ -147,8 +151,11 @@ def run_follower(args, config: Config) -> int:
     session = None
     link = None
     try:
-        session = session_for(args)
-        link = ZenohFollowerLink(session, keys, node.status)
+        session = session_for(args, protected=True)
+        sec = config.security
+        link = ZenohFollowerLink(
+            session, keys, node.status, sec.max_senders, sec.mode_requests_per_cycle, sec.status_refresh_ms * 1e-3
+        )
         node.attach(link)
         log.info(
             "follower %s up: backend %s, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",
@@ -214,19 +221,19 @@ def run_leader(args, config: Config) -> int:
     setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     leader_id = check_id("leader id", args.leader_id or default_leader_id())
-    core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000))
+    core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000), security=config.security)
     holder: dict = {}
     crtk = args.device == "crtk"
     device = None if crtk else make_device(args.device, config, holder)  # crtk: on the session, below
     session = None
     link = None
     try:
-        session = session_for(args)
+        session = session_for(args, protected=True)
         if crtk:
             device = make_crtk_device(args, config, session, leader_id)
         node = LeaderNode(core, device, config.leader.rate_hz, keys.robot)
         holder["node"] = node
-        link = ZenohLeaderLink(session, keys, leader_id, node.status)
+        link = ZenohLeaderLink(session, keys, leader_id, node.status, config.security.status_refresh_ms * 1e-3)
         node.attach(link)
         log.info(
             "leader %s up for robot %s: device %s, scale %g, zenoh id %s; Ctrl-C to stop",

@@ -42,7 +42,7 @@ def run_scale(args) -> int:
             confirmed.set()
 
     with session_for(args) as session:
-        sub = session.declare_subscriber(keys.leader_measured, on_measured)
+        sub = session.declare_subscriber(keys.leader_measured_all, on_measured)
         deadline = time.monotonic() + args.timeout
         while not confirmed.is_set() and time.monotonic() < deadline:
             session.put(keys.leader_scale, encode_scale(args.value))  # repeated: a late joiner still gets it

@@ -64,11 +64,8 @@ class InProcessRig:
         self._newest: dict[str, tuple[ServoCr, float]] = {}  # ring of one per leader
 
     def receive(self, servo: ServoCr) -> None:
-        """A leader sample arrives now: it replaces the one held for its leader (ring of one) unless
-        it is older (epoch, seq) than that one, as in the Zenoh link."""
-        held = self._newest.get(servo.leader)
-        if held is not None and (servo.epoch, servo.seq) < (held[0].epoch, held[0].seq):
-            return
+        """A leader sample arrives now: it replaces the one held for its leader (a ring of one, as
+        in the Zenoh link; the core refuses an older one)."""
         self._newest[servo.leader] = (servo, self.world.t)
 
     def held(self) -> tuple[ServoCr, ...]:
@@ -145,7 +142,7 @@ class TeleopRig:
         from sim.omni import OmniOperator, SimOmni
 
         self.follower = InProcessRig(config, mode, trace=trace)
-        self.leader = LeaderCore(config.leader, leader_id, epoch_base=0)
+        self.leader = LeaderCore(config.leader, leader_id, epoch_base=0, security=config.security)
         if device is None:
             self.operator = OmniOperator(
                 config, vision=lambda: self.leader.follower, scale=lambda: self.leader.scale, **(operator or {})

@@ -97,7 +97,7 @@ class Watcher:
         self.leader: list[tuple[float, dict]] = []
         self._subs = [
             session.declare_subscriber(f"sher/{robot}/measured", lambda s: self._add(self.measured, s)),
-            session.declare_subscriber(f"sher/{robot}/leader/measured", lambda s: self._add(self.leader, s)),
+            session.declare_subscriber(f"sher/{robot}/leader/measured/*", lambda s: self._add(self.leader, s)),
         ]
 
     def _add(self, into, sample) -> None:
@@ -118,7 +118,7 @@ class Watcher:
 
 def status(session: zenoh.Session, robot: str = "sher21", timeout_s: float = 2.0) -> dict:
     out = {"follower": None, "leaders": []}
-    for reply in session.get(f"sher/{robot}/status/*", timeout=timeout_s):
+    for reply in session.get(f"sher/{robot}/status/**", timeout=timeout_s):
         if reply.ok is None:
             continue
         doc = json.loads(reply.ok.payload.to_string())

@@ -28,7 +28,7 @@ GARBAGE = [
                    "dp": [math.nan, 0, 0], "dr": [0, 0, 0], "cp": [math.inf, 0, 0], "cr": [0, 0, 0]}),
     msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [1e300, 0, 0], "cr": [0, 0, 0]}),  # huge
-    bytes(range(256)) * 300,  # too large
+    bytes(range(256)) * 250,  # too large for the decoder (64,000 B: Zenoh still carries it)
 ]  # fmt: skip
 
 
@@ -52,21 +52,21 @@ def nodes(tmp_path):
 def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     procs, follower, leader, session = nodes
     watch = Watcher(session)
+    seen: list[bytes] = []  # the engaged leader's samples, one to replay
+    session.declare_subscriber("sher/sher21/servo_cr/L1", lambda smp: seen.append(smp.payload.to_bytes()))
     wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 30, "following")
-    for key in ("sher/sher21/servo_cr", "sher/sher21/follower/mode", "sher/sher21/leader/scale"):
+    wait_until(lambda: seen and msgpack.unpackb(seen[-1])["engaged"], 5, "an engaged sample of the leader")
+    old = msgpack.unpackb(seen[-1])
+    for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode", "sher/sher21/leader/scale"):
         for _ in range(3):
             for payload in GARBAGE:
                 session.put(key, payload)
     for payload in GARBAGE[:4]:
         list(session.get("sher/sher21/status/*", payload=payload, timeout=1.0))
-    # valid samples in the engaged leader's name: a replay (old seq of its current epoch) and an
-    # epoch going backwards (without TLS anyone may speak for any leader id: see Secure deployment)
-    epoch = wait_until(lambda: watch.last("leader"), 5, "leader/measured")["epoch"]
-    for seq, e in ((1, epoch), (2, epoch - 1)):
-        session.put("sher/sher21/servo_cr", msgpack.packb({
-            "v": 2, "leader": "L1", "epoch": e, "seq": seq, "t": time.monotonic_ns(), "engaged": True,
-            "scale": 0.2, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [0.01, 0, 0], "cr": [0, 0, 0],
-        }))  # fmt: skip
+    # valid samples in the engaged leader's name (without TLS anyone may speak for any leader id:
+    # docs/security.md): a replay of an old sample, and the same sample with an older epoch
+    for epoch in (old["epoch"], old["epoch"] - 1):
+        session.put("sher/sher21/servo_cr/L1", msgpack.packb({**old, "epoch": epoch, "cp": [0.01, 0, 0]}))
 
     def counted():
         s = status(session)
@@ -79,10 +79,10 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     assert follower.poll() is None and leader.poll() is None  # nothing crashed
     assert f["state"] == "following" and f["leader"] == "L1"
 
-    def wire(kind):
-        return status(session)["follower"]["wire_rejected"]["counts"].get(kind, 0)
+    def core(kind):
+        return status(session)["follower"]["rejected"].get(kind, 0)
 
-    wait_until(lambda: wire("old_epoch") >= 1 and wire("stale_seq") >= 1, 15, "the replay and the old epoch counted")
+    wait_until(lambda: core("old_epoch") >= 1 and core("stale_seq") >= 1, 15, "the replay and the old epoch counted")
     assert leader_status["rejected"]["counts"].get("leader/scale", 0) >= len(GARBAGE)
     assert all(isinstance(r, str) and r for r in f["wire_rejected"]["last_reason"].values())
     # the robot kept following its leader only: no jump, no motion along y
@@ -95,5 +95,5 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     # logged once per kind, however many arrived
     log = procs.log(follower)
     kinds = status(session)["follower"]["wire_rejected"]["counts"]
-    assert set(kinds) >= {"servo_cr", "follower/mode", "old_epoch", "stale_seq"}
+    assert set(kinds) >= {"servo_cr", "follower/mode"}
     assert log.count("further rejections of this kind are only counted") == len(kinds)

@@ -53,10 +53,17 @@ def test_send_time_stamping_replaces_t_and_the_echo_send_time():
     assert decode_measured(encode_measured(MEASURED, t_send=7_000)).echo.t_tx == 7_000
 
 
-def test_third_party_servo_without_t0_or_echo_is_taken():
-    raw = {k: v for k, v in msgpack.unpackb(encode_servo(SERVO)).items() if k not in ("t0", "echo")}
+def test_servo_without_t0_is_refused():
+    """t0 tells the follower which stream an epoch is (schema 2): a sample without it is refused."""
+    raw = {k: v for k, v in msgpack.unpackb(encode_servo(SERVO)).items() if k != "t0"}
+    with pytest.raises(InvalidInput, match="'t0' is missing"):
+        decode_servo(msgpack.packb(raw))
+
+
+def test_third_party_servo_without_echo_is_taken():
+    raw = {k: v for k, v in msgpack.unpackb(encode_servo(SERVO)).items() if k != "echo"}
     servo, echo = decode_servo(msgpack.packb(raw))
-    assert servo.t0 == servo.t and echo is None
+    assert servo.t0 == SERVO.t0 and echo is None
 
 
 @pytest.mark.parametrize(

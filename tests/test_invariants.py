@@ -30,6 +30,7 @@ class Adversary:
         self.t0 = 0
         self.cp = np.zeros(3)
         self.R = np.eye(3)
+        self.way = np.array([1.0, 0.0, 0.0])
 
     def sample(self, t_ns: int) -> ServoCr:
         rng = self.rng
@@ -40,11 +41,16 @@ class Adversary:
                 self.t0 = t_ns
                 self.cp = np.zeros(3)
                 self.R = np.eye(3)
+                way = rng.normal(size=3)
+                self.way = way / np.linalg.norm(way)
         kind = rng.random()
-        if kind < 0.01:  # a jump of the target anywhere in the valid range
+        if kind < 0.002:  # a jump of the target anywhere in the valid range (the follower refuses it)
             step = rng.normal(size=3)
             self.cp = step / np.linalg.norm(step) * rng.uniform(0, MAX_CUMULATIVE_M)
             self.R = pin.exp3(rng.normal(size=3) * 0.8)
+        elif kind < 0.05:  # a step as large as the follower takes (1 mm) along the epoch's way out
+            self.cp = np.clip(self.cp + self.way * rng.uniform(0, 9e-4), -0.28, 0.28)
+            self.R = pin.exp3(rng.normal(size=3) * 0.05) @ self.R
         elif kind < 0.5:  # fast but plausible motion
             self.cp = np.clip(self.cp + rng.normal(size=3) * 2e-4, -0.28, 0.28)
             self.R = pin.exp3(rng.normal(size=3) * 5e-3) @ self.R

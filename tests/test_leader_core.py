@@ -87,7 +87,7 @@ def test_haptic_force_is_the_sclera_reaction_clamped_and_faded():
     c.take_follower(follower(fs=(0.05, 0.0)), 0)
     out = c.step(MS, sample(0.001))
     assert np.allclose(out.haptic_device, [-0.5, 0.0, 0.0])  # opposes the push on the sclera
-    c.take_follower(follower(seq=2, fs=(1.0, 0.0)), MS)
+    c.take_follower(follower(seq=2, fs=(0.09, 0.0)), MS)
     out = c.step(2 * MS, sample(0.002))
     assert np.linalg.norm(out.haptic_device) == pytest.approx(0.88)  # Omni continuous force
     cfg = c.cfg
@@ -96,7 +96,7 @@ def test_haptic_force_is_the_sclera_reaction_clamped_and_faded():
     assert np.linalg.norm(out.haptic_device) == pytest.approx(0.44, rel=0.05)  # half faded
     gone = int((cfg.haptic_stale_ms + cfg.haptic_fade_ms) * MS) + 2 * MS
     assert not c.step(gone, sample(gone * 1e-9)).haptic_device.any()
-    c.take_follower(follower(seq=3, fs=(1.0, 0.0)), gone)
+    c.take_follower(follower(seq=3, fs=(0.1, 0.0)), gone)
     assert not c.step(gone + MS, sample(0.1, clutch=True)).haptic_device.any()  # clutched: nothing
 
 
@@ -107,6 +107,32 @@ def test_no_haptics_from_a_follower_sample_whose_fbg_reading_was_refused():
     assert c.step(MS, sample(0.001)).haptic_device.any()
     c.take_follower(follower(seq=2, fs=None), MS)  # null on the wire: no valid sclera force
     assert not c.step(2 * MS, sample(0.002)).haptic_device.any()
+
+
+@pytest.mark.parametrize("spoof_fs", [(50.0, 0.0), (0.5, 0.0), (-0.4, 0.3)])
+def test_one_spoofed_measured_produces_no_haptic_force(spoof_fs):
+    """Between real samples of 50 mN, one spoofed sample (next seq, or a huge one) with a force
+    the tissue cannot have changed to in 1 ms is not rendered; a huge seq holds the real samples
+    back only until the force has faded out."""
+    c = core()
+    c.step(0, sample(0.0))
+    real = (0.05, 0.0)
+    for k in range(1, 20):
+        c.take_follower(follower(seq=k, fs=real), k * MS)
+        c.step(k * MS, sample(k * 1e-3))
+    normal = np.linalg.norm(c.step(20 * MS, sample(0.02)).haptic_device)
+    assert normal == pytest.approx(0.05)
+    for seq in (20, 2**40):
+        c.take_follower(follower(seq=seq, fs=spoof_fs), 20 * MS + 1)
+        out = c.step(21 * MS, sample(0.021))
+        assert np.linalg.norm(out.haptic_device) <= normal + 1e-9, seq
+    assert c.rejected["measured_force"] == 2
+    peak = 0.0
+    for k in range(22, 200):  # the real stream goes on (its seq below the spoofed 2^40)
+        c.take_follower(follower(seq=k, fs=real), k * MS)
+        peak = max(peak, np.linalg.norm(c.step(k * MS, sample(k * 1e-3)).haptic_device))
+    assert peak <= normal + 1e-9
+    assert np.linalg.norm(c.step(200 * MS, sample(0.2)).haptic_device) == pytest.approx(0.05)  # back after the fade
 
 
 def test_no_haptics_from_a_follower_engaged_with_another_leader_and_refusal_is_reported():

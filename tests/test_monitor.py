@@ -58,7 +58,7 @@ def test_rrd_holds_the_published_values(procs, tmp_path):
     rng = np.random.default_rng(1)
     sent, leader_sent = [], []
     with zenoh.open(zenoh_config(connect=[endpoint])) as session:
-        pubs = [session.declare_publisher(k) for k in ("sher/sher21/measured", "sher/sher21/leader/measured")]
+        pubs = [session.declare_publisher(k) for k in ("sher/sher21/measured", "sher/sher21/leader/measured/L1")]
         wait_until(lambda: all(pub.matching_status.matching for pub in pubs), 30, "the monitor's subscription")
         for k in range(40):
             fs = tuple(rng.uniform(-0.2, 0.2, 2))

@@ -31,7 +31,7 @@ def table(key: str) -> dict[str, dict[str, str]]:
 
 
 def test_the_doc_lists_every_field_the_issue_requires():
-    servo, measured = table("sher/<robot>/servo_cr"), table("sher/<robot>/measured")
+    servo, measured = table("sher/<robot>/servo_cr/<leader-id>"), table("sher/<robot>/measured")
     assert {"v", "leader", "epoch", "seq", "t", "engaged", "scale", "dp", "dr", "cp", "cr"} <= set(servo)
     assert {"v", "seq", "t", "mode", "state", "q", "tip", "fs", "fs_norm", "ftip", "depth", "adaptive", "echo",
             "rejected"} <= set(measured)  # fmt: skip
@@ -61,7 +61,7 @@ def value_for(name: str, spec: dict, k: int, t0: int, epoch: int, x: float):
 
 
 def test_a_raw_client_drives_the_follower_from_the_doc_alone(follower):
-    servo_fields = {n: s for n, s in table("sher/<robot>/servo_cr").items() if s["required"] == "yes"}
+    servo_fields = {n: s for n, s in table("sher/<robot>/servo_cr/<leader-id>").items() if s["required"] == "yes"}
     measured_fields = table("sher/<robot>/measured")
     assert "tip" in measured_fields and "state" in measured_fields
     got: list[dict] = []
@@ -70,7 +70,7 @@ def test_a_raw_client_drives_the_follower_from_the_doc_alone(follower):
         wait_until(lambda: got, 30, "the follower's measured stream")
         start = np.array(got[-1]["tip"])
         pub = s.declare_publisher(
-            "sher/sher21/servo_cr", express=True, priority=zenoh.Priority.REAL_TIME,
+            "sher/sher21/servo_cr/raw-client", express=True, priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP,
         )  # fmt: skip
         # an epoch first seen more than 50 ms after it began is ignored (protocol.md): begin it

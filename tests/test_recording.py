@@ -87,8 +87,8 @@ def start_recorder(procs, tmp_path, *extra):
     )
     session = zenoh.open(zenoh_config(connect=[endpoint]))
     pubs = {
-        k: session.declare_publisher(f"sher/sher21/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
-        for k in ("measured", "servo_cr", "leader/measured")
+        k: session.declare_publisher(f"sher/sher21/{k}{suffix}", congestion_control=zenoh.CongestionControl.BLOCK)
+        for k, suffix in (("measured", ""), ("servo_cr", f"/{SERVO.leader}"), ("leader/measured", f"/{LEADER.leader}"))
     }
     wait_until(lambda: all(pub.matching_status.matching for pub in pubs.values()), 30, "the recorder's subscribers")
     return p, session, pubs, out

@@ -1,10 +1,16 @@
-"""Mutual TLS and access control with real sessions: the leader drives the follower; an
-intruder without a certificate cannot connect; one with the monitor's certificate is read-
-only: its servo_cr samples never move the tip."""
+"""Mutual TLS and deny-by-default access control with real sessions (docs/security.md).
+
+Every certificate `sher-teleop certs` writes is tried as an attacker would: puts on wildcard
+key expressions (`**`, `*/<robot>/<key>`, `sher/<robot>/*`, `sher/<robot>/**`, `$*` chunks)
+reach no subscriber; each leader certificate may put only under its own id, and a sample
+whose payload names another leader is dropped; only the follower's certificate may hold the
+follower's token or answer its status. Then the same against running nodes: nothing moves
+the robot, changes the scale or mode, or pushes the stylus."""
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import msgpack
@@ -12,120 +18,258 @@ import numpy as np
 import pytest
 import zenoh
 
-from sher_teleop.certs import make_certs
+from sher_teleop.certs import leader_common_name, make_certs
 from tests.processes import Procs, Watcher, free_port, status, wait_until
 
 pytestmark = pytest.mark.network
+
+ROBOT = "sher21"
+KEYS = ("servo_cr/leader", "follower/mode", "leader/scale", "measured")  # what the nodes take
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory):
     directory = tmp_path_factory.mktemp("certs")
-    make_certs(directory, ["robot-pc.example"])
+    make_certs(directory, ["robot-pc.example"], leaders=["leader", "L2"])
     return directory
 
 
-def session_with(config_path, endpoint: str) -> zenoh.Session:
+def session_with(config_path, connect=(), listen=()) -> zenoh.Session:
     c = zenoh.Config.from_file(str(config_path))
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return zenoh.open(c)
 
 
-def intruder_samples(k0: int, count: int = 400):
-    """servo_cr samples that would move the tip 2 mm along y if anyone took them."""
-    t0, epoch = time.monotonic_ns(), int(time.time() * 1000) + 10**9
-    for k in range(k0, k0 + count):
-        yield msgpack.packb({
-            "v": 2, "leader": "intruder", "epoch": epoch, "seq": k, "t": time.monotonic_ns(), "t0": t0,
-            "engaged": True, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [0, 0.002, 0], "cr": [0, 0, 0],
-        })  # fmt: skip
+def servo(leader: str, epoch: int, seq: int, t0: int, cp=(0.0, 0.002, 0.0), engaged=True, t=None) -> bytes:
+    """A valid servo_cr payload (schema 2)."""
+    return msgpack.packb({
+        "v": 2, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,
+        "t0": t0, "engaged": engaged, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": list(cp),
+        "cr": [0, 0, 0],
+    })  # fmt: skip
 
 
-def test_certificates_name_the_roles_and_keys_are_private(certs):
+def spoofed_measured(fs_N: float = 0.5) -> bytes:
+    return msgpack.packb({
+        "v": 2, "seq": 2**40, "t": time.monotonic_ns(), "mode": "teleoperation", "state": "following",
+        "q": [0.0] * 5, "tip": [0.0] * 3, "rot": [0.0] * 3, "fs": [fs_N, 0.0], "fs_norm": fs_N, "ftip": 0.0,
+        "depth": 0.0, "adaptive": [False, False], "echo": None, "leader": "leader", "rejected": 0,
+    })  # fmt: skip
+
+
+def wildcards(key: str) -> list[str]:
+    """Key expressions broader than ``sher/<robot>/<key>`` that a subscriber of it matches."""
+    head, _, last = f"sher/{ROBOT}/{key}".rpartition("/")
+    return ["**", f"*/{ROBOT}/{key}", f"sher/*/{key}", f"sher/{ROBOT}/*", f"sher/{ROBOT}/**",
+            f"{head}/{last[:2]}$*", f"sher/{ROBOT}/**/{last}"]  # fmt: skip
+
+
+def attack_payloads() -> list[bytes]:
+    t0 = time.monotonic_ns()
+    return [servo("leader", 10**12, 1, t0), msgpack.packb("cooperative"), msgpack.packb(0.05), spoofed_measured()]
+
+
+def test_certificates_name_the_nodes_and_keys_are_private(certs):
     from cryptography import x509
 
-    for role in ("follower", "leader", "monitor"):
-        cert = x509.load_pem_x509_certificate((certs / f"{role}.pem").read_bytes())
-        assert cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value == role
+    for name, cn in (("follower", "follower"), ("monitor", "monitor"), ("leader", "leader-leader"), ("L2", "leader-L2")):
+        cert = x509.load_pem_x509_certificate((certs / f"{name}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value == cn
         names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
         assert "localhost" in names.get_values_for_type(x509.DNSName)
         assert "robot-pc.example" in names.get_values_for_type(x509.DNSName)
-        assert (certs / f"{role}.key").stat().st_mode & 0o077 == 0
-        config = (certs / f"{role}.json5").read_text()
-        assert '"enable_mtls": true' in config and '"protocols": [\n        "tls"' in config
+        assert (certs / f"{name}.key").stat().st_mode & 0o077 == 0
+        config = json.loads((certs / f"{name}.json5").read_text().split("\n", 1)[1])
+        link = config["transport"]["link"]
+        assert link["tls"]["enable_mtls"] and link["protocols"] == ["tls"]
+        assert link["rx"]["max_message_size"] <= 70_000
+        assert config["access_control"]["default_permission"] == "deny"
+    assert leader_common_name("L2") == "leader-L2"
 
 
-def test_only_the_leader_certificate_moves_the_robot(certs, tmp_path):
+class Victim:
+    """A session with a role's certificate holding that role's subscriptions; records what arrives."""
+
+    def __init__(self, certs, name: str, keys: tuple[str, ...]) -> None:
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.session = session_with(certs / f"{name}.json5", listen=[self.endpoint])
+        self.got: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        self.subs = [self.session.declare_subscriber(f"sher/{ROBOT}/{k}", self._add) for k in keys]
+
+    def _add(self, sample) -> None:
+        with self.lock:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def take(self) -> list[tuple[str, bytes]]:
+        with self.lock:
+            out, self.got = self.got, []
+        return out
+
+
+def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
+    """The rules start from deny and allow exact keys: a broader key expression is not inside
+    an allowed key, so it is refused for every role (with rules that start from allow and deny
+    exact keys, as before, `**` walked around them)."""
+    follower = Victim(certs, "follower", ("servo_cr/*", "follower/mode"))
+    leader = Victim(certs, "leader", ("leader/scale", "measured"))
+    try:
+        for name in ("follower", "monitor", "leader", "L2"):
+            with session_with(certs / f"{name}.json5", connect=[follower.endpoint, leader.endpoint]) as attacker:
+                probe = attacker.declare_publisher(f"sher/{ROBOT}/follower/mode")
+                wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the follower")
+                time.sleep(0.2)  # the leader victim's routes too (no matching status across both)
+                for key in KEYS:
+                    for expr in wildcards(key):
+                        for payload in attack_payloads():
+                            attacker.put(expr, payload)
+                # control: an exact key this certificate may put arrives, on the same links
+                own = {"follower": "measured", "monitor": None, "leader": "servo_cr/leader", "L2": "servo_cr/L2"}[name]
+                if own is not None:
+                    attacker.put(f"sher/{ROBOT}/{own}", b"control")
+                    wait_until(lambda: any(p == b"control" for v in (follower, leader) for _, p in v.got), 10,
+                               f"{name}'s exact put on {own}")  # fmt: skip
+                time.sleep(0.3)
+                got = follower.take() + leader.take()
+                leaked = [k for k, p in got if p != b"control"]
+                assert leaked == [], f"with the {name} certificate, wildcard puts reached {sorted(set(leaked))}"
+    finally:
+        follower.session.close()
+        leader.session.close()
+
+
+def test_each_leader_certificate_puts_only_under_its_own_id(certs):
+    follower = Victim(certs, "follower", ("servo_cr/*",))
+    try:
+        t0 = time.monotonic_ns()
+        with session_with(certs / "L2.json5", connect=[follower.endpoint]) as l2:
+            own = l2.declare_publisher(f"sher/{ROBOT}/servo_cr/L2")
+            wait_until(lambda: own.matching_status.matching, 10, "L2's route to the follower")
+            for key in ("servo_cr/leader", "servo_cr/L2/x", "servo_cr/leader-L2", "servo_cr/follower"):
+                l2.put(f"sher/{ROBOT}/{key}", servo("leader", 10**12, 1, t0))
+            own.put(b"own key")
+            wait_until(lambda: any(p == b"own key" for _, p in follower.got), 10, "L2's put on its own key")
+            time.sleep(0.2)
+            assert [k for k, _ in follower.take()] == [f"sher/{ROBOT}/servo_cr/L2"]
+    finally:
+        follower.session.close()
+
+
+def test_only_the_follower_certificate_holds_its_token_and_answers_its_status(certs):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    with session_with(certs / "monitor.json5", listen=[endpoint]) as observer:
+
+        def seen() -> tuple[list, list]:
+            tokens = [str(r.ok.key_expr) for r in observer.liveliness().get(f"sher/{ROBOT}/alive/**", timeout=1.0) if r.ok]
+            replies = [r.ok.payload.to_string() for r in observer.get(f"sher/{ROBOT}/status/**", timeout=1.0) if r.ok]
+            return tokens, replies
+
+        for name in ("leader", "L2", "monitor"):
+            with session_with(certs / f"{name}.json5", connect=[endpoint]) as spoofer:
+                token = spoofer.liveliness().declare_token(f"sher/{ROBOT}/alive/follower")  # noqa: F841 (kept alive)
+                q = spoofer.declare_queryable(
+                    f"sher/{ROBOT}/status/follower",
+                    lambda query: query.reply(f"sher/{ROBOT}/status/follower", json.dumps({"role": "follower"})),
+                )  # noqa: F841
+                time.sleep(0.5)
+                tokens, replies = seen()
+                assert f"sher/{ROBOT}/alive/follower" not in tokens and replies == [], (name, tokens, replies)
+        # control: the follower's own certificate is seen doing the same
+        with session_with(certs / "follower.json5", connect=[endpoint]) as real:
+            token = real.liveliness().declare_token(f"sher/{ROBOT}/alive/follower")  # noqa: F841
+            q = real.declare_queryable(
+                f"sher/{ROBOT}/status/follower",
+                lambda query: query.reply(f"sher/{ROBOT}/status/follower", json.dumps({"role": "follower"})),
+            )  # noqa: F841
+            wait_until(lambda: seen()[1], 10, "the follower's status over mTLS")
+            assert f"sher/{ROBOT}/alive/follower" in seen()[0]
+
+
+def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_path):
+    """Real follower and leader over mTLS; every other certificate attacks with wildcard puts,
+    another leader's id, a hijack (seq + 10^9 with the engaged leader's id and epoch) and a
+    lockout packet (epoch 2^53, engaged false): the tip follows only its leader, the scale,
+    mode and haptic force stay, and the leader drives the robot afterwards."""
     procs = Procs(tmp_path)
     endpoint = f"tls/127.0.0.1:{free_port()}"
     try:
         procs.start("follower", "--config", str(certs / "follower.json5"), "--listen", endpoint,
                     "--mode", "teleoperation", name="follower")  # fmt: skip
-        with session_with(certs / "monitor.json5", endpoint) as monitor:
+        procs.start("leader", "--config", str(certs / "leader.json5"), "--connect", endpoint,
+                    "--listen", "tls/127.0.0.1:0", "--device", "sim", "--leader-id", "leader", "--set", "sim.operator.task=line",
+                    "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]", name="leader")  # fmt: skip
+        with session_with(certs / "monitor.json5", connect=[endpoint]) as monitor:
             watch = Watcher(monitor)
-            wait_until(lambda: watch.last() is not None, 30, "the monitor to see the follower over mTLS")
-            start = np.array(watch.last()["tip"])
-            # 1. an intruder with the monitor's certificate: connected, read-only
-            pub = monitor.declare_publisher("sher/sher21/servo_cr")
-            for payload in intruder_samples(1):
-                pub.put(payload)
-                time.sleep(0.001)
-            monitor.put("sher/sher21/follower/mode", msgpack.packb("cooperative"))
+            seen: list[dict] = []
+            monitor.declare_subscriber(f"sher/{ROBOT}/servo_cr/leader", lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes())))
+            wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following" and m["leader"] == "leader",
+                       40, "following the leader over mTLS")  # fmt: skip
+            wait_until(lambda: seen and seen[-1]["engaged"], 10, "an engaged sample of the leader")
+            real = seen[-1]
+            tip0 = np.array(watch.last()["tip"])
+            t_attack = time.monotonic()
+            for name in ("follower", "monitor", "L2"):
+                with session_with(certs / f"{name}.json5", connect=[endpoint]) as attacker:
+                    probe = attacker.declare_publisher(f"sher/{ROBOT}/follower/mode")
+                    wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the follower")
+                    for key in KEYS:
+                        for expr in wildcards(key):
+                            for payload in attack_payloads():
+                                attacker.put(expr, payload)
+                    for k in range(300):  # hijack on the leader's key, and on this certificate's own key
+                        hijack = servo("leader", real["epoch"], real["seq"] + 10**9 + k, real["t0"],
+                                       cp=np.add(real["cp"], [0, 0.004, 0]).tolist())  # fmt: skip
+                        attacker.put(f"sher/{ROBOT}/servo_cr/leader", hijack)
+                        attacker.put(f"sher/{ROBOT}/servo_cr/L2", hijack)
+                        time.sleep(0.001)
+                    lockout = servo("leader", 2**53, 2**62, 1, cp=(0, 0, 0), engaged=False, t=1)
+                    attacker.put(f"sher/{ROBOT}/servo_cr/leader", lockout)
+                    attacker.put(f"sher/{ROBOT}/servo_cr/L2", lockout)
+                    attacker.put(f"sher/{ROBOT}/measured", spoofed_measured())
             time.sleep(0.3)
-            follower_status = status(monitor)["follower"]  # it can query ...
-            assert follower_status["state"] == "idle"
-            assert np.linalg.norm(np.array(watch.last()["tip"]) - start) < 1e-6  # ... but not command
-            assert "intruder" not in follower_status["leaders_seen"]
-            assert follower_status["mode"] == "teleoperation" and follower_status["last_mode_request"] is None
-            # 2. an intruder with no certificate from the CA cannot even connect
-            bare = zenoh.Config()
-            bare.insert_json5("scouting/multicast/enabled", "false")
-            bare.insert_json5("connect/endpoints", json.dumps([endpoint]))
-            bare.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
-            bare.insert_json5("connect/timeout_ms", "2000")
-            try:
-                with zenoh.open(bare) as stranger:
-                    got = []
-                    stranger.declare_subscriber("sher/sher21/measured", lambda s: got.append(1))
-                    spub = stranger.declare_publisher("sher/sher21/servo_cr")
-                    for payload in intruder_samples(1000):
-                        spub.put(payload)
-                    time.sleep(0.5)
-                    assert got == [], "a peer without a certificate received samples"
-            except zenoh.ZError:
-                pass  # refused outright: also fine
-            assert np.linalg.norm(np.array(watch.last()["tip"]) - start) < 1e-6
-            # control: the very same samples sent with the leader's certificate are taken
-            with session_with(certs / "leader.json5", endpoint) as trusted:
-                tpub = trusted.declare_publisher("sher/sher21/servo_cr")
-                # the epoch begins at the first sample: only once the route to the follower exists
-                wait_until(lambda: tpub.matching_status.matching, 10, "the follower's subscription over mTLS")
-                samples = intruder_samples(5000, count=2000)
-
-                def taken() -> bool:
-                    tpub.put(next(samples))
-                    return watch.last()["leader"] == "intruder"
-
-                wait_until(taken, 10, "the same samples to be taken with the leader's certificate")
-            # 3. the leader's certificate drives the follower
-            procs.start("leader", "--config", str(certs / "leader.json5"), "--connect", endpoint,
-                        "--listen", "tls/127.0.0.1:0", "--device", "sim", "--leader-id", "L1",
-                        "--set", "sim.operator.task=line", name="leader")  # fmt: skip
-            wait_until(lambda: watch.last()["state"] == "following" and watch.last()["leader"] == "L1", 30, "following")
-            wait_until(lambda: np.linalg.norm(np.array(watch.last()["tip"]) - start) > 5e-4, 20, "the tip moving")
-            # the monitor cannot change the leader's scale either
-            for _ in range(20):
-                monitor.put("sher/sher21/leader/scale", msgpack.packb(0.05))
-                time.sleep(0.02)
-            time.sleep(0.3)
-            assert watch.last("leader")["scale"] == pytest.approx(0.2)
-            # control: the same put with the leader's certificate is taken
-            with session_with(certs / "leader.json5", endpoint) as trusted:
+            during = watch.since(t_attack)
+            assert {m["state"] for m in during} == {"following"} and {m["leader"] for m in during} == {"leader"}
+            assert np.linalg.norm(np.array(watch.last()["tip"]) - tip0) < 2e-4  # the hijack would move 4 mm along y
+            s = status(monitor)
+            assert s["follower"]["mode"] == "teleoperation" and s["follower"]["last_mode_request"] is None
+            assert s["follower"]["rejected"].get("conflicting_stream", 0) == 0  # nothing reached the core
+            (leader_status,) = s["leaders"]
+            assert leader_status["scale"] == pytest.approx(0.2) and leader_status["engaged"]
+            assert max(np.linalg.norm(m["haptic"]) for m in watch.since(t_attack, "leader")) < 0.3
+            wire = s["follower"]["wire_rejected"]["counts"]
+            assert wire.get("leader_mismatch", 0) >= 1  # L2's own key with the leader's id: dropped at the link
+            # control: the operator's command with a leader certificate is taken
+            with session_with(certs / "leader.json5", connect=[endpoint]) as operator:
 
                 def scaled() -> bool:
-                    trusted.put("sher/sher21/leader/scale", msgpack.packb(0.05))
+                    operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(0.05))
                     return watch.last("leader")["scale"] == pytest.approx(0.05)
 
-                wait_until(scaled, 10, "the scale put with the leader's certificate to be taken")
+                wait_until(scaled, 10, "the scale put with a leader certificate to be taken")
+            assert watch.last()["state"] == "following" and watch.last()["leader"] == "leader"
     finally:
         procs.cleanup()
+
+
+def test_a_peer_without_a_certificate_cannot_connect(certs):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    follower = session_with(certs / "follower.json5", listen=[endpoint])
+    got = []
+    follower.declare_subscriber(f"sher/{ROBOT}/**", lambda s: got.append(1))
+    try:
+        bare = zenoh.Config()
+        bare.insert_json5("scouting/multicast/enabled", "false")
+        bare.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        bare.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
+        bare.insert_json5("connect/timeout_ms", "2000")
+        try:
+            with zenoh.open(bare) as stranger:
+                for _ in range(100):
+                    stranger.put(f"sher/{ROBOT}/servo_cr/leader", servo("leader", 1, 1, time.monotonic_ns()))
+                time.sleep(0.5)
+        except zenoh.ZError:
+            pass  # refused outright: also fine
+        assert got == [], "a peer without a certificate reached the follower"
+    finally:
+        follower.close()
