@@ -108,6 +108,7 @@ class FollowerCore:
         self._engaged_epochs: LruDict[str, tuple[int, float]] = LruDict(senders, lambda: self.leader)
         self._last_seen: LruDict[str, tuple[int, int]] = LruDict(senders, lambda: self.leader)
         self._engaged_t0 = 0  # sender time at which the followed epoch began
+        self._min_offset_s = 0.0  # smallest arrival minus send time of the followed stream (s)
         self._refused: str | None = None  # the leader last told it is refused
         self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
         self._pedal = False
@@ -377,6 +378,7 @@ class FollowerCore:
                 self.rejected["cp_jump"] += 1
                 return
             tr.update(s, t_rx)
+            self._min_offset_s = min(self._min_offset_s, t_rx - s.t * 1e-9)
             if not s.engaged:
                 self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
             return
@@ -404,9 +406,12 @@ class FollowerCore:
         dt_sender_s = (s.t - tr.last_t_ns) * 1e-9
         if dt_sender_s < 0.0:
             return f"its send time is {-dt_sender_s * 1e3:.3f} ms before the followed stream's last"
-        ahead_s = dt_sender_s - (t_rx - tr.last_rx)
+        # arrival minus send time is the clock offset plus the delay, so it is never below the
+        # smallest value the stream has shown (tracked downwards, which follows clock drift);
+        # a late arrival only raises it
+        ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)
         if ahead_s > sec.clock_slack_ms * 1e-3:
-            return f"its send time runs {ahead_s * 1e3:.1f} ms ahead of its arrival"
+            return f"its send time runs {ahead_s * 1e3:.1f} ms ahead of what the stream's arrivals allow"
         if s.seq - tr.last_seq > 1 + dt_sender_s * sec.max_sample_rate_hz:
             return f"seq advanced by {s.seq - tr.last_seq} in {dt_sender_s * 1e3:.3f} ms of its clock"
         return None
@@ -456,6 +461,7 @@ class FollowerCore:
             return
         self._tracker.engage(s, kin, t_rx)
         self._engaged_t0 = s.t0
+        self._min_offset_s = t_rx - s.t * 1e-9
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
         self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
         self.leader = s.leader

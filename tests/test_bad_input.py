@@ -65,8 +65,14 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
         list(session.get("sher/sher21/status/*", payload=payload, timeout=1.0))
     # valid samples in the engaged leader's name (without TLS anyone may speak for any leader id:
     # docs/security.md): a replay of an old sample, and the same sample with an older epoch
-    for epoch in (old["epoch"], old["epoch"] - 1):
-        session.put("sher/sher21/servo_cr/L1", msgpack.packb({**old, "epoch": epoch, "cp": [0.01, 0, 0]}))
+    replays = [msgpack.packb({**old, "epoch": epoch, "cp": [0.01, 0, 0]}) for epoch in (old["epoch"], old["epoch"] - 1)]
+
+    def replay() -> None:  # the follower reads the newest sample per leader: the real one may displace a replay
+        for payload in replays:
+            session.put("sher/sher21/servo_cr/L1", payload)
+            time.sleep(0.0005)
+
+    replay()
 
     def counted():
         s = status(session)
@@ -82,7 +88,8 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     def core(kind):
         return status(session)["follower"]["rejected"].get(kind, 0)
 
-    wait_until(lambda: core("old_epoch") >= 1 and core("stale_seq") >= 1, 15, "the replay and the old epoch counted")
+    wait_until(lambda: replay() or (core("old_epoch") >= 1 and core("stale_seq") >= 1), 30,
+               "the replay and the old epoch counted")  # fmt: skip
     assert leader_status["rejected"]["counts"].get("leader/scale", 0) >= len(GARBAGE)
     assert all(isinstance(r, str) and r for r in f["wire_rejected"]["last_reason"].values())
     # the robot kept following its leader only: no jump, no motion along y

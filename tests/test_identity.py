@@ -71,7 +71,7 @@ def test_a_send_time_far_ahead_of_its_arrival_holds():
     r, leader = following()
     s = leader.sample(r.world.t)
     out = r.cycle(replace(s, t=s.t + 10**12))  # 1000 s ahead of its arrival
-    assert out.state.value == "hold" and "ahead of its arrival" in " ".join(out.events)
+    assert out.state.value == "hold" and "ahead of what the stream" in " ".join(out.events)
 
 
 def test_one_not_engaged_packet_with_the_largest_epoch_locks_no_one_out():

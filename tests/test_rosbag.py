@@ -152,8 +152,9 @@ def test_record_mcap_and_csv_of_the_same_run_hold_the_same_values(tmp_path):
         )  # fmt: skip
         with zenoh.open(zenoh_config(connect=[endpoint])) as session:
             pubs = {
-                k: session.declare_publisher(f"sher/sher21/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
-                for k in ("measured", "servo_cr", "leader/measured")
+                k: session.declare_publisher(f"sher/sher21/{k}{suffix}", congestion_control=zenoh.CongestionControl.BLOCK)
+                for k, suffix in (("measured", ""), ("servo_cr", f"/{SERVO.leader}"),
+                                  ("leader/measured", f"/{LEADER.leader}"))
             }
             # the bag recorder is the only subscriber yet: matching means it is subscribed
             wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 30, "the bag recorder")
