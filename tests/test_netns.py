@@ -58,12 +58,12 @@ def test_follower_and_leader_in_two_namespaces_over_a_veth_pair(two_hosts, tmp_p
     procs = Procs(tmp_path)
     try:
         procs.start(
-            "follower", "--listen", f"tcp/{ADDR_F}:7447", "--no-multicast", "--mode", "teleoperation",
+            "follower", "--listen", f"tcp/{ADDR_F}:7447", "--no-multicast", "--mode", "teleoperation", "--insecure",
             name="follower", prefix=("ip", "netns", "exec", NS_F),
         )  # fmt: skip
         procs.start(
             "leader", "--device", "sim", "--leader-id", "far", "--listen", f"tcp/{ADDR_L}:0",
-            "--connect", f"tcp/{ADDR_F}:7447", "--no-multicast", "--set", "sim.operator.task=line",
+            "--connect", f"tcp/{ADDR_F}:7447", "--no-multicast", "--set", "sim.operator.task=line", "--insecure",
             name="leader", prefix=("ip", "netns", "exec", NS_L),
         )  # fmt: skip
 
