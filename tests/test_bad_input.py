@@ -86,7 +86,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     assert f["state"] == "following" and f["leader"] == "L1"
 
     def core(kind):
-        return status(session)["follower"]["rejected"].get(kind, 0)
+        return (status(session)["follower"] or {}).get("rejected", {}).get(kind, 0)  # None: a reply lost to load
 
     wait_until(lambda: replay() or (core("old_epoch") >= 1 and core("stale_seq") >= 1), 30,
                "the replay and the old epoch counted")  # fmt: skip
