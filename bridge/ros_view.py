@@ -51,8 +51,8 @@ class RosView:
         self._last_seq = None
         self._subs = [
             session.declare_subscriber(keys.measured, lambda s: self._keep("measured", s)),
-            session.declare_subscriber(keys.servo_cr, lambda s: self._keep("servo", s)),
-            session.declare_subscriber(keys.leader_measured, lambda s: self._keep("leader", s)),
+            session.declare_subscriber(keys.servo_cr_all, lambda s: self._keep("servo", s)),
+            session.declare_subscriber(keys.leader_measured_all, lambda s: self._keep("leader", s)),
         ]
 
     def _keep(self, which: str, sample: zenoh.Sample) -> None:
