@@ -168,7 +168,6 @@ class ReadingHealth:
             )
         drift = np.zeros(5) if self._q_rest is None else r.q - self._q_rest
         for name, value, bound, what in (
-            ("drift_at_rest", drift, self._rest_bound, "of motion while nothing was commanded"),
             (
                 "encoder_frozen",
                 self._unchanged,
@@ -177,6 +176,8 @@ class ReadingHealth:
             ),
             ("velocity_mismatch", self._mismatch, self._mismatch_bound, "between its positions and its velocities"),
             ("tracking_error", self._tracking, self._tracking_bound, "between measured and commanded motion"),
+            # last: a jump at rest is named by the checks above (velocity_mismatch), a creep by this one
+            ("drift_at_rest", drift, self._rest_bound, "of motion while nothing was commanded"),
         ):
             ratio = np.abs(value) / bound
             self.peaks[name] = max(self.peaks[name], float(ratio.max()))

@@ -30,6 +30,7 @@ SHARED_PC_BOUNDS = (
     "hardware.netft.stale_ms=250",
     "control.fbg_stale_ms=100",
     "control.readings.joint_stale_ms=250",
+    "control.readings.resync_gap_ms=300",  # must exceed joint_stale_ms
     "control.readings.handle_stale_ms=250",
     # the follower's drive model has no dead time; the emulated Galil's pipeline (commands over TCP, a data
     # record every 2 ms) lags it: measured peaks 48 um of tracking error, 3.2 mm/s of velocity error, 10 um
