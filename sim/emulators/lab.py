@@ -32,6 +32,9 @@ SHARED_PC_BOUNDS = (
     "control.readings.joint_stale_ms=250",
     "control.readings.resync_gap_ms=300",  # must exceed joint_stale_ms
     "control.readings.handle_stale_ms=250",
+    # the emulated interrogator (temperature drift, tare at start, its own 2 ms stream) against the simulated
+    # handle sensor: 21-30 mN of disagreement seen on a loaded machine against the 20 mN bound
+    "control.readings.fbg_mismatch_N=0.05",
     # the follower's drive model has no dead time; the emulated Galil's pipeline (commands over TCP, a data
     # record every 2 ms) lags it: measured peaks 48 um of tracking error, 3.2 mm/s of velocity error, 10 um
     # between positions and velocities. About 3-4x those (a real robot: measure, then set):
