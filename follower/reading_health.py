@@ -147,7 +147,8 @@ class ReadingHealth:
         # encoder that dithers by a count or two does not count as moving
         moved = np.abs(r.q - self._q_moved) >= self._moved
         self._q_moved = np.where(moved, r.q, self._q_moved)
-        self._unchanged = np.where(moved, 0.0, leak * self._unchanged + np.abs(predicted))
+        # signed: a command going back and forth (tremor) about a still reading is not motion unseen
+        self._unchanged = np.where(moved, 0.0, leak * self._unchanged + predicted)
         # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put
         at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
         if not at_rest:
