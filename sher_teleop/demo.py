@@ -38,6 +38,8 @@ class Watch:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
+        self.t_stop_ns: int | None = None  # samples taken after this (follower clock, ns) are not counted
+        self.newest_t_ns = 0
         self.fs: list[float] = []
         self.states: dict[str, int] = {}
         self.last = None
@@ -46,6 +48,9 @@ class Watch:
 
     def __call__(self, m: FollowerMeasured) -> None:
         with self.lock:
+            self.newest_t_ns = max(self.newest_t_ns, m.t)
+            if self.t_stop_ns is not None and m.t > self.t_stop_ns:
+                return
             self.count += 1
             self.last = m
             self.states[m.state] = self.states.get(m.state, 0) + 1
@@ -103,7 +108,10 @@ def run_demo(args, overrides: list[str]) -> int:
         hardware = start_emulated_lab(overrides, logs, children)
         hardware += [a for o in EMULATED_STALE_BOUNDS for a in ("--set", o)]
     follower_cmd = ["follower", "--listen", endpoint, "--mode", args.mode, *common, *hardware]
-    leader_cmd = ["leader", "--device", "sim", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, *common]
+    # the leader listens on a known port that the demo connects to: gossip alone may not have
+    # linked the demo to the leader when the closing status query goes out
+    leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    leader_cmd = ["leader", "--device", "sim", "--listen", leader_endpoint, "--connect", endpoint, *common]
     if args.scale is not None:
         leader_cmd += ["--scale", str(args.scale)]
     watch = Watch()
@@ -111,14 +119,17 @@ def run_demo(args, overrides: list[str]) -> int:
         lab = children[:]
         children.append(child(follower_cmd, logs / "follower.log"))
         children.append(child(leader_cmd, logs / "leader.log"))
-        config = build_config(args.config, [], [endpoint], multicast=False)
+        config = build_config(args.config, [], [endpoint, leader_endpoint], multicast=False)
         rec = None
         if args.rrd is not None or args.viewer:
             rec, told = open_recording(args.rrd, spawn=args.viewer, application="sher-teleop-demo")
             for line in told:
                 print(f"demo: {line}", file=sys.stderr)
         logger = make_logger(rec, load_config(overrides), 100.0, 20.0) if rec is not None else None
-        with open_session(config) as session:
+        # status is asked on a session of its own: with both nodes on SCHED_FIFO on a 2-core
+        # machine the demo's 1 kHz measured subscription can fall behind by a second or more,
+        # and a reply on the same session waits behind that backlog (seen as a missing status)
+        with open_session(config) as session, open_session(config) as status_session:
             sub = attach(session, keys, logger, also_measured=(watch,))
             t_start = time.monotonic()
             if not _wait_for(lambda: watch.count > 0, 20.0, children):
@@ -134,7 +145,16 @@ def run_demo(args, overrides: list[str]) -> int:
                 _progress(watch, time.monotonic() - t_run, args.duration)
             if sys.stderr.isatty():
                 print(file=sys.stderr)
-            status = query_status(session, keys, 2.0)
+            # what the follower sent during the run and is still on its way (on a loaded machine the
+            # subscription may lag by a second or more) is counted before the summary
+            with watch.lock:
+                watch.t_stop_ns = time.monotonic_ns()
+            _wait_for(lambda: watch.newest_t_ns >= watch.t_stop_ns, 10.0, children)
+            status = query_status(status_session, keys, 2.0)
+            for _ in range(2):  # a node that did not answer in time is asked again, not reported missing
+                if status["follower"] is not None and status["leaders"]:
+                    break
+                status = query_status(status_session, keys, 2.0)
             sub.undeclare()
             if logger is not None:
                 logger.close()
