@@ -22,7 +22,6 @@ from follower.backends.galil_protocol import (
     GalilError,
     amplifier_faults,
     parse_record,
-    records_lost,
 )
 from sim.emulators.lab import EmulatedLab, LabPorts
 from tests.processes import free_port, wait_until
@@ -244,9 +243,6 @@ def test_jog_uses_one_line_per_cycle_bg_once_and_st_on_hold(lab):
 
 
 def test_sequence_gaps_are_counted(lab):
-    assert records_lost(100, 102, 2) == 0 and records_lost(100, 112, 2) == 5
-    assert records_lost(65534, 4, 2) == 2  # the sample number wraps at 65536
-    assert records_lost(7, 7, 2) == -1  # a duplicate
     robot = robot_for(lab)
     robot.connect()
     before = robot.records_lost
@@ -364,3 +360,31 @@ def test_record_layout_matches_the_emulator_packer(lab):
     rec = parse_record(lab.galil.record(42))
     assert rec.sample == 42 and list(rec.axes) == list("ABCDEF")
     assert struct.unpack_from("<H", lab.galil.record(7), 2)[0] == 82 + 36 * 6
+
+
+def test_after_a_stall_the_emulator_sends_only_the_newest_record(lab):
+    """A record carries the state of its own sample: after its loop was late the emulated
+    controller does not send past sample numbers with the present state (which looked like a
+    position-velocity mismatch through the receiver's sample-time stamps)."""
+    robot = robot_for(lab)
+    robot.connect()
+    lab.loop.stop()  # from here the emulator is driven by hand
+    em = lab.galil
+    real_udp, sent = em.udp, []
+
+    class Capture:
+        def sendto(self, data, peer):
+            sent.append(parse_record(data).sample)
+
+    em.udp = Capture()
+    try:
+        n = em._dr[0]
+        em.tick(em.t, 0.05)  # one 50 ms step of a late loop: 25 records were due
+        em.stream(em.t, 0.05)
+        assert len(sent) == 1 and em.samples - n < sent[0] <= em.samples, (sent, em.samples)
+        em.tick(em.t, 0.001)
+        em.tick(em.t, 0.001)
+        em.stream(em.t, 0.001)  # on time again: the next record in turn
+        assert sent[1:] == [sent[0] + n]
+    finally:
+        em.udp = real_udp

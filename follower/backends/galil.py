@@ -48,9 +48,9 @@ from follower.backends.galil_protocol import (
     CommandChannel,
     DataRecord,
     GalilError,
+    RecordClock,
     amplifier_faults,
     parse_record,
-    records_lost,
 )
 
 log = logging.getLogger("sher.galil")
@@ -120,10 +120,11 @@ class GalilRobot:
         self._udp: socket.socket | None = None
         self._rx: threading.Thread | None = None
         self._rx_stop = threading.Event()
-        self._newest: tuple[float, DataRecord] | None = None  # (arrival time, record): replaced whole
+        self._newest: tuple[float, DataRecord] | None = None  # (sample time, record): replaced whole
         self.records = 0
         self.records_lost = 0
         self.records_bad = 0
+        self.records_late = 0
         self._heartbeat = 0
         self._jogging = False
         self._enabled = False
@@ -319,7 +320,7 @@ class GalilRobot:
     def _receive(self) -> None:
         udp = self._udp
         udp.settimeout(0.1)
-        previous = None
+        clock = RecordClock(self.sample_s)
         while not self._rx_stop.is_set():
             try:
                 data = udp.recv(2048)
@@ -335,14 +336,15 @@ class GalilRobot:
                 if self.records_bad == 1:
                     log.warning("dropped a data record: %s", exc)
                 continue
-            if previous is not None and self.record_samples:
-                lost = records_lost(previous, record.sample, self.record_samples)
-                if lost < 0:
-                    continue  # a duplicate
-                self.records_lost += lost
-            previous = record.sample
+            taken = clock.take(record.sample, t)
+            if taken is None:
+                self.records_late += 1  # a duplicate, or overtaken on the way by a newer record
+                continue
+            stamp, step = taken
+            if step and self.record_samples:
+                self.records_lost += max(round(step / self.record_samples) - 1, 0)
             self.records += 1
-            self._newest = (t, record)
+            self._newest = (stamp, record)
 
     # ------------------------------------------------------------ per cycle
     def _axis_fields(self, values_per_joint: list) -> str:

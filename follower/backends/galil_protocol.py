@@ -117,12 +117,55 @@ def parse_record(data: bytes) -> DataRecord:
     return DataRecord(sample, error_code, thread_status, amplifier, axes, size)
 
 
-def records_lost(previous_sample: int, sample: int, samples_per_record: int) -> int:
-    """Records missing between two consecutive ones (the 16-bit sample number wraps); -1: a duplicate."""
-    step = (sample - previous_sample) % 65536
-    if step == 0:
-        return -1
-    return max(round(step / samples_per_record) - 1, 0)
+class RecordClock:
+    """The host time at which the controller took a data record, from its 16-bit sample number.
+
+    The receive time of a record is not its sample time: a UDP datagram waits for the
+    receiving thread (and that thread for the interpreter lock and the CPU), so arrival
+    times jitter by milliseconds, tens of them on a loaded PC. Positions taken at the
+    controller's own instants but stamped at arrival disagree with their velocities
+    (``velocity_mismatch``) and ages are misjudged. The controller's sample number is exact,
+    so a record's time is ``sample * sample_s + offset``, with ``offset`` the smallest
+    ``arrival - sample * sample_s`` seen (the least-delayed record): a late record keeps its
+    true, older time. The offset may rise by at most ``drift`` (s per s) between records so
+    that the two crystals' rate difference (tens of ppm) is followed. Wraps of the sample
+    number are resolved with the host's elapsed time, so a gap of any length maps correctly.
+    Not in a library: gclib stamps nothing; this is a one-way minimum-delay filter, as in NTP.
+    """
+
+    WRAP = 65536
+
+    def __init__(self, sample_s: float, drift: float = 2e-4) -> None:
+        if not sample_s > 0.0:
+            raise ValueError(f"the sample time must be positive, got {sample_s!r}")
+        self.sample_s = sample_s
+        self.drift = drift
+        self._raw: int | None = None
+        self._samples = 0  # unwrapped sample number of the last record taken
+        self._t_rx = 0.0
+        self.offset: float | None = None
+
+    def take(self, sample: int, t_rx: float) -> tuple[float, int] | None:
+        """A record numbered ``sample`` arrived at ``t_rx``: its sample time on the host's clock
+        (never after ``t_rx``) and the samples since the previous record taken; None for a
+        duplicate or a record older than one already taken (overtaken on the way: drop it)."""
+        if self._raw is None:
+            step, samples = 0, sample
+        else:
+            step = (sample - self._raw) % self.WRAP
+            elapsed = (t_rx - self._t_rx) / self.sample_s  # samples by the host's clock
+            step += self.WRAP * round((elapsed - step) / self.WRAP)
+            if step <= 0:
+                return None
+            samples = self._samples + step
+        device_t = samples * self.sample_s
+        candidate = t_rx - device_t
+        if self.offset is None or candidate < self.offset:
+            self.offset = candidate
+        else:
+            self.offset = min(candidate, self.offset + self.drift * max(t_rx - self._t_rx, 0.0))
+        self._raw, self._samples, self._t_rx = sample, samples, t_rx
+        return device_t + self.offset, step
 
 
 def amplifier_faults(amplifier_status: int, letters: str) -> list[str]:

@@ -531,6 +531,12 @@ class EmulatedGalil:
         handle = self.handles.get(letter)
         if handle is None or handle.udp_peer is None:
             return
+        if self._next_record + n <= self.samples:
+            # this emulator's loop was late (a stalled PC) and the world advanced in one step: the state of
+            # the samples in between is gone, so only the newest record is sent, with the state it holds;
+            # records of past sample numbers carrying the present state would be false (a real controller
+            # samples each in time), and their receiver counts the missing ones as lost
+            self._next_record += n * ((self.samples - self._next_record) // n)
         while self._next_record <= self.samples:
             sample = self._next_record
             self._next_record += n

@@ -37,15 +37,20 @@ SHARED_PC_BOUNDS = (
     "control.readings.fbg_mismatch_N=0.05",
     # the follower's drive model has no dead time; the emulated Galil's pipeline (commands over TCP, a data
     # record every 2 ms) lags it: measured peaks 48 um of tracking error, 3.2 mm/s of velocity error, 10 um
-    # between positions and velocities. About 3-4x those (a real robot: measure, then set):
-    "control.readings.tracking_error_m=2e-4",
-    "control.readings.tracking_error_rad=8e-3",
+    # between positions and velocities on a quiet machine; with the PC saturated (SCHED_FIFO throttling stalls
+    # the emulator's commands for tens of ms) 226 um of tracking error. Above those (a real robot: measure, then set):
+    "control.readings.tracking_error_m=5e-4",
+    "control.readings.tracking_error_rad=2e-2",
     "control.readings.velocity_error_m_s=0.01",
     "control.readings.velocity_error_rad_s=0.3",
     "control.readings.encoder_frozen_m=1e-4",  # 52 um seen with the 4-count motion threshold
     "control.readings.encoder_frozen_rad=2e-3",
     "control.readings.velocity_mismatch_m=1e-4",
     "control.readings.velocity_mismatch_rad=5e-3",
+    # the emulated jog keeps decelerating for as long as a command takes over TCP on a loaded PC after the
+    # drive model has come to rest: 21 um of drift at rest seen against the 20 um bound
+    "control.readings.rest_drift_m=1e-4",
+    "control.readings.rest_drift_rad=4e-3",
 )
 """``--set`` values that widen the follower's staleness bounds and the controller's watchdog when the
 emulated lab runs on the follower's own PC (``demo --emulated-hardware``, ``bench cycle --robot galil``)."""
