@@ -4,6 +4,7 @@ Nothing here imports the project's rmw_zenoh module: the format is spelled out a
 
 from __future__ import annotations
 
+import json
 import re
 import struct
 import threading
@@ -229,18 +230,28 @@ class FakeMtm:
             time.sleep(0.01)
 
 
-# this test process (the device) runs on the normal scheduler beside SCHED_FIFO nodes: a generous bound here,
-# test_crtk_device checks the default one
+# this test process (the device) runs on the normal scheduler: a generous bound here, test_crtk_device checks
+# the default one. The nodes run on it too: two SCHED_FIFO nodes saturate a 2-core machine, and a device on the
+# normal scheduler then gets no CPU for a second or more (seen in CI); this test is about the protocol.
 STALE_MS = 1000
+
+
+def device_status(session: zenoh.Session, leader_id: str) -> dict:
+    """The leader's view of its CRTK device (its status document), or {} without an answer."""
+    for reply in session.get(f"sher/sher21/status/leader/{leader_id}", timeout=2.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_string()).get("device_status", {})
+    return {}
 
 
 def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", name="follower")
+    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", "--no-realtime",
+                name="follower")  # fmt: skip
     leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
     leader = procs.start(
         "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",
-        "--connect", endpoint, "--listen", leader_endpoint, "--no-multicast",
+        "--connect", endpoint, "--listen", leader_endpoint, "--no-multicast", "--no-realtime",
         "--set", f"ros.crtk_stale_ms={STALE_MS}", name="leader",
     )  # fmt: skip
     with zenoh.open(zenoh_config(connect=[endpoint, leader_endpoint])) as session:
@@ -251,12 +262,17 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             wait_until(lambda: any("/MS/" in t and "%MTMR%measured_cp" in t for t in tokens(session)), 30,
                        "the leader's ROS 2 subscriptions")  # fmt: skip
             wait_until(lambda: watch.last() is not None, 30, "the follower")
+            wait_until(lambda: device_status(session, "mtm").get("pose_age_ms") is not None, 10,
+                       "the leader to receive measured_cp")  # fmt: skip
             tip0 = np.array(watch.last()["tip"])
             mtm.button("/footpedals/operatorpresent", True)
             time.sleep(0.3)
             assert watch.last()["state"] == "idle"  # present, but the device is not ENABLED: nothing moves
 
             mtm.state("ENABLED")
+            # topics are not ordered with each other: the press must not overtake the state
+            wait_until(lambda: device_status(session, "mtm").get("operating_state") == "ENABLED", 10,
+                       "the leader to see the device ENABLED")  # fmt: skip
             mtm.button("/footpedals/operatorpresent", False)
             mtm.button("/footpedals/operatorpresent", True)
             wait_until(lambda: watch.last()["state"] == "following" and watch.last()["leader"] == "mtm", 10,
