@@ -18,7 +18,12 @@ and J J^T is singular. Instead, every cycle:
 
 So J qd = s J x with s in [0, 1]: a limit never turns the motion (towards the retina, or
 along the shaft), it only shortens it; only a joint at a position limit changes the
-direction, and then by dropping what that joint cannot do. Building the problem
+direction, and then by dropping what that joint cannot do. What the other joints do
+instead may not push the tip further into the eye than the asked motion does: the box
+answer's speed along -z_B (insertion) is bounded by max(0, the asked motion's); where it
+would exceed that, the answer is moved back towards the asked motion shortened into the box
+(s x0, which keeps the direction exactly), as far as needed and no further (``insertion``
+among the active limits). Building the problem
 (``QpBuilder.build``, an inspectable ``QpProblem``) is separate from solving it
 (``ClarabelQp.solve``), so the QP of any cycle can be logged and replayed; the
 ``QpResult`` can check itself against the problem (``QpResult.violations``).
@@ -56,6 +61,12 @@ class QpProblem(NamedTuple):
     J_tip: np.ndarray  # 3x5, tip linear velocity in {S}
     tip_speed_max: float  # m/s
     prescale: float  # s0: the share of V kept by the velocity and tip speed limits
+    insertion: np.ndarray  # (5,) tip speed along -z_B (into the eye) per joint rate
+
+    @property
+    def insertion_allowed(self) -> float:
+        """The largest speed into the eye an answer may have: the asked motion's, or 0 if it retracts."""
+        return max(0.0, float(self.insertion @ self.free)) if np.isfinite(self.free).all() else 0.0
 
     @property
     def lower(self) -> np.ndarray:
@@ -139,6 +150,7 @@ class QpBuilder:
             J_tip=J_tip,
             tip_speed_max=self._tip_speed_max,
             prescale=prescale,
+            insertion=-(kin.R_spatial_body[:, 2] @ J_tip),
         )
 
 
@@ -175,6 +187,9 @@ class QpResult(NamedTuple):
         speed = norm(problem.J_tip @ qd)
         if speed > problem.tip_speed_max * (1 + rel):
             out.append(f"tip speed {speed:.6g} m/s exceeds {problem.tip_speed_max:.6g}")
+        inserting, allowed = float(problem.insertion @ qd), problem.insertion_allowed
+        if inserting > allowed + rel * problem.tip_speed_max:
+            out.append(f"tip speed into the eye {inserting:.6g} m/s exceeds the asked motion's {allowed:.6g}")
         return out
 
 
@@ -204,7 +219,31 @@ class ClarabelQp:
         x, status, iterations, at_bound = self._box_least_squares(problem)
         if x is None:
             return self._result(np.zeros(N), False, status, problem, iterations, t0)
-        return self._result(x, True, status, problem, iterations, t0, at_bound)
+        x, held_back = self._no_unasked_insertion(problem, x)
+        return self._result(x, True, status, problem, iterations, t0, at_bound, held_back)
+
+    @staticmethod
+    def _no_unasked_insertion(problem: QpProblem, x: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``x`` (in the box), or the point nearest to it on the segment towards s x0 (the asked
+        motion shortened into the box) whose speed into the eye is at most the asked motion's.
+        Both ends are in the box, so every point between is; insertion is linear along it.
+        (A safety projection in closed form: with this one constraint in the QP Clarabel would
+        keep more of the lateral motion, at the price of a second active-set polish.)"""
+        allowed = problem.insertion_allowed
+        inserting = float(problem.insertion @ x)
+        if inserting <= allowed:
+            return x, False
+        free, (lower, upper) = problem.free, problem.box
+        s = 1.0
+        for fj, lj, uj in zip(free.tolist(), lower.tolist(), upper.tolist()):
+            if fj > uj:
+                s = min(s, uj / fj)
+            elif fj < lj:
+                s = min(s, lj / fj)
+        x_dir = s * free  # insertion s * allowed-or-less: within the allowance
+        base = float(problem.insertion @ x_dir)
+        lam = (allowed - base) / (inserting - base)  # inserting > allowed >= base: lam in [0, 1)
+        return x_dir + max(0.0, min(1.0, lam)) * (x - x_dir), True
 
     def _box_least_squares(self, problem: QpProblem):
         """(x, status, iterations, at-bound mask) of min 1/2 x^T H x - g^T x in the position box."""
@@ -247,7 +286,7 @@ class ClarabelQp:
         """Strictly inside the box, clear of each bound by the at-bound tolerance."""
         return bool((x - box[0] > self._at_bound).all() and (box[1] - x > self._at_bound).all())
 
-    def _result(self, x, ok, status, problem, iterations, t0, at_bound=None) -> QpResult:
+    def _result(self, x, ok, status, problem, iterations, t0, at_bound=None, held_back=False) -> QpResult:
         s1 = speed_scale(x, problem.v_max, problem.J_tip, problem.tip_speed_max) if ok else 0.0
         q_dot = x * s1 if s1 < 1.0 else x
         # a product rounded one unit up must not pass a limit: clip (by at most an ulp)
@@ -268,6 +307,8 @@ class ClarabelQp:
                 active.append(f"{name}.velocity")
         if tip_speed >= problem.tip_speed_max * (1.0 - AT_LIMIT):
             active.append("tip_speed")
+        if held_back:
+            active.append("insertion")
         return QpResult(
             q_dot=q_dot,
             ok=ok,

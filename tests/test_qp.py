@@ -194,3 +194,86 @@ def test_a_binding_bound_that_clarabel_stops_short_of_is_still_found(model, buil
     exact = np.linalg.solve(H[1:, 1:], g[1:])  # the reduced KKT system with x fixed at 0
     assert np.abs(result.q_dot[1:] - exact).max() <= 1e-12
     assert (H @ result.q_dot - g)[0] <= 1e-12  # the bound's multiplier has the right sign
+
+
+def _one_joint_at_a_limit(model, rng):
+    lim = model.limits
+    q = lim.lower + (lim.upper - lim.lower) * rng.uniform(0.1, 0.9, 5)
+    j = rng.integers(5)
+    q[j] = lim.upper[j] if rng.random() < 0.5 else lim.lower[j]
+    return q
+
+
+def test_a_joint_at_its_limit_never_turns_lateral_motion_into_insertion(model, qp, builder):
+    """With a stage at its position limit, a lateral motion of the shaft (the relief in hold,
+    or an operator's) went up to 1.2 mm/s into the eye: the other joints' least-squares answer
+    bought lateral motion with insertion. Now no answer goes further into the eye than the asked
+    motion does, across 4000 configurations (the review's search)."""
+    rng = np.random.default_rng(1)
+    worst, held_back = 0.0, 0
+    for _ in range(4000):
+        kin = model.kinematics(_one_joint_at_a_limit(model, rng))
+        a, speed = rng.uniform(0, 2 * np.pi), 10 ** rng.uniform(-4, -2)
+        problem = builder.build(kin, np.array([speed * np.cos(a), speed * np.sin(a), 0, 0, 0, 0]))
+        result = qp.solve(problem)
+        assert result.ok and not result.violations(problem), result.violations(problem)
+        inserting = -kin.R_spatial_body[:, 2] @ (kin.J_tip_linear_spatial @ result.q_dot)
+        worst = max(worst, inserting - problem.insertion_allowed)
+        held_back += "insertion" in result.active
+    assert worst <= 1e-12, f"{1e3 * worst:.4f} mm/s into the eye beyond the asked motion"
+    assert held_back > 0  # the search does reach the cases (without the bound: 1.2 mm/s)
+
+
+def test_held_back_answers_keep_what_lateral_motion_they_can(model, qp, builder):
+    """The bound moves the box answer only as far as needed towards the direction-keeping one:
+    the result is on the insertion bound, in the box, and no slower laterally than s x0."""
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(4000):
+        kin = model.kinematics(_one_joint_at_a_limit(model, rng))
+        a = rng.uniform(0, 2 * np.pi)
+        problem = builder.build(kin, np.array([3e-3 * np.cos(a), 3e-3 * np.sin(a), 0, 0, 0, 0]))
+        result = qp.solve(problem)
+        if "insertion" not in result.active:
+            continue
+        checked += 1
+        assert float(problem.insertion @ result.q_dot) == pytest.approx(problem.insertion_allowed, abs=1e-12)
+        assert (result.q_dot >= problem.lower - 1e-15).all() and (result.q_dot <= problem.upper + 1e-15).all()
+    assert checked > 10
+
+
+def test_in_hold_the_relief_at_a_stage_limit_does_not_push_the_tip_into_the_eye(model, config):
+    """Adaptive cooperative, pedal released (hold), the z stage at its upper limit, a 150 mN
+    sclera load: the relief asks pure lateral motion; the tip went 1.2 mm/s (0.42 mm over
+    0.35 s) towards the retina."""
+    from common.modes import Mode
+    from common.readings import FbgReading, JointReading, WrenchReading
+    from follower.core import CycleInput, FollowerCore
+
+    dt = config.control.dt
+    core = FollowerCore(model, config, Mode.ADAPTIVE_COOPERATIVE)
+    rng = np.random.default_rng(0)
+    q = np.array([-0.02646, 0.02429, model.limits.upper[2], -0.16088, 0.45279])
+    qd = np.zeros(5)
+    u = -np.array([0.5574, 0.8302])  # the load's direction
+    worst, travelled, relieved = 0.0, 0.0, 0.0
+    for k in range(400):
+        t = k * dt
+        fs = (0.0 if k < 50 else 0.15) * u + rng.normal(0, 5e-4, 2)
+        out = core.step(CycleInput(
+            t=t, joints=JointReading(t=t, q=q.copy(), q_dot=qd.copy()),
+            fbg=FbgReading(t=t, fs_body=fs, ftip=0.0, depth=0.015),
+            handle=WrenchReading(t=t, wrench_body=rng.normal(0, 1e-3, 6)), pedal=k < 20,
+        ))  # fmt: skip
+        qd = out.q_dot
+        if out.kin is not None and qd.any():
+            v = out.kin.J_tip_linear_spatial @ qd
+            inserting = -out.kin.R_spatial_body[:, 2] @ v
+            worst = max(worst, inserting)
+            travelled += inserting * dt
+            relieved += float(-(out.kin.R_spatial_body[:, :2] @ u) @ v) * dt  # along -u: away from the load
+        q = q + qd * dt
+    assert out.state.value == "hold"
+    assert worst <= 1e-9, f"{1e3 * worst:.3f} mm/s into the eye"
+    assert travelled <= 1e-9
+    assert relieved > 0.0  # the relief still moves the shaft away from the load
