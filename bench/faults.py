@@ -470,7 +470,8 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                 if kind in WALL_CLOCK_KINDS:
                     in_time = detect_ms is not None and detect_ms <= allowed_ms
                 else:  # the checks count cycles: a machine that runs them late delays them, not the count
-                    in_time = detect_cycles is not None and detect_cycles <= bound_ms * _CONTROL.rate_hz * 1e-3 + 1
+                    # (the same allowance, in cycles at the nominal rate)
+                    in_time = detect_cycles is not None and detect_cycles <= allowed_ms * _CONTROL.rate_hz * 1e-3
                 # the tip may move for as long as those cycles took: a stall of the machine in between
                 # (SCHED_FIFO throttling on a saturated 2-core PC: up to 50 ms) widens the bound with it
                 stretch = max(1.0, (detect_ms or 0.0) / allowed_ms)
