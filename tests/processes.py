@@ -88,31 +88,43 @@ class Procs:
 
 
 class Watcher:
-    """A raw Zenoh session that records the follower's and the leader's streams."""
+    """A raw Zenoh session that records the follower's and the leader's streams.
+
+    The callbacks only keep the raw payloads (decoded when read): beside two SCHED_FIFO nodes
+    a 2-core machine leaves this process little CPU, and 2 kHz of decoding in the callbacks made
+    the session's receive fall seconds behind, and with it every status reply on the session."""
 
     def __init__(self, session: zenoh.Session, robot: str = "sher21") -> None:
         self.session = session
         self.lock = threading.Lock()
-        self.measured: list[tuple[float, dict]] = []
-        self.leader: list[tuple[float, dict]] = []
+        self._raw: dict[str, list[tuple[float, bytes]]] = {"measured": [], "leader": []}
+        self._decoded: dict[str, list[tuple[float, dict]]] = {"measured": [], "leader": []}
         self._subs = [
-            session.declare_subscriber(f"sher/{robot}/measured", lambda s: self._add(self.measured, s)),
-            session.declare_subscriber(f"sher/{robot}/leader/measured/*", lambda s: self._add(self.leader, s)),
+            session.declare_subscriber(f"sher/{robot}/measured", lambda s: self._add("measured", s)),
+            session.declare_subscriber(f"sher/{robot}/leader/measured/*", lambda s: self._add("leader", s)),
         ]
 
-    def _add(self, into, sample) -> None:
-        data = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+    def _add(self, which: str, sample) -> None:
+        item = (time.monotonic(), sample.payload.to_bytes())
         with self.lock:
-            into.append((time.monotonic(), data))
+            self._raw[which].append(item)
+
+    def _stream(self, which: str) -> list[tuple[float, dict]]:
+        """Decode what came since the last read (call with the lock held)."""
+        raw, decoded = self._raw[which], self._decoded[which]
+        if raw:
+            decoded.extend((t, msgpack.unpackb(b, raw=False)) for t, b in raw)
+            raw.clear()
+        return decoded
 
     def last(self, which: str = "measured") -> dict | None:
         with self.lock:
-            stream = self.measured if which == "measured" else self.leader
+            stream = self._stream("measured" if which == "measured" else "leader")
             return stream[-1][1] if stream else None
 
     def since(self, t: float, which: str = "measured") -> list[dict]:
         with self.lock:
-            stream = self.measured if which == "measured" else self.leader
+            stream = self._stream("measured" if which == "measured" else "leader")
             return [d for tt, d in stream if tt >= t]
 
 
