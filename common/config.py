@@ -233,12 +233,37 @@ class SimEyeConfig:
     sclera_stiffness_N_m: float
     retina_depth_m: float
     retina_stiffness_N_m: float
+    sclera_damping_N_s_m: float  # lateral damping of the sclera at the trocar
+    trocar_friction_N: float  # Coulomb friction of the trocar along the shaft
+    friction_speed_m_s: float  # the friction is smoothed over axial speeds of about this
 
     def __post_init__(self) -> None:
-        _positive(self, "radius_m", "sclera_stiffness_N_m", "retina_stiffness_N_m")
-        _non_negative(self, "retina_depth_m")
+        _positive(self, "radius_m", "sclera_stiffness_N_m", "retina_stiffness_N_m", "friction_speed_m_s")
+        _non_negative(self, "retina_depth_m", "sclera_damping_N_s_m", "trocar_friction_N")
         if not 0.0 < self.trocar_polar_deg < 90.0:
             raise ConfigError("sim.eye.trocar_polar_deg must lie in (0, 90) degrees.")
+
+
+@dataclass(frozen=True)
+class SimEyeMotionConfig:
+    amplitude_deg: float  # bound of the eye's rotation about its centre, per axis (0: the eye stays still)
+    period_s: tuple[float, float]  # the rotation is a sum of sinusoids with periods in this range
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "amplitude_deg")
+        if len(self.period_s) != 2 or not 0 < self.period_s[0] <= self.period_s[1]:
+            raise ConfigError("sim.eye_motion.period_s must be [shortest, longest] with 0 < shortest <= longest.")
+
+
+@dataclass(frozen=True)
+class SimCalibrationConfig:
+    enabled: bool  # the simulated robot's kinematics differ from the controller's URDF
+    offset_m: float  # RMS per component of each joint placement's position error
+    misalignment_deg: float  # RMS of each joint placement's rotation error
+    tool_length_m: float  # RMS of the tool length error
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "offset_m", "misalignment_deg", "tool_length_m")
 
 
 @dataclass(frozen=True)
@@ -257,9 +282,13 @@ class SimFbgConfig:
     force_noise_N: float
     tip_force_noise_N: float
     depth_noise_m: float
+    bias_drift_N: float  # RMS of the sclera channels' slowly drifting bias (0: none)
+    bias_time_constant_s: float  # correlation time of that drift
+    latency_s: float  # age of a reading when the controller gets it
 
     def __post_init__(self) -> None:
         _non_negative(self, *(f.name for f in dataclasses.fields(self)))
+        _positive(self, "bias_time_constant_s")
 
 
 @dataclass(frozen=True)
@@ -304,11 +333,14 @@ class SimOperatorConfig:
     hand_stiffness_N_m: float
     haptic_yield_m_per_N_s: float
     load_adaptation_s: float
+    roll_amplitude_deg: float  # the hand rolls the stylus about its axis by up to this (0: never)
+    roll_period_s: float  # ... back and forth over about this period
 
     def __post_init__(self) -> None:
         _positive(self, "follow_speed_m_s", "position_gain_per_s", "orientation_gain_per_s", "hand_speed_max_m_s")
         _positive(self, "tip_speed_m_s", "plan_hz", "hand_stiffness_N_m", "angular_speed_max_rad_s")
-        _positive(self, "load_adaptation_s")
+        _positive(self, "load_adaptation_s", "roll_period_s")
+        _non_negative(self, "roll_amplitude_deg")
         _non_negative(self, "hover_m", "reaction_s", "tremor_rms_m", "pivot_error_m", "clutch_margin_m")
         _non_negative(self, "haptic_yield_m_per_N_s")
         if self.task not in ("vessel", "line"):
@@ -351,7 +383,9 @@ class SimFaultConfig:
 class SimConfig:
     seed: int
     robot: SimRobotConfig
+    calibration: SimCalibrationConfig
     eye: SimEyeConfig
+    eye_motion: SimEyeMotionConfig
     start: SimStartConfig
     fbg: SimFbgConfig
     handle: SimHandleConfig

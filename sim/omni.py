@@ -8,6 +8,8 @@ delay), engages once the follower is there, steers the tip along a vessel of the
 just above the retina while pivoting about the trocar (imperfectly: that is where sclera
 force comes from), with physiological tremor; clutches to re-centre the stylus near the
 edge of the workspace; and re-engages when the follower went to hold and answers again.
+Its fingers roll the stylus about the instrument's axis back and forth (``roll_amplitude_deg``
+over ``roll_period_s``), as a hand does: SHER cannot roll, so the follower must ignore it.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class OmniOperator(Surgeon):
         self._t_press = math.inf  # when the engage button will be pressed
         self._t_hold: float | None = None  # since when the follower is seen in hold while engaged
         self._t_engaged = math.inf
+        self._roll_phase = float(self.rng.uniform(0, 2 * math.pi))
+        self._roll = None  # rad, the roll angle at the last move
 
     def feel(self, force_device: np.ndarray) -> None:
         self.felt = np.asarray(force_device, dtype=float)
@@ -126,6 +130,12 @@ class OmniOperator(Surgeon):
         if w.any():
             w_hand = self.R_reg.T @ w / self.rotation_scale
             self.R_hand = pin.exp3(w_hand * dt) @ self.R_hand
+        roll = math.radians(self.cfg.roll_amplitude_deg) * math.sin(2 * math.pi * t / self.cfg.roll_period_s + self._roll_phase)
+        if self._roll is not None and roll != self._roll:
+            # about the instrument's axis as the surgeon sees it, in the device frame
+            axis = self.R_reg.T @ pin.exp3(np.array(view.rot))[:, 2]
+            self.R_hand = pin.exp3(axis * (roll - self._roll) / self.rotation_scale) @ self.R_hand
+        self._roll = roll
 
     def hand_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Stylus pose the hand produces now: where it holds it, plus tremor, plus the give of the

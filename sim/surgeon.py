@@ -7,7 +7,9 @@ above the retina, and steers: a tip velocity towards the point of the vessel it 
 2 Hz), and a rotation that points the tool from that point through the trocar it
 believes in (which wanders from the true one by ``pivot_error_m``: the imperfect pivot is
 where sclera force comes from). Physiological tremor is band-limited noise of the
-configured RMS (Riviere 2000: about 182 um RMS in 8-12 Hz).
+configured RMS (Riviere 2000: about 182 um RMS in 8-12 Hz). The eye turns slowly about its
+centre (``sim.eye.EyeMotion``, the same motion as the world's): the surgeon sees the vessels
+and the trocar where they were in the sample it reacts to.
 
 ``OmniOperator`` (``sim.omni``) turns the steering into stylus motion of the simulated
 Omni, ``HandSurgeon`` (``sim.hand``) into a wrench on SHER's handle.
@@ -26,6 +28,7 @@ from common.config import Config, SimOperatorConfig
 from common.messages import FollowerMeasured
 from common.phantom import VESSEL_COLORS, eye_and_vessels
 from common.vec import cross3, norm
+from sim.eye import EyeMotion
 
 Vision = Callable[[], FollowerMeasured | None]
 
@@ -66,6 +69,7 @@ class Surgeon:
         self.cfg = cfg
         self.vision = vision
         self.eye, lines = eye_and_vessels(config.sim.eye, config.sim.start)
+        self.eye_motion = EyeMotion(config.sim.eye_motion, config.sim.seed)
         if order is None:
             start = VESSEL_COLORS.index(cfg.vessel)
             order = [VESSEL_COLORS[(start + k) % 4] for k in range(4)]
@@ -119,7 +123,7 @@ class Surgeon:
         """The pivot the hand rotates about: the trocar plus a slowly wandering error."""
         wander = np.sin(self._pivot_freq * t + self._pivot_phase).sum(axis=1) / 2.0
         wander -= axis * (wander @ axis)
-        return self.eye.trocar_spatial + self.cfg.pivot_error_m * wander
+        return self.eye_motion.moved(self.eye, self._view_t).trocar_spatial + self.cfg.pivot_error_m * wander
 
     # ----------------------------------------------------------------- sight
     def see(self, t: float) -> FollowerMeasured | None:
@@ -144,6 +148,7 @@ class Surgeon:
         cfg = self.cfg
         tip = np.array(view.tip)
         target, length = self.target()
+        target = self.eye_motion.points(self.eye, target, self._view_t)  # where the eye was when seen
         error = target - tip
         if norm(error) < 5e-4:  # on the vessel: move along it
             self.s += cfg.follow_speed_m_s * dt

@@ -2,8 +2,11 @@
 
 One object plays the robot (``RobotBackend``), the FBG tool (``FbgBackend``) and the handle
 force sensor (``HandleSensorBackend``), on its own virtual clock advanced by ``advance``.
-It starts with the tool inserted through the trocar (``common.phantom.place_eye``): pivot at
-the trocar, zero sclera force. A ``hand`` callable gives the operator's wrench on the
+The robot moves by its true kinematics (``sim.calibration``: the controller's URDF plus a
+calibration error), the eye rotates slowly about its centre (``sim.eye.EyeMotion``), the
+sclera is a damped spring and the trocar holds the shaft with friction. It starts with the
+true tool inserted through the trocar (the phantom placed as ``common.phantom.place_eye``
+does, on the true tool): pivot at the trocar, zero sclera force. A ``hand`` callable gives the operator's wrench on the
 handle (cooperative modes); without one the hand is off the handle.
 """
 
@@ -15,9 +18,10 @@ import numpy as np
 
 from common.config import SimConfig
 from common.kinematics import Kinematics, SherModel
-from common.phantom import place_eye
+from common.phantom import EyeGeometry, place_eye
 from common.readings import FbgReading, JointReading, WrenchReading
-from sim.eye import Contact, tool_contact
+from sim.calibration import true_model
+from sim.eye import Contact, EyeMotion, tool_contact
 from sim.faults import FaultSchedule
 from sim.robot import SimRobot
 from sim.sensors import FbgTool, HandleSensor, tissue_wrench_body
@@ -29,8 +33,12 @@ class SimWorld:
     def __init__(self, cfg: SimConfig, model: SherModel | None = None, hand: HandInput | None = None) -> None:
         self.cfg = cfg
         self.model = model if model is not None else SherModel()
-        self._data_model = SherModel(self.model.urdf_path)  # own Pinocchio data: never shares the core's
-        self.geometry, self.q_start = place_eye(self.model, cfg.eye, cfg.start)
+        self._data_model = true_model(self.model, cfg.calibration, cfg.seed)  # own Pinocchio data
+        nominal, self.q_start = place_eye(self.model, cfg.eye, cfg.start)
+        self.geometry = _on_true_tool(nominal, self._data_model.kinematics(self.q_start), cfg.start.depth_m)
+        self.eye_motion = EyeMotion(cfg.eye_motion, cfg.seed)
+        self._previous: tuple[float, np.ndarray, float] | None = None  # (t, sclera offset, depth) for the rates
+        self._rates = (np.zeros(3), 0.0)
         rng = np.random.default_rng(cfg.seed)
         self.robot = SimRobot(self.model.limits, cfg.robot, self.q_start)
         self.fbg_tool = FbgTool(cfg.fbg, rng)
@@ -48,17 +56,41 @@ class SimWorld:
     def truth(self) -> tuple[Kinematics, Contact]:
         """True pose and contact forces now (cached per time step)."""
         if self._cache is None or self._cache[0] != self.robot.t:
+            t = self.robot.t
             kin = self._data_model.kinematics(self.robot.q.copy())
             eye = self.cfg.eye
+            geometry = self.eye_now()
+            offset_rate, depth_rate = self._offset_rates(t, geometry, kin)
             contact = tool_contact(
-                self.geometry,
+                geometry,
                 kin.p_spatial_tip,
                 kin.tool_axis_spatial,
                 eye.sclera_stiffness_N_m,
                 eye.retina_stiffness_N_m,
+                offset_rate=offset_rate,
+                depth_rate=depth_rate,
+                damping=eye.sclera_damping_N_s_m,
+                friction=eye.trocar_friction_N,
+                friction_speed=eye.friction_speed_m_s,
             )
-            self._cache = (self.robot.t, kin, contact)
+            self._cache = (t, kin, contact)
         return self._cache[1], self._cache[2]
+
+    def eye_now(self) -> EyeGeometry:
+        """The eye as it is now (rotated about its centre by the eye motion)."""
+        return self.eye_motion.moved(self.geometry, self.robot.t)
+
+    def _offset_rates(self, t: float, eye: EyeGeometry, kin: Kinematics) -> tuple[np.ndarray, float]:
+        """Rates (backward differences over the last step) of the shaft's offset from the trocar and of
+        the insertion depth, for the sclera's damping and the trocar's friction."""
+        axis = kin.tool_axis_spatial
+        depth = float((eye.trocar_spatial - kin.p_spatial_tip) @ axis)
+        offset = kin.p_spatial_tip + depth * axis - eye.trocar_spatial
+        if self._previous is not None and t > self._previous[0]:
+            t0, offset0, depth0 = self._previous
+            self._rates = ((offset - offset0) / (t - t0), (depth - depth0) / (t - t0))
+        self._previous = (t, offset, depth)
+        return self._rates
 
     def tissue_wrench(self) -> np.ndarray:
         """The eye's reactions on the tool now, as a wrench at and in {B} (cached per time step:
@@ -102,3 +134,16 @@ class SimWorld:
         elif self.faults.runaway(self.t):  # a runaway drive needs no command to keep going
             self.command_joint_velocity(self.robot.command)
         self.robot.advance(dt)
+
+
+def _on_true_tool(nominal: EyeGeometry, kin: Kinematics, depth: float) -> EyeGeometry:
+    """The phantom placed on the true tool at the start: the trocar ``depth`` up the true shaft from
+    the true tip, the centre one radius inward along it (the surgeon inserts the real tool)."""
+    axis = kin.tool_axis_spatial
+    trocar = kin.p_spatial_tip + depth * axis
+    return EyeGeometry(
+        center_spatial=trocar - nominal.radius * axis,
+        radius=nominal.radius,
+        retina_radius=nominal.retina_radius,
+        trocar_spatial=trocar,
+    )

@@ -119,3 +119,84 @@ def test_without_new_commands_the_loop_ramps_to_zero(model, config):
     for _ in range(100):
         robot.advance(DT)
     assert abs(robot.v[0]) < 1e-6
+
+
+def test_the_simulated_robot_is_not_the_controllers_urdf(model, config):
+    """A calibration error of a lab's size: the true tip within 0.5 mm and the tool axis within 0.5 deg of
+    the model's, never exactly on them; none when disabled."""
+    from sim.calibration import true_model
+
+    q = np.array([0.01, -0.02, 0.005, 0.3, -0.2])
+    nominal = model.kinematics(q)
+    for seed in range(5):
+        true = true_model(model, config.sim.calibration, seed)
+        k = true.kinematics(q)
+        error = np.linalg.norm(k.p_spatial_tip - nominal.p_spatial_tip)
+        tilt = np.degrees(np.arccos(np.clip(k.tool_axis_spatial @ nominal.tool_axis_spatial, -1, 1)))
+        assert 1e-6 < error < 0.5e-3 and 1e-3 < tilt < 0.5
+    off = true_model(model, load_config(["sim.calibration.enabled=false"]).sim.calibration, 0).kinematics(q)
+    assert np.array_equal(off.p_spatial_tip, nominal.p_spatial_tip)
+
+
+def test_the_eye_turns_slowly_within_its_bound_and_starts_at_rest(model, config):
+    from sim.eye import EyeMotion
+
+    motion = EyeMotion(config.sim.eye_motion, config.sim.seed)
+    bound = np.radians(config.sim.eye_motion.amplitude_deg)
+    times = np.arange(0.0, 120.0, 0.05)
+    angles = np.array([motion.rotation_vector(t) for t in times])
+    assert not angles[0].any()
+    assert np.abs(angles).max() <= bound + 1e-12 and np.abs(angles).max() > 0.3 * bound
+    assert np.abs(np.diff(angles, axis=0)).max() / 0.05 < 4 * np.pi / config.sim.eye_motion.period_s[0] * bound
+    world = SimWorld(config.sim, model)
+    world.advance(10.0)
+    moved = world.eye_now().trocar_spatial - world.geometry.trocar_spatial
+    assert 0 < np.linalg.norm(moved) <= np.sqrt(3) * bound * config.sim.eye.radius_m
+
+
+def test_sclera_damping_and_trocar_friction(model, config):
+    """Moving the shaft sideways adds b v to the sclera force; sliding it along the shaft drags the trocar."""
+    cfg = load_config(["sim.eye_motion.amplitude_deg=0"]).sim
+    world = SimWorld(cfg, model)
+    world.truth()
+    for _ in range(200):
+        world.robot.command_joint_velocity(np.array([0.002, 0, 0, 0, 0]))
+        world.advance(DT)
+        kin, contact = world.truth()
+    lateral = kin.R_spatial_body.T @ contact.fs_spatial
+    offset = contact.sclera_point - world.geometry.trocar_spatial
+    spring = cfg.eye.sclera_stiffness_N_m * offset
+    extra = kin.R_spatial_body.T @ (contact.fs_spatial - spring)
+    assert extra[0] == pytest.approx(cfg.eye.sclera_damping_N_s_m * (kin.R_spatial_body.T @ [0.002, 0, 0])[0], rel=0.05)
+    assert abs(lateral[0]) > 0
+    world = SimWorld(cfg, model)
+    world.truth()
+    kin, _ = world.truth()
+    axis = kin.tool_axis_spatial
+    for _ in range(100):  # the stages push the tool in along its axis at 1 mm/s
+        world.robot.command_joint_velocity(np.concatenate([-1e-3 * axis, [0.0, 0.0]]))
+        world.advance(DT)
+        _, contact = world.truth()
+    assert contact.f_axial_spatial @ axis == pytest.approx(-cfg.eye.trocar_friction_N, rel=0.01)  # inserting
+    wrench = world.tissue_wrench()
+    assert (kin.R_spatial_body @ wrench[:3]) @ axis == pytest.approx(cfg.eye.trocar_friction_N, rel=0.05)
+
+
+def test_fbg_readings_arrive_late_and_drift(model):
+    cfg = load_config(["sim.fbg.force_noise_N=0", "sim.fbg.latency_s=0.003", "sim.eye_motion.amplitude_deg=0"]).sim
+    world = SimWorld(cfg, model)
+    readings, truths = [], []
+    world.robot.command_joint_velocity(np.array([0.002, 0, 0, 0, 0]))
+    for _ in range(3000):
+        kin, contact = world.truth()
+        truths.append((world.t, (kin.R_spatial_body.T @ contact.fs_spatial)[:2]))
+        readings.append(world.read_fbg())
+        world.robot.command_joint_velocity(np.array([0.002 if world.t < 0.2 else 0.0, 0, 0, 0, 0]))
+        world.advance(DT)
+    by_time = dict((round(t, 6), f) for t, f in truths)
+    late = readings[100]
+    assert world.t - DT * 2900 - late.t == pytest.approx(cfg.fbg.latency_s, abs=1e-9)
+    bias = late.fs_body - by_time[round(late.t, 6)]
+    assert 0 < np.abs(bias).max() < 5 * cfg.fbg.bias_drift_N
+    drift = readings[-1].fs_body - by_time[round(readings[-1].t, 6)]
+    assert np.abs(drift - bias).max() > 0  # it wanders
