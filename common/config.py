@@ -204,9 +204,12 @@ class QpConfig:
     damping: float
     tip_speed_max_m_s: float
     lag_allowance_s: float
+    accel_limit_m_s2: float  # the command's change per cycle is kept within these (direction kept) ...
+    accel_limit_rad_s2: float  # ... so the robot's per-joint acceleration limits do not bend it
 
     def __post_init__(self) -> None:
         _positive(self, "weight_linear", "weight_angular", "damping", "tip_speed_max_m_s")
+        _positive(self, "accel_limit_m_s2", "accel_limit_rad_s2")
         _non_negative(self, "weight_roll", "lag_allowance_s")
 
 
@@ -380,6 +383,79 @@ class SimFaultConfig:
 
 
 @dataclass(frozen=True)
+class HoldEyeDriftConfig:
+    mode: str  # an adaptive mode
+    push_mm_s: float  # the tip is pushed along x_S at this speed ...
+    push_s: float  # ... this long (the sclera loaded above T_s), then the operator lets go
+    settle_s: float  # hold this long before the eye moves
+    drift_mm_s: float  # then the eye (the trocar) drifts away from the tool at this speed ...
+    drift_s: float  # ... this long
+
+    def __post_init__(self) -> None:
+        _positive(self, "push_mm_s", "push_s", "drift_mm_s", "drift_s")
+        _non_negative(self, "settle_s")
+
+
+@dataclass(frozen=True)
+class RollThenTiltConfig:
+    mode: str
+    roll_deg: float  # the stylus is rolled about the tool axis by this ...
+    roll_s: float  # ... over this long,
+    tilt_deg: float  # then tilted by this about an axis across the tool (pivoting at the trocar) ...
+    tilt_s: float  # ... over this long;
+    after_s: float  # the pointing error is taken this long after the tilt ends
+
+    def __post_init__(self) -> None:
+        _positive(self, "roll_s", "tilt_s", "after_s")
+
+
+@dataclass(frozen=True)
+class FastLateralConfig:
+    mode: str
+    speed_mm_s: float  # tip motion asked across the tool, above the tip speed limit
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "speed_mm_s", "duration_s")
+
+
+@dataclass(frozen=True)
+class ReliefLargeErrorConfig:
+    mode: str  # an adaptive mode
+    load_N: float  # the eye jumps so that the sclera is loaded this much at once
+    before_s: float  # engaged, holding still, this long before the jump
+    after_s: float  # and watched this long after it
+
+    def __post_init__(self) -> None:
+        _positive(self, "load_N", "before_s", "after_s")
+
+
+@dataclass(frozen=True)
+class DiagonalLoadConfig:
+    mode: str  # an adaptive mode
+    activation: str  # control.adaptive.activation for the run: "norm" (or "axis", to compare)
+    rate_N_s: float  # the eye drifts so that the sclera force would grow at this rate ...
+    angle_deg: float  # ... along this direction in the x_B, y_B plane (45: diagonal) ...
+    duration_s: float  # ... this long
+
+    def __post_init__(self) -> None:
+        _positive(self, "rate_N_s", "duration_s")
+        if self.activation not in ("axis", "norm"):
+            raise ConfigError(f"sim.scenario.diagonal-load.activation {self.activation!r} must be axis or norm.")
+
+
+@dataclass(frozen=True)
+class SimScenarioConfig:
+    """Parameters of the ``simulate --scenario NAME`` scenarios (keys ``sim.scenario.NAME.*``)."""
+
+    hold_eye_drift: HoldEyeDriftConfig
+    roll_then_tilt: RollThenTiltConfig
+    fast_lateral: FastLateralConfig
+    relief_large_error: ReliefLargeErrorConfig
+    diagonal_load: DiagonalLoadConfig
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int
     robot: SimRobotConfig
@@ -392,6 +468,7 @@ class SimConfig:
     omni: SimOmniConfig
     operator: SimOperatorConfig
     fault: SimFaultConfig
+    scenario: SimScenarioConfig
 
 
 @dataclass(frozen=True)
@@ -496,6 +573,8 @@ def _apply(tree: dict[str, Any], key: str, value: Any) -> None:
 
 
 def _build(cls: type, tree: dict[str, Any], path: str) -> Any:
+    """``cls`` from ``tree``; a key's dashes stand for the field's underscores (``hold-eye-drift``)."""
+    tree = {key.replace("-", "_"): value for key, value in tree.items()}
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     extra = set(tree) - names

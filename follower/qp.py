@@ -15,6 +15,11 @@ and J J^T is singular. Instead, every cycle:
    (``follower.clarabel_box``) and polished to its exact active set.
 4. The answer x is scaled once more, by the largest s1 in [0, 1] that keeps it within the
    velocity and tip speed limits (a box answer can be faster than s0 x0 on another joint).
+5. The robot's velocity loop limits each joint's acceleration on its own, which bends a
+   command that changes faster (a relief started at once moves along the shaft while its
+   joints catch up). Given the previous command, the answer is scaled once more so that no
+   joint speeds up by more than ``accel_limit * dt`` in a cycle: from rest the command ramps
+   up along its own direction. Slowing down and stopping are never delayed.
 
 So J qd = s J x with s in [0, 1]: a limit never turns the motion (towards the retina, or
 along the shaft), it only shortens it; only a joint at a position limit changes the
@@ -41,7 +46,7 @@ from scipy.linalg.lapack import dposv
 from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
 from common.vec import norm
-from follower.clarabel_box import ClarabelData, in_box, new_clarabel_solver, polish
+from follower.clarabel_box import ClarabelData, new_clarabel_solver, polish
 
 N = 5
 BOX_CAP = 100.0  # position-limit rates beyond 100 v_max are clipped there (they never bind after the prescale)
@@ -62,6 +67,8 @@ class QpProblem(NamedTuple):
     tip_speed_max: float  # m/s
     prescale: float  # s0: the share of V kept by the velocity and tip speed limits
     insertion: np.ndarray  # (5,) tip speed along -z_B (into the eye) per joint rate
+    previous: np.ndarray | None = None  # (5,) the previous cycle's command (None: no acceleration shaping)
+    step_max: np.ndarray | None = None  # (5,) the largest change of command per cycle, accel_limit * dt
 
     @property
     def insertion_allowed(self) -> float:
@@ -122,6 +129,7 @@ class QpBuilder:
         self._box_low = np.vstack([-cap, zero])  # lower in [-cap, 0], upper in [0, cap]
         self._box_high = np.vstack([zero, cap])
         self._tip_speed_max = cfg.tip_speed_max_m_s
+        self._step_max = np.where(limits.prismatic, cfg.accel_limit_m_s2, cfg.accel_limit_rad_s2) * dt
 
     def bounds(self, q: np.ndarray) -> np.ndarray:
         """Joint-rate bounds from the position limits over dt + lag (2x5: lower, upper).
@@ -132,8 +140,9 @@ class QpBuilder:
         reach = (self._limits - q) * self._inv_horizon
         return np.minimum(np.maximum(reach, self._box_low), self._box_high)
 
-    def build(self, kin: Kinematics, v_des_body: np.ndarray) -> QpProblem:
-        """The problem at configuration ``kin.q`` for the desired body twist of {B}."""
+    def build(self, kin: Kinematics, v_des_body: np.ndarray, previous: np.ndarray | None = None) -> QpProblem:
+        """The problem at configuration ``kin.q`` for the desired body twist of {B}; ``previous``: the
+        command of the previous cycle, for the acceleration shaping (None: none)."""
         J = kin.J_body
         WJ = self._w * J
         H = J.T @ WJ + self._damping
@@ -151,6 +160,8 @@ class QpBuilder:
             tip_speed_max=self._tip_speed_max,
             prescale=prescale,
             insertion=-(kin.R_spatial_body[:, 2] @ J_tip),
+            previous=previous,
+            step_max=self._step_max,
         )
 
 
@@ -289,6 +300,9 @@ class ClarabelQp:
     def _result(self, x, ok, status, problem, iterations, t0, at_bound=None, held_back=False) -> QpResult:
         s1 = speed_scale(x, problem.v_max, problem.J_tip, problem.tip_speed_max) if ok else 0.0
         q_dot = x * s1 if s1 < 1.0 else x
+        shaped = False
+        if ok and problem.previous is not None and problem.step_max is not None:
+            q_dot, shaped = _shaped(q_dot, problem.previous, problem.step_max, problem.box)
         # a product rounded one unit up must not pass a limit: clip (by at most an ulp)
         q_dot = np.clip(q_dot, -problem.v_max, problem.v_max)
         tip_speed = norm(problem.J_tip @ q_dot)
@@ -309,6 +323,8 @@ class ClarabelQp:
             active.append("tip_speed")
         if held_back:
             active.append("insertion")
+        if shaped:
+            active.append("acceleration")
         return QpResult(
             q_dot=q_dot,
             ok=ok,
@@ -319,3 +335,19 @@ class ClarabelQp:
             tip_speed=tip_speed,
             scale=problem.prescale * s1,
         )
+
+
+def _shaped(q_dot: np.ndarray, previous: np.ndarray, step_max: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(command, shaped?): ``s q_dot`` with s the largest in [0, 1] for which no joint speeds up, in
+    the direction it is to move, by more than ``step_max_j`` beyond ``previous``. Always along
+    ``q_dot`` (s >= 0), slowing down and stopping are never delayed (s = 0 when a joint must
+    reverse), and within every limit ``q_dot`` is within (they all contain 0)."""
+    s = 1.0
+    for t, p, m in zip(q_dot.tolist(), previous.tolist(), step_max.tolist()):
+        if t != 0.0:
+            reach = (p * (1.0 if t > 0.0 else -1.0) + m) / abs(t)  # s |t| <= p sign(t) + m
+            if reach < s:
+                s = reach
+    if s >= 1.0:
+        return q_dot, False
+    return q_dot * max(s, 0.0), True

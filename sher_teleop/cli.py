@@ -359,6 +359,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=MODE_NAMES, default=DEFAULT_MODE, help="control mode (default: %(default)s)")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds (default: %(default)s)")
     p.add_argument("--all-modes", action="store_true", help="run every mode in turn and print a comparison")
+    p.add_argument(
+        "--scenario", metavar="NAME", default=None,
+        help="run one of the control-law scenarios instead (hold-eye-drift, roll-then-tilt, fast-lateral, "
+        "relief-large-error, diagonal-load; parameters sim.scenario.NAME.*); last line JSON",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _common(p)
 
@@ -468,6 +473,14 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_simulate(args: argparse.Namespace, config: Config) -> int:
     from sher_teleop.simulate import format_summary, run
 
+    if args.scenario is not None:
+        from sher_teleop.scenarios import format_scenario, run_scenario
+
+        result = run_scenario(config, args.scenario)
+        if not args.json:
+            print(format_scenario(result))
+        print(json.dumps({k: v for k, v in result.items() if k != "words"}))
+        return 0
     if not args.duration > 0:
         raise SherTeleopError("--duration must be a positive number of seconds.")
     modes = list(Mode) if args.all_modes else [Mode(args.mode)]

@@ -76,6 +76,26 @@ class SimWorld:
             self._cache = (t, kin, contact)
         return self._cache[1], self._cache[2]
 
+    def shift_eye(self, delta_spatial: np.ndarray) -> None:
+        """Translate the eye (centre and trocar) by ``delta_spatial`` (m, {S}) now: a scenario's push on
+        the eye. The sclera's rest point moves with it, without an impulse (the damping sees the
+        offset's rate before and after the shift, not the shift itself)."""
+        delta = np.asarray(delta_spatial, dtype=float)
+        g = self.geometry
+        self.geometry = EyeGeometry(
+            center_spatial=g.center_spatial + delta,
+            radius=g.radius,
+            retina_radius=g.retina_radius,
+            trocar_spatial=g.trocar_spatial + delta,
+        )
+        if self._previous is not None:
+            t0, offset0, depth0 = self._previous
+            axis = self.truth()[0].tool_axis_spatial
+            lateral = delta - axis * float(delta @ axis)
+            self._previous = (t0, offset0 - lateral, depth0 + float(delta @ axis))
+        self._cache = None
+        self._tissue = None
+
     def eye_now(self) -> EyeGeometry:
         """The eye as it is now (rotated about its centre by the eye motion)."""
         return self.eye_motion.moved(self.geometry, self.robot.t)

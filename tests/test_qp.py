@@ -277,3 +277,26 @@ def test_in_hold_the_relief_at_a_stage_limit_does_not_push_the_tip_into_the_eye(
     assert worst <= 1e-9, f"{1e3 * worst:.3f} mm/s into the eye"
     assert travelled <= 1e-9
     assert relieved > 0.0  # the relief still moves the shaft away from the load
+
+
+def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, qp, builder):
+    """The robot's loop limits each joint's acceleration on its own; a relief commanded at once bent
+    into the shaft while x and z caught up (0.44 mm/s of insertion at a 0.5 N load). The command now
+    ramps within the acceleration limits, always along the answer; a stop is never delayed."""
+    from common.phantom import place_eye
+
+    _, q0 = place_eye(model, config.sim.eye, config.sim.start)
+    kin = model.kinematics(q0)
+    v = np.array([-0.05, 0, 0, 0, 0, 0])
+    full = qp.solve(builder.build(kin, v))
+    previous = np.zeros(5)
+    step = np.where(model.limits.prismatic, config.qp.accel_limit_m_s2, config.qp.accel_limit_rad_s2) * DT
+    for _ in range(30):
+        result = qp.solve(builder.build(kin, v, previous))
+        q_dot = result.q_dot
+        assert np.all(np.abs(q_dot) - np.abs(previous) <= step * (1 + 1e-9))
+        assert abs(q_dot @ full.q_dot - np.linalg.norm(q_dot) * np.linalg.norm(full.q_dot)) <= 1e-12
+        previous = q_dot
+    assert np.allclose(previous, full.q_dot) and "acceleration" not in result.active
+    back = qp.solve(builder.build(kin, -v, previous))  # reversing: stop first (zero), then ramp up
+    assert not back.q_dot.any() and "acceleration" in back.active
