@@ -112,7 +112,6 @@ class FollowerCore:
         self._refused: str | None = None  # the leader last told it is refused
         self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
         self._pedal = False
-        self._q_dot_prev = ZERO5  # the previous cycle's command (the QP shapes its change)
         self._bad_cycles = 0
         self._qp_failures = 0
 
@@ -222,7 +221,7 @@ class FollowerCore:
         qp = None
         q_dot = ZERO5
         if v_des.any():
-            problem = self._qp_builder.build(kin, v_des, self._q_dot_prev)
+            problem = self._qp_builder.build(kin, v_des, joints.q_dot)
             qp = self._qp.solve(problem)
             if qp.ok:
                 self._qp_failures = 0
@@ -238,7 +237,6 @@ class FollowerCore:
         if self.state == State.FAULT:
             q_dot = ZERO5
         self._q_dot_sent = q_dot
-        self._q_dot_prev = q_dot
         return CycleOutput(
             t=t,
             q_dot=q_dot,
@@ -488,7 +486,6 @@ class FollowerCore:
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
         zero6 = np.zeros(6)
         self._q_dot_sent = ZERO5
-        self._q_dot_prev = ZERO5
         return CycleOutput(
             t=inp.t,
             q_dot=ZERO5,

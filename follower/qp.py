@@ -17,9 +17,10 @@ and J J^T is singular. Instead, every cycle:
    velocity and tip speed limits (a box answer can be faster than s0 x0 on another joint).
 5. The robot's velocity loop limits each joint's acceleration on its own, which bends a
    command that changes faster (a relief started at once moves along the shaft while its
-   joints catch up). Given the previous command, the answer is scaled once more so that no
-   joint speeds up by more than ``accel_limit * dt`` in a cycle: from rest the command ramps
-   up along its own direction. Slowing down and stopping are never delayed.
+   joints catch up). Given the measured joint velocities, the answer is scaled once more so
+   that no joint's command leads its velocity, in the direction it is to move, by more than
+   ``accel_limit * lag_allowance`` (a step the loop makes without clipping): from rest the
+   command ramps up along its own direction. Slowing down and stopping are never delayed.
 
 So J qd = s J x with s in [0, 1]: a limit never turns the motion (towards the retina, or
 along the shaft), it only shortens it; only a joint at a position limit changes the
@@ -67,8 +68,8 @@ class QpProblem(NamedTuple):
     tip_speed_max: float  # m/s
     prescale: float  # s0: the share of V kept by the velocity and tip speed limits
     insertion: np.ndarray  # (5,) tip speed along -z_B (into the eye) per joint rate
-    previous: np.ndarray | None = None  # (5,) the previous cycle's command (None: no acceleration shaping)
-    step_max: np.ndarray | None = None  # (5,) the largest change of command per cycle, accel_limit * dt
+    previous: np.ndarray | None = None  # (5,) joint velocities measured now (None: no acceleration shaping)
+    step_max: np.ndarray | None = None  # (5,) how far the command may lead them, accel_limit * lag_allowance
 
     @property
     def insertion_allowed(self) -> float:
@@ -129,7 +130,8 @@ class QpBuilder:
         self._box_low = np.vstack([-cap, zero])  # lower in [-cap, 0], upper in [0, cap]
         self._box_high = np.vstack([zero, cap])
         self._tip_speed_max = cfg.tip_speed_max_m_s
-        self._step_max = np.where(limits.prismatic, cfg.accel_limit_m_s2, cfg.accel_limit_rad_s2) * dt
+        # the robot's loop takes a step of command of a * lag (its time constant) without clipping it
+        self._step_max = np.where(limits.prismatic, cfg.accel_limit_m_s2, cfg.accel_limit_rad_s2) * cfg.lag_allowance_s
 
     def bounds(self, q: np.ndarray) -> np.ndarray:
         """Joint-rate bounds from the position limits over dt + lag (2x5: lower, upper).
@@ -142,7 +144,7 @@ class QpBuilder:
 
     def build(self, kin: Kinematics, v_des_body: np.ndarray, previous: np.ndarray | None = None) -> QpProblem:
         """The problem at configuration ``kin.q`` for the desired body twist of {B}; ``previous``: the
-        command of the previous cycle, for the acceleration shaping (None: none)."""
+        joint velocities measured now, for the acceleration shaping (None: none)."""
         J = kin.J_body
         WJ = self._w * J
         H = J.T @ WJ + self._damping
@@ -339,15 +341,16 @@ class ClarabelQp:
 
 def _shaped(q_dot: np.ndarray, previous: np.ndarray, step_max: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, bool]:
     """(command, shaped?): ``s q_dot`` with s the largest in [0, 1] for which no joint speeds up, in
-    the direction it is to move, by more than ``step_max_j`` beyond ``previous``. Always along
-    ``q_dot`` (s >= 0), slowing down and stopping are never delayed (s = 0 when a joint must
-    reverse), and within every limit ``q_dot`` is within (they all contain 0)."""
+    the direction it is to move, by more than ``step_max_j`` beyond ``previous`` (a joint that
+    reverses is braking first, which is never delayed, and does not count). Always along
+    ``q_dot`` (0 < s <= 1), and within every limit ``q_dot`` is within (they all contain 0)."""
     s = 1.0
     for t, p, m in zip(q_dot.tolist(), previous.tolist(), step_max.tolist()):
-        if t != 0.0:
-            reach = (p * (1.0 if t > 0.0 else -1.0) + m) / abs(t)  # s |t| <= p sign(t) + m
+        ahead = p if t > 0.0 else -p  # the previous command's speed in the direction the joint is to move
+        if t != 0.0 and ahead >= 0.0:  # (a joint that reverses is braking: never delayed, not counted)
+            reach = (ahead + m) / abs(t)  # s |t| <= ahead + m
             if reach < s:
                 s = reach
     if s >= 1.0:
         return q_dot, False
-    return q_dot * max(s, 0.0), True
+    return q_dot * s, True

@@ -282,7 +282,8 @@ def test_in_hold_the_relief_at_a_stage_limit_does_not_push_the_tip_into_the_eye(
 def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, qp, builder):
     """The robot's loop limits each joint's acceleration on its own; a relief commanded at once bent
     into the shaft while x and z caught up (0.44 mm/s of insertion at a 0.5 N load). The command now
-    ramps within the acceleration limits, always along the answer; a stop is never delayed."""
+    leads the measured joint velocities by no more than the loop takes without clipping, always along
+    the answer; braking is never delayed. (Here the robot follows the command exactly.)"""
     from common.phantom import place_eye
 
     _, q0 = place_eye(model, config.sim.eye, config.sim.start)
@@ -290,7 +291,7 @@ def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, q
     v = np.array([-0.05, 0, 0, 0, 0, 0])
     full = qp.solve(builder.build(kin, v))
     previous = np.zeros(5)
-    step = np.where(model.limits.prismatic, config.qp.accel_limit_m_s2, config.qp.accel_limit_rad_s2) * DT
+    step = np.where(model.limits.prismatic, config.qp.accel_limit_m_s2, config.qp.accel_limit_rad_s2) * config.qp.lag_allowance_s
     for _ in range(30):
         result = qp.solve(builder.build(kin, v, previous))
         q_dot = result.q_dot
@@ -298,5 +299,5 @@ def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, q
         assert abs(q_dot @ full.q_dot - np.linalg.norm(q_dot) * np.linalg.norm(full.q_dot)) <= 1e-12
         previous = q_dot
     assert np.allclose(previous, full.q_dot) and "acceleration" not in result.active
-    back = qp.solve(builder.build(kin, -v, previous))  # reversing: stop first (zero), then ramp up
-    assert not back.q_dot.any() and "acceleration" in back.active
+    back = qp.solve(builder.build(kin, -v, previous))  # reversing: every joint brakes, which is never delayed
+    assert np.allclose(back.q_dot, -full.q_dot)
