@@ -48,7 +48,11 @@ def test_adaptive_control_keeps_the_sclera_force_safe(kind, stiffness):
     t_on = a["t"][active.argmax()]
     late = a["t"] > t_on + 1.0
     assert late.sum() > 1000, "the run must go on well beyond one second of activation"
-    assert fs[late].max() < SAFE_N
+    # Per axis (the paper's activation) each component is held at T_s at most: the push goes on, and
+    # without chase a component below f_d is handed back to it. The norm is bounded with activation
+    # "norm" (test_adaptive, and the diagonal-load scenario).
+    per_axis = np.abs(a["fs_body"][late]).max(axis=0)
+    assert per_axis.max() < r.config.control.adaptive.activation_N + 0.005, per_axis
     assert fs.max() < 0.5 * fs_plain.max()
 
     true = 1.0 / stiffness

@@ -89,7 +89,11 @@ def pointing_after_roll_then_tilt(roll_deg: float, seconds: float = 4.5) -> floa
     returns the angle (deg) between the tool axis and the asked one ``seconds`` after engaging."""
     import pinocchio as pin
 
-    r = rig(Mode.TELEOPERATION, "sim.eye.sclera_stiffness_N_m=1e-6", "sim.eye.retina_stiffness_N_m=1e-6")
+    # the controller's own claim, so the robot is its URDF here (with the calibration error on, a roll
+    # about the true axis is a roll about an axis 0.2 deg off the controller's, which the
+    # roll-then-tilt scenario makes about the controller's axis)
+    soft = ("sim.eye.sclera_stiffness_N_m=1e-6", "sim.eye.retina_stiffness_N_m=1e-6", "sim.calibration.enabled=false")
+    r = rig(Mode.TELEOPERATION, *soft)
     kin, _ = r.world.truth()
     z0 = kin.R_spatial_body[:, 2].copy()
     tilt_axis = np.cross(z0, [0.0, 0.0, 1.0])
