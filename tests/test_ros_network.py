@@ -298,8 +298,9 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
 
             with mtm.lock:  # the device goes quiet: the leader disengages, the follower holds
                 mtm.publishing = False
+            wait_until(lambda: "measured_cp stale" in procs.log(leader), 5 + STALE_MS / 1e3,
+                       "the leader to see the device stale")  # fmt: skip
             wait_until(lambda: watch.last()["state"] == "hold", 5, "the follower to hold on a stale device")
-            assert "measured_cp stale" in procs.log(leader)
             with mtm.lock:
                 mtm.publishing = True
             time.sleep(2 * STALE_MS / 1e3)
