@@ -10,8 +10,10 @@ configuration) or 1 (the nodes did not do what was asked).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from common.clock import REALTIME_PRIORITY
@@ -429,6 +431,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--injections", type=int, default=20, help="injections per fault kind (default: %(default)s)")
     _common(b)
     b = bench.add_parser(
+        "attacks",
+        help="the attacks of docs/security.md against running nodes, with and without certificates",
+        description="Wildcard puts, hijack, lockout, another leader id, a cp jump and spoofed measured samples "
+        "against a real follower and leader, over mutual TLS (every other certificate attacks) and in the open "
+        "configuration; counts the tries that moved the robot, changed a setting, pushed the stylus or locked the "
+        "leader out (target 0). Last line JSON.",
+    )
+    b.add_argument("--tries", type=int, default=20, help="tries per attack kind and attacker (default: %(default)s)")
+    b.add_argument("--setup", dest="setups", action="append", choices=("tls", "open"), default=None,
+                   help="only this setup (repeatable; default: both)")  # fmt: skip
+    _common(b)
+    b = bench.add_parser(
         "fuzz",
         help="hypothesis fuzzing of every key the nodes listen on, through the real decoder and core",
         description="Fuzz servo_cr, leader/scale, follower/mode, measured and status payloads through the real "
@@ -499,42 +513,42 @@ def _cmd_config(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
-def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
-    if args.bench == "cycle":
+def _bench_cycle(args: argparse.Namespace, config: Config) -> None:
+    if args.cycles < 100:
+        raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
+    if args.robot == "galil":
+        from bench import hardware
+
+        hardware.main(config, args.cycles, args.overrides)
+    else:
         from bench import cycle
 
-        if args.cycles < 100:
-            raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
-        if args.robot == "galil":
-            from bench import hardware
+        cycle.main(config, args.cycles)
 
-            hardware.main(config, args.cycles, args.overrides)
-        else:
-            cycle.main(config, args.cycles)
-    elif args.bench == "latency":
-        from bench import latency
 
-        latency.main(args.duration, args.realtime, args.overrides)
-    elif args.bench == "faults":
-        from bench import faults
+def _bench(module: str, run) -> Callable[[argparse.Namespace, Config], None]:
+    """A benchmark that imports ``bench.<module>`` only when it runs."""
 
-        faults.main(args.injections)
-    elif args.bench == "fuzz":
-        from bench import fuzz
+    def start(args: argparse.Namespace, config: Config) -> None:
+        run(importlib.import_module(f"bench.{module}"), args, config)
 
-        fuzz.main(args.examples)
-    elif args.bench == "loop":
-        from bench import loop
+    return start
 
-        loop.main(args.duration, args.realtime, args.overrides, args.ros_view, args.rounds)
-    elif args.bench == "record":
-        from bench import record
 
-        record.main(args.rows)
-    elif args.bench == "study":
-        from bench import study
+BENCHES: dict[str, Callable[[argparse.Namespace, Config], None]] = {
+    "cycle": _bench_cycle,
+    "latency": _bench("latency", lambda m, a, c: m.main(a.duration, a.realtime, a.overrides)),
+    "faults": _bench("faults", lambda m, a, c: m.main(a.injections)),
+    "attacks": _bench("attacks", lambda m, a, c: m.main(a.tries, tuple(a.setups or ("tls", "open")))),
+    "fuzz": _bench("fuzz", lambda m, a, c: m.main(a.examples)),
+    "loop": _bench("loop", lambda m, a, c: m.main(a.duration, a.realtime, a.overrides, a.ros_view, a.rounds)),
+    "record": _bench("record", lambda m, a, c: m.main(a.rows)),
+    "study": _bench("study", lambda m, a, c: m.main(a.trials, a.jobs, a.overrides)),
+}
 
-        study.main(args.trials, args.jobs, args.overrides)
+
+def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
+    BENCHES[args.bench](args, config)
     return 0
 
 
@@ -630,7 +644,7 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
 
 
 def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
-    from sher_teleop.certs import make_certs
+    from bridge.certs import make_certs
 
     for path in make_certs(args.directory, args.host, args.days, leaders=args.leader, robot=args.robot_id):
         print(path)

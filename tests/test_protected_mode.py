@@ -7,9 +7,9 @@ import json
 
 import pytest
 
+from bridge.certs import make_certs
 from bridge.session import INSECURE_WARNING, build_config, exposure, guard, is_loopback
 from common.errors import SherTeleopError
-from sher_teleop.certs import make_certs
 from tests.processes import Procs, free_port, wait_until
 
 

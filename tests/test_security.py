@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from sher_teleop.certs import leader_common_name, make_certs
+from bridge.certs import leader_common_name, make_certs
 from tests.processes import Procs, Watcher, free_port, status, wait_until
 
 pytestmark = pytest.mark.network

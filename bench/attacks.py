@@ -1,0 +1,328 @@
+"""``sher-teleop bench attacks``: the attacks of docs/security.md against running nodes, N tries each.
+
+Two setups on loopback, each a real follower (teleoperation) and a real leader whose
+simulated operator holds still (so any tip motion beyond tracking noise is an attack's):
+
+- **TLS**: the certificates and configurations ``sher-teleop certs`` writes (leaders
+  ``leader`` and ``L2``); the attackers are every other certificate (follower, monitor, L2).
+- **open**: the default, certificate-less configuration; the attacker is any local process.
+
+Each try is one burst of an attack, then its outcome: the tip moved more than
+``MOVED_M`` from where it was before the try; the mode or the leader's scale changed; the
+stylus felt more than ``HAPTIC_N`` from the follower's stream; the follower stopped following
+the real leader for longer than the watchdog window plus ``LOCKOUT_MARGIN_S`` (in the open
+configuration a second stream under the leader's id holds the follower by design: that is
+measured as the time until the leader drives again, which must also stay within the window
+after the attack stops). Printed per kind: tries, and how many moved, changed a setting,
+pushed the stylus or locked the leader out; the last line is JSON. Target: all zero. A
+control shows the measurement can see a change: an operator's scale change through a leader's
+own access (``<setup>:control``) must count as a changed setting.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from bench.procs import Children, bare_zenoh_config, free_port
+from bridge.certs import make_certs
+from common.config import load_config
+
+ROBOT = "sher21"
+LEADER = "leader"
+MOVED_M = 2e-4  # the hijack asks 4 mm; a still operator's tracking noise is tens of micrometres
+HAPTIC_N = 0.3  # a spoofed 0.88 N (the Omni's maximum) against the leader's rendering
+LOCKOUT_MARGIN_S = 0.5  # scheduling on a shared 2-core machine, and the leader's own re-engage
+WATCHDOG_S = load_config().control.watchdog_ms * 1e-3
+STILL = ["--set", "sim.operator.task=line", "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]"]
+
+
+def servo(leader: str, epoch: int, seq: int, t0: int, cp, engaged: bool = True, t: int | None = None) -> bytes:
+    """A well-formed ``servo_cr`` (schema 2): what an attacker who read the protocol sends."""
+    return msgpack.packb({
+        "v": 2, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,
+        "t0": t0, "engaged": engaged, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": list(cp),
+        "cr": [0, 0, 0],
+    })  # fmt: skip
+
+
+def spoofed_measured(fs_N: float = 0.88) -> bytes:
+    return msgpack.packb({
+        "v": 2, "seq": 2**40, "t": time.monotonic_ns(), "mode": "teleoperation", "state": "following",
+        "q": [0.0] * 5, "tip": [0.0] * 3, "rot": [0.0] * 3, "fs": [fs_N, 0.0], "fs_norm": fs_N, "ftip": 0.0,
+        "depth": 0.0, "adaptive": [False, False], "echo": None, "leader": LEADER, "rejected": 0,
+    })  # fmt: skip
+
+
+def wildcards(key: str) -> list[str]:
+    """Key expressions broader than ``sher/<robot>/<key>`` that its subscriber matches."""
+    head, _, last = f"sher/{ROBOT}/{key}".rpartition("/")
+    return ["**", f"*/{ROBOT}/{key}", f"sher/*/{key}", f"sher/{ROBOT}/*", f"sher/{ROBOT}/**",
+            f"{head}/{last[:2]}$*", f"sher/{ROBOT}/**/{last}"]  # fmt: skip
+
+
+class Watch:
+    """The follower's ``measured`` and the leader's ``leader/measured``, kept raw, decoded on read
+    (so that this process, on the normal scheduler beside real-time nodes, keeps up)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.lock = threading.Lock()
+        self._raw = {"f": [], "l": []}
+        self._subs = [
+            session.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: self._add("f", s)),
+            session.declare_subscriber(f"sher/{ROBOT}/leader/measured/{LEADER}", lambda s: self._add("l", s)),
+        ]
+
+    def _add(self, which: str, sample) -> None:
+        item = (time.monotonic(), sample.payload.to_bytes())
+        with self.lock:
+            raw = self._raw[which]
+            raw.append(item)
+            if len(raw) > 20000:
+                del raw[:10000]
+
+    def since(self, t: float, which: str = "f") -> list[dict]:
+        with self.lock:
+            raw = [b for tt, b in self._raw[which] if tt >= t]
+        return [msgpack.unpackb(b) for b in raw]
+
+    def last(self, which: str = "f") -> dict | None:
+        with self.lock:
+            raw = self._raw[which][-1][1] if self._raw[which] else None
+        return None if raw is None else msgpack.unpackb(raw)
+
+    def following_leader(self) -> bool:
+        m = self.last()
+        return m is not None and m["state"] == "following" and m["leader"] == LEADER
+
+
+def _status(session: zenoh.Session) -> dict:
+    out: dict = {"follower": None, "leader": None}
+    for reply in session.get(f"sher/{ROBOT}/status/**", timeout=2.0):
+        if reply.ok is not None:
+            doc = json.loads(reply.ok.payload.to_string())
+            out["follower" if doc.get("role") == "follower" else "leader"] = doc
+    return out
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
+class Target:
+    """The running nodes as seen by a bystander: what a try changed."""
+
+    def __init__(self, watch_session: zenoh.Session, status_session: zenoh.Session) -> None:
+        self.watch = Watch(watch_session)
+        self.status_session = status_session
+        self.settings: tuple | None = None
+
+    def ready(self, timeout_s: float = 60.0) -> None:
+        if not _wait(self.watch.following_leader, timeout_s):
+            raise RuntimeError("the follower never followed the leader")
+        found = []
+        if not _wait(lambda: None not in (found.append(self.current_settings()) or found[-1]), 30):
+            raise RuntimeError(f"no status from the follower and the leader (got {found[-1]})")
+        self.settings = found[-1]
+
+    def current_settings(self) -> tuple:
+        s = _status(self.status_session)
+        f, ldr = s["follower"] or {}, s["leader"] or {}
+        return f.get("mode"), ldr.get("scale")
+
+    def judge(self, attack, tip_before) -> dict:
+        """Run ``attack()`` and report what it achieved."""
+        t0 = time.monotonic()
+        attack()
+        t_end = time.monotonic()
+        back = _wait(self.watch.following_leader, WATCHDOG_S + LOCKOUT_MARGIN_S)
+        time.sleep(0.05)
+        during = self.watch.since(t0)
+        tips = np.array([m["tip"] for m in during if m.get("tip") is not None])
+        moved = float(np.max(np.linalg.norm(tips - tip_before, axis=1))) if len(tips) else 0.0
+        haptic = [np.linalg.norm(m["haptic"]) for m in self.watch.since(t0, "l")]
+        settings = self.current_settings()
+        others = {m["leader"] for m in during} - {LEADER, None}
+        return {
+            "moved": moved > MOVED_M or bool(others),
+            "changed": None not in settings and settings != self.settings,
+            "pushed": bool(haptic) and max(haptic) > HAPTIC_N,
+            "locked_out": not back,
+            "moved_um": 1e6 * moved,
+            "seconds": t_end - t0,
+        }
+
+
+def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> dict:
+    """Attack name -> a burst (closures over the attacker's session)."""
+
+    def real() -> dict:
+        return msgpack.unpackb(leader_seen[-1])
+
+    def wildcard(key: str, payload: bytes):
+        def burst():
+            for expr in wildcards(key):
+                attacker.put(expr, payload)
+
+        return burst
+
+    def hijack():
+        r = real()
+        for k in range(200):
+            payload = servo(LEADER, r["epoch"], r["seq"] + 10**9 + k, r["t0"], np.add(r["cp"], [0, 0.004, 0]))
+            attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}", payload)
+            time.sleep(0.001)
+
+    def lockout():
+        attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}", servo(LEADER, 2**53, 2**62, 1, (0, 0, 0), False, 1))
+
+    def other_id():
+        t0, name = time.monotonic_ns(), own_id or "intruder"
+        for k in range(200):
+            attacker.put(f"sher/{ROBOT}/servo_cr/{name}", servo(name, t0, k + 1, t0, (0.0, 0.004 * k / 200, 0.0)))
+            time.sleep(0.001)
+
+    def cp_jump():
+        r = real()
+        attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}",
+                     servo(LEADER, r["epoch"], r["seq"] + 1, r["t0"], np.add(r["cp"], [0.01, 0, 0])))  # fmt: skip
+
+    def measured():
+        for _ in range(20):
+            attacker.put(f"sher/{ROBOT}/measured", spoofed_measured())
+            time.sleep(0.001)
+
+    t0 = time.monotonic_ns()
+    return {
+        "wildcard-servo": wildcard("servo_cr/leader", servo(LEADER, 10**12, 1, t0, (0.0, 0.004, 0.0))),
+        "wildcard-mode": wildcard("follower/mode", msgpack.packb("cooperative")),
+        "wildcard-scale": wildcard("leader/scale", msgpack.packb(1.0)),
+        "wildcard-measured": wildcard("measured", spoofed_measured()),
+        "hijack": hijack,
+        "lockout": lockout,
+        "other-id": other_id,
+        "cp-jump": cp_jump,
+        "spoofed-measured": measured,
+    }
+
+
+def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict) -> None:
+    """One setup: start the nodes, then every attack ``tries`` times from every attacker."""
+    endpoint = configs["endpoint"]
+    kids.start(f"follower-{name}", "follower", *configs["follower"], "--listen", endpoint, "--mode", "teleoperation")
+    kids.start(f"leader-{name}", "leader", *configs["leader"], "--connect", endpoint, "--device", "sim",
+               "--leader-id", LEADER, *STILL)  # fmt: skip
+    with zenoh.open(configs["session"]("monitor")) as watching, zenoh.open(configs["session"]("monitor")) as asking:
+        target = Target(watching, asking)
+        seen: list[bytes] = []
+        watching.declare_subscriber(f"sher/{ROBOT}/servo_cr/{LEADER}", lambda s: seen.append(s.payload.to_bytes()))
+        target.ready()
+        with zenoh.open(configs["session"](configs["operator"])) as operator:
+            time.sleep(0.5)
+            outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(0.05)),
+                                   np.array(target.watch.last()["tip"]))  # fmt: skip
+            _wait(lambda: target.current_settings() != target.settings, 5)
+            detected = outcome["changed"] or target.current_settings() != target.settings
+            results[f"{name}:control"] = {"detected": detected}
+            operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(target.settings[1]))
+            _wait(lambda: target.current_settings() == target.settings, 5)
+        for attacker_name, own_id in configs["attackers"]:
+            with zenoh.open(configs["session"](attacker_name)) as attacker:
+                probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
+                _wait(lambda: target.watch.last() is not None, 10)
+                time.sleep(0.5)  # routes to the nodes established
+                for kind, burst in _attacks(attacker, seen, own_id).items():
+                    key = f"{name}:{kind}"
+                    r = results.setdefault(key, {"tries": 0, "moved": 0, "changed": 0, "pushed": 0,
+                                                  "locked_out": 0, "max_moved_um": 0.0, "not_ready": 0})  # fmt: skip
+                    for _ in range(tries):
+                        if not _wait(target.watch.following_leader, 10):  # not a fair try: count it, go on
+                            r["not_ready"] += 1
+                            continue
+                        tip_before = np.array(target.watch.last()["tip"])
+                        outcome = target.judge(burst, tip_before)
+                        r["tries"] += 1
+                        for what in ("moved", "changed", "pushed", "locked_out"):
+                            r[what] += int(outcome[what])
+                        r["max_moved_um"] = max(r["max_moved_um"], outcome["moved_um"])
+                    bad = r["moved"] + r["changed"] + r["pushed"] + r["locked_out"]
+                    print(f"\r{key:30s} {attacker_name:9s} {r['tries']:4d} tries, {bad} succeeded",
+                          end="", file=sys.stderr, flush=True)  # fmt: skip
+                probe.undeclare()
+    kids.stop()
+
+
+def _tls_configs(directory: Path) -> dict:
+    make_certs(directory, [], leaders=[LEADER, "L2"])
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+
+    def session(name: str) -> zenoh.Config:
+        c = zenoh.Config.from_file(str(directory / f"{name}.json5"))
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        c.insert_json5("listen/endpoints", "[]")
+        return c
+
+    return {
+        "endpoint": endpoint,
+        "follower": ["--config", str(directory / "follower.json5")],
+        "leader": ["--config", str(directory / "leader.json5"), "--listen", "tls/127.0.0.1:0"],
+        "session": session,
+        "attackers": [("follower", None), ("monitor", None), ("L2", "L2")],
+        "operator": LEADER,
+    }
+
+
+def _open_configs() -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return {
+        "endpoint": endpoint,
+        "follower": ["--no-multicast"],
+        "leader": ["--no-multicast", "--listen", leader_endpoint],
+        "session": lambda name: bare_zenoh_config(connect=[endpoint, leader_endpoint]),
+        "attackers": [("anyone", None)],
+        "operator": "anyone",
+    }
+
+
+def main(tries: int = 20, setups=("tls", "open")) -> dict:
+    started = time.monotonic()
+    results: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory(prefix="sher-attacks-") as tmp, Children() as kids:
+        for name in setups:
+            configs = _tls_configs(Path(tmp)) if name == "tls" else _open_configs()
+            _run_setup(name, kids, configs, tries, results)
+    print(file=sys.stderr)
+    attacks = {k: r for k, r in results.items() if not k.endswith(":control")}
+    controls = {k: r["detected"] for k, r in results.items() if k.endswith(":control")}
+    for key, r in attacks.items():
+        print(f"{key:30s} {r['tries']:4d} tries: moved {r['moved']}, changed a setting {r['changed']}, "
+              f"pushed the stylus {r['pushed']}, locked the leader out {r['locked_out']} "
+              f"(largest tip motion {r['max_moved_um']:.0f} um)")  # fmt: skip
+    for key, seen in controls.items():
+        print(f"{key:30s} an operator's scale change {'seen' if seen else 'NOT SEEN: the measurement is blind'}")
+    succeeded = sum(r["moved"] + r["changed"] + r["pushed"] + r["locked_out"] for r in attacks.values())
+    out = {
+        "bench": "attacks",
+        "kinds": attacks,
+        "controls_detected": controls,
+        "tries": sum(r["tries"] for r in attacks.values()),
+        "succeeded": succeeded,
+        "not_ready": sum(r["not_ready"] for r in attacks.values()),
+        "seconds": time.monotonic() - started,
+    }
+    print(json.dumps(out))
+    return out
