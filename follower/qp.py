@@ -190,6 +190,8 @@ class QpResult(NamedTuple):
         out = []
         if not np.isfinite(qd).all():
             return ["joint rates are not finite"]
+        if qd.any() and not (np.isfinite(problem.J_tip).all() and np.isfinite(problem.insertion).all()):
+            return ["motion on a problem whose tip Jacobian is not finite (its speeds cannot be checked)"]
         tol = rel * problem.v_max
         for j in np.flatnonzero(np.abs(qd) > problem.v_max + tol):
             out.append(f"joint {j}: |{qd[j]:.6g}| exceeds its velocity limit {problem.v_max[j]:.6g}")

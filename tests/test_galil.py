@@ -388,3 +388,17 @@ def test_after_a_stall_the_emulator_sends_only_the_newest_record(lab):
         assert sent[1:] == [sent[0] + n]
     finally:
         em.udp = real_udp
+
+
+def test_a_controller_whose_sample_counter_goes_back_faults_with_that_reason(lab):
+    """A reset controller numbers its records from 0 again: they are older than the last taken and
+    refused, and the backend says why instead of waiting for a record timeout."""
+    robot = robot_for(lab, "hardware.galil.record_timeout_ms=5000")  # the reason must not be the timeout
+    robot.connect()
+    run_cycles(robot, np.zeros(5), 20)
+    em = lab.galil
+    real_record = em.record
+    em.record = lambda sample: real_record(sample - 30000)  # numbered from an earlier count, 30 s back
+    reason = _faulted(robot, 10.0)
+    assert "counter went back" in reason, reason
+    robot.close()

@@ -106,3 +106,35 @@ def test_jittered_arrivals_no_longer_look_like_a_position_velocity_mismatch(conf
 
     assert run(stamp_with_clock=False) == "velocity_mismatch"
     assert run(stamp_with_clock=True) is None
+
+
+def test_records_buffered_through_a_long_stall_keep_their_age_and_the_live_ones_are_taken():
+    """The receiver stalls 33 s (more than half a wrap at TM 1000); the kernel kept the oldest
+    records. They used to be unwrapped by the host's time between arrivals: stamped as fresh,
+    and every live record after them refused."""
+    clock = RecordClock(SAMPLE_S)
+    t = 0.0
+    for i in range(0, 1000, RECORD):  # 1 s of normal records
+        t = i * SAMPLE_S + 1e-4
+        clock.take(i % RecordClock.WRAP, t)
+    stall_end = 1.0 + 33.0
+    buffered = range(1000, 1000 + 200 * RECORD, RECORD)  # the oldest 200 records, waiting since before the stall
+    for k, i in enumerate(buffered):
+        stamp, _ = clock.take(i % RecordClock.WRAP, stall_end + k * 1e-5)
+        assert stall_end - stamp > 32.5  # they are 33 s old, and look it
+    live = range(round(stall_end / SAMPLE_S), round(stall_end / SAMPLE_S) + 2000, RECORD)
+    taken = [clock.take(i % RecordClock.WRAP, i * SAMPLE_S + 1e-4) for i in live]
+    assert all(x is not None for x in taken)
+    assert max(abs(stamp - i * SAMPLE_S) for (stamp, _), i in zip(taken, live)) < 0.01
+
+
+def test_a_fast_controller_late_record_is_not_taken_for_fresh():
+    """TM 62 (half a wrap is 2 s): a record 2.5 s late was stamped as just taken."""
+    sample_s = 62 / 1024 * 1e-3
+    clock = RecordClock(sample_s)
+    for i in range(0, 2000, 2):
+        clock.take(i, i * sample_s + 1e-4)
+    late = 2000  # taken just after the last one, delivered 2.5 s later
+    t_arrival = late * sample_s + 2.5
+    stamp, _ = clock.take(late, t_arrival)
+    assert t_arrival - stamp > 2.4

@@ -97,6 +97,13 @@ with the first cycle's command, before any jog can begin) it aborts the motion (
 carries its loop counter, so the host sees in every data record that it runs."""
 
 
+REFUSED_RUN_MAX = 50  # records in a row older than the last taken: a counter that went back, not reordering
+
+
+def _monotonic_raw() -> float:
+    return time.clock_gettime(time.CLOCK_MONOTONIC_RAW)
+
+
 class GalilRobot:
     """``RobotBackend`` over a Galil controller (see the module docstring)."""
 
@@ -106,6 +113,9 @@ class GalilRobot:
         self.cfg = cfg
         self.limits = limits
         self.clock = clock
+        # records are timed on a clock NTP does not slew (the monotonic clock may run 500 ppm off
+        # while the controller's crystal does not), then placed on ``clock`` by their age
+        self._raw_clock = _monotonic_raw if clock is time.monotonic else clock
         self.axes = cfg.axes
         per_si = np.where(limits.prismatic, 1e3, 180.0 / math.pi)  # mm per m, deg per rad
         self.counts_per_si = np.array(cfg.counts_per_mm_or_deg) * per_si  # counts per m or rad
@@ -125,6 +135,7 @@ class GalilRobot:
         self.records_lost = 0
         self.records_bad = 0
         self.records_late = 0
+        self._refused_run = 0  # consecutive records refused as duplicates or older than the last taken
         self._heartbeat = 0
         self._jogging = False
         self._enabled = False
@@ -328,7 +339,7 @@ class GalilRobot:
                 continue
             except OSError:
                 return
-            t = self.clock()
+            t, t_raw = self.clock(), self._raw_clock()
             try:
                 record = parse_record(data)
             except GalilError as exc:
@@ -336,11 +347,14 @@ class GalilRobot:
                 if self.records_bad == 1:
                     log.warning("dropped a data record: %s", exc)
                 continue
-            taken = clock.take(record.sample, t)
+            taken = clock.take(record.sample, t_raw)
             if taken is None:
                 self.records_late += 1  # a duplicate, or overtaken on the way by a newer record
+                self._refused_run += 1
                 continue
-            stamp, step = taken
+            self._refused_run = 0
+            stamp_raw, step = taken
+            stamp = t - (t_raw - stamp_raw)  # the record's age, on the node's clock
             if step and self.record_samples:
                 self.records_lost += max(round(step / self.record_samples) - 1, 0)
             self.records += 1
@@ -376,6 +390,9 @@ class GalilRobot:
             self._fail(reason)
 
     def _check(self, t: float) -> str | None:
+        if self._refused_run >= REFUSED_RUN_MAX:
+            return (f"{self._refused_run} Galil data records in a row numbered before the last one taken: the "
+                    "controller's sample counter went back (a reset?); reconnect")  # fmt: skip
         arrival, record = self._newest
         if self._since is None:
             self._since = t  # ages count from the first cycle (the node's start-up may pause the process)

@@ -18,6 +18,7 @@ variable ``ZA`` (SL). Little-endian throughout.
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
@@ -128,9 +129,15 @@ class RecordClock:
     so a record's time is ``sample * sample_s + offset``, with ``offset`` the smallest
     ``arrival - sample * sample_s`` seen (the least-delayed record): a late record keeps its
     true, older time. The offset may rise by at most ``drift`` (s per s) between records so
-    that the two crystals' rate difference (tens of ppm) is followed. Wraps of the sample
-    number are resolved with the host's elapsed time, so a gap of any length maps correctly.
-    Not in a library: gclib stamps nothing; this is a one-way minimum-delay filter, as in NTP.
+    that the two crystals' rate difference (tens of ppm) is followed (so a record delayed more
+    than the least delay, after a gap of G, may look up to ``drift * G`` fresher than it is);
+    stamp arrivals with a clock that is not slewed (CLOCK_MONOTONIC_RAW). A sample number is
+    unwrapped to the latest value it can have: at most a quarter wrap ahead of the sample the
+    offset predicts now (no record comes from the future), so a record up to three quarters of
+    a wrap late (49 s at TM 1000, 2.9 s at TM 62) keeps its true time however long the gap
+    since the previous one; an older one looks newer by a whole wrap (a receiver stalled that
+    long has long since faulted the backend on the record timeout). Not in a library: gclib
+    stamps nothing; this is a one-way minimum-delay filter, as in NTP.
     """
 
     WRAP = 65536
@@ -152,12 +159,11 @@ class RecordClock:
         if self._raw is None:
             step, samples = 0, sample
         else:
-            step = (sample - self._raw) % self.WRAP
-            elapsed = (t_rx - self._t_rx) / self.sample_s  # samples by the host's clock
-            step += self.WRAP * round((elapsed - step) / self.WRAP)
+            now = (t_rx - self.offset) / self.sample_s  # the controller's sample number now, as predicted
+            samples = sample + self.WRAP * math.floor((now + self.WRAP / 4 - sample) / self.WRAP)
+            step = samples - self._samples
             if step <= 0:
                 return None
-            samples = self._samples + step
         device_t = samples * self.sample_s
         candidate = t_rx - device_t
         if self.offset is None or candidate < self.offset:
