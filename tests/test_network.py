@@ -111,7 +111,9 @@ def test_operator_motion_arrives_at_the_tip_scaled(net):
 
 def test_scale_changed_live_takes_effect_without_a_jump(net):
     net["follower"]("--mode", "teleoperation")
-    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.002")
+    # 1 mm/s of stylus: 8 s of line left when the `scale` tool starts (a Python process: seconds to start
+    # on a loaded machine; at 2 mm/s it once came after the line's end)
+    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.001")
     watch = net["watch"]
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
     wait_until(lambda: stylus_beyond(watch, 0.002), 10, "the stylus under way")

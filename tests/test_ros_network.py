@@ -246,8 +246,10 @@ def device_status(session: zenoh.Session, leader_id: str) -> dict:
 
 def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # (and a 200 ms watchdog: nodes off real time on a loaded machine trip 50 ms now and then, and a hold in
+    # mid-move would need a new press)
     procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", "--no-realtime",
-                name="follower")  # fmt: skip
+                "--watchdog-ms", "200", name="follower")  # fmt: skip
     leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
     leader = procs.start(
         "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",
