@@ -45,7 +45,9 @@ WATCHDOG_S = load_config().control.watchdog_ms * 1e-3
 STILL = ["--set", "sim.operator.task=line", "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]"]
 
 
-def servo(leader: str, epoch: int, seq: int, t0: int, cp, engaged: bool = True, t: int | None = None) -> bytes:
+def servo(
+    leader: str, epoch: int, seq: int, t0: int, cp=(0.0, 0.002, 0.0), engaged: bool = True, t: int | None = None
+) -> bytes:
     """A well-formed ``servo_cr`` (schema 2): what an attacker who read the protocol sends."""
     return msgpack.packb({
         "v": 2, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,

@@ -131,9 +131,11 @@ class OmniOperator(Surgeon):
             w_hand = self.R_reg.T @ w / self.rotation_scale
             self.R_hand = pin.exp3(w_hand * dt) @ self.R_hand
         roll = math.radians(self.cfg.roll_amplitude_deg) * math.sin(2 * math.pi * t / self.cfg.roll_period_s + self._roll_phase)
+        if view.rot is None:  # a refused joint reading this cycle: the axis is unknown, roll on later
+            return
         if self._roll is not None and roll != self._roll:
             # about the instrument's axis as the surgeon sees it, in the device frame
-            axis = self.R_reg.T @ pin.exp3(np.array(view.rot))[:, 2]
+            axis = self.R_reg.T @ pin.exp3(np.array(view.rot, dtype=float))[:, 2]
             self.R_hand = pin.exp3(axis * (roll - self._roll) / self.rotation_scale) @ self.R_hand
         self._roll = roll
 

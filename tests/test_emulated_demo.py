@@ -24,5 +24,6 @@ def test_the_demo_runs_through_the_galil_hyperion_and_netft_drivers():
     log = (Path(summary["logs"]) / "follower.log").read_text()
     assert "backend galil+hyperion+netft" in log and "Galil DMC4060 connected" in log
     assert summary["engaged"] and summary["states"].get("following", 0) > 1000
-    assert "fault" not in summary["states"], summary["states"]
+    faults = [line for line in log.splitlines() if "fault" in line.lower()][:5]
+    assert "fault" not in summary["states"], (summary["states"], faults)
     assert 0 < summary["max_fs_mN"] < 1000 and summary["rtt_p50_ms"] > 0

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from bench.attacks import servo, spoofed_measured, wildcards
 from bridge.certs import leader_common_name, make_certs
 from tests.processes import Procs, Watcher, free_port, status, wait_until
 
@@ -39,30 +40,6 @@ def session_with(config_path, connect=(), listen=()) -> zenoh.Session:
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return zenoh.open(c)
-
-
-def servo(leader: str, epoch: int, seq: int, t0: int, cp=(0.0, 0.002, 0.0), engaged=True, t=None) -> bytes:
-    """A valid servo_cr payload (schema 2)."""
-    return msgpack.packb({
-        "v": 2, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,
-        "t0": t0, "engaged": engaged, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": list(cp),
-        "cr": [0, 0, 0],
-    })  # fmt: skip
-
-
-def spoofed_measured(fs_N: float = 0.5) -> bytes:
-    return msgpack.packb({
-        "v": 2, "seq": 2**40, "t": time.monotonic_ns(), "mode": "teleoperation", "state": "following",
-        "q": [0.0] * 5, "tip": [0.0] * 3, "rot": [0.0] * 3, "fs": [fs_N, 0.0], "fs_norm": fs_N, "ftip": 0.0,
-        "depth": 0.0, "adaptive": [False, False], "echo": None, "leader": "leader", "rejected": 0,
-    })  # fmt: skip
-
-
-def wildcards(key: str) -> list[str]:
-    """Key expressions broader than ``sher/<robot>/<key>`` that a subscriber of it matches."""
-    head, _, last = f"sher/{ROBOT}/{key}".rpartition("/")
-    return ["**", f"*/{ROBOT}/{key}", f"sher/*/{key}", f"sher/{ROBOT}/*", f"sher/{ROBOT}/**",
-            f"{head}/{last[:2]}$*", f"sher/{ROBOT}/**/{last}"]  # fmt: skip
 
 
 def attack_payloads() -> list[bytes]:

@@ -200,3 +200,23 @@ def test_fbg_readings_arrive_late_and_drift(model):
     assert 0 < np.abs(bias).max() < 5 * cfg.fbg.bias_drift_N
     drift = readings[-1].fs_body - by_time[round(readings[-1].t, 6)]
     assert np.abs(drift - bias).max() > 0  # it wanders
+
+
+def test_the_simulated_surgeon_takes_a_follower_sample_with_null_pose(config):
+    """A refused joint reading makes q, tip and rot null on the wire (schema 2): the simulated
+    hand on the Omni used rot for its roll and crashed the leader (seen as the emulated demo's
+    leader exiting); it now waits for the next known pose."""
+    from dataclasses import replace
+
+    from sim.omni import OmniOperator
+    from tests.test_leader_core import follower
+
+    view = {"m": follower(rot=(0.0, 0.0, 0.0))}
+    op = OmniOperator(config, vision=lambda: view["m"], scale=lambda: 0.2, seed=1)
+    t = 0.0
+    for k in range(3000):  # engaged and moving: then the pose goes null now and then
+        t = k * 1e-3
+        m = follower(seq=k + 1, rot=(0.0, 0.0, 0.0))
+        view["m"] = replace(m, q=None, tip=None, rot=None) if k % 7 == 3 else m
+        op.update(t)
+    assert np.isfinite(op.R_hand).all() and np.isfinite(op.p_hand).all()
