@@ -130,7 +130,8 @@ class OmniOperator(Surgeon):
         if w.any():
             w_hand = self.R_reg.T @ w / self.rotation_scale
             self.R_hand = pin.exp3(w_hand * dt) @ self.R_hand
-        roll = math.radians(self.cfg.roll_amplitude_deg) * math.sin(2 * math.pi * t / self.cfg.roll_period_s + self._roll_phase)
+        phase = 2 * math.pi * t / self.cfg.roll_period_s + self._roll_phase
+        roll = math.radians(self.cfg.roll_amplitude_deg) * math.sin(phase)
         if view.rot is None:  # a refused joint reading this cycle: the axis is unknown, roll on later
             return
         if self._roll is not None and roll != self._roll:
