@@ -53,7 +53,23 @@ class SequenceLoss:
         return 100.0 * (1.0 - sum(self._window) / len(self._window))
 
 
-class _Ring:
+def order_statistics(values: np.ndarray, percents: tuple[float, ...]) -> list[float]:
+    """``np.percentile(values, percents)`` (linear interpolation between the neighbouring ranks),
+    from one ``np.partition``: a fifth of ``np.percentile``'s cost on 2000 values. Status documents
+    and the leader's latency summary are built in the nodes' threads, beside a 1 kHz loop."""
+    n = len(values)
+    positions = [p / 100.0 * (n - 1) for p in percents]
+    ranks = sorted({r for h in positions for r in (math.floor(h), math.ceil(h))})
+    part = np.partition(values, ranks)
+    out = []
+    for h in positions:
+        lo, hi = math.floor(h), math.ceil(h)
+        a, b = float(part[lo]), float(part[hi])
+        out.append(a + (h - lo) * (b - a))
+    return out
+
+
+class RingBuffer:
     """The last ``size`` values in a preallocated array, for order-free statistics: taking
     percentiles needs no copy out of a deque (100 times a second in the leader)."""
 
@@ -71,6 +87,12 @@ class _Ring:
         """The values held, in no particular order (a view: do not keep it)."""
         return self._values[: self._n]
 
+    def ordered(self) -> np.ndarray:
+        """The values held, oldest first (a copy)."""
+        if self._n < self._values.size:
+            return self._values[: self._n].copy()
+        return np.concatenate([self._values[self._i :], self._values[: self._i]])
+
     def __len__(self) -> int:
         return self._n
 
@@ -83,8 +105,8 @@ class LatencyWindow:
     """
 
     def __init__(self, window: int, loss: SequenceLoss | None = None) -> None:
-        self._rtt = _Ring(window)  # ns
-        self._offset = _Ring(window)
+        self._rtt = RingBuffer(window)  # ns
+        self._offset = RingBuffer(window)
         self._last_seq: int | None = None
         self.loss = loss if loss is not None else SequenceLoss(window)
 
@@ -105,13 +127,13 @@ class LatencyWindow:
         if not len(self._rtt):
             return LeaderLatency(NAN, NAN, NAN, NAN, NAN, self.loss.loss_pct)
         rtt = self._rtt.values()
-        p50, p99 = np.percentile(rtt, [50, 99]) * 1e-6
+        p50, p99, top = (1e-6 * v for v in order_statistics(rtt, (50, 99, 100)))
         return LeaderLatency(
-            rtt_p50=float(p50),
-            rtt_p99=float(p99),
-            rtt_max=float(rtt.max()) * 1e-6,
-            one_way_p50=float(p50) / 2.0,
-            offset=float(np.median(self._offset.values())) * 1e-6,
+            rtt_p50=p50,
+            rtt_p99=p99,
+            rtt_max=top,
+            one_way_p50=p50 / 2.0,
+            offset=order_statistics(self._offset.values(), (50,))[0] * 1e-6,
             loss_pct=self.loss.loss_pct,
         )
 

@@ -18,7 +18,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from contextlib import contextmanager
 from typing import Protocol
 
@@ -27,7 +26,7 @@ import pinocchio as pin
 
 from common.clock import PeriodicLoop, PhaseLock
 from common.codec import encode_measured
-from common.latency import LatencyWindow
+from common.latency import LatencyWindow, RingBuffer, order_statistics
 from common.lru import LruDict
 from common.messages import Echo, FollowerMeasured, ServoCr
 from common.modes import Mode
@@ -182,12 +181,12 @@ def measured_sample(
     )
 
 
-def _p50_p99(window: deque[float]) -> tuple[float, float]:
+def _p50_p99(window: RingBuffer) -> tuple[float, float]:
     """Median and 99th percentile of a status window (NaN while it is empty)."""
-    if not window:
+    if not len(window):
         return math.nan, math.nan
-    p50, p99 = np.percentile(np.fromiter(window, dtype=float), [50, 99])
-    return float(p50), float(p99)
+    p50, p99 = order_statistics(window.values(), (50, 99))
+    return p50, p99
 
 
 class FollowerNode:
@@ -202,13 +201,14 @@ class FollowerNode:
         self.loop = PeriodicLoop(rate_hz)
         lead_ms = core.config.control.phase_lock_lead_ms
         self.phase_lock = PhaseLock(self.loop.period, lead_ms * 1e-3) if lead_ms > 0 else None
-        self._sample_age_us: deque[float] = deque(maxlen=2000)  # engaged leader's sample, at the cycle using it
-        self._fresh: deque[bool] = deque(maxlen=2000)  # engaged cycles: did a new leader sample come?
+        self._sample_age_us = RingBuffer(2000)  # engaged leader's sample, at the cycle using it
+        self._fresh = RingBuffer(2000)  # engaged cycles: 1.0 if a new leader sample came
         self._fresh_key: tuple[str, int, int] | None = None
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
         self.started = time.monotonic()
-        self._cycle_us: deque[float] = deque(maxlen=2000)
+        self._cycle_us = RingBuffer(2000)
+        self._last_cycle_us = 0.0
         self._seq = 0
         senders = core.config.security.max_senders  # per-sender tables: bounded, the engaged leader kept
         self._echo_of: LruDict[str, tuple[int, int, int]] = LruDict(senders, lambda: core.leader)  # (seq, t, t_rx)
@@ -286,7 +286,8 @@ class FollowerNode:
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
         link.engaged = core.leader  # the link never drops the engaged leader's ring
-        self._cycle_us.append(1e6 * (time.perf_counter() - t0))
+        self._last_cycle_us = 1e6 * (time.perf_counter() - t0)
+        self._cycle_us.append(self._last_cycle_us)
         self._track_leaders(received)
         self._lock_phase(now, received)
         self.last_output = out
@@ -427,7 +428,7 @@ class FollowerNode:
         newest = next(((s, t_rx) for (s, _), t_rx in received if s.leader == leader), None)
         key = None if newest is None else (leader, newest[0].epoch, newest[0].seq)
         fresh = key is not None and key != self._fresh_key
-        self._fresh.append(fresh)
+        self._fresh.append(1.0 if fresh else 0.0)
         if not fresh:
             return
         previous, self._fresh_key = self._fresh_key, key
@@ -456,7 +457,7 @@ class FollowerNode:
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,
-            cycle_us=self._cycle_us[-1] if self._cycle_us else 0.0, misses=self.misses, fault=fault,
+            cycle_us=self._last_cycle_us, misses=self.misses, fault=fault,
         )  # fmt: skip
 
     def shutdown(self) -> None:
@@ -478,7 +479,7 @@ class FollowerNode:
         out = self.last_output
         cycle_p50, cycle_p99 = _p50_p99(self._cycle_us)
         age_p50, age_p99 = _p50_p99(self._sample_age_us)
-        fresh = 100.0 * sum(self._fresh) / len(self._fresh) if self._fresh else math.nan
+        fresh = 100.0 * float(self._fresh.values().mean()) if len(self._fresh) else math.nan
         return {
             "role": "follower",
             "robot": self.robot_id,

@@ -165,9 +165,9 @@ def test_the_follower_node_locks_its_cycles_to_the_engaged_leader():
 def test_the_follower_node_locks_out_of_a_phase_where_samples_straddle_its_cycle_starts():
     # arrivals 0.85 ms + 0.15 ms (+ up to 0.1 ms jitter) after the sends: right at the cycle starts
     node, _ = _drive_node(release_at=math.inf, phase_s=0.85e-3, jitter_s=0.1e-3, cycles=600)
-    ages = list(node._sample_age_us)[-200:]
+    ages = list(node._sample_age_us.ordered())[-200:]
     assert abs(np.median(ages) - 400.0) < 60.0
-    assert sum(node._fresh) / len(node._fresh) > 0.9
+    assert node._fresh.values().mean() > 0.9
 
 
 def test_the_follower_node_does_not_lock_to_a_leader_sending_faster_than_it_runs():
