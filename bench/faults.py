@@ -338,13 +338,17 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS, sim_kinds: tuple[
 # kind -> (mode, fault kinds that may answer it, bound on the time from the injection to the
 # first sample in fault, ms, at 1 kHz: the checks' own cycle counts and bounds, see docs/faults.md)
 _CONTROL = load_config().control
+_CONTROL_QP = load_config().qp
 GUARD_MS = _CONTROL.loop_guard_ms
 _RUN_MS = _CONTROL.sensor_fault_cycles * 1e3 / _CONTROL.rate_hz  # a run of refused readings
 SIM_KINDS: dict[str, tuple[str, tuple[str, ...], float]] = {
     "encoder-freeze": ("teleoperation", ("joints_stale",), _CONTROL.readings.joint_stale_ms + _RUN_MS + 2),
     "encoder-jump": ("teleoperation", ("velocity_mismatch",), 2.0),
     "drive-stall": ("teleoperation", ("tracking_error", "encoder_frozen"), 100.0),
-    "drive-runaway": ("teleoperation", ("tracking_error",), 5 + 3.0),
+    # the velocity check needs 5 readings 1 mm/s off; when the operator speeds up with the runaway it stays under
+    # that, and the displacement check (tracking_error_m, at the 2 mm/s runaway less that 1 mm/s) answers
+    "drive-runaway": ("teleoperation", ("tracking_error",), max(
+        5 + 3.0, 1e3 * _CONTROL.readings.tracking_error_m / (2e-3 - _CONTROL.readings.velocity_error_m_s) + 3.0)),
     "fbg-freeze": ("adaptive-teleoperation", ("fbg_frozen",), 20 + 2.0),
     "fbg-nan": ("adaptive-teleoperation", ("fbg",), _RUN_MS + 2.0),
     "fbg-drift": ("adaptive-teleoperation", ("fbg_mismatch",), 80.0),
@@ -474,13 +478,17 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                     in_time = detect_cycles is not None and detect_cycles <= allowed_ms * _CONTROL.rate_hz * 1e-3
                 # the tip may move for as long as those cycles took: a stall of the machine in between
                 # (SCHED_FIFO throttling on a saturated 2-core PC: up to 50 ms) widens the bound with it
-                stretch = max(1.0, (detect_ms or 0.0) / allowed_ms)
-                still = motion is not None and motion < MAX_TRUE_MOTION_M * stretch
+                period_ms = 1e3 / _CONTROL.rate_hz
+                late = (detect_ms or 0.0) / (detect_cycles * period_ms) if detect_cycles else 1.0
+                stretch = max(1.0, late if kind not in WALL_CLOCK_KINDS else (detect_ms or 0.0) / allowed_ms)
+                # a drive that runs away moves the tip at up to the tip limit plus its runaway for the bound's time
+                moving = (_CONTROL_QP.tip_speed_max_m_s + 2e-3) * allowed_ms * 1e-3 if kind == "drive-runaway" else 0.0
+                still = motion is not None and motion < max(MAX_TRUE_MOTION_M, moving) * stretch
                 r["ok"] = named and in_time and still
                 r["why"] = None if r["ok"] else (
                     f"fault {r['fault']!r} after {detect_ms} ms, {detect_cycles} cycles (bound {bound_ms} + "
                     f"{SCHEDULING_MS}), true motion {r['true_motion_um']} um "
-                    f"(bound {1e6 * MAX_TRUE_MOTION_M * stretch:.0f})"
+                    f"(bound {1e6 * max(MAX_TRUE_MOTION_M, moving) * stretch:.0f})"
                 )  # fmt: skip
                 results.append(r)
                 print(f"\r{kind:20s} {len(results):3d}/{injections}  {'ok' if r['ok'] else r['why']}",
