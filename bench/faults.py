@@ -447,11 +447,15 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                 k = seen
                 seen = len(done)
                 at_ns = int(done[k]["at_s"] * 1e9)
+                # the stream first (this process may lag behind real-time nodes): then what came before
+                wait(lambda: stream.last() is not None and stream.last().t > at_ns + 1e9 * SIM_EVERY_S / 2, 30)
                 before = stream.between(at_ns - 200_000_000, at_ns)
                 moving = bool(before) and all(m.state == "following" for m in before)
-                wait(lambda: stream.last() is not None and stream.last().t > at_ns + 1e9 * SIM_EVERY_S / 2, 30)
                 if (leader is not None and not moving) or not before or before[-1].state == "fault":
                     # the leader was re-engaging, or the last fault not yet cleared: not a fair test
+                    states = sorted({m.state for m in before})
+                    print(f"\r{kind:20s} injection {k + 1} not counted: the follower was {states or 'silent'}",
+                          file=sys.stderr, flush=True)  # fmt: skip
                     session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
                     continue
                 window = stream.between(at_ns, at_ns + int(1e9 * SIM_EVERY_S / 2))
