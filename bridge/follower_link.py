@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from bridge.receivers import CachedDocument, NewestPerSender, Rejections
+from bridge.receivers import CachedDocument, NewestPerSender, Rejections, exact_sample
 from bridge.session import CONTROL_QOS
 from common.codec import MAX_PAYLOAD_BYTES, decode_mode, decode_reset, decode_servo
 from common.errors import InvalidInput
@@ -96,12 +96,7 @@ class ZenohFollowerLink:
         self._servo.put(leader, (servo, echo), t_rx)
 
     def _on_mode(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        if key != self.keys.follower_mode:
-            self.rejections.add("follower/mode_key", f"rejected follower/mode on key {key[:120]!r}")
-            return
-        if len(sample.payload) > MAX_PAYLOAD_BYTES:
-            self.rejections.add("follower/mode", f"rejected follower/mode: payload of {len(sample.payload)} bytes")
+        if not exact_sample(self.rejections, sample, self.keys.follower_mode, "follower/mode"):
             return
         try:
             mode = decode_mode(sample.payload.to_bytes())
@@ -112,12 +107,7 @@ class ZenohFollowerLink:
             self._modes.append(mode)
 
     def _on_reset(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        if key != self.keys.follower_reset:
-            self.rejections.add("follower/reset_key", f"rejected follower/reset on key {key[:120]!r}")
-            return
-        if len(sample.payload) > MAX_PAYLOAD_BYTES:
-            self.rejections.add("follower/reset", f"rejected follower/reset: payload of {len(sample.payload)} bytes")
+        if not exact_sample(self.rejections, sample, self.keys.follower_reset, "follower/reset"):
             return
         try:
             note = decode_reset(sample.payload.to_bytes())

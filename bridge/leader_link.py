@@ -16,9 +16,9 @@ from collections.abc import Callable
 
 import zenoh
 
-from bridge.receivers import CachedDocument, Newest, Rejections
+from bridge.receivers import CachedDocument, Newest, Rejections, exact_sample
 from bridge.session import CONTROL_QOS
-from common.codec import MAX_PAYLOAD_BYTES, decode_measured, decode_scale
+from common.codec import decode_measured, decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
@@ -51,20 +51,9 @@ class ZenohLeaderLink:
         self._queryable = session.declare_queryable(self._status_key, self._on_status)
         self._token = session.liveliness().declare_token(keys.alive_leader(leader_id))
 
-    def _exact(self, sample: zenoh.Sample, key: str, kind: str) -> bool:
-        """Whether ``sample`` was put on exactly ``key`` with a payload of a possible size."""
-        got = str(sample.key_expr)
-        if got != key:
-            self.rejections.add(f"{kind}_key", f"rejected {kind} on key {got[:120]!r}: only {key!r} is taken")
-            return False
-        if len(sample.payload) > MAX_PAYLOAD_BYTES:
-            self.rejections.add(kind, f"rejected {kind}: payload of {len(sample.payload)} bytes")
-            return False
-        return True
-
     def _on_measured(self, sample: zenoh.Sample) -> None:
         t_rx = time.monotonic_ns()
-        if not self._exact(sample, self.keys.measured, "measured"):
+        if not exact_sample(self.rejections, sample, self.keys.measured, "measured"):
             return
         try:
             measured = decode_measured(sample.payload.to_bytes())
@@ -78,7 +67,7 @@ class ZenohLeaderLink:
         self.measured.put(measured, t_rx)
 
     def _on_scale(self, sample: zenoh.Sample) -> None:
-        if not self._exact(sample, self.keys.leader_scale, "leader/scale"):
+        if not exact_sample(self.rejections, sample, self.keys.leader_scale, "leader/scale"):
             return
         try:
             self.scale_request.put(decode_scale(sample.payload.to_bytes()), time.monotonic_ns())

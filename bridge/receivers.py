@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from typing import Generic, TypeVar
 
+from common.codec import MAX_PAYLOAD_BYTES
 from common.lru import LruDict
 
 T = TypeVar("T")
@@ -106,3 +107,17 @@ class Rejections:
     def as_dict(self) -> dict:
         with self._lock:
             return {"counts": dict(self.counts), "last_reason": dict(self.last_reason)}
+
+
+def exact_sample(rejections: Rejections, sample, key: str, kind: str) -> bool:
+    """Whether ``sample`` (a Zenoh sample) was put on exactly ``key`` with a payload of a possible
+    size; otherwise counted in ``rejections`` (``<kind>_key`` or ``<kind>``) and False. A wildcard
+    put that reaches a subscriber is dropped here; the size is checked before the payload is copied."""
+    got = str(sample.key_expr)
+    if got != key:
+        rejections.add(f"{kind}_key", f"rejected {kind} on key {got[:120]!r}: only {key!r} is taken")
+        return False
+    if len(sample.payload) > MAX_PAYLOAD_BYTES:
+        rejections.add(kind, f"rejected {kind}: payload of {len(sample.payload)} bytes")
+        return False
+    return True
