@@ -87,6 +87,10 @@ class RingBuffer:
         """The values held, in no particular order (a view: do not keep it)."""
         return self._values[: self._n]
 
+    def newest(self, default: float = 0.0) -> float:
+        """The value appended last (``default`` while empty)."""
+        return float(self._values[self._i - 1]) if self._n else default
+
     def ordered(self) -> np.ndarray:
         """The values held, oldest first (a copy)."""
         if self._n < self._values.size:

@@ -208,7 +208,6 @@ class FollowerNode:
         self.last_output: CycleOutput | None = None
         self.started = time.monotonic()
         self._cycle_us = RingBuffer(2000)
-        self._last_cycle_us = 0.0
         self._seq = 0
         senders = core.config.security.max_senders  # per-sender tables: bounded, the engaged leader kept
         self._echo_of: LruDict[str, tuple[int, int, int]] = LruDict(senders, lambda: core.leader)  # (seq, t, t_rx)
@@ -286,8 +285,7 @@ class FollowerNode:
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
         link.engaged = core.leader  # the link never drops the engaged leader's ring
-        self._last_cycle_us = 1e6 * (time.perf_counter() - t0)
-        self._cycle_us.append(self._last_cycle_us)
+        self._cycle_us.append(1e6 * (time.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)
         self.last_output = out
@@ -457,7 +455,7 @@ class FollowerNode:
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,
-            cycle_us=self._last_cycle_us, misses=self.misses, fault=fault,
+            cycle_us=self._cycle_us.newest(), misses=self.misses, fault=fault,
         )  # fmt: skip
 
     def shutdown(self) -> None:
