@@ -32,14 +32,11 @@ import msgpack
 import numpy as np
 import zenoh
 
-from bench.procs import Children, bare_zenoh_config, free_port, wait
+from bench.procs import Children, bare_zenoh_config, free_port
 from bridge.certs import make_certs
-from bridge.session import query_status
 from common.config import load_config
-from common.keys import Keys
 
 ROBOT = "sher21"
-KEYS = Keys(ROBOT)
 LEADER = "leader"
 MOVED_M = 2e-4  # the hijack asks 4 mm; a still operator's tracking noise is tens of micrometres
 HAPTIC_N = 0.3  # a spoofed 0.88 N (the Omni's maximum) against the leader's rendering
@@ -109,6 +106,24 @@ class Watch:
         return m is not None and m["state"] == "following" and m["leader"] == LEADER
 
 
+def _status(session: zenoh.Session) -> dict:
+    out: dict = {"follower": None, "leader": None}
+    for reply in session.get(f"sher/{ROBOT}/status/**", timeout=2.0):
+        if reply.ok is not None:
+            doc = json.loads(reply.ok.payload.to_string())
+            out["follower" if doc.get("role") == "follower" else "leader"] = doc
+    return out
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
 class Target:
     """The running nodes as seen by a bystander: what a try changed."""
 
@@ -118,16 +133,16 @@ class Target:
         self.settings: tuple | None = None
 
     def ready(self, timeout_s: float = 60.0) -> None:
-        if not wait(self.watch.following_leader, timeout_s):
+        if not _wait(self.watch.following_leader, timeout_s):
             raise RuntimeError("the follower never followed the leader")
         found = []
-        if not wait(lambda: None not in (found.append(self.current_settings()) or found[-1]), 30):
+        if not _wait(lambda: None not in (found.append(self.current_settings()) or found[-1]), 30):
             raise RuntimeError(f"no status from the follower and the leader (got {found[-1]})")
         self.settings = found[-1]
 
     def current_settings(self) -> tuple:
-        s = query_status(self.status_session, KEYS, 2.0)
-        f, ldr = s["follower"] or {}, next(iter(s["leaders"]), {})
+        s = _status(self.status_session)
+        f, ldr = s["follower"] or {}, s["leader"] or {}
         return f.get("mode"), ldr.get("scale")
 
     def judge(self, attack, tip_before) -> dict:
@@ -135,7 +150,7 @@ class Target:
         t0 = time.monotonic()
         attack()
         t_end = time.monotonic()
-        back = wait(self.watch.following_leader, WATCHDOG_S + LOCKOUT_MARGIN_S)
+        back = _wait(self.watch.following_leader, WATCHDOG_S + LOCKOUT_MARGIN_S)
         time.sleep(0.05)
         during = self.watch.since(t0)
         tips = np.array([m["tip"] for m in during if m.get("tip") is not None])
@@ -221,22 +236,22 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
             time.sleep(0.5)
             outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(0.05)),
                                    np.array(target.watch.last()["tip"]))  # fmt: skip
-            wait(lambda: target.current_settings() != target.settings, 5)
+            _wait(lambda: target.current_settings() != target.settings, 5)
             detected = outcome["changed"] or target.current_settings() != target.settings
             results[f"{name}:control"] = {"detected": detected}
             operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(target.settings[1]))
-            wait(lambda: target.current_settings() == target.settings, 5)
+            _wait(lambda: target.current_settings() == target.settings, 5)
         for attacker_name, own_id in configs["attackers"]:
             with zenoh.open(configs["session"](attacker_name)) as attacker:
                 probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
-                wait(lambda: target.watch.last() is not None, 10)
+                _wait(lambda: target.watch.last() is not None, 10)
                 time.sleep(0.5)  # routes to the nodes established
                 for kind, burst in _attacks(attacker, seen, own_id).items():
                     key = f"{name}:{kind}"
                     r = results.setdefault(key, {"tries": 0, "moved": 0, "changed": 0, "pushed": 0,
                                                   "locked_out": 0, "max_moved_um": 0.0, "not_ready": 0})  # fmt: skip
                     for _ in range(tries):
-                        if not wait(target.watch.following_leader, 10):  # not a fair try: count it, go on
+                        if not _wait(target.watch.following_leader, 10):  # not a fair try: count it, go on
                             r["not_ready"] += 1
                             continue
                         tip_before = np.array(target.watch.last()["tip"])

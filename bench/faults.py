@@ -42,7 +42,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from bench.procs import Children, free_port, wait
+from bench.procs import Children, free_port
 from bridge.relay import FaultRelay
 from common.config import load_config
 
@@ -83,6 +83,15 @@ class Stream:
     def since(self, t: float) -> list[dict]:
         with self.lock:
             return [m for tt, m in self.samples if tt >= t]
+
+
+def wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
 
 
 def status(session: zenoh.Session) -> dict | None:

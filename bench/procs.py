@@ -14,16 +14,6 @@ import zenoh
 from bridge.session import free_port  # noqa: F401  (the benches' and tests' loopback ports)
 
 
-def wait(predicate, timeout_s: float) -> bool:
-    """Poll ``predicate`` every 5 ms until it is true (True) or ``timeout_s`` has passed (False)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
-
-
 def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
     """A plain Zenoh configuration (not the project's file): these endpoints, multicast scouting off."""
     c = zenoh.Config()
