@@ -123,10 +123,10 @@ class ReadingsConfig:
     drive_accel_rad_s2: float
     error_leak_s: float
     resync_gap_ms: float
-    fbg_frozen_cycles: int
+    fbg_frozen_ms: float
     fbg_mismatch_N: float
     fbg_mismatch_filter_s: float
-    handle_frozen_cycles: int
+    handle_frozen_ms: float
     handle_saturation_N: tuple[float, float, float]
     handle_saturation_Nm: float
 

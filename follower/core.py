@@ -25,6 +25,7 @@ from common.lru import LruDict
 from common.messages import ServoCr
 from common.modes import Mode
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
+from follower.drive_model import DriveModel
 from follower.admittance import Admittance
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
 from follower.qp import ClarabelQp, QpBuilder, QpResult
@@ -91,7 +92,9 @@ class FollowerCore:
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
         self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
-        self._qp_builder = QpBuilder(model.limits, config.qp, self.dt)
+        self._qp_builder = QpBuilder(
+            model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
+        )
         self._checks = ReadingChecks(model.limits)
         self._health = ReadingHealth(config.control.readings, model.limits)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)

@@ -20,7 +20,10 @@ and J J^T is singular. Instead, every cycle:
    joints catch up). Given the measured joint velocities, the answer is scaled once more so
    that no joint's command leads its velocity, in the direction it is to move, by more than
    ``accel_limit * lag_allowance`` (a step the loop makes without clipping): from rest the
-   command ramps up along its own direction. Slowing down and stopping are never delayed.
+   command ramps up along its own direction; braking is not delayed, unless the drive model
+   predicts that a joint braking at its own limit would bend the motion into the eye: then the
+   command moves from the measured velocities towards the answer along a straight line, and so
+   does the motion.
 
 So J qd = s J x with s in [0, 1]: a limit never turns the motion (towards the retina, or
 along the shaft), it only shortens it; only a joint at a position limit changes the
@@ -48,11 +51,14 @@ from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
 from common.vec import norm
 from follower.clarabel_box import ClarabelData, new_clarabel_solver, polish
+from follower.drive_model import DriveModel
 
 N = 5
 BOX_CAP = 100.0  # position-limit rates beyond 100 v_max are clipped there (they never bind after the prescale)
 AT_BOUND = 1e-4  # a joint rate within this fraction of v_max of a bound is at that bound
 AT_LIMIT = 1e-5  # a speed within this fraction of its limit is at that limit
+BLEND_STEPS = 12  # bisection steps for the share of the straight line a bending command needs (1/4096)
+INSERTION_SLACK = 1e-9  # m/s: a predicted speed into the eye within this of the allowed one is not a bend
 CLOSED_FORM = ("Unconstrained",)  # statuses of answers found without Clarabel
 
 
@@ -70,6 +76,8 @@ class QpProblem(NamedTuple):
     insertion: np.ndarray  # (5,) tip speed along -z_B (into the eye) per joint rate
     previous: np.ndarray | None = None  # (5,) joint velocities measured now (None: no acceleration shaping)
     step_max: np.ndarray | None = None  # (5,) how far the command may lead them, accel_limit * lag_allowance
+    drive: DriveModel | None = None  # the velocity loop's model (None: a command is taken as it is)
+    dt: float = 0.0  # s, one cycle
 
     @property
     def insertion_allowed(self) -> float:
@@ -117,9 +125,11 @@ def _cholesky_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
 class QpBuilder:
     """Builds each cycle's ``QpProblem``; the constant parts are computed once."""
 
-    def __init__(self, limits: JointLimits, cfg: QpConfig, dt: float) -> None:
+    def __init__(self, limits: JointLimits, cfg: QpConfig, dt: float, drive: DriveModel | None = None) -> None:
         self.limits = limits
         self.cfg = cfg
+        self._dt = dt
+        self._drive = drive
         self._w = twist_weights(cfg)[:, None]
         self._damping = cfg.damping * np.eye(N)
         self._inv_horizon = 1.0 / (dt + cfg.lag_allowance_s)
@@ -164,6 +174,8 @@ class QpBuilder:
             insertion=-(kin.R_spatial_body[:, 2] @ J_tip),
             previous=previous,
             step_max=self._step_max,
+            drive=self._drive,
+            dt=self._dt,
         )
 
 
@@ -306,7 +318,7 @@ class ClarabelQp:
         q_dot = x * s1 if s1 < 1.0 else x
         shaped = False
         if ok and problem.previous is not None and problem.step_max is not None:
-            q_dot, shaped = _shaped(q_dot, problem.previous, problem.step_max, problem.box)
+            q_dot, shaped = _shaped(q_dot, problem)
         # a product rounded one unit up must not pass a limit: clip (by at most an ulp)
         q_dot = np.clip(q_dot, -problem.v_max, problem.v_max)
         tip_speed = norm(problem.J_tip @ q_dot)
@@ -341,18 +353,51 @@ class ClarabelQp:
         )
 
 
-def _shaped(q_dot: np.ndarray, previous: np.ndarray, step_max: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, bool]:
-    """(command, shaped?): ``s q_dot`` with s the largest in [0, 1] for which no joint speeds up, in
-    the direction it is to move, by more than ``step_max_j`` beyond ``previous`` (a joint that
-    reverses is braking first, which is never delayed, and does not count). Always along
-    ``q_dot`` (0 < s <= 1), and within every limit ``q_dot`` is within (they all contain 0)."""
+def _shaped(q_dot: np.ndarray, problem: QpProblem) -> tuple[np.ndarray, bool]:
+    """(command, shaped?) for the answer ``q_dot`` given the measured joint velocities.
+
+    First ``s q_dot``, with s the largest in [0, 1] for which no joint speeds up, in the direction
+    it is to move, by more than ``step_max_j`` (a step the velocity loop makes without clipping):
+    from rest the motion ramps up along its own direction, and braking is not delayed. But a
+    joint that brakes or reverses does so at its own acceleration limit while the others follow
+    the new command, which can bend the motion (a turn went 0.9 mm/s into the eye). So that
+    command's next step is predicted through the drive model; if it would go into the eye faster
+    than both the motion now and the answer, the command moves towards the "line": the point of
+    the segment from the measured velocities to the answer that leads none of them by more than
+    ``step_max``, towards which the loop moves every joint straight, so that the motion stays on
+    that segment. It moves as little of the way as keeps the predicted step out of the eye, so
+    braking is delayed no more than that. The line is clipped into the position-limit box (the
+    limits come first)."""
+    previous, step_max = problem.previous, problem.step_max
     s = 1.0
     for t, p, m in zip(q_dot.tolist(), previous.tolist(), step_max.tolist()):
         ahead = p if t > 0.0 else -p  # the previous command's speed in the direction the joint is to move
-        if t != 0.0 and ahead >= 0.0:  # (a joint that reverses is braking: never delayed, not counted)
+        if t != 0.0 and ahead >= 0.0:  # (a joint that reverses is braking: not counted here)
             reach = (ahead + m) / abs(t)  # s |t| <= ahead + m
             if reach < s:
                 s = reach
-    if s >= 1.0:
-        return q_dot, False
-    return q_dot * s, True
+    command, shaped = (q_dot * s, True) if s < 1.0 else (q_dot, False)
+    if problem.drive is None:
+        return command, shaped
+    insertion, drive, dt = problem.insertion, problem.drive, problem.dt
+    allowed = max(problem.insertion_allowed, float(insertion @ previous)) + INSERTION_SLACK
+
+    def bends(c: np.ndarray) -> bool:
+        return float(insertion @ drive.step(previous, c, dt)) > allowed
+
+    if not bends(command):
+        return command, shaped
+    change = q_dot - previous
+    lead = float(np.max(np.abs(change) / step_max))
+    line = q_dot if lead <= 1.0 else previous + change * (1.0 / lead)
+    line = np.clip(line, problem.box[0], problem.box[1])
+    # as little of the line as keeps the next step out of the eye: braking is delayed no more than that
+    # (bisection: the predicted step is piecewise linear in the mix, through the acceleration clips)
+    low, high = 0.0, 1.0
+    for _ in range(BLEND_STEPS):
+        mid = 0.5 * (low + high)
+        if bends(command + mid * (line - command)):
+            low = mid
+        else:
+            high = mid
+    return command + high * (line - command), True

@@ -10,8 +10,10 @@ against the commands the follower sent:
   (``velocity_mismatch``: a jump, a counter reset); measured motion that departs from the
   motion the commands predict through a model of the drive's velocity loop
   (``tracking_error``, dVRK style: a runaway or stalled drive);
-- FBG: age (``fbg_stale``), a value that has not changed at all for a number of new samples
-  (time stamps advancing) although the sensor's noise changes it every sample (``fbg_frozen``), and, while the hand
+- FBG: age (``fbg_stale``), a value that has not changed at all over new samples spanning
+  ``fbg_frozen_ms`` of their time stamps although the sensor's noise changes it every sample
+  (``fbg_frozen``; by the stamps, not by cycles: a loop running late sees fewer new samples, and
+  the fault then comes no later), and, while the hand
   is off the handle (teleoperation), the sclera force against the handle sensor, which then
   feels the same reaction (``fbg_mismatch``: a drifting or miscalibrated FBG);
 - handle sensor: age (``handle_stale``), frozen value (``handle_frozen``), saturation
@@ -32,6 +34,7 @@ from common.config import ReadingsConfig
 from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
+from follower.drive_model import DriveModel
 
 FUTURE_TOLERANCE_S = 1e-3  # readings are stamped on the follower's clock; more than this ahead is a bad stamp
 
@@ -55,11 +58,14 @@ class ReadingHealth:
         self._mismatch_bound = np.where(p, cfg.velocity_mismatch_m, cfg.velocity_mismatch_rad)
         self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
         self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
-        self._accel = np.where(p, cfg.drive_accel_m_s2, cfg.drive_accel_rad_s2)
+        self._drive = DriveModel.from_config(cfg, limits)
+        self._accel = self._drive.accel
         self._units = ["m" if x else "rad" for x in p.tolist()]
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
+        self._fbg_frozen_s = cfg.fbg_frozen_ms * 1e-3
+        self._handle_frozen_s = cfg.handle_frozen_ms * 1e-3
         self._moved = np.where(p, cfg.encoder_moved_m, cfg.encoder_moved_rad)
         self._rest_bound = np.where(p, cfg.rest_drift_m, cfg.rest_drift_rad)
         self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])
@@ -79,9 +85,11 @@ class ReadingHealth:
         self._fbg_last: tuple | None = None
         self._fbg_t: float | None = None
         self._handle_t: float | None = None
-        self._fbg_same = 0
+        self._fbg_same = 0  # new samples with the value of the one at _fbg_since
+        self._fbg_since = 0.0
         self._handle_last: tuple | None = None
         self._handle_same = 0
+        self._handle_since = 0.0
         self._fbg_handle = np.zeros(2)  # low-passed fs + handle force, x and y of {B}
         self._fbg_handle_t: float | None = None
 
@@ -135,9 +143,7 @@ class ReadingHealth:
         dq = r.q - prev.q
         # the drive's velocity loop: first order with lag tau and an acceleration limit
         v0 = self._v_pred
-        blend = 1.0 - math.exp(-dt / cfg.drive_lag_s)
-        step = np.clip(blend * (q_dot_cmd - v0), -self._accel * dt, self._accel * dt)
-        v1 = v0 + step
+        v1 = self._drive.step(v0, q_dot_cmd, dt)
         self._v_pred = v1
         leak = math.exp(-dt / cfg.error_leak_s)
         predicted = 0.5 * (v0 + v1) * dt
@@ -206,14 +212,16 @@ class ReadingHealth:
         self._fbg_t = r.t
         if value == self._fbg_last:
             self._fbg_same += 1
-            if self._fbg_same >= self.cfg.fbg_frozen_cycles:
+            span = r.t - self._fbg_since
+            if span >= self._fbg_frozen_s:
                 raise SensorFault(
                     "fbg_frozen",
-                    f"FBG value unchanged for {self._fbg_same} cycles; its noise changes it every sample",
+                    f"FBG value unchanged over {1e3 * span:.1f} ms of its samples ({self._fbg_same} new ones; "
+                    f"bound {self.cfg.fbg_frozen_ms:g} ms); its noise changes it every sample",
                 )
         else:
             self._fbg_same = 0
-            self._fbg_last = value
+            self._fbg_last, self._fbg_since = value, r.t
 
     def fbg_against_handle(self, t: float, fbg: FbgReading, handle: WrenchReading) -> None:
         """With the hand off the handle, the handle sensor feels the tissue's reaction: its
@@ -255,11 +263,13 @@ class ReadingHealth:
         self._handle_t = r.t
         if value == self._handle_last:
             self._handle_same += 1
-            if self._handle_same >= self.cfg.handle_frozen_cycles:
+            span = r.t - self._handle_since
+            if span >= self._handle_frozen_s:
                 raise SensorFault(
                     "handle_frozen",
-                    f"handle wrench unchanged for {self._handle_same} cycles; its noise changes it every sample",
+                    f"handle wrench unchanged over {1e3 * span:.1f} ms of its samples ({self._handle_same} new "
+                    f"ones; bound {self.cfg.handle_frozen_ms:g} ms); its noise changes it every sample",
                 )
         else:
             self._handle_same = 0
-            self._handle_last = value
+            self._handle_last, self._handle_since = value, r.t

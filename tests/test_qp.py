@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from common.kinematics import JOINT_NAMES
+from follower.drive_model import DriveModel
 from follower.qp import ClarabelQp, QpBuilder, twist_weights
 
 DT = 1e-3
@@ -21,7 +22,7 @@ def qp(model):
 
 @pytest.fixture(scope="module")
 def builder(model, config):
-    return QpBuilder(model.limits, config.qp, DT)
+    return QpBuilder(model.limits, config.qp, DT, DriveModel.from_config(config.control.readings, model.limits))
 
 
 def magnitude():
@@ -283,7 +284,8 @@ def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, q
     """The robot's loop limits each joint's acceleration on its own; a relief commanded at once bent
     into the shaft while x and z caught up (0.44 mm/s of insertion at a 0.5 N load). The command now
     leads the measured joint velocities by no more than the loop takes without clipping, always along
-    the answer; braking is never delayed. (Here the robot follows the command exactly.)"""
+    the answer; braking that does not bend the motion is not delayed. (Here the robot follows the
+    command exactly.)"""
     from common.phantom import place_eye
 
     _, q0 = place_eye(model, config.sim.eye, config.sim.start)
@@ -299,5 +301,42 @@ def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, q
         assert abs(q_dot @ full.q_dot - np.linalg.norm(q_dot) * np.linalg.norm(full.q_dot)) <= 1e-12
         previous = q_dot
     assert np.allclose(previous, full.q_dot) and "acceleration" not in result.active
-    back = qp.solve(builder.build(kin, -v, previous))  # reversing: every joint brakes, which is never delayed
+    back = qp.solve(builder.build(kin, -v, previous))  # reversing straight back: braking is not delayed
     assert np.allclose(back.q_dot, -full.q_dot)
+
+
+TURNS = {  # (motion before, motion after): body twists, both lateral or pivoting (asking no insertion)
+    "reverse x_B": ([0.005, 0, 0, 0, 0, 0], [-0.005, 0, 0, 0, 0, 0]),
+    "x_B to y_B": ([0.005, 0, 0, 0, 0, 0], [0, 0.005, 0, 0, 0, 0]),
+    "pivot reverse": ([0.004, 0, 0, 0, 0.04, 0], [-0.004, 0, 0, 0, -0.04, 0]),
+    "y_B to -x_B": ([0, 0.005, 0, 0, 0, 0], [-0.005, 0, 0, 0, 0, 0]),
+}
+
+
+@pytest.mark.parametrize("turn", sorted(TURNS))
+@pytest.mark.parametrize("q", [(0, 0, 0, 0, 0), (0, 0, 0, 0.6, 0.6), (0, 0, 0, 0.8, -0.6), (0.01, -0.01, 0.005, -0.7, 0.5)])
+def test_a_turn_or_reversal_never_bends_the_real_motion_into_the_eye(model, config, qp, builder, turn, q):
+    """Found by review: a joint that reversed was left to the drive's own acceleration limit while the
+    others followed the new answer at once, and the motion in between pointed into the eye (0.9 mm/s,
+    4.5 um at tilt 0.6 rad, roll 0.6 rad; 0.5 mm/s, 7.3 um in a pivot reversal). Driven here through
+    the simulated velocity loop (first order, per-joint acceleration limits), the tip's real speed into
+    the eye stays at what the asked motions allow (none), and the turn still completes."""
+    from sim.robot import SimRobot
+
+    before, after = (np.array(v, dtype=float) for v in TURNS[turn])
+    robot = SimRobot(model.limits, config.sim.robot, np.array(q, dtype=float))
+    worst = depth = 0.0
+    for k in range(1500):
+        kin = model.kinematics(robot.q.copy())
+        problem = builder.build(kin, before if k < 1000 else after, robot.v.copy())
+        robot.command_joint_velocity(qp.solve(problem).q_dot)
+        if k >= 1000:
+            inserting = float(problem.insertion @ robot.v) - problem.insertion_allowed
+            worst = max(worst, inserting)
+            depth += max(inserting, 0.0) * DT
+        robot.advance(DT)
+    assert worst <= 1e-8, f"{1e3 * worst:.3f} mm/s into the eye"  # (rounding: measured at most 1e-11)
+    assert depth <= 1e-10, f"{1e6 * depth:.3f} um into the eye"
+    kin = model.kinematics(robot.q.copy())
+    reached = kin.J_body @ robot.v
+    assert np.linalg.norm(reached[:3] - after[:3] * qp.solve(builder.build(kin, after)).scale) < 1e-4

@@ -197,3 +197,47 @@ def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
     with pytest.raises(SensorFault, match="velocity_mismatch"):
         jumped = q + v * 2 * gap + np.array([5e-4, 0, 0, 0, 0])
         health.joints(2 * gap, JointReading(2 * gap, jumped, v), v)
+
+
+@pytest.mark.parametrize("sensor", ["fbg", "handle"])
+@pytest.mark.parametrize("spacing_ms", [1.0, 2.5, 4.0])
+def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_loop_reads_them(sensor, spacing_ms):
+    """Found by ``bench faults``: counted in new samples, a frozen FBG was found after 28-29 cycles
+    (bound 27) on a loaded machine, where late cycles see fewer new samples. The bound is on the
+    samples' own time: with new samples every 1, 2.5 or 4 ms, the fault comes once their stamps span
+    20 ms of an unchanged value, and not before; a sample read twice counts once."""
+    from common.config import load_config
+    from common.errors import SensorFault
+    from common.kinematics import SherModel
+    from common.readings import FbgReading, WrenchReading
+    from follower.reading_health import ReadingHealth
+
+    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    rng = np.random.default_rng(3)
+    spacing = spacing_ms * 1e-3
+
+    def reading(t, value):
+        if sensor == "fbg":
+            return FbgReading(t=t, fs_body=value[:2].copy(), ftip=float(value[2]), depth=float(value[3]))
+        return WrenchReading(t=t, wrench_body=value.copy())
+
+    def check(r):
+        if sensor == "fbg":
+            health.fbg(r.t, r, stale_s=0.02)
+        else:
+            health.handle(r.t, r)
+
+    t = 0.0
+    for _ in range(50):  # noisy samples: never frozen
+        t += spacing
+        r = reading(t, 1e-3 * rng.standard_normal(6))
+        check(r)
+        check(r)  # read twice by a fast cycle: not a new sample
+    frozen = reading(t, r.wrench_body if sensor == "handle" else np.array([*r.fs_body, r.ftip, r.depth, 0, 0]))
+    t_frozen = t
+    with pytest.raises(SensorFault, match=f"{sensor}_frozen") as found:
+        while True:
+            t += spacing
+            check(replace(frozen, t=t))
+            assert t - t_frozen < 0.02 - 1e-9, "not found once 20 ms of its samples had the same value"
+    assert 0.02 - 1e-9 <= t - t_frozen <= 0.02 + spacing, str(found.value)

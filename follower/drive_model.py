@@ -1,0 +1,31 @@
+"""The robot's joint velocity loop as the follower models it (pure).
+
+First order with lag ``lag_s`` towards the command, each joint's change clipped by its
+acceleration limit: the simulated stages' loop, and an assumption for the real Galil until
+measured on the robot (``control.readings.drive_*``). The reading checks predict the motion
+the commands should cause with it; the QP predicts whether a command would be bent.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from common.config import ReadingsConfig
+from common.kinematics import JointLimits
+
+
+class DriveModel(NamedTuple):
+    lag_s: float
+    accel: np.ndarray  # (5,) per-joint acceleration limit, m/s^2 or rad/s^2
+
+    @classmethod
+    def from_config(cls, cfg: ReadingsConfig, limits: JointLimits) -> DriveModel:
+        return cls(cfg.drive_lag_s, np.where(limits.prismatic, cfg.drive_accel_m_s2, cfg.drive_accel_rad_s2))
+
+    def step(self, v: np.ndarray, command: np.ndarray, dt: float) -> np.ndarray:
+        """The joint velocities ``dt`` after ``v`` under ``command``."""
+        reach = self.accel * dt
+        return v + np.clip((1.0 - math.exp(-dt / self.lag_s)) * (command - v), -reach, reach)
