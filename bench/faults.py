@@ -7,7 +7,9 @@ sim.fault.kind=K`` injecting every 3 s, a leader moving the tip in the teleopera
 Per injection: every ``measured`` sample decoded by the project's decoder; the first one in
 ``fault`` must name the expected kind within the kind's bound (its checks' cycle counts,
 plus 5 ms for late scheduling); the true simulated tip motion from the injection (the
-follower's status, ``sim_fault``) must stay under 0.1 mm; then ``follower/reset``.
+follower's status, ``sim_fault``) must stay under 0.1 mm plus the operator's own motion until the
+fault (the tip's mean speed over the 200 ms before the injection times the detection time);
+then ``follower/reset``.
 
 Follower (teleoperation: no adaptive relief, so any motion in hold is a fault) listening on
 loopback; the leader (simulated surgeon on a straight line back and forth) reaches it only
@@ -364,6 +366,15 @@ SCHEDULING_MS = 5.0  # allowance for the operating system running the cycles lat
 MAX_TRUE_MOTION_M = 1e-4
 
 
+def _speed(samples: list) -> float:
+    """Mean tip speed (m/s) over ``samples`` (the operator's motion before an injection)."""
+    tips = [(m.t, np.array(m.tip)) for m in samples if m.tip is not None]
+    if len(tips) < 2 or tips[-1][0] <= tips[0][0]:
+        return 0.0
+    path = sum(float(np.linalg.norm(b[1] - a[1])) for a, b in zip(tips, tips[1:]))
+    return path / ((tips[-1][0] - tips[0][0]) * 1e-9)
+
+
 class Decoded:
     """Every ``measured`` sample, through the project's decoder (a sample that does not decode
     is counted: a fault must always be visible on the wire). The Zenoh callback only keeps the
@@ -487,12 +498,16 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                 stretch = max(1.0, late if kind not in WALL_CLOCK_KINDS else (detect_ms or 0.0) / allowed_ms)
                 # a drive that runs away moves the tip at up to the tip limit plus its runaway for the bound's time
                 moving = (_CONTROL_QP.tip_speed_max_m_s + 2e-3) * allowed_ms * 1e-3 if kind == "drive-runaway" else 0.0
-                still = motion is not None and motion < max(MAX_TRUE_MOTION_M, moving) * stretch
+                # the operator keeps moving the tip until the fault is found: that motion is asked for
+                operator = _speed(before) * (detect_ms if detect_ms is not None else allowed_ms) * 1e-3
+                r["operator_motion_um"] = 1e6 * operator
+                motion_bound = (max(MAX_TRUE_MOTION_M, moving) + operator) * stretch
+                still = motion is not None and motion < motion_bound
                 r["ok"] = named and in_time and still
                 r["why"] = None if r["ok"] else (
                     f"fault {r['fault']!r} after {detect_ms} ms, {detect_cycles} cycles (bound {bound_ms} + "
-                    f"{SCHEDULING_MS}), true motion {r['true_motion_um']} um "
-                    f"(bound {1e6 * max(MAX_TRUE_MOTION_M, moving) * stretch:.0f})"
+                    f"{SCHEDULING_MS}), true motion {r['true_motion_um']} um (bound {1e6 * motion_bound:.0f}, "
+                    f"of which {1e6 * operator:.0f} the operator's own motion)"
                 )  # fmt: skip
                 results.append(r)
                 print(f"\r{kind:20s} {len(results):3d}/{injections}  {'ok' if r['ok'] else r['why']}",

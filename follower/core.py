@@ -25,8 +25,8 @@ from common.lru import LruDict
 from common.messages import ServoCr
 from common.modes import Mode
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
-from follower.drive_model import DriveModel
 from follower.admittance import Admittance
+from follower.drive_model import DriveModel
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
 from follower.qp import ClarabelQp, QpBuilder, QpResult
 from follower.reading_health import ReadingHealth

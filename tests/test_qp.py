@@ -293,7 +293,10 @@ def test_from_rest_the_command_ramps_up_along_its_own_direction(model, config, q
     v = np.array([-0.05, 0, 0, 0, 0, 0])
     full = qp.solve(builder.build(kin, v))
     previous = np.zeros(5)
-    step = np.where(model.limits.prismatic, config.qp.accel_limit_m_s2, config.qp.accel_limit_rad_s2) * config.qp.lag_allowance_s
+    step = (
+        np.where(model.limits.prismatic, config.qp.accel_limit_m_s2, config.qp.accel_limit_rad_s2)
+        * config.qp.lag_allowance_s
+    )
     for _ in range(30):
         result = qp.solve(builder.build(kin, v, previous))
         q_dot = result.q_dot
@@ -311,10 +314,11 @@ TURNS = {  # (motion before, motion after): body twists, both lateral or pivotin
     "pivot reverse": ([0.004, 0, 0, 0, 0.04, 0], [-0.004, 0, 0, 0, -0.04, 0]),
     "y_B to -x_B": ([0, 0.005, 0, 0, 0, 0], [-0.005, 0, 0, 0, 0, 0]),
 }
+CONFIGURATIONS = [(0, 0, 0, 0, 0), (0, 0, 0, 0.6, 0.6), (0, 0, 0, 0.8, -0.6), (0.01, -0.01, 0.005, -0.7, 0.5)]
 
 
 @pytest.mark.parametrize("turn", sorted(TURNS))
-@pytest.mark.parametrize("q", [(0, 0, 0, 0, 0), (0, 0, 0, 0.6, 0.6), (0, 0, 0, 0.8, -0.6), (0.01, -0.01, 0.005, -0.7, 0.5)])
+@pytest.mark.parametrize("q", CONFIGURATIONS)
 def test_a_turn_or_reversal_never_bends_the_real_motion_into_the_eye(model, config, qp, builder, turn, q):
     """Found by review: a joint that reversed was left to the drive's own acceleration limit while the
     others followed the new answer at once, and the motion in between pointed into the eye (0.9 mm/s,

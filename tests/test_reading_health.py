@@ -181,11 +181,11 @@ def test_a_reset_clears_the_checks_and_the_follower_runs_again():
 
 def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
     """Found by bench faults: a jump that came with a 5+ ms stall of the loop was taken as the new position."""
-    from follower.reading_health import ReadingHealth
     from common.config import load_config
     from common.errors import SensorFault
     from common.kinematics import SherModel
     from common.readings import JointReading
+    from follower.reading_health import ReadingHealth
 
     cfg = load_config().control.readings
     health = ReadingHealth(cfg, SherModel().limits)
