@@ -12,7 +12,10 @@ leader: the id the follower acts on is the key's, which the access control of ``
 certs`` binds to one leader's certificate. The newest sample per leader is kept (a ring of
 one; at most ``security.max_senders`` leaders, least recently heard out, the engaged one
 never); the core decides what to do with it. A payload that fails validation, a wrong key
-or an id mismatch is dropped, counted by kind and logged once per kind.
+or an id mismatch is dropped, counted by kind and logged once per kind. While a leader is
+engaged, other senders' samples are dropped unread (``foreign_unread``) but one per 10 ms,
+which the core sees (and refuses, ``foreign_leader``): a flood of ids costs the loop's
+interpreter lock a key comparison per sample, not a decode.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import zenoh
 
 from bridge.receivers import CachedDocument, NewestPerSender, Rejections, exact_sample
 from bridge.session import CONTROL_QOS
-from common.codec import MAX_PAYLOAD_BYTES, decode_mode, decode_reset, decode_servo
+from common.codec import MAX_SERVO_BYTES, decode_mode, decode_reset, decode_servo
 from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
@@ -36,6 +39,8 @@ from common.messages import Echo, ServoCr
 from common.modes import Mode
 
 log = logging.getLogger("sher.follower")
+
+FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sample per 10 ms is decoded
 
 
 class ZenohFollowerLink:
@@ -49,6 +54,7 @@ class ZenohFollowerLink:
         self.engaged: str | None = None  # set by the node each cycle: its ring and loss are never dropped
         self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender(max_senders, lambda: self.engaged)
         self._servo_prefix = keys.root + "/servo_cr"
+        self._t_foreign = -FOREIGN_LOOK_NS  # when another sender's sample was last looked at (ns)
         self._modes: deque[Mode] = deque(maxlen=8)
         self._resets: deque[str] = deque(maxlen=4)
         self._modes_per_cycle = mode_requests_per_cycle
@@ -73,7 +79,14 @@ class ZenohFollowerLink:
         if leader is None:
             self.rejections.add("servo_cr_key", f"rejected servo_cr on key {key[:120]!r}: not servo_cr/<leader id>")
             return
-        if len(sample.payload) > MAX_PAYLOAD_BYTES:  # before copying it out of Zenoh's buffer
+        engaged = self.engaged
+        if engaged is not None and leader != engaged:  # another sender while a leader is engaged:
+            if t_rx - self._t_foreign < FOREIGN_LOOK_NS:  # the core only counts and refuses it, so a
+                self.rejections.tally("foreign_unread", lambda: f"servo_cr from {leader!r} while {engaged!r} is "
+                                      "engaged: dropped unread (one such sample per 10 ms is looked at)")  # fmt: skip
+                return  # flood costs the loop a key comparison per sample, not a decode
+            self._t_foreign = t_rx
+        if len(sample.payload) > MAX_SERVO_BYTES:  # before copying it out of Zenoh's buffer
             self.rejections.add("servo_cr", f"rejected servo_cr: payload of {len(sample.payload)} bytes")
             return
         try:

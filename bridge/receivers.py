@@ -104,6 +104,15 @@ class Rejections:
         if first:
             self.logger.warning("%s (further rejections of this kind are only counted)", reason)
 
+    def tally(self, kind: str, reason) -> None:
+        """``add`` for a flood: the first of a kind is logged (``reason()`` builds its message),
+        later ones only counted, without the lock (one writer per kind: its subscriber's thread;
+        a counter's increment never changes the size of ``counts``, which ``as_dict`` copies)."""
+        if kind in self.last_reason:
+            self.counts[kind] += 1
+        else:
+            self.add(kind, reason())
+
     def as_dict(self) -> dict:
         with self._lock:
             return {"counts": dict(self.counts), "last_reason": dict(self.last_reason)}

@@ -1,0 +1,101 @@
+"""Bounded under flood: while a leader is engaged, 100,000 sender ids and 1000 puts/s of
+60 KiB reach the follower. Its per-sender tables stay at their bound, its memory does not grow
+with the ids, it keeps following, and its deadline-miss rate stays within twice that of a
+window without the flood measured in the same run (plus a noise allowance of 0.5 % of the
+cycles). Found before the fix: 781 misses in 6547 cycles against 14 in 7968 without the flood
+(every foreign sample was decoded on a Zenoh thread, taking the interpreter lock from the loop).
+
+The flood comes from this test's process, which shares the 2 cores with two real-time nodes: it
+puts for at least ``WINDOW_S`` and until the 100,000 ids are sent, so rates are compared."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh_config
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
+WINDOW_S = 8.0
+
+
+def rss_kib(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def misses_and_cycles(session) -> tuple[int, int]:
+    loop = status(session, timeout_s=5.0)["follower"]["loop"]
+    return loop["deadline_misses"], loop["cycles"]
+
+
+def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_following(tmp_path):
+    procs = Procs(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        follower = procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation",
+                               name="follower")  # fmt: skip
+        procs.start("leader", "--device", "sim", "--leader-id", "L1", "--listen", "tcp/127.0.0.1:0",
+                    "--connect", endpoint, "--no-multicast", "--set", "sim.operator.task=line",
+                    "--set", "sim.operator.line_speed_m_s=0.0005", name="leader")  # fmt: skip
+        with zenoh.open(zenoh_config(connect=[endpoint])) as s:
+            watch = Watcher(s)
+            wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 60, "following")
+            time.sleep(1.0)
+            small = [None]
+
+            def window(flood: bool) -> dict:
+                m0, c0 = misses_and_cycles(s)
+                t_start = time.monotonic()
+                sent = big_sent = 0
+                big = b"\x00" * (60 * 1024)
+                next_big = t_start
+                while time.monotonic() - t_start < WINDOW_S or (flood and sent < 100_000):
+                    assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
+                    if not flood:
+                        time.sleep(0.01)
+                        continue
+                    now = time.monotonic()
+                    if now >= next_big:  # 1000 puts/s of 60 KiB
+                        s.put("sher/sher21/servo_cr/big", big)
+                        big_sent += 1
+                        next_big += 0.001
+                    if sent < 100_000:  # 100,000 sender ids with valid samples
+                        s.put(f"sher/sher21/servo_cr/x{sent}", small[0](sent))
+                        sent += 1
+                m1, c1 = misses_and_cycles(s)
+                states = {m["state"] for m in watch.since(t_start)}
+                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": big_sent, "states": states}
+
+            def sample(i: int) -> bytes:
+                t = time.monotonic_ns()
+                return msgpack.packb({"v": 2, "leader": f"x{i}", "epoch": 1, "seq": 1, "t": t, "t0": t,
+                                      "engaged": True, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0],
+                                      "cp": [0, 0, 0], "cr": [0, 0, 0]})  # fmt: skip
+
+            small[0] = sample
+            rss0 = rss_kib(follower.pid)
+            quiet = window(flood=False)
+            flooded = window(flood=True)
+            rss1 = rss_kib(follower.pid)
+            f = status(s, timeout_s=5.0)["follower"]
+        print(f"quiet {quiet}, flood {flooded}, RSS {rss0} -> {rss1} KiB")
+        assert flooded["ids"] == 100_000 and flooded["big"] >= 0.5 * 1000 * WINDOW_S
+        assert len(f["leaders_seen"]) <= 16  # the per-sender tables stayed at their bound
+        wire = f["wire_rejected"]["counts"]
+        assert wire.get("foreign_unread", 0) > 0  # dropped by key, unread
+        assert wire.get("servo_cr", 0) > 0  # the 60 KiB payloads looked at: refused by size before a copy
+        assert f["rejected"].get("foreign_leader", 0) > 0  # the ones looked at reached the core and were refused
+        # it kept following L1 (a watchdog hold of a starved moment is re-engaged by the surgeon)
+        assert "following" in flooded["states"] and f["leader"] in ("L1", None)
+        assert rss1 - rss0 < 64 * 1024, "memory grew with the flood"
+        rate = lambda w: w["misses"] / max(w["cycles"], 1)  # noqa: E731
+        assert rate(flooded) <= 2 * rate(quiet) + 0.005, (quiet, flooded)
+    finally:
+        procs.cleanup()
