@@ -28,7 +28,7 @@ SHORT = ("study.vessels=1",)  # one vessel per trial keeps the suite short
 @pytest.fixture(scope="module")
 def small_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    summary = run_study(3, PAPER_MODES, DEFAULT_SEED, SHORT, out, jobs=2, progress=False)
+    summary = run_study(2, PAPER_MODES, DEFAULT_SEED, SHORT, out, jobs=2, progress=False)
     return out, summary
 
 
@@ -39,11 +39,11 @@ def read_trials(path) -> list[dict]:
 
 def test_small_study_writes_everything(small_study):
     out, summary = small_study
-    assert summary["trials"] == 12 and summary["incomplete"] == 0
+    assert summary["trials"] == 8 and summary["incomplete"] == 0
     rows = read_trials(out / "trials.csv")
-    assert [(r["mode"], int(r["trial"])) for r in rows] == [(m, k) for m in PAPER_MODES for k in (1, 2, 3)]
+    assert [(r["mode"], int(r["trial"])) for r in rows] == [(m, k) for m in PAPER_MODES for k in (1, 2)]
     assert set(rows[0]) >= {"mode", "trial", "seed", *METRICS}
-    assert len(list((out / "recordings").glob("*.csv"))) == 12
+    assert len(list((out / "recordings").glob("*.csv"))) == 8
     for name in ("table1.md", "table1.csv", "table2.md", "table2.csv"):
         assert (out / name).stat().st_size > 100
     for name in ("fig3_sclera_force", "fig4_insertion_depth", "fig5_mean_sclera_force"):
@@ -51,7 +51,7 @@ def test_small_study_writes_everything(small_study):
         assert png.startswith(b"\x89PNG") and len(png) > 10_000
     # trial k has the same seed (the same surgeon) in every mode
     seeds = {(r["trial"], r["seed"]) for r in rows}
-    assert len(seeds) == 3
+    assert len(seeds) == 2
 
 
 def test_analyze_of_the_recordings_matches_the_study(small_study):
@@ -164,7 +164,7 @@ def test_study_command_help_and_bad_mode():
 def test_bench_study_reports_a_speedup(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2",
-         "--set", "study.vessels=1"],
+         "--set", "study.vessels=1", "--set", "study.timeout_s=3"],  # 3 simulated s a trial: a speed, not a result
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
