@@ -34,10 +34,7 @@ def setup_realtime(priority: int | None) -> None:
     so that a sample is not held back by the control loop's computation; with ``priority``,
     ask for SCHED_FIFO at that priority before any thread exists (Zenoh's threads inherit
     it). The loops sleep between cycles, so a real-time policy cannot starve the machine.
-    Measured on the 2-core development machine (``bench latency``, before the follower's
-    phase lock): round trip p50 0.46 ms with every thread on SCHED_FIFO, 0.60 ms with only
-    the control loop on it (Zenoh's threads on the normal scheduler), 0.60 ms with none.
-    With the phase lock: 0.38-0.40 ms on SCHED_FIFO, about 0.51 ms with none."""
+    What each choice does to the round trip: docs/performance.md."""
     sys.setswitchinterval(2e-4)
     if priority is None:
         return
