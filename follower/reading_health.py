@@ -12,8 +12,7 @@ against the commands the follower sent:
   (``tracking_error``, dVRK style: a runaway or stalled drive);
 - FBG: age (``fbg_stale``), a value that has not changed at all over new samples spanning
   ``fbg_frozen_ms`` of their time stamps although the sensor's noise changes it every sample
-  (``fbg_frozen``; by the stamps, not by cycles: a loop running late sees fewer new samples, and
-  the fault then comes no later), and, while the hand
+  (``fbg_frozen``, ``_Unchanged``), and, while the hand
   is off the handle (teleoperation), the sclera force against the handle sensor, which then
   feels the same reaction (``fbg_mismatch``: a drifting or miscalibrated FBG);
 - handle sensor: age (``handle_stale``), frozen value (``handle_frozen``), saturation
@@ -48,6 +47,43 @@ def _check_not_future(kind: str, age: float) -> None:
         )
 
 
+MIN_REPEATS = 5  # a frozen value needs this many new samples besides the first, whatever their spacing
+
+
+class _Unchanged:
+    """A value that stays exactly the same over new samples, although its sensor's noise changes it
+    every sample: a ``SensorFault`` once new samples spanning ``bound_s`` of their own stamps, at
+    least ``MIN_REPEATS`` of them, carry the value of the first. Judged by the stamps, not by
+    cycles: a loop running late sees fewer new samples, and the fault then comes no later. A
+    sample read twice (the same stamp) counts once."""
+
+    def __init__(self, kind: str, what: str, bound_s: float) -> None:
+        self.kind, self.what, self.bound_s = kind, what, bound_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.t: float | None = None
+        self.value: tuple | None = None
+        self.since = 0.0
+        self.repeats = 0
+
+    def check(self, t: float, value: tuple) -> None:
+        if t == self.t:
+            return
+        self.t = t
+        if value != self.value:
+            self.value, self.since, self.repeats = value, t, 0
+            return
+        self.repeats += 1
+        span = t - self.since
+        if span >= self.bound_s and self.repeats >= MIN_REPEATS:
+            raise SensorFault(
+                self.kind,
+                f"{self.what} unchanged over {1e3 * span:.1f} ms of its samples ({self.repeats} new ones; bound "
+                f"{1e3 * self.bound_s:g} ms); its noise changes it every sample",
+            )
+
+
 class ReadingHealth:
     """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
 
@@ -64,8 +100,8 @@ class ReadingHealth:
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
-        self._fbg_frozen_s = cfg.fbg_frozen_ms * 1e-3
-        self._handle_frozen_s = cfg.handle_frozen_ms * 1e-3
+        self._fbg_frozen = _Unchanged("fbg_frozen", "FBG value", cfg.fbg_frozen_ms * 1e-3)
+        self._handle_frozen = _Unchanged("handle_frozen", "handle wrench", cfg.handle_frozen_ms * 1e-3)
         self._moved = np.where(p, cfg.encoder_moved_m, cfg.encoder_moved_rad)
         self._rest_bound = np.where(p, cfg.rest_drift_m, cfg.rest_drift_rad)
         self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])
@@ -82,14 +118,8 @@ class ReadingHealth:
         self._q_moved: np.ndarray | None = None  # each joint's reading when it last moved by encoder_moved
         self._q_rest: np.ndarray | None = None  # the positions when the drive came to rest (zero commanded)
         self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
-        self._fbg_last: tuple | None = None
-        self._fbg_t: float | None = None
-        self._handle_t: float | None = None
-        self._fbg_same = 0  # new samples with the value of the one at _fbg_since
-        self._fbg_since = 0.0
-        self._handle_last: tuple | None = None
-        self._handle_same = 0
-        self._handle_since = 0.0
+        self._fbg_frozen.reset()
+        self._handle_frozen.reset()
         self._fbg_handle = np.zeros(2)  # low-passed fs + handle force, x and y of {B}
         self._fbg_handle_t: float | None = None
 
@@ -206,22 +236,7 @@ class ReadingHealth:
         if age > stale_s:
             raise InvalidInput("fbg_stale", f"FBG reading is {1e3 * age:.1f} ms old (bound {1e3 * stale_s:g} ms).")
         _check_not_future("fbg", age)
-        value = (*r.fs_body.tolist(), r.ftip, r.depth)
-        if r.t == self._fbg_t:  # the same sample again (the interrogator had no new one): not new, not frozen
-            return
-        self._fbg_t = r.t
-        if value == self._fbg_last:
-            self._fbg_same += 1
-            span = r.t - self._fbg_since
-            if span >= self._fbg_frozen_s:
-                raise SensorFault(
-                    "fbg_frozen",
-                    f"FBG value unchanged over {1e3 * span:.1f} ms of its samples ({self._fbg_same} new ones; "
-                    f"bound {self.cfg.fbg_frozen_ms:g} ms); its noise changes it every sample",
-                )
-        else:
-            self._fbg_same = 0
-            self._fbg_last, self._fbg_since = value, r.t
+        self._fbg_frozen.check(r.t, (*r.fs_body.tolist(), r.ftip, r.depth))
 
     def fbg_against_handle(self, t: float, fbg: FbgReading, handle: WrenchReading) -> None:
         """With the hand off the handle, the handle sensor feels the tissue's reaction: its
@@ -257,19 +272,4 @@ class ReadingHealth:
                 "handle_saturated",
                 f"handle sensor saturated on {axis} ({w[i]:.4g}, rated {self._saturation[i]:g}): the force is unknown.",
             )
-        value = tuple(w.tolist())
-        if r.t == self._handle_t:  # the same sample again
-            return
-        self._handle_t = r.t
-        if value == self._handle_last:
-            self._handle_same += 1
-            span = r.t - self._handle_since
-            if span >= self._handle_frozen_s:
-                raise SensorFault(
-                    "handle_frozen",
-                    f"handle wrench unchanged over {1e3 * span:.1f} ms of its samples ({self._handle_same} new "
-                    f"ones; bound {self.cfg.handle_frozen_ms:g} ms); its noise changes it every sample",
-                )
-        else:
-            self._handle_same = 0
-            self._handle_last, self._handle_since = value, r.t
+        self._handle_frozen.check(r.t, tuple(w.tolist()))

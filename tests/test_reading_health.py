@@ -241,3 +241,20 @@ def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_lo
             check(replace(frozen, t=t))
             assert t - t_frozen < 0.02 - 1e-9, "not found once 20 ms of its samples had the same value"
     assert 0.02 - 1e-9 <= t - t_frozen <= 0.02 + spacing, str(found.value)
+
+
+def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_repeats_five_times():
+    """By stamps alone, two equal samples 25 ms apart (a slow interrogator, or a quantised reading
+    that happens to repeat) would be a freeze; five new samples with the first one's value are."""
+    from common.config import load_config
+    from common.errors import SensorFault
+    from common.kinematics import SherModel
+    from common.readings import WrenchReading
+    from follower.reading_health import MIN_REPEATS, ReadingHealth
+
+    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    value = np.array([0.01, 0.02, 0.03, 0.0, 0.0, 0.0])
+    for k in range(MIN_REPEATS):
+        health.handle(0.025 * k, WrenchReading(t=0.025 * k, wrench_body=value.copy()))  # 0 .. 4 repeats
+    with pytest.raises(SensorFault, match="handle_frozen"):
+        health.handle(0.025 * MIN_REPEATS, WrenchReading(t=0.025 * MIN_REPEATS, wrench_body=value.copy()))
