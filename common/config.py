@@ -8,7 +8,6 @@ key, so a typo in ``--set`` never passes silently.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 import typing
 from collections.abc import Iterable
@@ -16,24 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.checks import non_negative as _non_negative
+from common.checks import positive as _positive
 from common.errors import ConfigError
 from common.hardware_config import HardwareConfig
 
 DEFAULTS_PATH = Path(__file__).resolve().parent / "defaults.toml"
-
-
-def _positive(owner: object, *names: str) -> None:
-    for name in names:
-        value = getattr(owner, name)
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ConfigError(f"{type(owner).__name__}.{name} must be a positive finite number, got {value!r}.")
-
-
-def _non_negative(owner: object, *names: str) -> None:
-    for name in names:
-        value = getattr(owner, name)
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-            raise ConfigError(f"{type(owner).__name__}.{name} must be a finite number >= 0, got {value!r}.")
 
 
 @dataclass(frozen=True)

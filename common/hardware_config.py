@@ -11,16 +11,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from common.checks import positive
 from common.errors import ConfigError
 
 GALIL_AXIS_LETTERS = "ABCDEFGH"
 
 
 def _positive(owner: object, *names: str) -> None:
-    for name in names:
-        value = getattr(owner, name)
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ConfigError(f"hardware: {type(owner).__name__}.{name} must be positive and finite, got {value!r}.")
+    positive(owner, *names, where="hardware: ")
 
 
 def _port(owner: object, *names: str) -> None:
