@@ -79,16 +79,17 @@ class ZenohFollowerLink:
         if leader is None:
             self.rejections.add("servo_cr_key", f"rejected servo_cr on key {key[:120]!r}: not servo_cr/<leader id>")
             return
+        if len(sample.payload) > MAX_SERVO_BYTES:  # before copying it out of Zenoh's buffer
+            self.rejections.tally("servo_cr", lambda: f"rejected servo_cr: payload of {len(sample.payload)} bytes")
+            return
         engaged = self.engaged
-        if engaged is not None and leader != engaged:  # another sender while a leader is engaged:
-            if t_rx - self._t_foreign < FOREIGN_LOOK_NS:  # the core only counts and refuses it, so a
+        foreign = engaged is not None and leader != engaged
+        if foreign:  # another sender while a leader is engaged: the core only counts and refuses it, so a
+            if t_rx - self._t_foreign < FOREIGN_LOOK_NS:  # flood costs the loop a key comparison per sample
                 self.rejections.tally("foreign_unread", lambda: f"servo_cr from {leader!r} while {engaged!r} is "
                                       "engaged: dropped unread (one such sample per 10 ms is looked at)")  # fmt: skip
-                return  # flood costs the loop a key comparison per sample, not a decode
+                return
             self._t_foreign = t_rx
-        if len(sample.payload) > MAX_SERVO_BYTES:  # before copying it out of Zenoh's buffer
-            self.rejections.add("servo_cr", f"rejected servo_cr: payload of {len(sample.payload)} bytes")
-            return
         try:
             servo, echo = decode_servo(sample.payload.to_bytes())
         except InvalidInput as exc:
@@ -105,7 +106,10 @@ class ZenohFollowerLink:
         loss = self.loss.get(leader)
         if loss is None:
             loss = self.loss[leader] = SequenceLoss(2000)
-        loss.add(servo.seq)
+        if foreign:  # most of its samples went unread: not lost on the way
+            loss.resync(servo.seq)
+        else:
+            loss.add(servo.seq)
         self._servo.put(leader, (servo, echo), t_rx)
 
     def _on_mode(self, sample: zenoh.Sample) -> None:

@@ -12,7 +12,7 @@ _ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 def check_id(kind: str, value: str) -> str:
     """A robot or leader id: 1-64 of letters, digits, '-' and '_' (safe inside a key)."""
-    if not isinstance(value, str) or not _ID.match(value):
+    if not isinstance(value, str) or not _ID.fullmatch(value):
         raise ConfigError(f"{kind} {value!r} must be 1-64 letters, digits, '-' or '_'.")
     return value
 
@@ -93,4 +93,4 @@ class Keys:
         if not key.startswith(prefix) or key[len(prefix) : len(prefix) + 1] != "/":
             return None
         leader = key[len(prefix) + 1 :]
-        return leader if _ID.match(leader) else None
+        return leader if _ID.fullmatch(leader) else None

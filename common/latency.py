@@ -28,11 +28,14 @@ class SequenceLoss:
         self.lost = 0
         self.received = 0
         self._last: int | None = None
+        self._resynced = False
         self._window: deque[int] = deque(maxlen=window)  # 1 received / 0 lost, newest last
 
     def add(self, seq: int) -> None:
         self.received += 1
-        if self._last is None or seq > self._last + 1000000:  # first sample, or the sender restarted
+        resynced, self._resynced = self._resynced, False
+        if self._last is None or seq > self._last + 1000000 or (resynced and seq > self._last):
+            # first sample, the sender restarted, or the first read in full after samples dropped on purpose
             self._last = seq
             self._window.append(1)
             return
@@ -45,6 +48,13 @@ class SequenceLoss:
         elif seq < self._last and self.lost > 0:  # a late sample: it was not lost after all
             self.lost -= 1
             self._window.append(1)
+
+    def resync(self, seq: int) -> None:
+        """A sample received while others are dropped on purpose: neither the gap before it nor the one
+        before the next sample counts as lost."""
+        self.received += 1
+        self._last = seq if self._last is None else max(self._last, seq)
+        self._resynced = True
 
     @property
     def loss_pct(self) -> float:

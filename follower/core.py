@@ -98,6 +98,7 @@ class FollowerCore:
         self._checks = ReadingChecks(model.limits)
         self._health = ReadingHealth(config.control.readings, model.limits)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
+        self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
         self._reported: set[str] = set()  # rejection kinds reported as events until that sensor is good again
         self._bad_reason: str | None = None  # the newest rejection of a reading the cycle needed
         self._v_max_tol = (model.limits.velocity * (1 + 1e-9)).tolist()
@@ -223,7 +224,11 @@ class FollowerCore:
 
         qp = None
         q_dot = ZERO5
-        if v_des.any():
+        # Nothing asked while the joints still move (a release, a hold, the deadband): the stop goes
+        # through the QP's shaping too, which commands zero unless the drive, braking each joint at its
+        # own limit, would bend the motion into the eye (then it brakes along the motion's line).
+        braking = not v_des.any() and self.state != State.FAULT and bool((np.abs(joints.q_dot) > self._moving).any())
+        if v_des.any() or braking:
             problem = self._qp_builder.build(kin, v_des, joints.q_dot)
             qp = self._qp.solve(problem)
             if qp.ok:

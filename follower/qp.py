@@ -215,6 +215,8 @@ class QpResult(NamedTuple):
         if speed > problem.tip_speed_max * (1 + rel):
             out.append(f"tip speed {speed:.6g} m/s exceeds {problem.tip_speed_max:.6g}")
         inserting, allowed = float(problem.insertion @ qd), problem.insertion_allowed
+        if problem.previous is not None and problem.drive is not None:  # shaped: on the way from the motion now
+            allowed = max(allowed, float(problem.insertion @ problem.previous))
         if inserting > allowed + rel * problem.tip_speed_max:
             out.append(f"tip speed into the eye {inserting:.6g} m/s exceeds the asked motion's {allowed:.6g}")
         return out
@@ -391,6 +393,9 @@ def _shaped(q_dot: np.ndarray, problem: QpProblem) -> tuple[np.ndarray, bool]:
     lead = float(np.max(np.abs(change) / step_max))
     line = q_dot if lead <= 1.0 else previous + change * (1.0 / lead)
     line = np.clip(line, problem.box[0], problem.box[1])
+    if bends(line):  # clipped into the box (the joints run towards a position limit): off the segment, so
+        # the line may bend too; then whichever of the two goes into the eye least (both keep the limits)
+        return min((command, line), key=lambda c: float(insertion @ drive.step(previous, c, dt))), True
     # as little of the line as keeps the next step out of the eye: braking is delayed no more than that
     # (bisection: the predicted step is piecewise linear in the mix, through the acceleration clips)
     low, high = 0.0, 1.0

@@ -54,11 +54,14 @@ class _Unchanged:
     """A value that stays exactly the same over new samples, although its sensor's noise changes it
     every sample: a ``SensorFault`` once new samples spanning ``bound_s`` of their own stamps, at
     least ``MIN_REPEATS`` of them, carry the value of the first. Judged by the stamps, not by
-    cycles: a loop running late sees fewer new samples, and the fault then comes no later. A
-    sample read twice (the same stamp) counts once."""
+    cycles: a loop running late sees fewer new samples, and the fault then comes no later (but for
+    the repeats: a loop reading every 10 ms finds it after 50 ms). A sample read twice (the same
+    stamp) counts once; a stamp that goes back, or is not a number, is a fault of its own
+    (``<sensor>_stamp``). Channels are compared together: one channel frozen while another stays
+    noisy, or a value alternating between two, is not found here."""
 
-    def __init__(self, kind: str, what: str, bound_s: float) -> None:
-        self.kind, self.what, self.bound_s = kind, what, bound_s
+    def __init__(self, kind: str, what: str, bound_s: float, stamp_kind: str) -> None:
+        self.kind, self.what, self.bound_s, self.stamp_kind = kind, what, bound_s, stamp_kind
         self.reset()
 
     def reset(self) -> None:
@@ -70,6 +73,11 @@ class _Unchanged:
     def check(self, t: float, value: tuple) -> None:
         if t == self.t:
             return
+        if not math.isfinite(t) or (self.t is not None and t < self.t):  # (a NaN stamp would never equal again)
+            raise SensorFault(
+                self.stamp_kind,
+                f"{self.what} stamped {t!r} s after one stamped {self.t!r} s: its time stamps cannot be trusted",
+            )
         self.t = t
         if value != self.value:
             self.value, self.since, self.repeats = value, t, 0
@@ -100,8 +108,8 @@ class ReadingHealth:
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
-        self._fbg_frozen = _Unchanged("fbg_frozen", "FBG value", cfg.fbg_frozen_ms * 1e-3)
-        self._handle_frozen = _Unchanged("handle_frozen", "handle wrench", cfg.handle_frozen_ms * 1e-3)
+        self._fbg_frozen = _Unchanged("fbg_frozen", "FBG value", cfg.fbg_frozen_ms * 1e-3, "fbg_stamp")
+        self._handle_frozen = _Unchanged("handle_frozen", "handle wrench", cfg.handle_frozen_ms * 1e-3, "handle_stamp")
         self._moved = np.where(p, cfg.encoder_moved_m, cfg.encoder_moved_rad)
         self._rest_bound = np.where(p, cfg.rest_drift_m, cfg.rest_drift_rad)
         self._saturation = np.array([*cfg.handle_saturation_N, *(cfg.handle_saturation_Nm,) * 3])

@@ -182,3 +182,16 @@ def test_clean_readings_are_passed_through_unchanged(model, config):
     out = r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=h))
     assert out.fbg is f and out.handle is h and out.events == ()
     assert isinstance(j, JointReading) and isinstance(f, FbgReading) and isinstance(h, WrenchReading)
+
+
+def test_a_stop_while_the_joints_still_move_goes_through_the_qp_shaping():
+    """Found by review: with nothing asked (a release, a hold, the deadband) the core sent zero
+    straight to the drive, which brakes each joint at its own acceleration limit and can bend the
+    stop into the eye (0.6 mm/s, 3.9 um; the QP's stop shaping is tested in test_qp). Now a stop is
+    the QP's while the joints move, and zero once they are at rest."""
+    r = rig(Mode.TELEOPERATION)
+    leader = ScriptedLeader(line(np.array([0.004, 0.0, 0.0]), 0.8), engage_at=0.0, release_at=0.5)
+    outs = run_leader(r, leader, 0.7)
+    held = [o for o in outs if o.state.value == "hold"]
+    assert held and held[0].qp is not None and not held[0].v_des_body.any()  # braking: shaped by the QP
+    assert held[-1].qp is None and not held[-1].q_dot.any()  # at rest: zero, no QP

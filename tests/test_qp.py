@@ -313,6 +313,10 @@ TURNS = {  # (motion before, motion after): body twists, both lateral or pivotin
     "x_B to y_B": ([0.005, 0, 0, 0, 0, 0], [0, 0.005, 0, 0, 0, 0]),
     "pivot reverse": ([0.004, 0, 0, 0, 0.04, 0], [-0.004, 0, 0, 0, -0.04, 0]),
     "y_B to -x_B": ([0, 0.005, 0, 0, 0, 0], [-0.005, 0, 0, 0, 0, 0]),
+    # a stop (nothing asked; the core sends it through the QP while the joints move): found by review,
+    # zero sent straight to the drive braked each joint at its own limit, 0.6 mm/s and 3.9 um into the eye
+    "y_B stop": ([0, 0.005, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]),
+    "pivot stop": ([0.004, 0, 0, 0, 0.04, 0], [0, 0, 0, 0, 0, 0]),
 }
 CONFIGURATIONS = [(0, 0, 0, 0, 0), (0, 0, 0, 0.6, 0.6), (0, 0, 0, 0.8, -0.6), (0.01, -0.01, 0.005, -0.7, 0.5)]
 

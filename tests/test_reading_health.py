@@ -258,3 +258,22 @@ def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_re
         health.handle(0.025 * k, WrenchReading(t=0.025 * k, wrench_body=value.copy()))  # 0 .. 4 repeats
     with pytest.raises(SensorFault, match="handle_frozen"):
         health.handle(0.025 * MIN_REPEATS, WrenchReading(t=0.025 * MIN_REPEATS, wrench_body=value.copy()))
+
+
+@pytest.mark.parametrize("stamp", [0.022, float("nan")])  # 3 ms back: within the stale bounds
+def test_an_fbg_or_handle_stamp_that_goes_back_or_is_not_a_number_faults(stamp):
+    """Found by review: an FBG stamp 15 ms back delayed the frozen check by 15 ms, and a NaN stamp
+    (past the per-reading checks) turned it off; the joints already fault on such stamps."""
+    from common.config import load_config
+    from common.errors import SensorFault
+    from common.kinematics import SherModel
+    from common.readings import FbgReading, WrenchReading
+    from follower.reading_health import ReadingHealth
+
+    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    health.fbg(0.025, FbgReading(t=0.025, fs_body=np.array([0.01, 0.0]), ftip=0.0, depth=0.01), stale_s=0.02)
+    with pytest.raises(SensorFault, match="fbg_stamp"):
+        health.fbg(0.025, FbgReading(t=stamp, fs_body=np.array([0.02, 0.0]), ftip=0.0, depth=0.01), stale_s=0.02)
+    health.handle(0.025, WrenchReading(t=0.025, wrench_body=np.full(6, 0.01)))
+    with pytest.raises(SensorFault, match="handle_stamp"):
+        health.handle(0.025, WrenchReading(t=stamp, wrench_body=np.full(6, 0.02)))
