@@ -5,6 +5,9 @@ speed limits are checked on every cycle, not sampled."""
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -60,70 +63,74 @@ class Adversary:
                        (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tuple(self.cp), tuple(cr))  # fmt: skip
 
 
-@pytest.mark.slow
-def test_limits_hold_on_every_cycle_whatever_valid_commands_arrive():
-    rng = np.random.default_rng(2024)
+def _segment(segment: int) -> tuple[int, int]:
+    """One random scenario of SEGMENT cycles, its own seeded stream: (cycles checked, cycles with a
+    joint at a position limit). Limits are asserted on every cycle."""
+    rng = np.random.default_rng([2024, segment])
     checked = 0
     at_position_limit = 0
-    for segment in range(CYCLES // SEGMENT):
-        stiffness = rng.choice([100.0, 200.0, 400.0])
-        mode = Mode(rng.choice([m.value for m in Mode]))
-        # every other scenario starts with the stages 1-3 mm from their limits
-        stages = rng.choice([-1.0, 1.0], size=3) * rng.uniform(0.047, 0.049, size=3) if segment % 2 else np.zeros(3)
-        cfg = load_config([
-            f"sim.eye.sclera_stiffness_N_m={stiffness}", f"sim.seed={segment}",
-            "sim.fbg.force_noise_N=0.002", "sim.handle.force_noise_N=0.005",
-            f"sim.start.stages_m=[{stages[0]}, {stages[1]}, {stages[2]}]",
-        ])  # fmt: skip
-        holder = {}
+    stiffness = rng.choice([100.0, 200.0, 400.0])
+    mode = Mode(rng.choice([m.value for m in Mode]))
+    # every other scenario starts with the stages 1-3 mm from their limits
+    stages = rng.choice([-1.0, 1.0], size=3) * rng.uniform(0.047, 0.049, size=3) if segment % 2 else np.zeros(3)
+    cfg = load_config([
+        f"sim.eye.sclera_stiffness_N_m={stiffness}", f"sim.seed={segment}",
+        "sim.fbg.force_noise_N=0.002", "sim.handle.force_noise_N=0.005",
+        f"sim.start.stages_m=[{stages[0]}, {stages[1]}, {stages[2]}]",
+    ])  # fmt: skip
+    holder = {}
 
-        def hand(t, w):
-            # a random push within the handle sensor's range (a saturated reading is refused), and only
-            # in the cooperative modes: in teleoperation a force on the handle that the FBG does not see
-            # faults the follower (a drifting FBG, or a hand on the robot)
-            if holder["rig"].core.mode.is_teleoperation:
-                return np.zeros(6)
-            return np.clip(np.concatenate([rng.normal(size=3) * 2.0, rng.normal(size=3) * 0.05]), -HAND_MAX, HAND_MAX)
+    def hand(t, w):
+        # a random push within the handle sensor's range (a saturated reading is refused), and only
+        # in the cooperative modes: in teleoperation a force on the handle that the FBG does not see
+        # faults the follower (a drifting FBG, or a hand on the robot)
+        if holder["rig"].core.mode.is_teleoperation:
+            return np.zeros(6)
+        return np.clip(np.concatenate([rng.normal(size=3) * 2.0, rng.normal(size=3) * 0.05]), -HAND_MAX, HAND_MAX)
 
-        rig = holder["rig"] = InProcessRig(cfg, mode, hand=hand)
-        lim, horizon = rig.model.limits, rig.dt + cfg.qp.lag_allowance_s
-        lo_hard = lim.lower - np.where(
-            lim.prismatic, cfg.sim.robot.hard_stop_margin_m, cfg.sim.robot.hard_stop_margin_rad
+    rig = holder["rig"] = InProcessRig(cfg, mode, hand=hand)
+    lim, horizon = rig.model.limits, rig.dt + cfg.qp.lag_allowance_s
+    lo_hard = lim.lower - np.where(lim.prismatic, cfg.sim.robot.hard_stop_margin_m, cfg.sim.robot.hard_stop_margin_rad)
+    hi_hard = lim.upper + np.where(lim.prismatic, cfg.sim.robot.hard_stop_margin_m, cfg.sim.robot.hard_stop_margin_rad)
+    adversary = Adversary(rng)
+    for k in range(SEGMENT):
+        if k % 1000 == 999:  # mode switches (taken only when not engaged)
+            rig.core.request_mode(Mode(rng.choice([m.value for m in Mode])))
+        q_before = rig.world.robot.q.copy()
+        pedal = bool(rng.random() < 0.9)
+        out = rig.cycle(adversary.sample(int(rig.world.t * 1e9)), pedal=pedal)
+        qd = out.q_dot
+        assert np.isfinite(qd).all()
+        assert (np.abs(qd) <= lim.velocity * (1 + 1e-9)).all(), (segment, k, qd)
+        if out.kin is not None:
+            tip_speed = np.linalg.norm(out.kin.J_tip_linear_spatial @ qd)
+            assert tip_speed <= cfg.qp.tip_speed_max_m_s * (1 + 1e-9), (segment, k, tip_speed)
+            q = out.kin.q
+            inside = (q >= lim.lower) & (q <= lim.upper)
+            after = q + qd * horizon
+            assert (after[inside] >= lim.lower[inside] - 1e-9).all() and (
+                after[inside] <= lim.upper[inside] + 1e-9
+            ).all()
+            assert (qd[q > lim.upper] <= 0).all() and (qd[q < lim.lower] >= 0).all()
+        q_now = rig.world.robot.q
+        assert (q_now >= lo_hard).all() and (q_now <= hi_hard).all()
+        # the robot never ends up further than one step of slack beyond a soft limit
+        assert (q_now >= lim.lower - 1e-4).all() and (q_now <= lim.upper + 1e-4).all(), (
+            segment,
+            k,
+            q_now,
+            q_before,
         )
-        hi_hard = lim.upper + np.where(
-            lim.prismatic, cfg.sim.robot.hard_stop_margin_m, cfg.sim.robot.hard_stop_margin_rad
-        )
-        adversary = Adversary(rng)
-        for k in range(SEGMENT):
-            if k % 1000 == 999:  # mode switches (taken only when not engaged)
-                rig.core.request_mode(Mode(rng.choice([m.value for m in Mode])))
-            q_before = rig.world.robot.q.copy()
-            pedal = bool(rng.random() < 0.9)
-            out = rig.cycle(adversary.sample(int(rig.world.t * 1e9)), pedal=pedal)
-            qd = out.q_dot
-            assert np.isfinite(qd).all()
-            assert (np.abs(qd) <= lim.velocity * (1 + 1e-9)).all(), (segment, k, qd)
-            if out.kin is not None:
-                tip_speed = np.linalg.norm(out.kin.J_tip_linear_spatial @ qd)
-                assert tip_speed <= cfg.qp.tip_speed_max_m_s * (1 + 1e-9), (segment, k, tip_speed)
-                q = out.kin.q
-                inside = (q >= lim.lower) & (q <= lim.upper)
-                after = q + qd * horizon
-                assert (after[inside] >= lim.lower[inside] - 1e-9).all() and (
-                    after[inside] <= lim.upper[inside] + 1e-9
-                ).all()
-                assert (qd[q > lim.upper] <= 0).all() and (qd[q < lim.lower] >= 0).all()
-            q_now = rig.world.robot.q
-            assert (q_now >= lo_hard).all() and (q_now <= hi_hard).all()
-            # the robot never ends up further than one step of slack beyond a soft limit
-            assert (q_now >= lim.lower - 1e-4).all() and (q_now <= lim.upper + 1e-4).all(), (
-                segment,
-                k,
-                q_now,
-                q_before,
-            )
-            checked += 1
-            at_position_limit += out.qp is not None and any(a.endswith(".position") for a in out.qp.active)
-        assert rig.world.robot.hard_stop_hits == 0
-    assert checked == CYCLES
-    assert at_position_limit > 1000, "the run must drive joints against their position limits"
+        checked += 1
+        at_position_limit += out.qp is not None and any(a.endswith(".position") for a in out.qp.active)
+    assert rig.world.robot.hard_stop_hits == 0
+    return checked, at_position_limit
+
+
+@pytest.mark.slow
+def test_limits_hold_on_every_cycle_whatever_valid_commands_arrive():
+    # the scenarios are independent: two worker processes (the machine's two cores) run them
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
+        results = list(pool.map(_segment, range(CYCLES // SEGMENT)))
+    assert sum(c for c, _ in results) == CYCLES
+    assert sum(a for _, a in results) > 1000, "the run must drive joints against their position limits"
