@@ -1,12 +1,14 @@
 """Bounded under flood: while a leader is engaged, 100,000 sender ids and 1000 puts/s of
 60 KiB reach the follower. Its per-sender tables stay at their bound, its memory does not grow
-with the ids, it keeps following, and its deadline-miss rate stays within twice that of a
-window without the flood measured in the same run (plus a noise allowance of 0.5 % of the
-cycles). Found before the fix: 781 misses in 6547 cycles against 14 in 7968 without the flood
-(every foreign sample was decoded on a Zenoh thread, taking the interpreter lock from the loop).
+with the ids, it keeps following, and its deadline-miss rate stays within twice that of a run
+without the flood reaching it (plus a noise allowance of 0.5 % of the cycles). Found before the
+fix: 781 misses in 6547 cycles against 14 in 7968 without the flood (every foreign sample was
+decoded on a Zenoh thread, taking the interpreter lock from the loop).
 
-The flood comes from this test's process, which shares the 2 cores with two real-time nodes: it
-puts for at least ``WINDOW_S`` and until the 100,000 ids are sent, so rates are compared."""
+The flood comes from this test's process, which shares the 2 cores with two real-time nodes and
+whatever else runs: the run without it sends the very same flood to another robot's keys, which
+no one subscribes to, so that the sender's own CPU use is the same in both. Each puts for at
+least ``WINDOW_S``, the flood until its 100,000 ids are sent, and rates are compared."""
 
 from __future__ import annotations
 
@@ -50,24 +52,21 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
             time.sleep(1.0)
             small = [None]
 
-            def window(flood: bool) -> dict:
+            def window(root: str, ids: int) -> dict:
                 m0, c0 = misses_and_cycles(s)
                 t_start = time.monotonic()
                 sent = big_sent = 0
                 big = b"\x00" * (60 * 1024)
                 next_big = t_start
-                while time.monotonic() - t_start < WINDOW_S or (flood and sent < 100_000):
+                while time.monotonic() - t_start < WINDOW_S or sent < ids:
                     assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
-                    if not flood:
-                        time.sleep(0.01)
-                        continue
                     now = time.monotonic()
                     if now >= next_big:  # 1000 puts/s of 60 KiB
-                        s.put("sher/sher21/servo_cr/big", big)
+                        s.put(f"{root}/servo_cr/big", big)
                         big_sent += 1
                         next_big += 0.001
                     if sent < 100_000:  # 100,000 sender ids with valid samples
-                        s.put(f"sher/sher21/servo_cr/x{sent}", small[0](sent))
+                        s.put(f"{root}/servo_cr/x{sent}", small[0](sent))
                         sent += 1
                 m1, c1 = misses_and_cycles(s)
                 states = {m["state"] for m in watch.since(t_start)}
@@ -81,8 +80,8 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
 
             small[0] = sample
             rss0 = rss_kib(follower.pid)
-            quiet = window(flood=False)
-            flooded = window(flood=True)
+            quiet = window("sher/nobody", 0)  # the same flood for WINDOW_S, to keys nobody takes
+            flooded = window("sher/sher21", 100_000)
             rss1 = rss_kib(follower.pid)
             f = status(s, timeout_s=5.0)["follower"]
         print(f"quiet {quiet}, flood {flooded}, RSS {rss0} -> {rss1} KiB")

@@ -123,10 +123,11 @@ def test_the_ros_view_in_rmw_zenoh_format(procs):
         p = np.array([pose.pose.position.x, pose.pose.position.y, pose.pose.position.z])
 
         def seen_by_the_watcher():  # one of the follower's samples, exactly (the watcher may lag behind the view)
-            tips = np.array([m["tip"] for m in watch.since(0)])
-            return np.min(np.linalg.norm(tips - p, axis=1)) < 1e-12
+            tips = np.array([m["tip"] for m in watch.since(0) if m["tip"] is not None])
+            return len(tips) and np.min(np.linalg.norm(tips - p, axis=1)) < 1e-12
 
-        wait_until(seen_by_the_watcher, 10, "the view's pose among the follower's samples")
+        # a liveness wait, not a bound: on a loaded machine this process's subscription lags by seconds
+        wait_until(seen_by_the_watcher, 60, "the view's pose among the follower's samples")
         state = STORE.deserialize_cdr(col.get(key(0, "/SHER21/operating_state", VIEW_TOPICS["operating_state"]))[-1][1],
                                       "crtk_msgs/msg/OperatingState")  # fmt: skip
         assert state.state in ("ENABLED", "PAUSED") and state.is_homed
