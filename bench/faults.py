@@ -205,7 +205,8 @@ def one(rig: Rig, kind: str) -> dict:
         result["followed_old_epoch"] = any(m["state"] == "following" and m["leader"] is None for m in seen)
         trip_ok, hold_motion = True, 0.0
     else:
-        if not wait(lambda: (m := rig.stream.last()) is not None and m["state"] == "hold", 5):
+        # a hold since the fault (this process may lag seconds behind real-time nodes on a loaded machine)
+        if not wait(lambda: any(m["state"] == "hold" for m in rig.stream.since(t_fault)), 30):
             clear()
             return {**result, "ok": False, "why": "no hold"}
         held = [m for m in rig.stream.since(t_fault) if m["state"] == "hold"] or [rig.stream.last()]

@@ -111,16 +111,17 @@ def test_operator_motion_arrives_at_the_tip_scaled(net):
 
 def test_scale_changed_live_takes_effect_without_a_jump(net):
     net["follower"]("--mode", "teleoperation")
-    # 1 mm/s of stylus: 8 s of line left when the `scale` tool starts (a Python process: seconds to start
-    # on a loaded machine; at 2 mm/s it once came after the line's end)
-    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.001")
+    # 0.8 mm/s of stylus, the `scale` tool started once the stylus is under way: 12 s of line left for it
+    # to start (a Python process: seconds to start on a loaded machine, where at 1 mm/s with 8 s left
+    # it once came after the line's end)
+    net["leader"]("L1", "--scale", "0.2", *LINE, "--set", "sim.operator.line_speed_m_s=0.0008")
     watch = net["watch"]
     wait_until(lambda: following(watch), 30, "the follower to follow the leader")
-    wait_until(lambda: stylus_beyond(watch, 0.002), 10, "the stylus under way")
+    wait_until(lambda: stylus_beyond(watch, 0.0003), 10, "the stylus under way")
     result = net["tool"]("scale", "0.1")
     assert result.returncode == 0, result.stderr
     assert "scale 0.1 in effect (leader L1)" in result.stdout
-    wait_until(lambda: stylus_beyond(watch, 0.0099), 20, "the stylus to finish the line")
+    wait_until(lambda: stylus_beyond(watch, 0.0099), 40, "the stylus to finish the line")
     final = wait_until(lambda: settled(watch), 30, "the tip to settle")
     samples = [m for m in watch.since(0.0) if m["state"] == "following"]
     tips = np.array([m["tip"] for m in samples])
@@ -133,7 +134,7 @@ def test_scale_changed_live_takes_effect_without_a_jump(net):
     at_change = next(m for m in watch.since(0.0, "leader") if m["scale"] == pytest.approx(0.1))
     before = np.linalg.norm(at_change["p_device"])
     expected = 0.2 * before + 0.1 * (0.010 - before)
-    assert 0.002 < before < 0.0099, "the scale must change in mid-motion"
+    assert 0.0003 < before < 0.0099, "the scale must change in mid-motion"
     assert np.linalg.norm(tip(final) - start_tip()) == pytest.approx(expected, rel=0.05, abs=2e-5)
 
 
