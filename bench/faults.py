@@ -498,11 +498,11 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                 late = (detect_ms or 0.0) / (detect_cycles * period_ms) if detect_cycles else 1.0
                 stretch = max(1.0, late if kind not in WALL_CLOCK_KINDS else (detect_ms or 0.0) / allowed_ms)
                 # a drive that runs away moves the tip at up to the tip limit plus its runaway for the bound's time
-                moving = (_CONTROL_QP.tip_speed_max_m_s + 2e-3) * allowed_ms * 1e-3 if kind == "drive-runaway" else 0.0
+                runaway = (_CONTROL_QP.tip_speed_max_m_s + 2e-3) * allowed_ms * 1e-3 if kind == "drive-runaway" else 0.0
                 # the operator keeps moving the tip until the fault is found: that motion is asked for
                 operator = _speed(before) * (detect_ms if detect_ms is not None else allowed_ms) * 1e-3
                 r["operator_motion_um"] = 1e6 * operator
-                motion_bound = (max(MAX_TRUE_MOTION_M, moving) + operator) * stretch
+                motion_bound = (max(MAX_TRUE_MOTION_M, runaway) + operator) * stretch
                 still = motion is not None and motion < motion_bound
                 r["ok"] = named and in_time and still
                 r["why"] = None if r["ok"] else (

@@ -384,18 +384,24 @@ def _shaped(q_dot: np.ndarray, problem: QpProblem) -> tuple[np.ndarray, bool]:
     insertion, drive, dt = problem.insertion, problem.drive, problem.dt
     allowed = max(problem.insertion_allowed, float(insertion @ previous)) + INSERTION_SLACK
 
-    def bends(c: np.ndarray) -> bool:
-        return float(insertion @ drive.step(previous, c, dt)) > allowed
+    def into_eye(c: np.ndarray) -> float:
+        """The predicted speed into the eye one cycle after commanding ``c``."""
+        return float(insertion @ drive.step(previous, c, dt))
 
-    if not bends(command):
+    def bends(c: np.ndarray) -> bool:
+        return into_eye(c) > allowed
+
+    command_into_eye = into_eye(command)
+    if command_into_eye <= allowed:
         return command, shaped
     change = q_dot - previous
     lead = float(np.max(np.abs(change) / step_max))
     line = q_dot if lead <= 1.0 else previous + change * (1.0 / lead)
     line = np.clip(line, problem.box[0], problem.box[1])
-    if bends(line):  # clipped into the box (the joints run towards a position limit): off the segment, so
-        # the line may bend too; then whichever of the two goes into the eye least (both keep the limits)
-        return min((command, line), key=lambda c: float(insertion @ drive.step(previous, c, dt))), True
+    line_into_eye = into_eye(line)
+    if line_into_eye > allowed:  # clipped into the box (the joints run towards a position limit): off the
+        # segment, so the line may bend too; then whichever of the two goes into the eye least (both keep the limits)
+        return (command if command_into_eye <= line_into_eye else line), True
     # as little of the line as keeps the next step out of the eye: braking is delayed no more than that
     # (bisection: the predicted step is piecewise linear in the mix, through the acceleration clips)
     low, high = 0.0, 1.0

@@ -103,7 +103,6 @@ class ReadingHealth:
         self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
         self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
         self._drive = DriveModel.from_config(cfg, limits)
-        self._accel = self._drive.accel
         self._units = ["m" if x else "rad" for x in p.tolist()]
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
@@ -162,7 +161,7 @@ class ReadingHealth:
             # not across a jump: positions must still agree with the velocities at both ends, give or take
             # what the acceleration limit allows in between (a dt^2 / 4)
             drift = np.abs(r.q - prev.q - 0.5 * (prev.q_dot + r.q_dot) * dt)
-            allowed = self._mismatch_bound + 0.25 * self._accel * dt * dt
+            allowed = self._mismatch_bound + 0.25 * self._drive.accel * dt * dt
             if (drift > allowed).any():
                 j = int(np.argmax(drift / allowed))
                 scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
