@@ -29,3 +29,16 @@ class DriveModel(NamedTuple):
         """The joint velocities ``dt`` after ``v`` under ``command``."""
         reach = self.accel * dt
         return v + np.clip((1.0 - math.exp(-dt / self.lag_s)) * (command - v), -reach, reach)
+
+    def travel(self, v: np.ndarray, command: np.ndarray, dt: float, substep_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+        """The joint velocities ``dt`` after ``v`` under ``command`` and the displacement on the way,
+        integrated in steps of at most ``substep_s``: over a late cycle's long ``dt`` one step would
+        put the whole change on a straight line, where the drive's lag has it reach the command early."""
+        n = max(1, math.ceil(dt / substep_s - 1e-9))
+        h = dt / n
+        travelled = np.zeros_like(v)
+        for _ in range(n):
+            v_next = self.step(v, command, h)
+            travelled += 0.5 * (v + v_next) * h
+            v = v_next
+        return v, travelled

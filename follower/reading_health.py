@@ -161,7 +161,7 @@ class ReadingHealth:
             # not across a jump: positions must still agree with the velocities at both ends, give or take
             # what the acceleration limit allows in between (a dt^2 / 4)
             drift = np.abs(r.q - prev.q - 0.5 * (prev.q_dot + r.q_dot) * dt)
-            allowed = self._mismatch_bound + 0.25 * self._drive.accel * dt * dt
+            allowed = self._mismatch_bound + self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
             if (drift > allowed).any():
                 j = int(np.argmax(drift / allowed))
                 scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
@@ -180,12 +180,16 @@ class ReadingHealth:
         dq = r.q - prev.q
         # the drive's velocity loop: first order with lag tau and an acceleration limit
         v0 = self._v_pred
-        v1 = self._drive.step(v0, q_dot_cmd, dt)
+        v1, predicted = self._drive.travel(v0, q_dot_cmd, dt)
         self._v_pred = v1
         leak = math.exp(-dt / cfg.error_leak_s)
-        predicted = 0.5 * (v0 + v1) * dt
         self._tracking = leak * self._tracking + (dq - predicted)
-        self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt)
+        # the positions against the trapezoid of the velocities at both ends, less what the acceleration limit
+        # lets a real motion put between them: a late cycle (the follower stalled 20 ms in a reversal) is not
+        # a jump; at 1 kHz the slack is half a count, so a jump still shows at once
+        off = dq - 0.5 * (prev.q_dot + r.q_dot) * dt
+        slack = self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
+        self._mismatch = leak * self._mismatch + np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
         # a joint "moved" once its reading is encoder_moved away from where it last moved: a frozen
         # encoder that dithers by a count or two does not count as moving
         moved = np.abs(r.q - self._q_moved) >= self._moved
@@ -235,6 +239,14 @@ class ReadingHealth:
                     f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
                     f"(bound {scale * bound[j]:.3f} {unit})",
                 )
+
+    def _trapezoid_slack(self, dv: np.ndarray, dt: float) -> np.ndarray:
+        """The most a motion whose acceleration stays within the drive's limit ``a`` can travel
+        more or less than the trapezoid of its end velocities over ``dt``, for an end-to-end change
+        ``dv``: (a^2 dt^2 - dv^2) / 4a (a triangle of velocity between the ends; 0 when the whole
+        interval is needed to change by ``dv``)."""
+        a = self._drive.accel
+        return np.maximum(a * a * dt * dt - dv * dv, 0.0) / (4.0 * a)
 
     # ----------------------------------------------------------------- FBG
     def fbg(self, t: float, r: FbgReading, stale_s: float) -> None:

@@ -199,6 +199,54 @@ def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
         health.joints(2 * gap, JointReading(2 * gap, jumped, v), v)
 
 
+@pytest.mark.parametrize("late_ms", [10, 19, 40, 90])
+def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(late_ms):
+    """Found by the emulated demo on a loaded machine (0.103 mm of ``velocity_mismatch``): the
+    follower stalled in a reversal, and across the long step between two readings the
+    trapezoid of the end velocities is not the motion; nor is one drive-model step the motion
+    commanded. A reversing stage read every cycle, with every fourth cycle ``late_ms`` late
+    (below the resync gap), must not fault; the same with a 0.1 mm jump in a late cycle must:
+    against the velocities when the acceleration limit cannot explain it, against the commanded
+    motion through the drive model (exact now over a long step) when it can."""
+    from common.config import load_config
+    from common.errors import InvalidInput, SensorFault
+    from common.kinematics import SherModel
+    from follower.reading_health import ReadingHealth
+    from sim.robot import SimRobot
+
+    config, model = load_config(), SherModel()
+    cfg = replace(config.control.readings, resync_gap_ms=150.0, joint_stale_ms=100.0)
+
+    def run(jump_at_cycle: int | None) -> dict | str:
+        health = ReadingHealth(cfg, model.limits)
+        robot = SimRobot(model.limits, config.sim.robot, np.zeros(5))
+        t, due, cycle, command = 0.0, 0.0, 0, np.zeros(5)
+        for _ in range(3000):
+            robot.command_joint_velocity(command)
+            robot.advance(1e-3)
+            t += 1e-3
+            if t < due:
+                continue
+            reading = robot.read_joints()
+            if cycle == jump_at_cycle:
+                reading = replace(reading, q=reading.q + np.array([1e-4, 0, 0, 0, 0]))
+            try:
+                health.joints(t, reading, command)
+            except SensorFault as exc:
+                return exc.kind
+            except InvalidInput:
+                pass
+            command = np.array([0.004 if (t // 0.03) % 2 == 0 else -0.004, 0, 0, 0, 0])  # reverses every 30 ms
+            cycle += 1
+            due = t + (late_ms if cycle % 4 == 0 else 1) * 1e-3 - 1e-9
+        return health.peaks
+
+    peaks = run(None)
+    assert isinstance(peaks, dict), peaks
+    assert max(peaks.values()) < 0.5, peaks
+    assert run(jump_at_cycle=24) in ("velocity_mismatch", "tracking_error")  # a late one, 4 reversals in
+
+
 @pytest.mark.parametrize("sensor", ["fbg", "handle"])
 @pytest.mark.parametrize("spacing_ms", [1.0, 2.5, 4.0])
 def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_loop_reads_them(sensor, spacing_ms):
