@@ -30,7 +30,9 @@ class DriveModel(NamedTuple):
         reach = self.accel * dt
         return v + np.clip((1.0 - math.exp(-dt / self.lag_s)) * (command - v), -reach, reach)
 
-    def travel(self, v: np.ndarray, command: np.ndarray, dt: float, substep_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    def travel(
+        self, v: np.ndarray, command: np.ndarray, dt: float, substep_s: float = 1e-3
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The joint velocities ``dt`` after ``v`` under ``command`` and the displacement on the way,
         integrated in steps of at most ``substep_s``: over a late cycle's long ``dt`` one step would
         put the whole change on a straight line, where the drive's lag has it reach the command early."""
