@@ -7,6 +7,7 @@ named in ``protected`` (e.g. the engaged leader) are never dropped.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Generic, TypeVar
@@ -16,26 +17,33 @@ V = TypeVar("V")
 
 
 class LruDict(Generic[K, V]):
+    """Thread-safe: a Zenoh callback thread fills a table while the control loop reads it (an
+    eviction between another thread's membership test and its access raised KeyError in the
+    loop, under a flood of ids)."""
+
     def __init__(self, limit: int, protected: Callable[[], object] | None = None) -> None:
         if limit < 1:
             raise ValueError("an LRU table needs room for at least one entry")
         self.limit = limit
         self.protected = protected  # returns the key that must not be dropped (or None)
         self._d: OrderedDict[K, V] = OrderedDict()
+        self._lock = threading.Lock()
         self.dropped = 0
 
     def get(self, key: K, default: V | None = None) -> V | None:
-        d = self._d
-        if key in d:
-            d.move_to_end(key)
-            return d[key]
-        return default
+        with self._lock:
+            d = self._d
+            if key in d:
+                d.move_to_end(key)
+                return d[key]
+            return default
 
     def peek(self, key: K, default: V | None = None) -> V | None:
         """Like ``get`` without refreshing the entry."""
-        return self._d.get(key, default)
+        return self._d.get(key, default)  # one dict operation: atomic
 
-    def __setitem__(self, key: K, value: V) -> None:
+    def _set(self, key: K, value: V) -> bool:
+        """Under the lock: store ``key``; False if there was no room for it."""
         d = self._d
         if key in d:
             d.move_to_end(key)
@@ -43,21 +51,30 @@ class LruDict(Generic[K, V]):
             keep = self.protected() if self.protected is not None else None
             victim = next((k for k in d if k != keep), None)
             if victim is None:
-                return  # every slot is the protected one (limit 1): the newcomer is not kept
+                return False  # every slot is the protected one (limit 1): the newcomer is not kept
             del d[victim]
             self.dropped += 1
         d[key] = value
+        return True
+
+    def __setitem__(self, key: K, value: V) -> None:
+        with self._lock:
+            self._set(key, value)
 
     def setdefault(self, key: K, default: V) -> V:
-        if key not in self._d:
-            self[key] = default
-            return self._d.get(key, default)
-        return self[key]
+        with self._lock:
+            d = self._d
+            if key in d:
+                d.move_to_end(key)
+                return d[key]
+            self._set(key, default)
+            return default
 
     def __getitem__(self, key: K) -> V:
-        value = self._d[key]
-        self._d.move_to_end(key)
-        return value
+        with self._lock:
+            value = self._d[key]
+            self._d.move_to_end(key)
+            return value
 
     def __contains__(self, key: object) -> bool:
         return key in self._d
@@ -66,16 +83,21 @@ class LruDict(Generic[K, V]):
         return len(self._d)
 
     def __iter__(self):
-        return iter(list(self._d))
+        with self._lock:
+            return iter(list(self._d))
 
     def pop(self, key: K, default: V | None = None) -> V | None:
-        return self._d.pop(key, default)
+        with self._lock:
+            return self._d.pop(key, default)
 
     def items(self) -> list[tuple[K, V]]:
-        return list(self._d.items())
+        with self._lock:
+            return list(self._d.items())
 
     def values(self) -> list[V]:
-        return list(self._d.values())
+        with self._lock:
+            return list(self._d.values())
 
     def clear(self) -> None:
-        self._d.clear()
+        with self._lock:
+            self._d.clear()
