@@ -43,7 +43,8 @@ from common.keys import Keys, check_id
 
 RESERVED_NAMES = ("follower", "monitor", "ca")
 DEFAULT_LEADER = "leader"
-MAX_MESSAGE_BYTES = 66560  # the protocol's largest payload (64 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
+MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
+BATCH_BYTES = 8192  # a larger message is fragmented, and only fragmented ones are held to MAX_MESSAGE_BYTES
 ALL_MESSAGES = [
     "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
@@ -140,6 +141,7 @@ def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "s
         "transport": {
             "link": {
                 "protocols": ["tls"],  # no plain TCP or UDP link can be opened
+                "tx": {"batch_size": BATCH_BYTES},
                 "rx": {"max_message_size": MAX_MESSAGE_BYTES},
                 "tls": {
                     "root_ca_certificate": str(d / "ca.pem"),
@@ -150,7 +152,8 @@ def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "s
                     "connect_certificate": str(d / f"{name}.pem"),
                     "verify_name_on_connect": True,
                 },
-            }
+            },
+            "shared_memory": {"enabled": False},  # a local process's payloads would skip the size bound
         },
         "access_control": access_control(leaders, robot),
     }

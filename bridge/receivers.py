@@ -62,6 +62,35 @@ class NewestPerSender(Generic[T]):
         return len(self._values)
 
 
+SHORT_CHARS = 80
+
+
+def fitted(document: dict, limit: int) -> str:
+    """``document`` as JSON of at most ``limit`` bytes (Zenoh drops a larger message): if it is
+    larger, every string in it is cut to ``SHORT_CHARS``; if still larger, only its top-level
+    numbers, booleans and short strings are kept, with a note."""
+    body = json.dumps(document, default=str, allow_nan=True)
+    if len(body.encode()) <= limit:
+        return body
+
+    def cut(x):
+        if isinstance(x, str):
+            return x if len(x) <= SHORT_CHARS else x[: SHORT_CHARS - 1] + "\u2026"
+        if isinstance(x, dict):
+            return {cut(str(k)): cut(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [cut(v) for v in x]
+        return x
+
+    size = len(body.encode())
+    body = json.dumps(cut(document), default=str, allow_nan=True)
+    if len(body.encode()) <= limit:
+        return body
+    flat = {k: cut(v) for k, v in document.items() if v is None or isinstance(v, (bool, int, float, str))}
+    flat["truncated"] = f"the status document was {size} bytes, over the {limit} a message may carry"
+    return json.dumps(flat, default=str, allow_nan=True)
+
+
 class CachedDocument:
     """A JSON status document rebuilt at most every ``refresh_s`` (a flood of queries costs
     the control loop one rebuild per period, not one per query)."""
@@ -79,12 +108,15 @@ class CachedDocument:
             now = time.monotonic()
             if self._body is None or now - self._t >= self.refresh_s:
                 try:
-                    self._body = json.dumps(self._build(), default=str, allow_nan=True)
+                    self._body = fitted(self._build(), MAX_PAYLOAD_BYTES)
                 except Exception as exc:  # report rather than leave the querier waiting
                     self._body = json.dumps({"role": role, "error": f"status failed: {exc!r}"})
                 self._t = now
                 self.builds += 1
             return self._body
+
+
+REASON_CHARS = 240
 
 
 class Rejections:
@@ -97,6 +129,7 @@ class Rejections:
         self._lock = threading.Lock()
 
     def add(self, kind: str, reason: str) -> None:
+        reason = reason[:REASON_CHARS]  # a reason may quote what a sender sent: bounded in status
         with self._lock:
             self.counts[kind] += 1
             first = kind not in self.last_reason

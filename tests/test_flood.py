@@ -1,5 +1,6 @@
 """Bounded under flood: while a leader is engaged, 100,000 sender ids and 1000 puts/s of
-60 KiB reach the follower. Its per-sender tables stay at their bound, its memory does not grow
+60 KiB are sent to the follower (Zenoh drops the 60 KiB ones, above the shipped
+``max_message_size``, before any callback). Its per-sender tables stay at their bound, its memory does not grow
 with the ids, it keeps following, and its deadline-miss rate stays within twice that of a run
 without the flood reaching it, plus an allowance of 1.5 % of the cycles (see the assertion).
 Found before the fix: 781 misses in 6547 cycles against 14 in 7968 without the flood (every foreign sample was
@@ -12,6 +13,7 @@ least ``WINDOW_S``, the flood until its 100,000 ids are sent, and rates are comp
 
 from __future__ import annotations
 
+import threading
 import time
 
 import msgpack
@@ -46,7 +48,9 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
         procs.start("leader", "--device", "sim", "--leader-id", "L1", "--listen", "tcp/127.0.0.1:0",
                     "--connect", endpoint, "--no-multicast", "--set", "sim.operator.task=line",
                     "--set", "sim.operator.line_speed_m_s=0.0005", name="leader")  # fmt: skip
-        with zenoh.open(zenoh_config(connect=[endpoint])) as s:
+        # two sessions, as an attacker may: a fragmented 60 KiB put waits for room in its session's
+        # queue, which would hold back the ids' puts behind it
+        with zenoh.open(zenoh_config(connect=[endpoint])) as s, zenoh.open(zenoh_config(connect=[endpoint])) as s2:
             watch = Watcher(s)
             wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 60, "following")
             time.sleep(1.0)
@@ -55,22 +59,35 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
             def window(root: str, ids: int) -> dict:
                 m0, c0 = misses_and_cycles(s)
                 t_start = time.monotonic()
-                sent = big_sent = 0
-                big = b"\x00" * (60 * 1024)
-                next_big = t_start
+                sent, big_sent, done = 0, [0], threading.Event()
+
+                def large() -> None:  # 1000 puts/s of 60 KiB, or as many as Zenoh lets out
+                    big = b"\x00" * (60 * 1024)
+                    next_big = time.monotonic()
+                    while not done.is_set():
+                        if time.monotonic() >= next_big:
+                            s2.put(f"{root}/servo_cr/big", big)
+                            big_sent[0] += 1
+                            next_big += 0.001
+                        else:
+                            time.sleep(0.0002)
+
+                sender = threading.Thread(target=large, daemon=True)
+                sender.start()
                 while time.monotonic() - t_start < WINDOW_S or sent < ids:
                     assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
-                    now = time.monotonic()
-                    if now >= next_big:  # 1000 puts/s of 60 KiB
-                        s.put(f"{root}/servo_cr/big", big)
-                        big_sent += 1
-                        next_big += 0.001
                     if sent < 100_000:  # 100,000 sender ids with valid samples
                         s.put(f"{root}/servo_cr/x{sent}", small[0](sent))
                         sent += 1
+                    else:
+                        time.sleep(0.001)
+                done.set()
+                sender.join(5)
+                elapsed = time.monotonic() - t_start
                 m1, c1 = misses_and_cycles(s)
                 states = {m["state"] for m in watch.since(t_start)}
-                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": big_sent, "states": states}
+                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": big_sent[0],
+                        "big_per_s": big_sent[0] / elapsed, "states": states}  # fmt: skip
 
             def sample(i: int) -> bytes:
                 t = time.monotonic_ns()
@@ -89,10 +106,11 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
         assert len(f["leaders_seen"]) <= 16  # the per-sender tables stayed at their bound
         wire = f["wire_rejected"]["counts"]
         assert wire.get("foreign_unread", 0) > 0  # dropped by key, unread
-        assert wire.get("servo_cr", 0) > 0  # the 60 KiB payloads looked at: refused by size before a copy
+        assert wire.get("servo_cr", 0) == 0  # no 60 KiB payload reached a callback: Zenoh drops them (max_message_size)
         assert f["rejected"].get("foreign_leader", 0) > 0  # the ones looked at reached the core and were refused
         # it kept following L1 (a watchdog hold of a starved moment is re-engaged by the surgeon)
         assert "following" in flooded["states"] and f["leader"] in ("L1", None)
+        assert "fault" not in flooded["states"], f["fault"]  # a flood is not a fault of the robot (KeyError, once)
         assert rss1 - rss0 < 64 * 1024, "memory grew with the flood"
         rate = lambda w: w["misses"] / max(w["cycles"], 1)  # noqa: E731
         # The issue's target (within 2x) is not met in every run (figures: docs/security.md); this
