@@ -249,8 +249,8 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # (and a 200 ms watchdog: nodes off real time on a loaded machine trip 50 ms now and then, and a hold in
     # mid-move would need a new press)
-    procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation", "--no-realtime",
-                "--watchdog-ms", "200", name="follower")  # fmt: skip
+    follower = procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation",
+                           "--no-realtime", "--watchdog-ms", "200", name="follower")  # fmt: skip
     leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
     leader = procs.start(
         "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",
@@ -310,7 +310,8 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             assert watch.last()["state"] == "hold"  # fresh again, but no new press: still holding
         except AssertionError as exc:
             crtk = [line for line in procs.log(leader).splitlines() if "CRTK" in line or "engage" in line]
-            raise AssertionError(f"{exc}; the leader said: {crtk[-10:]}") from exc
+            states = [line for line in procs.log(follower).splitlines() if " -> " in line or "ERROR" in line]
+            raise AssertionError(f"{exc}; the leader said: {crtk[-10:]}; the follower: {states[-6:]}") from exc
         finally:
             mtm.close()
     procs.stop(leader)
