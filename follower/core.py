@@ -75,7 +75,9 @@ class CycleOutput(NamedTuple):
 class FollowerCore:
     """State of the follower controller between cycles, and its step function."""
 
-    def __init__(self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION) -> None:
+    def __init__(
+        self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION, drive_timeout_s: float | None = None
+    ) -> None:
         self.model = model
         self.config = config
         self.dt = config.control.dt
@@ -96,7 +98,9 @@ class FollowerCore:
             model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
         )
         self._checks = ReadingChecks(model.limits)
-        self._health = ReadingHealth(config.control.readings, model.limits)
+        # the drive's own command timeout: the simulated drive's unless the real one's is given
+        timeout = config.sim.robot.command_timeout_s if drive_timeout_s is None else drive_timeout_s
+        self._health = ReadingHealth(config.control.readings, model.limits, timeout)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
         self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
         self._reported: set[str] = set()  # rejection kinds reported as events until that sensor is good again

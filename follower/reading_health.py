@@ -95,7 +95,9 @@ class _Unchanged:
 class ReadingHealth:
     """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
 
-    def __init__(self, cfg: ReadingsConfig, limits: JointLimits) -> None:
+    def __init__(self, cfg: ReadingsConfig, limits: JointLimits, drive_timeout_s: float = 0.01) -> None:
+        """``drive_timeout_s``: the drive's own command timeout (no new command for this long and it
+        ramps to zero): the simulated drive's ``sim.robot.command_timeout_s``, the Galil's watchdog."""
         self.cfg = cfg
         p = limits.prismatic
         self._frozen_bound = np.where(p, cfg.encoder_frozen_m, cfg.encoder_frozen_rad)
@@ -107,6 +109,7 @@ class ReadingHealth:
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
         self._handle_stale_s = cfg.handle_stale_ms * 1e-3
         self._gap_s = cfg.resync_gap_ms * 1e-3
+        self._drive_timeout_s = drive_timeout_s
         self._fbg_frozen = _Unchanged("fbg_frozen", "FBG value", cfg.fbg_frozen_ms * 1e-3, "fbg_stamp")
         self._handle_frozen = _Unchanged("handle_frozen", "handle wrench", cfg.handle_frozen_ms * 1e-3, "handle_stamp")
         self._moved = np.where(p, cfg.encoder_moved_m, cfg.encoder_moved_rad)
@@ -118,6 +121,7 @@ class ReadingHealth:
 
     def reset(self) -> None:
         self._prev: JointReading | None = None
+        self._t_call: float | None = None  # when the previous check ran: a command was sent right after it
         self._v_pred = np.zeros(5)  # the drive's velocity predicted from the commands
         self._tracking = np.zeros(5)  # measured minus predicted displacement (leaky)
         self._mismatch = np.zeros(5)  # measured displacement minus the reading's integrated velocity (leaky)
@@ -143,6 +147,7 @@ class ReadingHealth:
                 "or its encoders stopped reporting.",
             )
         _check_not_future("joints", age)
+        t_sent, self._t_call = self._t_call, t
         prev, self._prev = self._prev, r
         if prev is None:
             self._q_moved = r.q.copy()
@@ -180,16 +185,21 @@ class ReadingHealth:
         dq = r.q - prev.q
         # the drive's velocity loop: first order with lag tau and an acceleration limit
         v0 = self._v_pred
-        v1, predicted = self._drive.travel(v0, q_dot_cmd, dt)
+        # the command holds until the drive's own timeout after it was sent (a stalled loop sends none), then zero
+        held = dt if t_sent is None else min(max(t_sent + self._drive_timeout_s - prev.t, 0.0), dt)
+        v1, predicted = self._drive.travel(v0, q_dot_cmd, held)
+        if held < dt:
+            v1, coasting = self._drive.travel(v1, np.zeros_like(v1), dt - held)
+            predicted = predicted + coasting
         self._v_pred = v1
         leak = math.exp(-dt / cfg.error_leak_s)
         self._tracking = leak * self._tracking + (dq - predicted)
-        # the positions against the trapezoid of the velocities at both ends, less what the acceleration limit
-        # lets a real motion put between them: a late cycle (the follower stalled 20 ms in a reversal) is not
-        # a jump; at 1 kHz the slack is half a count, so a jump still shows at once
-        off = dq - 0.5 * (prev.q_dot + r.q_dot) * dt
-        slack = self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
-        self._mismatch = leak * self._mismatch + np.sign(off) * np.maximum(np.abs(off) - slack, 0.0)
+        # the positions against the trapezoid of the velocities at both ends, corrected by the drive model's own
+        # departure from its trapezoid over this step: over a late cycle (the follower stalled 20 ms in a
+        # reversal) a real motion is not a straight ramp; over one model step (the nominal rate) the correction
+        # is zero, so nothing is granted that a faulty encoder could bank step after step
+        curvature = predicted - 0.5 * (v0 + v1) * dt
+        self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt - curvature)
         # a joint "moved" once its reading is encoder_moved away from where it last moved: a frozen
         # encoder that dithers by a count or two does not count as moving
         moved = np.abs(r.q - self._q_moved) >= self._moved

@@ -204,10 +204,9 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
     """Found by the emulated demo on a loaded machine (0.103 mm of ``velocity_mismatch``): the
     follower stalled in a reversal, and across the long step between two readings the
     trapezoid of the end velocities is not the motion; nor is one drive-model step the motion
-    commanded. A reversing stage read every cycle, with every fourth cycle ``late_ms`` late
-    (below the resync gap), must not fault; the same with a 0.1 mm jump in a late cycle must:
-    against the velocities when the acceleration limit cannot explain it, against the commanded
-    motion through the drive model (exact now over a long step) when it can."""
+    commanded; nor does the command hold past the drive's own timeout. A reversing stage read every cycle, with every fourth cycle ``late_ms`` late
+    (below the resync gap), must not fault; the same with a 30 um jump (the bound is 20 um) in
+    a late cycle must."""
     from common.config import load_config
     from common.errors import InvalidInput, SensorFault
     from common.kinematics import SherModel
@@ -218,18 +217,17 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
     cfg = replace(config.control.readings, resync_gap_ms=150.0, joint_stale_ms=100.0)
 
     def run(jump_at_cycle: int | None) -> dict | str:
-        health = ReadingHealth(cfg, model.limits)
+        health = ReadingHealth(cfg, model.limits, config.sim.robot.command_timeout_s)
         robot = SimRobot(model.limits, config.sim.robot, np.zeros(5))
         t, due, cycle, command = 0.0, 0.0, 0, np.zeros(5)
         for _ in range(3000):
-            robot.command_joint_velocity(command)
-            robot.advance(1e-3)
+            robot.advance(1e-3)  # a late cycle sends nothing: past its timeout the drive ramps to zero
             t += 1e-3
             if t < due:
                 continue
             reading = robot.read_joints()
             if cycle == jump_at_cycle:
-                reading = replace(reading, q=reading.q + np.array([1e-4, 0, 0, 0, 0]))
+                reading = replace(reading, q=reading.q + np.array([3e-5, 0, 0, 0, 0]))
             try:
                 health.joints(t, reading, command)
             except SensorFault as exc:
@@ -237,6 +235,7 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
             except InvalidInput:
                 pass
             command = np.array([0.004 if (t // 0.03) % 2 == 0 else -0.004, 0, 0, 0, 0])  # reverses every 30 ms
+            robot.command_joint_velocity(command)
             cycle += 1
             due = t + (late_ms if cycle % 4 == 0 else 1) * 1e-3 - 1e-9
         return health.peaks
@@ -244,7 +243,7 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
     peaks = run(None)
     assert isinstance(peaks, dict), peaks
     assert max(peaks.values()) < 0.5, peaks
-    assert run(jump_at_cycle=24) in ("velocity_mismatch", "tracking_error")  # a late one, 4 reversals in
+    assert run(jump_at_cycle=24) == "velocity_mismatch"  # a late one, 4 reversals in
 
 
 @pytest.mark.parametrize("sensor", ["fbg", "handle"])
