@@ -204,9 +204,10 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
     """Found by the emulated demo on a loaded machine (0.103 mm of ``velocity_mismatch``): the
     follower stalled in a reversal, and across the long step between two readings the
     trapezoid of the end velocities is not the motion; nor is one drive-model step the motion
-    commanded; nor does the command hold past the drive's own timeout. A reversing stage read every cycle, with every fourth cycle ``late_ms`` late
-    (below the resync gap), must not fault; the same with a 30 um jump (the bound is 20 um) in
-    a late cycle must."""
+    commanded; nor does the command hold past the drive's own timeout. A reversing stage read
+    every cycle, with every fourth cycle ``late_ms`` late (below the resync gap) and no command
+    sent meanwhile, must not fault; the same with a 30 um jump (the bound is 20 um) in a late
+    cycle must."""
     from common.config import load_config
     from common.errors import InvalidInput, SensorFault
     from common.kinematics import SherModel
