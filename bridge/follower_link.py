@@ -104,8 +104,8 @@ class ZenohFollowerLink:
             )
             return
         loss = self.loss.get(leader)
-        if loss is None:
-            loss = self.loss[leader] = SequenceLoss(2000)
+        if loss is None:  # one counter per leader even if two transports' threads get here at once
+            loss = self.loss.setdefault(leader, SequenceLoss(2000))
         if foreign:  # most of its samples went unread: not lost on the way
             loss.resync(servo.seq)
         else:

@@ -88,7 +88,10 @@ def fitted(document: dict, limit: int) -> str:
         return body
     flat = {k: cut(v) for k, v in document.items() if v is None or isinstance(v, (bool, int, float, str))}
     flat["truncated"] = f"the status document was {size} bytes, over the {limit} a message may carry"
-    return json.dumps(flat, default=str, allow_nan=True)
+    body = json.dumps(flat, default=str, allow_nan=True)
+    if len(body.encode()) <= limit:
+        return body
+    return json.dumps({"role": cut(str(document.get("role"))), "truncated": flat["truncated"]})
 
 
 class CachedDocument:
@@ -110,7 +113,7 @@ class CachedDocument:
                 try:
                     self._body = fitted(self._build(), MAX_PAYLOAD_BYTES)
                 except Exception as exc:  # report rather than leave the querier waiting
-                    self._body = json.dumps({"role": role, "error": f"status failed: {exc!r}"})
+                    self._body = fitted({"role": role, "error": f"status failed: {exc!r}"[:400]}, MAX_PAYLOAD_BYTES)
                 self._t = now
                 self.builds += 1
             return self._body
@@ -138,13 +141,19 @@ class Rejections:
             self.logger.warning("%s (further rejections of this kind are only counted)", reason)
 
     def tally(self, kind: str, reason) -> None:
-        """``add`` for a flood: the first of a kind is logged (``reason()`` builds its message),
-        later ones only counted, without the lock (one writer per kind: its subscriber's thread;
-        a counter's increment never changes the size of ``counts``, which ``as_dict`` copies)."""
+        """``add`` for a flood: the first of a kind is logged (``reason()`` builds its message only
+        then), later ones only counted (under the lock: Zenoh may run a subscriber's callback on
+        several transports' threads at once)."""
         if kind in self.last_reason:
-            self.counts[kind] += 1
+            with self._lock:
+                self.counts[kind] += 1
         else:
             self.add(kind, reason())
+
+    def snapshot(self) -> dict[str, int]:
+        """The counts now (a copy under the lock: another thread may add a kind meanwhile)."""
+        with self._lock:
+            return dict(self.counts)
 
     def as_dict(self) -> dict:
         with self._lock:

@@ -27,7 +27,7 @@ class LruDict(Generic[K, V]):
         self.limit = limit
         self.protected = protected  # returns the key that must not be dropped (or None)
         self._d: OrderedDict[K, V] = OrderedDict()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # reentrant: ``protected`` runs under it and may read the table
         self.dropped = 0
 
     def get(self, key: K, default: V | None = None) -> V | None:

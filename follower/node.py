@@ -451,7 +451,7 @@ class FollowerNode:
             echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=time.monotonic_ns())
         rejects = dict(self.core.rejected)
         if self.rejections is not None:
-            rejects.update({f"wire:{k}": v for k, v in self.rejections.counts.items()})
+            rejects.update({f"wire:{k}": v for k, v in self.rejections.snapshot().items()})
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,

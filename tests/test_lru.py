@@ -58,3 +58,58 @@ def test_a_table_filled_by_a_flood_on_one_thread_and_read_on_another_never_raise
         sys.setswitchinterval(interval)
     assert not errors, errors
     assert len(table) <= 4
+
+
+def test_rejection_counts_read_by_the_loop_while_zenoh_threads_add_kinds_never_raise():
+    """Found by a review: the follower's ``measured`` iterated the counts while a callback added a
+    new kind (RuntimeError in 230 of 300 forced-switching trials: an exception in the cycle faults
+    the follower)."""
+    import logging
+
+    from bridge.receivers import Rejections
+
+    rejections = Rejections(logging.getLogger("test.rejections"))
+    rejections.logger.disabled = True
+    errors: list[str] = []
+    stop = threading.Event()
+
+    def adder():
+        k = 0
+        while not stop.is_set() and k < 200_000:
+            rejections.tally(f"kind{k % 5000}", lambda k=k: f"reason {k}")
+            k += 1
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        thread = threading.Thread(target=adder, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline and thread.is_alive():
+            try:
+                {f"wire:{k}": v for k, v in rejections.snapshot().items()}  # what measured() does
+                rejections.as_dict()
+            except Exception as exc:
+                errors.append(repr(exc))
+                break
+        stop.set()
+        thread.join(5)
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors, errors
+    assert sum(rejections.snapshot().values()) > 0
+
+
+def test_the_protected_callback_may_read_its_own_table():
+    """The callback runs under the table's lock: a non-reentrant lock deadlocked here."""
+    table: LruDict[str, int] = LruDict(2, lambda: "a" if table.get("a") is not None else None)
+    done = threading.Event()
+
+    def fill():
+        for k in ("a", "b", "c", "d"):
+            table[k] = 1
+        done.set()
+
+    threading.Thread(target=fill, daemon=True).start()
+    assert done.wait(5), "deadlocked"
+    assert "a" in table and len(table) == 2

@@ -167,3 +167,19 @@ def test_zenoh_drops_a_message_above_the_bound_before_any_callback_and_keeps_the
         sub.undeclare()
         sender.close()
         receiver.close()
+
+
+def test_fitted_holds_its_bound_whatever_the_document():
+    """Found by a review: wide characters kept a cut document over the bound, and the error
+    document of a status build that raised was not cut at all."""
+    from bridge.receivers import CachedDocument
+
+    wide = {"role": "follower", **{f"k{i}": "\U0001f600" * 80 for i in range(40)}}
+    assert len(fitted(wide, MAX_PAYLOAD_BYTES).encode()) <= MAX_PAYLOAD_BYTES
+    assert json.loads(fitted(wide, 2000))["role"] == "follower"
+
+    def failing():
+        raise KeyError("k" * 30_000)
+
+    body = CachedDocument(failing, 0.1).get("follower")
+    assert len(body.encode()) <= MAX_PAYLOAD_BYTES and json.loads(body)["role"] == "follower"
