@@ -102,7 +102,8 @@ def test_record_process_round_trip_and_gaps(procs, tmp_path):
         pubs["leader/measured"].put(encode_leader_measured(LEADER))
         sent = []
         for seq in range(1, 61):
-            if seq == 30:
+            if seq == 30:  # once the rows before it are written (on a loaded machine the keys' threads drift apart)
+                wait_until(lambda: out.read_text().count("\n") == len(sent) + 1, 20, "the first rows on disk")
                 pubs["servo_cr"].put(encode_servo(dataclasses.replace(SERVO, seq=99)))
             if seq in skipped:
                 continue
