@@ -424,9 +424,13 @@ def build_parser() -> argparse.ArgumentParser:
     _common(b)
     b = bench.add_parser(
         "faults",
-        help="fault injection with real processes and a TCP relay: kills, freezes, stalls, cuts, delay spikes",
-        description="Inject leader killed, leader frozen, link stalled, link cut, delay spike and follower restarted, "
-        "and check each halts within the watchdog plus two cycles, holds still and resumes without a jump.",
+        help="fault injection with real processes and a TCP relay: network, sensor, drive and internal faults",
+        description="Inject leader killed, leader frozen, link stalled, link cut, delay spike and follower restarted "
+        "(each must hold within the watchdog plus two cycles, hold still and resume without a jump), then the "
+        "simulated sensor, drive and internal faults of sim.fault.kind (encoder-freeze, encoder-jump, drive-stall, "
+        "drive-runaway, fbg-freeze, fbg-nan, fbg-drift, handle-freeze, handle-saturate, loop-stall, cycle-exception: "
+        "each must fault with its reason within its bound, the true tip moving under 0.1 mm). Prints a line per "
+        "injection; the last line is JSON with the worst figure per kind. About 17 minutes at 20 injections.",
     )
     b.add_argument("--injections", type=int, default=20, help="injections per fault kind (default: %(default)s)")
     _common(b)
