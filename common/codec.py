@@ -31,7 +31,7 @@ from common.messages import (
 )
 from common.modes import MODE_NAMES, Mode
 
-MAX_PAYLOAD_BYTES = 16384  # the largest payload is a status document, at most about 7 KiB (tests/test_message_size.py)
+MAX_PAYLOAD_BYTES = 16384  # the largest payload, a status document, is about 11 KB with every table full
 MAX_SERVO_BYTES = 1024  # the largest valid servo_cr (64-character id, every integer at its bound, an echo) is 343 bytes
 STATES = ("idle", "following", "hold", "fault")
 BIG = 1e6  # generous bound for monitored quantities (they are checked for finiteness)
