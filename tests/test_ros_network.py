@@ -233,8 +233,9 @@ class FakeMtm:
 
 # this test process (the device) runs on the normal scheduler: a generous bound here, test_crtk_device checks
 # the default one. The nodes run on it too: two SCHED_FIFO nodes saturate a 2-core machine, and a device on the
-# normal scheduler then gets no CPU for a second or more (seen in CI); this test is about the protocol.
-STALE_MS = 1000
+# normal scheduler then gets no CPU for a second or more (seen in CI); this test is about the protocol. With the
+# nodes off real time, a run beside a two-job study still saw a second without a pose reaching the leader.
+STALE_MS = 2000
 
 
 def device_status(session: zenoh.Session, leader_id: str) -> dict:
@@ -313,7 +314,9 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
         except AssertionError as exc:
             crtk = [line for line in procs.log(leader).splitlines() if "CRTK" in line or "engage" in line]
             states = [line for line in procs.log(follower).splitlines() if " -> " in line or "ERROR" in line]
-            raise AssertionError(f"{exc}; the leader said: {crtk[-10:]}; the follower: {states[-6:]}") from exc
+            device = device_status(session, "mtm")  # what the leader refused, and when it last took a pose
+            raise AssertionError(f"{exc}; the leader said: {crtk[-10:]}; the follower: {states[-6:]}; "
+                                 f"its device: {device}") from exc  # fmt: skip
         finally:
             mtm.close()
     procs.stop(leader)
