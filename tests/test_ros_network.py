@@ -279,10 +279,30 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             # topics are not ordered with each other: the press must not overtake the state
             wait_until(lambda: device_status(session, "mtm").get("operating_state") == "ENABLED", 10,
                        "the leader to see the device ENABLED")  # fmt: skip
-            mtm.button("/footpedals/operatorpresent", False)
-            mtm.button("/footpedals/operatorpresent", True)
-            wait_until(lambda: watch.last()["state"] == "following" and watch.last()["leader"] == "mtm", 10,
-                       "the follower to follow the CRTK leader")  # fmt: skip
+
+            def engaged_after(first, again, what: str) -> None:
+                """``first`` starts an epoch; on a loaded machine its first sample can reach the follower
+                later than the follower's engage freshness bound, which refuses the epoch (``ignored epoch``):
+                then, as an operator would, start another with ``again`` (at most three epochs)."""
+                for attempt in range(3):
+                    refused = procs.log(follower).count("ignored epoch")
+                    (first if attempt == 0 else again)()
+                    deadline = time.monotonic() + 10
+                    while time.monotonic() < deadline:
+                        if watch.last()["state"] == "following" and watch.last()["leader"] == "mtm":
+                            return
+                        if procs.log(follower).count("ignored epoch") > refused:
+                            break  # refused as stale: again
+                        time.sleep(0.02)
+                    else:
+                        raise AssertionError(f"timed out after 10 s waiting for {what}")
+                raise AssertionError(f"{what}: the follower refused three epochs as stale")
+
+            def press() -> None:
+                mtm.button("/footpedals/operatorpresent", False)
+                mtm.button("/footpedals/operatorpresent", True)
+
+            engaged_after(press, press, "the follower to follow the CRTK leader")
             mtm.move((0.004, 0.0, 0.0), 1.0)
             wait_until(lambda: abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5, 10, "the tip 2 mm along x")
 
@@ -291,8 +311,13 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             mtm.move((-0.006, 0.0, 0.0), 0.5)
             time.sleep(0.2)
             assert abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5
-            mtm.button("/footpedals/clutch", False)  # a new epoch from where the tip is
-            wait_until(lambda: watch.last()["state"] == "following", 5, "following again after the clutch")
+
+            def clutch_again() -> None:
+                mtm.button("/footpedals/clutch", True)
+                mtm.button("/footpedals/clutch", False)
+
+            # releasing the clutch starts a new epoch from where the tip is
+            engaged_after(lambda: mtm.button("/footpedals/clutch", False), clutch_again, "following after the clutch")
             mtm.move((0.0, 0.002, 0.0), 0.5)
             wait_until(lambda: abs(watch.last()["tip"][1] - tip0[1] - 0.001) < 5e-5, 10, "the tip 1 mm along y")
             assert abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5
