@@ -13,6 +13,7 @@ least ``WINDOW_S``, the flood until its 100,000 ids are sent, and rates are comp
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -25,6 +26,7 @@ from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 WINDOW_S = 8.0
+BIG_SESSIONS = 4
 
 
 def rss_kib(pid: int) -> int:
@@ -48,9 +50,11 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
         procs.start("leader", "--device", "sim", "--leader-id", "L1", "--listen", "tcp/127.0.0.1:0",
                     "--connect", endpoint, "--no-multicast", "--set", "sim.operator.task=line",
                     "--set", "sim.operator.line_speed_m_s=0.0005", name="leader")  # fmt: skip
-        # two sessions, as an attacker may: a fragmented 60 KiB put waits for room in its session's
-        # queue, which would hold back the ids' puts behind it
-        with zenoh.open(zenoh_config(connect=[endpoint])) as s, zenoh.open(zenoh_config(connect=[endpoint])) as s2:
+        # several sessions, as an attacker may: a fragmented 60 KiB put waits for room in its session's queue
+        # (about 300 a second get out of one), which would also hold back the ids' puts behind it
+        with contextlib.ExitStack() as stack:
+            s = stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint])))
+            bigs = [stack.enter_context(zenoh.open(zenoh_config(connect=[endpoint]))) for _ in range(BIG_SESSIONS)]
             watch = Watcher(s)
             wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 60, "following")
             time.sleep(1.0)
@@ -59,21 +63,22 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
             def window(root: str, ids: int) -> dict:
                 m0, c0 = misses_and_cycles(s)
                 t_start = time.monotonic()
-                sent, big_sent, done = 0, [0], threading.Event()
+                sent, big_sent, done = 0, [0] * BIG_SESSIONS, threading.Event()
 
-                def large() -> None:  # 1000 puts/s of 60 KiB, or as many as Zenoh lets out
+                def large(k: int) -> None:  # 1000 puts/s of 60 KiB in all, or as many as Zenoh lets out
                     big = b"\x00" * (60 * 1024)
                     next_big = time.monotonic()
                     while not done.is_set():
                         if time.monotonic() >= next_big:
-                            s2.put(f"{root}/servo_cr/big", big)
-                            big_sent[0] += 1
-                            next_big += 0.001
+                            bigs[k].put(f"{root}/servo_cr/big", big)
+                            big_sent[k] += 1
+                            next_big += 0.001 * BIG_SESSIONS
                         else:
                             time.sleep(0.0002)
 
-                sender = threading.Thread(target=large, daemon=True)
-                sender.start()
+                senders = [threading.Thread(target=large, args=(k,), daemon=True) for k in range(BIG_SESSIONS)]
+                for sender in senders:
+                    sender.start()
                 while time.monotonic() - t_start < WINDOW_S or sent < ids:
                     assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
                     if sent < 100_000:  # 100,000 sender ids with valid samples
@@ -82,12 +87,13 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
                     else:
                         time.sleep(0.001)
                 done.set()
-                sender.join(5)
+                for sender in senders:
+                    sender.join(5)
                 elapsed = time.monotonic() - t_start
                 m1, c1 = misses_and_cycles(s)
                 states = {m["state"] for m in watch.since(t_start)}
-                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": big_sent[0],
-                        "big_per_s": big_sent[0] / elapsed, "states": states}  # fmt: skip
+                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": sum(big_sent),
+                        "big_per_s": sum(big_sent) / elapsed, "states": states}  # fmt: skip
 
             def sample(i: int) -> bytes:
                 t = time.monotonic_ns()
