@@ -37,6 +37,9 @@ class DriveModel(NamedTuple):
         integrated in steps of at most ``substep_s``: over a late cycle's long ``dt`` one step would
         put the whole change on a straight line, where the drive's lag has it reach the command early."""
         n = max(1, math.ceil(dt / substep_s - 1e-9))
+        if n == 1:  # every cycle at the nominal rate: no loop, no accumulator (the control loop's hot path)
+            v_next = self.step(v, command, dt)
+            return v_next, 0.5 * (v + v_next) * dt
         h = dt / n
         travelled = np.zeros_like(v)
         for _ in range(n):
