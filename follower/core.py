@@ -98,7 +98,7 @@ class FollowerCore:
             model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
         )
         self._checks = ReadingChecks(model.limits)
-        # the drive's own command timeout: the simulated drive's unless the real one's is given
+        # the drive's own command timeout (the backend's ``command_timeout_s``): the simulated drive's by default
         timeout = config.sim.robot.command_timeout_s if drive_timeout_s is None else drive_timeout_s
         self._health = ReadingHealth(config.control.readings, model.limits, timeout)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)

@@ -25,6 +25,8 @@ JOINT_READING_MARGIN = np.array([0.005, 0.005, 0.005, 0.09, 0.09])  # beyond the
 
 
 class RobotBackend(Protocol):
+    command_timeout_s: float  # the drive's own: no new command for this long and it ramps to zero
+
     def read_joints(self) -> JointReading: ...
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:

@@ -95,9 +95,9 @@ class _Unchanged:
 class ReadingHealth:
     """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
 
-    def __init__(self, cfg: ReadingsConfig, limits: JointLimits, drive_timeout_s: float = 0.01) -> None:
+    def __init__(self, cfg: ReadingsConfig, limits: JointLimits, drive_timeout_s: float) -> None:
         """``drive_timeout_s``: the drive's own command timeout (no new command for this long and it
-        ramps to zero): the simulated drive's ``sim.robot.command_timeout_s``, the Galil's watchdog."""
+        ramps to zero): the robot backend's ``command_timeout_s``."""
         self.cfg = cfg
         p = limits.prismatic
         self._frozen_bound = np.where(p, cfg.encoder_frozen_m, cfg.encoder_frozen_rad)

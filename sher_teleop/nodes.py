@@ -142,10 +142,8 @@ def run_follower(args, config: Config) -> int:
     setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     model = SherModel()
-    galil = getattr(args, "robot", "sim") == "galil"
-    timeout = config.hardware.galil.watchdog_ms * 1e-3 if galil else None  # the drive's own, for the reading checks
-    core = FollowerCore(model, config, Mode(args.mode), drive_timeout_s=timeout)
-    backend = make_follower_backend(args, config, model)
+    backend = make_follower_backend(args, config, model)  # not connected yet
+    core = FollowerCore(model, config, Mode(args.mode), drive_timeout_s=backend.command_timeout_s)
     node = FollowerNode(core, backend, config.control.rate_hz, keys.robot)
     session = None
     link = None

@@ -28,6 +28,7 @@ class LiveSimBackend:
 
     def __init__(self, cfg: SimConfig, model: SherModel, t_start: float, hand: HandInput | None = None) -> None:
         self.world = SimWorld(cfg, model, hand)
+        self.command_timeout_s = cfg.robot.command_timeout_s
         self._offset = t_start  # node time at world time 0
         self._injections: list[dict] = []  # per injection of sim.fault: when, and the true tip motion since
         self._tip_at_injection: np.ndarray | None = None

@@ -40,6 +40,16 @@ def _run(mode: Mode, kind: str, *extra: str, seconds: float = 1.0, push=(0.0, 1.
     return r, outs, p_fault
 
 
+def _health():
+    """The reading checks alone, with the default configuration and the simulated drive's timeout."""
+    from common.config import load_config
+    from common.kinematics import SherModel
+    from follower.reading_health import ReadingHealth
+
+    config = load_config()
+    return ReadingHealth(config.control.readings, SherModel().limits, config.sim.robot.command_timeout_s)
+
+
 def _fault_kind(r) -> str:
     assert r.core.state.value == "fault", (r.core.state, dict(r.core.rejected))
     return r.core.fault_reason.split(":")[0]
@@ -181,14 +191,10 @@ def test_a_reset_clears_the_checks_and_the_follower_runs_again():
 
 def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
     """Found by bench faults: a jump that came with a 5+ ms stall of the loop was taken as the new position."""
-    from common.config import load_config
     from common.errors import SensorFault
-    from common.kinematics import SherModel
     from common.readings import JointReading
-    from follower.reading_health import ReadingHealth
 
-    cfg = load_config().control.readings
-    health = ReadingHealth(cfg, SherModel().limits)
+    health = _health()
     v = np.array([0.002, 0, 0, 0, 0])
     q = np.zeros(5)
     health.joints(0.0, JointReading(0.0, q, v), np.zeros(5))
@@ -254,13 +260,10 @@ def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_lo
     (bound 27) on a loaded machine, where late cycles see fewer new samples. The bound is on the
     samples' own time: with new samples every 1, 2.5 or 4 ms, the fault comes once their stamps span
     20 ms of an unchanged value, and not before; a sample read twice counts once."""
-    from common.config import load_config
     from common.errors import SensorFault
-    from common.kinematics import SherModel
     from common.readings import FbgReading, WrenchReading
-    from follower.reading_health import ReadingHealth
 
-    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    health = _health()
     rng = np.random.default_rng(3)
     spacing = spacing_ms * 1e-3
 
@@ -294,13 +297,11 @@ def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_lo
 def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_repeats_five_times():
     """By stamps alone, two equal samples 25 ms apart (a slow interrogator, or a quantised reading
     that happens to repeat) would be a freeze; five new samples with the first one's value are."""
-    from common.config import load_config
     from common.errors import SensorFault
-    from common.kinematics import SherModel
     from common.readings import WrenchReading
-    from follower.reading_health import MIN_REPEATS, ReadingHealth
+    from follower.reading_health import MIN_REPEATS
 
-    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    health = _health()
     value = np.array([0.01, 0.02, 0.03, 0.0, 0.0, 0.0])
     for k in range(MIN_REPEATS):
         health.handle(0.025 * k, WrenchReading(t=0.025 * k, wrench_body=value.copy()))  # 0 .. 4 repeats
@@ -312,13 +313,10 @@ def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_re
 def test_an_fbg_or_handle_stamp_that_goes_back_or_is_not_a_number_faults(stamp):
     """Found by review: an FBG stamp 15 ms back delayed the frozen check by 15 ms, and a NaN stamp
     (past the per-reading checks) turned it off; the joints already fault on such stamps."""
-    from common.config import load_config
     from common.errors import SensorFault
-    from common.kinematics import SherModel
     from common.readings import FbgReading, WrenchReading
-    from follower.reading_health import ReadingHealth
 
-    health = ReadingHealth(load_config().control.readings, SherModel().limits)
+    health = _health()
     health.fbg(0.025, FbgReading(t=0.025, fs_body=np.array([0.01, 0.0]), ftip=0.0, depth=0.01), stale_s=0.02)
     with pytest.raises(SensorFault, match="fbg_stamp"):
         health.fbg(0.025, FbgReading(t=stamp, fs_body=np.array([0.02, 0.0]), ftip=0.0, depth=0.01), stale_s=0.02)

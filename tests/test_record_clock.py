@@ -93,7 +93,7 @@ def test_jittered_arrivals_no_longer_look_like_a_position_velocity_mismatch(conf
     stamped with the sample time it does not."""
 
     def run(stamp_with_clock: bool) -> str | None:
-        health = ReadingHealth(config.control.readings, model.limits)
+        health = ReadingHealth(config.control.readings, model.limits, config.sim.robot.command_timeout_s)
         command = np.array([0.004, 0.0, 0.0, 0.0, 0.0])
         for t, reading in _drive_readings(stamp_with_clock, seed):
             try:

@@ -113,6 +113,7 @@ class GalilRobot:
         self.cfg = cfg
         self.limits = limits
         self.clock = clock
+        self.command_timeout_s = cfg.watchdog_ms * 1e-3  # the controller-side watchdog aborts the jog then
         # records are timed on a clock NTP does not slew (the monotonic clock may run 500 ppm off
         # while the controller's crystal does not), then placed on ``clock`` by their age
         self._raw_clock = _monotonic_raw if clock is time.monotonic else clock

@@ -15,6 +15,7 @@ from common.readings import FbgReading, JointReading, WrenchReading
 class HardwareBackend:
     def __init__(self, robot, fbg, handle) -> None:
         self.robot, self.fbg, self.handle = robot, fbg, handle
+        self.command_timeout_s = robot.command_timeout_s
         self.name = "+".join(dict.fromkeys(d.name for d in (robot, fbg, handle)))
         self._devices = tuple(dict.fromkeys((robot, fbg, handle)))  # the same object once
         self._joints: JointReading | None = None
