@@ -70,7 +70,8 @@ def fitted(document: dict, limit: int) -> str:
     larger, every string in it is cut to ``SHORT_CHARS``; if still larger, only its top-level
     numbers, booleans and short strings are kept, with a note."""
     body = json.dumps(document, default=str, allow_nan=True)
-    if len(body.encode()) <= limit:
+    size = len(body.encode())
+    if size <= limit:
         return body
 
     def cut(x):
@@ -82,7 +83,6 @@ def fitted(document: dict, limit: int) -> str:
             return [cut(v) for v in x]
         return x
 
-    size = len(body.encode())
     body = json.dumps(cut(document), default=str, allow_nan=True)
     if len(body.encode()) <= limit:
         return body

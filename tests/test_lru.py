@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
 
 from common.lru import LruDict
+
+
+@contextlib.contextmanager
+def switching_threads_often():
+    """Switch threads as often as the interpreter can: a race shows in well under a second."""
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(interval)
 
 
 def test_a_table_filled_by_a_flood_on_one_thread_and_read_on_another_never_raises():
@@ -42,9 +54,7 @@ def test_a_table_filled_by_a_flood_on_one_thread_and_read_on_another_never_raise
         table.items()
         list(table)
 
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # switch threads as often as possible: the race shows in well under a second
-    try:
+    with switching_threads_often():
         threads = [guarded(flood), guarded(loop)]
         for t in threads:
             t.start()
@@ -54,8 +64,6 @@ def test_a_table_filled_by_a_flood_on_one_thread_and_read_on_another_never_raise
         stop.set()
         for t in threads:
             t.join(5)
-    finally:
-        sys.setswitchinterval(interval)
     assert not errors, errors
     assert len(table) <= 4
 
@@ -79,9 +87,7 @@ def test_rejection_counts_read_by_the_loop_while_zenoh_threads_add_kinds_never_r
             rejections.tally(f"kind{k % 5000}", lambda k=k: f"reason {k}")
             k += 1
 
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)
-    try:
+    with switching_threads_often():
         thread = threading.Thread(target=adder, daemon=True)
         thread.start()
         deadline = time.monotonic() + 1.5
@@ -94,8 +100,6 @@ def test_rejection_counts_read_by_the_loop_while_zenoh_threads_add_kinds_never_r
                 break
         stop.set()
         thread.join(5)
-    finally:
-        sys.setswitchinterval(interval)
     assert not errors, errors
     assert sum(rejections.snapshot().values()) > 0
 

@@ -155,9 +155,9 @@ def test_zenoh_drops_a_message_above_the_bound_before_any_callback_and_keeps_the
             sender.put("t/big", b"y" * 61_440, congestion_control=block)
         sender.put("t/over", b"o" * (MAX_MESSAGE_BYTES + 1), congestion_control=block)
         sender.put("t/fits", b"z" * MAX_PAYLOAD_BYTES, congestion_control=block)
-        sender.put("t/after", b"a", congestion_control=block)
+        sender.put("t/after", b"after", congestion_control=block)  # 5 bytes: not a probe's 1
         deadline = time.monotonic() + 10
-        while 1 not in got[1:] or MAX_PAYLOAD_BYTES not in got:
+        while 5 not in got or MAX_PAYLOAD_BYTES not in got:
             assert time.monotonic() < deadline, got[-5:]
             time.sleep(0.01)
         time.sleep(0.2)
