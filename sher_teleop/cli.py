@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from common.clock import REALTIME_PRIORITY
-from common.config import Config, load_config
+from common.config import SIM_FAULT_KINDS, Config, load_config
 from common.errors import SherTeleopError
 from common.modes import MODE_NAMES, Mode
 from sher_teleop import __version__
@@ -207,10 +207,18 @@ def build_parser() -> argparse.ArgumentParser:
         "the Omni side: the leader node with an input device",
         "Run the leader node: input device, clutch and engage, motion scaling, haptic feedback.",
     )
-    p.add_argument("--device", choices=("sim", "keyboard", "omni", "crtk"), default="sim",
-                   help="input device (default: sim; crtk: a ROS 2 CRTK device over rmw_zenoh, docs/ros2.md)")
-    p.add_argument("--ros-topic", default=None, metavar="NS", help="--device crtk: the device's topics' namespace, "
-                   "e.g. /MTMR (measured_cp, operating_state, servo_cf)")
+    p.add_argument(
+        "--device",
+        choices=("sim", "keyboard", "omni", "crtk"),
+        default="sim",
+        help="input device (default: sim; crtk: a ROS 2 CRTK device over rmw_zenoh, docs/ros2.md)",
+    )
+    p.add_argument(
+        "--ros-topic",
+        default=None,
+        metavar="NS",
+        help="--device crtk: the device's topics' namespace, e.g. /MTMR (measured_cp, operating_state, servo_cf)",
+    )
     p.add_argument("--ros-domain", type=int, default=None, metavar="N", help="--device crtk: ROS domain id "
                    "(default: $ROS_DOMAIN_ID, else ros.domain_id = 0)")  # fmt: skip
     p.add_argument("--scale", type=float, default=None, metavar="S", help="motion scale in [0.01, 1] (default 0.2)")
@@ -427,10 +435,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection with real processes and a TCP relay: network, sensor, drive and internal faults",
         description="Inject leader killed, leader frozen, link stalled, link cut, delay spike and follower restarted "
         "(each must hold within the watchdog plus two cycles, hold still and resume without a jump), then the "
-        "simulated sensor, drive and internal faults of sim.fault.kind (encoder-freeze, encoder-jump, drive-stall, "
-        "drive-runaway, fbg-freeze, fbg-nan, fbg-drift, handle-freeze, handle-saturate, loop-stall, cycle-exception: "
-        "each must fault with its reason within its bound, the true tip moving under 0.1 mm). Prints a line per "
-        "injection; the last line is JSON with the worst figure per kind. About 17 minutes at 20 injections.",
+        f"simulated sensor, drive and internal faults of sim.fault.kind ({', '.join(SIM_FAULT_KINDS)}: each must "
+        "fault with its reason within its bound, the true tip moving under 0.1 mm beyond a runaway's and the "
+        "operator's own motion until the fault is found). Prints a line per injection; the last line is JSON with "
+        "the worst figure per kind. About 17 minutes at 20 injections.",
     )
     b.add_argument("--injections", type=int, default=20, help="injections per fault kind (default: %(default)s)")
     _common(b)
