@@ -171,7 +171,9 @@ def guard(config: zenoh.Config, insecure: bool, log=None) -> None:
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open`` with an error that says what to check. Close it (``with`` or ``finally``)."""
+    """``zenoh.open`` with an error that says what to check. Close it (``with`` or ``finally``).
+    Zenoh's own log goes to stderr at the level of ``RUST_LOG`` if it is set (e.g. ``RUST_LOG=zenoh=debug``)."""
+    zenoh.try_init_log_from_env()
     try:
         return zenoh.open(config)
     except Exception as exc:

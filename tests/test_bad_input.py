@@ -28,8 +28,9 @@ GARBAGE = [
                    "dp": [math.nan, 0, 0], "dr": [0, 0, 0], "cp": [math.inf, 0, 0], "cr": [0, 0, 0]}),
     msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [1e300, 0, 0], "cr": [0, 0, 0]}),  # huge
-    bytes(range(256)) * 250,  # too large for the decoder (64,000 B: Zenoh still carries it)
+    bytes(range(256)) * 60,  # 15,360 B: too large for the decoder (MAX_PAYLOAD_BYTES), small enough for Zenoh
 ]  # fmt: skip
+OVERSIZED = bytes(range(256)) * 250  # 64,000 B: over the nodes' max_message_size, dropped inside Zenoh, never counted
 
 
 @pytest.fixture
@@ -57,10 +58,13 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following", 30, "following")
     wait_until(lambda: seen and msgpack.unpackb(seen[-1])["engaged"], 5, "an engaged sample of the leader")
     old = msgpack.unpackb(seen[-1])
+    # BLOCK: a put this session's own queue drops (Zenoh's default when congested, as it is behind
+    # the fragments of OVERSIZED on a loaded machine) would be missing from the exact counts below
+    block = zenoh.CongestionControl.BLOCK
     for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode", "sher/sher21/leader/scale"):
         for _ in range(3):
-            for payload in GARBAGE:
-                session.put(key, payload)
+            for payload in (*GARBAGE, OVERSIZED):
+                session.put(key, payload, congestion_control=block)
     for payload in GARBAGE[:4]:
         list(session.get("sher/sher21/status/*", payload=payload, timeout=1.0))
     # valid samples in the engaged leader's name (without TLS anyone may speak for any leader id:
@@ -77,7 +81,9 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     def counted():
         s = status(session)
         counts = (s["follower"] or {}).get("wire_rejected", {}).get("counts", {})
-        enough = counts.get("servo_cr", 0) >= len(GARBAGE) and counts.get("follower/mode", 0) >= 3
+        scale = [d.get("rejected", {}).get("counts", {}).get("leader/scale", 0) for d in s["leaders"]]
+        n = 3 * len(GARBAGE)
+        enough = counts.get("servo_cr", 0) >= n and counts.get("follower/mode", 0) >= n and scale and scale[0] >= n
         return s if enough else None
 
     s = wait_until(counted, 30, "the rejections to be counted")  # generous: status queries are slow on a loaded machine
@@ -90,7 +96,10 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
 
     wait_until(lambda: replay() or (core("old_epoch") >= 1 and core("stale_seq") >= 1), 30,
                "the replay and the old epoch counted")  # fmt: skip
-    assert leader_status["rejected"]["counts"].get("leader/scale", 0) >= len(GARBAGE)
+    # every item counted once, and OVERSIZED never reached a callback (it would count 3 more)
+    wire = status(session)["follower"]["wire_rejected"]["counts"]
+    assert (wire["servo_cr"], wire["follower/mode"]) == (3 * len(GARBAGE), 3 * len(GARBAGE))
+    assert leader_status["rejected"]["counts"].get("leader/scale", 0) == 3 * len(GARBAGE)
     assert all(isinstance(r, str) and r for r in f["wire_rejected"]["last_reason"].values())
     # the robot kept following its leader only: no jump, no motion along y
     samples = [m for m in watch.since(0.0) if m["state"] == "following"]
