@@ -14,8 +14,15 @@ one; at most ``security.max_senders`` leaders, least recently heard out, the eng
 never); the core decides what to do with it. A payload that fails validation, a wrong key
 or an id mismatch is dropped, counted by kind and logged once per kind. While a leader is
 engaged, other senders' samples are dropped unread (``foreign_unread``) but one per 10 ms,
-which the core sees (and refuses, ``foreign_leader``): a flood of ids costs the loop's
-interpreter lock a key comparison per sample, not a decode.
+which the core sees (and refuses, ``foreign_leader``).
+
+Two subscribers share that handling, so that a flood cannot starve the engaged leader or the
+loop: one on the exact key of the engaged (or last engaged) leader, with a callback, and the
+``servo_cr/*`` one, into a ring of ``RING_CAPACITY`` samples that Zenoh fills without Python
+(the oldest are overwritten) and a thread of this link drains, at most ``DRAIN_PER_PERIOD``
+every ``DRAIN_PERIOD_S`` (every 10 ms while a leader is engaged). Whatever rate of samples
+other senders put, the interpreter lock they cost is bounded; the ring's copies of the exact
+subscriber's leader are skipped.
 """
 
 from __future__ import annotations
@@ -41,6 +48,9 @@ from common.modes import Mode
 log = logging.getLogger("sher.follower")
 
 FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sample per 10 ms is decoded
+RING_CAPACITY = 64  # samples of servo_cr/* waiting for the drain thread (Zenoh overwrites the oldest)
+DRAIN_PERIOD_S = 0.002
+DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
 
 
 class ZenohFollowerLink:
@@ -63,13 +73,49 @@ class ZenohFollowerLink:
         # per leader, counted on every sample received
         self.loss: LruDict[str, SequenceLoss] = LruDict(max_senders, lambda: self.engaged)
         self._publisher = session.declare_publisher(keys.measured, **CONTROL_QOS)
+        self._ring = session.declare_subscriber(keys.servo_cr_all, zenoh.handlers.RingChannel(RING_CAPACITY))
+        self._exact: zenoh.Subscriber | None = None  # on servo_cr/<self._exact_leader>, declared by the drain thread
+        self._exact_leader: str | None = None
         self._subscribers = [
-            session.declare_subscriber(keys.servo_cr_all, self._on_servo),
             session.declare_subscriber(keys.follower_mode, self._on_mode),
             session.declare_subscriber(keys.follower_reset, self._on_reset),
         ]
         self._queryable = session.declare_queryable(keys.status_follower, self._on_status)
         self._token = session.liveliness().declare_token(keys.alive_follower)  # keep a reference
+        self._closed = threading.Event()
+        self._drainer = threading.Thread(target=self._drain, name="servo-drain", daemon=True)
+        self._drainer.start()
+
+    # the drain thread --------------------------------------------------------
+    def _drain(self) -> None:
+        period = DRAIN_PERIOD_S
+        # while a leader is engaged the others are looked at once per FOREIGN_LOOK_NS: waking up as often is enough
+        while not self._closed.wait(period):
+            period = DRAIN_PERIOD_S if self.engaged is None else FOREIGN_LOOK_NS * 1e-9
+            try:
+                self._follow_engaged()
+                for _ in range(DRAIN_PER_PERIOD):
+                    sample = self._ring.try_recv()
+                    if sample is None:
+                        break
+                    if self.keys.leader_of(str(sample.key_expr), self._servo_prefix) == self._exact_leader:
+                        continue  # its exact subscriber has it (a wildcard key never names a leader)
+                    self._on_servo(sample)
+            except Exception as exc:  # never let a sample or a closing session end the thread silently
+                if self._closed.is_set():
+                    return
+                self.rejections.add("servo_drain", f"servo_cr drain: {exc!r}")
+
+    def _follow_engaged(self) -> None:
+        """Move the exact subscriber to the engaged leader when it changes (kept when none is)."""
+        leader = self.engaged
+        if leader is None or leader == self._exact_leader:
+            return
+        old = self._exact
+        self._exact_leader = leader  # the ring's copies are skipped from now: a sample or two may be missed
+        self._exact = self.session.declare_subscriber(f"{self._servo_prefix}/{leader}", self._on_servo)
+        if old is not None:
+            old.undeclare()
 
     # Zenoh threads -------------------------------------------------------------
     def _on_servo(self, sample: zenoh.Sample) -> None:
@@ -158,7 +204,11 @@ class ZenohFollowerLink:
 
     def close(self) -> None:
         """Withdraw everything; the session itself is closed by its owner."""
-        for entity in (self._token, self._queryable, self._publisher, *self._subscribers):
+        self._closed.set()
+        self._drainer.join(1.0)
+        for entity in (self._token, self._queryable, self._publisher, self._ring, self._exact, *self._subscribers):
+            if entity is None:
+                continue
             try:
                 entity.undeclare()
             except Exception:  # already gone with the session

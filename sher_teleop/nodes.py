@@ -32,21 +32,32 @@ log = logging.getLogger("sher")
 def setup_realtime(priority: int | None) -> None:
     """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
     so that a sample is not held back by the control loop's computation; with ``priority``,
-    ask for SCHED_FIFO at that priority before any thread exists (Zenoh's threads inherit
-    it). The loops sleep between cycles, so a real-time policy cannot starve the machine.
-    What each choice does to the round trip: docs/performance.md."""
+    ask for SCHED_FIFO at one below it before any thread exists: Zenoh's threads, and the
+    devices' readers, inherit that, so they are served before every ordinary process but never
+    delay the control loop, which ``raise_loop_priority`` then lifts to ``priority`` (a flood of
+    samples keeps Zenoh's threads busy). The loops sleep between cycles, so a real-time policy
+    cannot starve the machine. What each choice does to the round trip: docs/performance.md."""
     sys.setswitchinterval(2e-4)
     if priority is None:
         return
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        log.info("real-time scheduling: SCHED_FIFO priority %d", priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+        log.info("real-time scheduling: SCHED_FIFO priority %d for the control loop, %d for the rest",
+                 priority, max(1, priority - 1))  # fmt: skip
     except (AttributeError, PermissionError, OSError) as exc:
         log.warning(
             "could not get real-time scheduling (%s); running with the normal scheduler. On Linux, give "
             "the user an rtprio limit (/etc/security/limits.conf) or run with CAP_SYS_NICE.",
             exc,
         )
+
+
+def raise_loop_priority(priority: int | None) -> None:
+    """The calling thread (the control loop, and the loop guard it starts) to SCHED_FIFO
+    ``priority``, if ``setup_realtime`` got real-time scheduling."""
+    if priority is None or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def setup_logging(verbose: bool = False) -> None:
@@ -161,6 +172,7 @@ def run_follower(args, config: Config) -> int:
         connect = getattr(backend, "connect", None)
         if connect is not None:  # the devices last: the controller's watchdog wants a cycle soon after
             connect()
+        raise_loop_priority(args.realtime)
         with stop_on_signals() as stop:
             node.run(stop, args.duration)
         log.info("follower stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)
@@ -236,6 +248,7 @@ def run_leader(args, config: Config) -> int:
             "leader %s up for robot %s: device %s, scale %g, zenoh id %s; Ctrl-C to stop",
             leader_id, keys.robot, device.name, core.scale, session.zid(),
         )  # fmt: skip
+        raise_loop_priority(args.realtime)
         with stop_on_signals() as stop:
             node.run(stop, args.duration)
         log.info("leader stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)

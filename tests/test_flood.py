@@ -1,15 +1,16 @@
-"""Bounded under flood: while a leader is engaged, 100,000 sender ids and 1000 puts/s of
+"""Bounded under flood: while a leader is engaged, 24,000 sender ids and 1000 puts/s of
 60 KiB are sent to the follower (Zenoh drops the 60 KiB ones, above the shipped
 ``max_message_size``, before any callback). Its per-sender tables stay at their bound, its memory does not grow
 with the ids, it keeps following, and its deadline-miss rate stays within twice that of a run
-without the flood reaching it, plus an allowance of 1.5 % of the cycles (see the assertion).
+without the flood reaching it, plus an allowance of 0.5 % of the cycles (see the assertion).
 Found before the fix: 781 misses in 6547 cycles against 14 in 7968 without the flood (every foreign sample was
 decoded on a Zenoh thread, taking the interpreter lock from the loop).
 
 The flood comes from this test's process, which shares the 2 cores with two real-time nodes and
-whatever else runs: the run without it sends the very same flood to another robot's keys, which
-no one subscribes to, so that the sender's own CPU use is the same in both. Each puts for at
-least ``WINDOW_S``, the flood until its 100,000 ids are sent, and rates are compared."""
+whatever else runs: the slices without it send the very same flood to another robot's keys, which
+no one subscribes to, so that the sender's own CPU use is the same in both. ``SLICES`` of each
+alternate, each for at least ``SLICE_S`` and until its share of the ``IDS`` ids is sent; the
+rates of all are compared."""
 
 from __future__ import annotations
 
@@ -25,7 +26,9 @@ from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
-WINDOW_S = 8.0
+SLICES = 4  # each of quiet and flood, alternating
+SLICE_S = 2.0  # at least, and until the slice's ids are sent
+IDS = 24_000  # sender ids in the flood (the tables' bound is 16; tests/test_identity.py fills one with 100,000)
 BIG_SESSIONS = 4
 
 
@@ -60,7 +63,7 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
             time.sleep(1.0)
             small = [None]
 
-            def window(root: str, ids: int) -> dict:
+            def window(root: str, first: int, ids: int) -> dict:
                 m0, c0 = misses_and_cycles(s)
                 t_start = time.monotonic()
                 sent, big_sent, done = 0, [0] * BIG_SESSIONS, threading.Event()
@@ -79,10 +82,10 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
                 senders = [threading.Thread(target=large, args=(k,), daemon=True) for k in range(BIG_SESSIONS)]
                 for sender in senders:
                     sender.start()
-                while time.monotonic() - t_start < WINDOW_S or sent < ids:
+                while time.monotonic() - t_start < SLICE_S or sent < ids:
                     assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
-                    if sent < 100_000:  # 100,000 sender ids with valid samples
-                        s.put(f"{root}/servo_cr/x{sent}", small[0](sent))
+                    if sent < ids:  # sender ids with valid samples
+                        s.put(f"{root}/servo_cr/x{first + sent}", small[0](first + sent))
                         sent += 1
                     else:
                         time.sleep(0.001)
@@ -92,8 +95,8 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
                 elapsed = time.monotonic() - t_start
                 m1, c1 = misses_and_cycles(s)
                 states = {m["state"] for m in watch.since(t_start)}
-                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": sum(big_sent),
-                        "big_per_s": sum(big_sent) / elapsed, "states": states}  # fmt: skip
+                return {"misses": m1 - m0, "cycles": c1 - c0, "ids": sent, "big": sum(big_sent), "s": elapsed,
+                        "states": states}  # fmt: skip
 
             def sample(i: int) -> bytes:
                 t = time.monotonic_ns()
@@ -103,12 +106,20 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
 
             small[0] = sample
             rss0 = rss_kib(follower.pid)
-            quiet = window("sher/nobody", 0)  # the same flood for WINDOW_S, to keys nobody takes
-            flooded = window("sher/sher21", 100_000)
+            # alternating slices (the same flood to keys nobody takes, then to the follower's), so that a slow
+            # change of the machine's load falls on both alike
+            quiet = {"misses": 0, "cycles": 0, "ids": 0, "big": 0, "s": 0.0, "states": set()}
+            flooded = {**quiet, "states": set()}
+            for k in range(SLICES):
+                for root, total in (("sher/nobody", quiet), ("sher/sher21", flooded)):
+                    w = window(root, k * (IDS // SLICES), IDS // SLICES)
+                    for name in ("misses", "cycles", "ids", "big", "s"):
+                        total[name] += w[name]
+                    total["states"] |= w["states"]
             rss1 = rss_kib(follower.pid)
             f = status(s, timeout_s=5.0)["follower"]
         print(f"quiet {quiet}, flood {flooded}, RSS {rss0} -> {rss1} KiB")
-        assert flooded["ids"] == 100_000 and flooded["big"] >= 0.5 * 1000 * WINDOW_S
+        assert flooded["ids"] == IDS and flooded["big"] >= 0.5 * 1000 * flooded["s"]
         assert len(f["leaders_seen"]) <= 16  # the per-sender tables stayed at their bound
         wire = f["wire_rejected"]["counts"]
         assert wire.get("foreign_unread", 0) > 0  # dropped by key, unread
@@ -119,8 +130,8 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
         assert "fault" not in flooded["states"], f["fault"]  # a flood is not a fault of the robot (KeyError, once)
         assert rss1 - rss0 < 64 * 1024, "memory grew with the flood"
         rate = lambda w: w["misses"] / max(w["cycles"], 1)  # noqa: E731
-        # The issue's target (within 2x) is not met in every run (figures: docs/security.md); this
-        # allowance makes the test a guard against the regression (about 12 % before the fix).
-        assert rate(flooded) <= 2 * rate(quiet) + 0.015, (quiet, flooded)
+        # within twice the rate without the flood, plus 0.5 % of the cycles for a loaded machine's noise
+        # (about 12 % before the first fix; 2.7 % on a CI machine before the flood stopped reaching Python)
+        assert rate(flooded) <= 2 * rate(quiet) + 0.005, (quiet, flooded)
     finally:
         procs.cleanup()

@@ -3,13 +3,18 @@ can and cannot do to the engaged leader's stream and to another leader's bookkee
 
 from __future__ import annotations
 
+import threading
+import time
+
 import pytest
+import zenoh
 
 import bridge.follower_link as follower_link
 from bridge.follower_link import FOREIGN_LOOK_NS, ZenohFollowerLink
 from common.codec import encode_servo
 from common.keys import Keys
 from common.messages import ServoCr
+from tests.processes import free_port, wait_until, zenoh_config
 
 KEYS = Keys("sher21")
 
@@ -27,7 +32,7 @@ class FakeSession:
         return _Declared(put=lambda payload: None)
 
     def declare_subscriber(self, *a, **k):
-        return _Declared()
+        return _Declared(try_recv=lambda: None)
 
     def declare_queryable(self, *a, **k):
         return _Declared()
@@ -58,6 +63,13 @@ def servo(leader: str, seq: int) -> Sample:
 
 
 @pytest.fixture
+def fake_link():
+    link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
+    yield link
+    link.close()
+
+
+@pytest.fixture
 def clock(monkeypatch):
     now = [10**12]
     monkeypatch.setattr(follower_link.time, "monotonic_ns", lambda: now[0])
@@ -68,9 +80,9 @@ def seen(link, leader: str) -> list[int]:
     return [s.seq for (s, _), _t in link.servo() if s.leader == leader]
 
 
-def test_oversized_junk_on_another_key_does_not_take_the_one_look_per_10_ms(clock):
+def test_oversized_junk_on_another_key_does_not_take_the_one_look_per_10_ms(clock, fake_link):
     """Found by review: junk arriving just before another leader's samples used up the slot."""
-    link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
+    link = fake_link
     link.engaged = "A"
     looked = set()
     for ms in range(200):
@@ -82,10 +94,10 @@ def test_oversized_junk_on_another_key_does_not_take_the_one_look_per_10_ms(cloc
     assert link.rejections.counts["servo_cr"] == 200  # refused by size, before any copy
 
 
-def test_another_leaders_unread_samples_are_not_counted_as_lost(clock):
+def test_another_leaders_unread_samples_are_not_counted_as_lost(clock, fake_link):
     """Found by review: B's samples dropped unread while A was engaged showed as 89 % loss, and the
     node reports that loss once B engages."""
-    link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
+    link = fake_link
     link.engaged = "A"
     for ms in range(300):
         clock[0] += 1_000_000
@@ -101,3 +113,58 @@ def test_another_leaders_unread_samples_are_not_counted_as_lost(clock):
 def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A\n", KEYS.root + "/servo_cr") is None
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A", KEYS.root + "/servo_cr") == "A"
+
+
+@pytest.mark.network
+def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader_nothing():
+    """Real Zenoh sessions on loopback: while one thread floods ``servo_cr/<new id>`` as fast as
+    it can, the engaged leader's 1 kHz stream arrives whole, and the link's handler runs for at
+    most the drain's rate of the others (before: once per flood sample, on Zenoh's threads)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    calls: dict[str, int] = {}
+    with (
+        zenoh.open(zenoh_config(listen=[endpoint])) as own,
+        zenoh.open(zenoh_config(connect=[endpoint])) as leader,
+        zenoh.open(zenoh_config(connect=[endpoint])) as attacker,
+    ):
+        link = ZenohFollowerLink(own, KEYS, status=dict)
+        handle = link._on_servo
+
+        def counting(sample) -> None:  # every sample that reaches Python, by sender
+            who = "A" if str(sample.key_expr).endswith("/A") else "other"
+            calls[who] = calls.get(who, 0) + 1
+            handle(sample)
+
+        link._on_servo = counting
+        try:
+            link.engaged = "A"  # as the node sets it once A engaged
+            wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
+            time.sleep(0.2)
+            done, flood = threading.Event(), [0]
+
+            def flooding() -> None:
+                payload = servo("x", 1).payload.data
+                while not done.is_set():
+                    attacker.put(f"{KEYS.root}/servo_cr/x{flood[0]}", payload)
+                    flood[0] += 1
+
+            t_flood = threading.Thread(target=flooding, daemon=True)
+            t0 = time.monotonic()
+            t_flood.start()
+            sent = 0
+            while time.monotonic() - t0 < 2.0:
+                sent += 1
+                leader.put(KEYS.servo_cr_of("A"), servo("A", sent).payload.data)
+                time.sleep(0.001)
+            done.set()
+            t_flood.join(5)
+            elapsed = time.monotonic() - t0
+            wait_until(lambda: seen(link, "A") == [sent], 5, "the leader's last sample")
+            loss = link.loss["A"]
+        finally:
+            link.close()
+    limit = elapsed / follower_link.DRAIN_PERIOD_S * follower_link.DRAIN_PER_PERIOD + follower_link.RING_CAPACITY
+    print(f"flood {flood[0]} in {elapsed:.2f} s, reached Python {calls.get('other', 0)} (limit {limit:.0f}); A {sent}")
+    assert flood[0] > 2 * limit  # a flood well above the drain's rate
+    assert calls.get("other", 0) <= limit
+    assert calls["A"] == sent and loss.lost == 0  # every sample of the engaged leader, once
