@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 
 from common.config import load_config
@@ -39,3 +42,11 @@ def tip(r: InProcessRig) -> np.ndarray:
 def sclera_force_norm(r: InProcessRig) -> float:
     kin, contact = r.world.truth()
     return float(np.linalg.norm(contact.fs_spatial))
+
+
+def on_both_cores(fn, args: list) -> dict:
+    """``{a: fn(*a)}`` for every tuple ``a`` of ``args``, computed by two forked worker processes
+    (the machine's two cores): for the parametrized simulations, whose tests then only assert.
+    ``fn`` must be a module-level function and its results picklable."""
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
+        return dict(zip(args, pool.map(fn, *zip(*args))))

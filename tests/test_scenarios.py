@@ -10,6 +10,7 @@ import pytest
 from common.config import load_config
 from sher_teleop.cli import main
 from sher_teleop.scenarios import SCENARIOS, run_scenario
+from tests.helpers import on_both_cores
 
 TARGETS = {  # figure -> its bound, as the issue sets them
     "hold-eye-drift": ("max_toward_sclera_mm_s", 0.01),
@@ -20,11 +21,23 @@ TARGETS = {  # figure -> its bound, as the issue sets them
 }
 
 
+STIFFNESS = [100.0, 200.0, 400.0]
+
+
+def _scenario(name: str, stiffness: float) -> dict:
+    return run_scenario(load_config([f"sim.eye.sclera_stiffness_N_m={stiffness}"]), name)
+
+
+@pytest.fixture(scope="module")
+def results() -> dict:
+    return on_both_cores(_scenario, [(n, k) for n in sorted(SCENARIOS) for k in STIFFNESS])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("stiffness", [100.0, 200.0, 400.0])
+@pytest.mark.parametrize("stiffness", STIFFNESS)
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_scenario_meets_its_target(name, stiffness):
-    result = run_scenario(load_config([f"sim.eye.sclera_stiffness_N_m={stiffness}"]), name)
+def test_scenario_meets_its_target(name, stiffness, results):
+    result = results[(name, stiffness)]
     figure, bound = TARGETS[name]
     assert result[figure] <= bound, result
     if name == "fast-lateral":

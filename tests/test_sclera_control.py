@@ -11,7 +11,7 @@ import pytest
 from common.config import load_config
 from common.modes import Mode
 from sim.scripted import ScriptedLeader, constant_push
-from tests.helpers import rig, sclera_force_norm
+from tests.helpers import on_both_cores, rig, sclera_force_norm
 
 SECONDS = 3.5
 SAFE_N = 0.120
@@ -34,15 +34,30 @@ def push(mode: Mode, stiffness: float):
     return r, a, np.linalg.norm(a["fs_body"], axis=1)
 
 
+STIFFNESS = [100.0, 200.0, 400.0]
+KINDS = ["cooperative", "teleoperation"]
+
+
+def _push(mode: str, stiffness: float):
+    _, a, fs = push(Mode(mode), stiffness)
+    return a, fs
+
+
+@pytest.fixture(scope="module")
+def pushes() -> dict:
+    modes = [m for kind in KINDS for m in (kind, f"adaptive-{kind}")]
+    return on_both_cores(_push, [(m, k) for m in modes for k in STIFFNESS])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("stiffness", [100.0, 200.0, 400.0])
-@pytest.mark.parametrize("kind", ["cooperative", "teleoperation"])
-def test_adaptive_control_keeps_the_sclera_force_safe(kind, stiffness):
-    plain, adaptive = Mode(kind), Mode(f"adaptive-{kind}")
-    _, _, fs_plain = push(plain, stiffness)
+@pytest.mark.parametrize("stiffness", STIFFNESS)
+@pytest.mark.parametrize("kind", KINDS)
+def test_adaptive_control_keeps_the_sclera_force_safe(kind, stiffness, pushes):
+    _, fs_plain = pushes[(kind, stiffness)]
     assert fs_plain.max() > 2.5 * SAFE_N, "without adaptation the push must load the sclera far above 120 mN"
 
-    r, a, fs = push(adaptive, stiffness)
+    a, fs = pushes[(f"adaptive-{kind}", stiffness)]
+    config = load_config()  # the rig's (only the stiffness differs, and it is not read below)
     active = np.array([x or y for x, y in a["adaptive_active"]])
     assert active.any()
     t_on = a["t"][active.argmax()]
@@ -52,11 +67,11 @@ def test_adaptive_control_keeps_the_sclera_force_safe(kind, stiffness):
     # without chase a component below f_d is handed back to it. The norm is bounded with activation
     # "norm" (test_adaptive, and the diagonal-load scenario).
     per_axis = np.abs(a["fs_body"][late]).max(axis=0)
-    assert per_axis.max() < r.config.control.adaptive.activation_N + 0.005, per_axis
+    assert per_axis.max() < config.control.adaptive.activation_N + 0.005, per_axis
     assert fs.max() < 0.5 * fs_plain.max()
 
     true = 1.0 / stiffness
-    initial = r.config.control.adaptive.compliance_initial_m_per_N
+    initial = config.control.adaptive.compliance_initial_m_per_N
     used = np.array(a["adaptive_active"]).any(axis=0)
     final = a["compliance"][-1]
     for axis in np.flatnonzero(used):

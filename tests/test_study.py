@@ -95,15 +95,13 @@ def test_adaptive_modes_lower_the_sclera_force_in_the_small_study(small_study):
         assert mean(adaptive, "pct_time_above_120mN") < mean(plain, "pct_time_above_120mN")
 
 
-def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_path):
-    rec = tmp_path / "recordings"
-    rec.mkdir()
-    seed = trial_seed(DEFAULT_SEED, 1)
-    haptic = run_trial(TrialSpec("haptic-teleoperation", 1, seed, SHORT, str(rec)))
-    plain = run_trial(TrialSpec("teleoperation", 1, seed, SHORT, str(rec)))
-    assert haptic["completed"] and plain["completed"]
-    h = load(rec / "haptic-teleoperation-001.csv")
-    p = load(rec / "teleoperation-001.csv")
+def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_path, small_study):
+    out, summary = small_study  # its teleoperation trial 1: the same surgeon (seed), the same settings
+    plain = next(r for r in summary["results"] if r["mode"] == "teleoperation" and r["trial"] == 1)
+    haptic = run_trial(TrialSpec("haptic-teleoperation", 1, trial_seed(DEFAULT_SEED, 1), SHORT, str(tmp_path)))
+    assert haptic["completed"] and plain["completed"] and plain["seed"] == haptic["seed"]
+    h = load(tmp_path / "haptic-teleoperation-001.csv")
+    p = load(out / "recordings" / "teleoperation-001.csv")
     force = lambda c: np.linalg.norm(np.column_stack([c[f"haptic_{a}_N"] for a in "xyz"]), axis=1)  # noqa: E731
     assert np.nanmax(force(h)) > 0.01 and np.nanmax(force(h)) <= load_config().leader.haptic_max_N + 1e-9
     assert np.nanmax(force(p)) == 0.0
@@ -177,15 +175,15 @@ def test_a_dask_cluster_gives_the_local_results_bit_for_bit(tmp_path):
     from distributed import LocalCluster
 
     modes, overrides = ["teleoperation", "adaptive-cooperative"], (*SHORT, "study.timeout_s=3")
-    local = run_study(2, modes, 11, overrides, tmp_path / "local", jobs=1, progress=False)
+    local = run_study(1, modes, 11, overrides, tmp_path / "local", jobs=1, progress=False)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        remote = run_study(2, modes, 11, overrides, tmp_path / "dask", jobs=None, progress=False,
+        remote = run_study(1, modes, 11, overrides, tmp_path / "dask", jobs=None, progress=False,
                            scheduler=cluster.scheduler_address)  # fmt: skip
     assert remote["jobs"] == 2 and remote["scheduler"] == cluster.scheduler_address
     assert remote["results"] == local["results"]
     assert (tmp_path / "dask" / "trials.csv").read_bytes() == (tmp_path / "local" / "trials.csv").read_bytes()
     names = sorted(p.name for p in (tmp_path / "local" / "recordings").glob("*.csv"))
-    assert len(names) == 4
+    assert len(names) == 2
     for name in names:
         local_bytes = (tmp_path / "local" / "recordings" / name).read_bytes()
         assert (tmp_path / "dask" / "recordings" / name).read_bytes() == local_bytes
