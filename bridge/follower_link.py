@@ -51,6 +51,7 @@ FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sa
 RING_CAPACITY = 64  # samples of servo_cr/* waiting for the drain thread (Zenoh overwrites the oldest)
 DRAIN_PERIOD_S = 0.002
 DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
+DRAIN_ERROR_BACKOFF_S = 0.1
 
 
 class ZenohFollowerLink:
@@ -89,8 +90,8 @@ class ZenohFollowerLink:
     # the drain thread --------------------------------------------------------
     def _drain(self) -> None:
         period = DRAIN_PERIOD_S
-        # while a leader is engaged the others are looked at once per FOREIGN_LOOK_NS: waking up as often is enough
         while not self._closed.wait(period):
+            # while a leader is engaged the others are looked at once per FOREIGN_LOOK_NS: waking up as often is enough
             period = DRAIN_PERIOD_S if self.engaged is None else FOREIGN_LOOK_NS * 1e-9
             try:
                 self._follow_engaged()
@@ -105,15 +106,19 @@ class ZenohFollowerLink:
                 if self._closed.is_set():
                     return
                 self.rejections.add("servo_drain", f"servo_cr drain: {exc!r}")
+                period = DRAIN_ERROR_BACKOFF_S  # e.g. the session closed under the link: counted, not spun on
 
     def _follow_engaged(self) -> None:
-        """Move the exact subscriber to the engaged leader when it changes (kept when none is)."""
+        """Move the exact subscriber to the engaged leader when it changes (kept when none is).
+        Declared first: if that fails, nothing changes and the next period tries again (the
+        leader's samples still come through the ring meanwhile)."""
         leader = self.engaged
-        if leader is None or leader == self._exact_leader:
+        if leader is None or leader == self._exact_leader or self._closed.is_set():
             return
-        old = self._exact
-        self._exact_leader = leader  # the ring's copies are skipped from now: a sample or two may be missed
-        self._exact = self.session.declare_subscriber(f"{self._servo_prefix}/{leader}", self._on_servo)
+        new = self.session.declare_subscriber(f"{self._servo_prefix}/{leader}", self._on_servo)
+        # only this thread takes from the ring: the copies there are skipped from now on, so no sample is
+        # handled twice (those that came before the declaration are lost: a sample or two)
+        old, self._exact, self._exact_leader = self._exact, new, leader
         if old is not None:
             old.undeclare()
 

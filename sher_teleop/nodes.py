@@ -32,10 +32,10 @@ log = logging.getLogger("sher")
 def setup_realtime(priority: int | None) -> None:
     """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
     so that a sample is not held back by the control loop's computation; with ``priority``,
-    ask for SCHED_FIFO at one below it before any thread exists: Zenoh's threads, and the
-    devices' readers, inherit that, so they are served before every ordinary process but never
-    delay the control loop, which ``raise_loop_priority`` then lifts to ``priority`` (a flood of
-    samples keeps Zenoh's threads busy). The loops sleep between cycles, so a real-time policy
+    ask for SCHED_FIFO at one below it before any thread exists: Zenoh's threads inherit that,
+    so they are served before every ordinary process but never delay the control loop (a flood
+    of samples keeps them busy), which ``raise_loop_priority`` then lifts to ``priority`` with
+    the devices' reader threads it starts. The loops sleep between cycles, so a real-time policy
     cannot starve the machine. What each choice does to the round trip: docs/performance.md."""
     sys.setswitchinterval(2e-4)
     if priority is None:
@@ -53,8 +53,9 @@ def setup_realtime(priority: int | None) -> None:
 
 
 def raise_loop_priority(priority: int | None) -> None:
-    """The calling thread (the control loop, and the loop guard it starts) to SCHED_FIFO
-    ``priority``, if ``setup_realtime`` got real-time scheduling."""
+    """The calling thread (the control loop), and the threads it starts from then on (the loop
+    guard, the devices' readers), to SCHED_FIFO ``priority``, if ``setup_realtime`` got
+    real-time scheduling."""
     if priority is None or os.sched_getscheduler(0) != os.SCHED_FIFO:
         return
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -169,10 +170,10 @@ def run_follower(args, config: Config) -> int:
             "follower %s up: backend %s, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",
             keys.robot, backend.name, core.mode, config.control.rate_hz, config.control.watchdog_ms, session.zid(),
         )  # fmt: skip
+        raise_loop_priority(args.realtime)  # the devices' reader threads, started by connect(), inherit it
         connect = getattr(backend, "connect", None)
         if connect is not None:  # the devices last: the controller's watchdog wants a cycle soon after
             connect()
-        raise_loop_priority(args.realtime)
         with stop_on_signals() as stop:
             node.run(stop, args.duration)
         log.info("follower stopped after %d cycles (%d deadline misses)", node.cycles, node.misses)

@@ -115,6 +115,28 @@ def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A", KEYS.root + "/servo_cr") == "A"
 
 
+def test_a_failed_declaration_of_the_exact_subscriber_is_tried_again():
+    """Found by review: the leader was marked as having its exact subscriber before the
+    declaration, so one failure left its samples skipped in the ring and never on a subscriber."""
+
+    class FailingOnce(FakeSession):
+        failed = 0
+
+        def declare_subscriber(self, key, *a, **k):
+            if key.endswith("/servo_cr/A") and not self.failed:
+                self.failed += 1
+                raise RuntimeError("declaration refused")
+            return super().declare_subscriber(key, *a, **k)
+
+    link = ZenohFollowerLink(FailingOnce(), KEYS, status=dict)
+    try:
+        link.engaged = "A"
+        wait_until(lambda: link._exact is not None, 5, "the exact subscriber, declared on a second try")
+        assert link._exact_leader == "A" and link.rejections.counts["servo_drain"] == 1
+    finally:
+        link.close()
+
+
 @pytest.mark.network
 def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader_nothing():
     """Real Zenoh sessions on loopback: while one thread floods ``servo_cr/<new id>`` as fast as
