@@ -114,7 +114,10 @@ def test_the_ros_view_in_rmw_zenoh_format(procs):
                 seq, stamp = struct.unpack_from("<qq", att)
                 assert 0 < t_rx - stamp < 5_000_000_000  # the source timestamp is the wall clock, ns
                 seqs.append(seq)
-            assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), topic  # from one publisher, one by one
+            # from one publisher, one by one: increasing, and a gap only where a sample was dropped on the
+            # way (the view publishes with CongestionControl.DROP: on a machine with every core busy, a sample may go)
+            steps = np.diff(seqs)
+            assert (steps >= 1).all() and (steps > 1).sum() <= max(1, len(seqs) // 50), (topic, seqs)
         # values: the pose is the follower's tip, stamped in wall-clock time, in the robot's base frame
         k = key(0, "/SHER21/measured_cp", "geometry_msgs/msg/PoseStamped")
         pose = STORE.deserialize_cdr(col.get(k)[-1][1], "geometry_msgs/msg/PoseStamped")
