@@ -99,8 +99,9 @@ class ZenohFollowerLink:
                     sample = self._ring.try_recv()
                     if sample is None:
                         break
-                    if self.keys.leader_of(str(sample.key_expr), self._servo_prefix) == self._exact_leader:
-                        continue  # its exact subscriber has it (a wildcard key never names a leader)
+                    exact = self._exact_leader
+                    if exact is not None and str(sample.key_expr) == f"{self._servo_prefix}/{exact}":
+                        continue  # its exact subscriber has it (_on_servo parses the others' keys)
                     self._on_servo(sample)
             except Exception as exc:  # never let a sample or a closing session end the thread silently
                 if self._closed.is_set():

@@ -137,6 +137,22 @@ def test_a_failed_declaration_of_the_exact_subscriber_is_tried_again():
         link.close()
 
 
+def test_a_wildcard_put_from_the_ring_is_counted_before_any_leader_was_engaged():
+    """Found by review: with no exact subscriber yet, a key that names no leader compared equal
+    to the absent exact leader (None) and was skipped silently instead of counted."""
+    queued = [Sample(KEYS.root + "/servo_cr/*", servo("A", 1).payload.data)]
+
+    class WithRing(FakeSession):
+        def declare_subscriber(self, key, *a, **k):
+            return _Declared(try_recv=lambda: queued.pop() if queued else None)
+
+    link = ZenohFollowerLink(WithRing(), KEYS, status=dict)
+    try:
+        wait_until(lambda: link.rejections.counts.get("servo_cr_key", 0) == 1, 5, "the wildcard put counted")
+    finally:
+        link.close()
+
+
 @pytest.mark.network
 def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader_nothing():
     """Real Zenoh sessions on loopback: while one thread floods ``servo_cr/<new id>`` as fast as
