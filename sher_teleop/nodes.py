@@ -40,10 +40,10 @@ def setup_realtime(priority: int | None) -> None:
     sys.setswitchinterval(2e-4)
     if priority is None:
         return
+    rest = max(1, priority - 1)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
-        log.info("real-time scheduling: SCHED_FIFO priority %d for the control loop, %d for the rest",
-                 priority, max(1, priority - 1))  # fmt: skip
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rest))
+        log.info("real-time scheduling: SCHED_FIFO priority %d for the control loop, %d for the rest", priority, rest)
     except (AttributeError, PermissionError, OSError) as exc:
         log.warning(
             "could not get real-time scheduling (%s); running with the normal scheduler. On Linux, give "

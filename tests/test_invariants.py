@@ -5,9 +5,6 @@ speed limits are checked on every cycle, not sampled."""
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -16,6 +13,7 @@ from common.config import load_config
 from common.messages import MAX_CUMULATIVE_M, ServoCr
 from common.modes import Mode
 from study.rigs import InProcessRig
+from tests.helpers import on_both_cores
 
 CYCLES = 100_000
 SEGMENT = 5_000  # cycles per random scenario (a new rig, mode and tissue each time)
@@ -130,7 +128,6 @@ def _segment(segment: int) -> tuple[int, int]:
 @pytest.mark.slow
 def test_limits_hold_on_every_cycle_whatever_valid_commands_arrive():
     # the scenarios are independent: two worker processes (the machine's two cores) run them
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
-        results = list(pool.map(_segment, range(CYCLES // SEGMENT)))
+    results = list(on_both_cores(_segment, [(k,) for k in range(CYCLES // SEGMENT)]).values())
     assert sum(c for c, _ in results) == CYCLES
     assert sum(a for _, a in results) > 1000, "the run must drive joints against their position limits"
