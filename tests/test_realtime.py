@@ -1,0 +1,48 @@
+"""The follower's threads on SCHED_FIFO: the control loop above Zenoh's threads, so that a flood
+keeping those busy cannot hold a core the loop waits for. Skipped, with the reason, where the
+process may not get real-time scheduling."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from tests.processes import Procs, free_port, wait_until
+
+pytestmark = pytest.mark.network
+
+ZENOH_THREAD = re.compile(r"(acc|net|rx|tx|app)-\d+")
+
+
+def threads(pid: int) -> dict[int, tuple[str, int, int]]:
+    """tid -> (name, policy, real-time priority), from /proc (proc(5): fields 40 and 41 of stat)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended meanwhile
+            continue
+        out[int(task.name)] = (name, int(fields[38]), int(fields[37]))
+    return out
+
+
+def test_the_loop_runs_one_fifo_priority_above_zenohs_threads(tmp_path):
+    procs = Procs(tmp_path)
+    try:
+        follower = procs.start("follower", "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-multicast",
+                               "--duration", "20", name="follower")  # fmt: skip
+        log = wait_until(lambda: (text := procs.log(follower)) and " up: " in text and text, 30, "the follower up")
+        if "could not get real-time scheduling" in log:
+            pytest.skip("this process may not use SCHED_FIFO here (no rtprio limit or CAP_SYS_NICE)")
+        seen = wait_until(lambda: (t := threads(follower.pid)) and t[follower.pid][2] == 20 and t, 10,
+                          "the loop at priority 20")  # fmt: skip
+        zenoh_threads = [v for v in seen.values() if ZENOH_THREAD.fullmatch(v[0])]
+        assert zenoh_threads, seen
+        assert all(policy == os.SCHED_FIFO and prio == 19 for _, policy, prio in zenoh_threads), zenoh_threads
+        assert seen[follower.pid][1] == os.SCHED_FIFO
+    finally:
+        procs.cleanup()
