@@ -47,6 +47,10 @@ def _check_not_future(kind: str, age: float) -> None:
         )
 
 
+MODEL_AGREEMENT = 0.25  # the drive model's curve is trusted over a step when its end velocities are off the reading's
+# by less than this fraction of the mismatch bound per step (off by v over dt: at most v dt of displacement)
+SETTLE_LAGS = 3.0  # a stopping joint's drift at rest counts from its speed / accel plus this many drive lags on
+
 MIN_REPEATS = 5  # a frozen value needs this many new samples besides the first, whatever their spacing
 
 
@@ -102,6 +106,7 @@ class ReadingHealth:
         p = limits.prismatic
         self._frozen_bound = np.where(p, cfg.encoder_frozen_m, cfg.encoder_frozen_rad)
         self._mismatch_bound = np.where(p, cfg.velocity_mismatch_m, cfg.velocity_mismatch_rad)
+        self._agreement = MODEL_AGREEMENT * self._mismatch_bound
         self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
         self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
         self._drive = DriveModel.from_config(cfg, limits)
@@ -128,6 +133,7 @@ class ReadingHealth:
         self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last moved
         self._q_moved: np.ndarray | None = None  # each joint's reading when it last moved by encoder_moved
         self._q_rest: np.ndarray | None = None  # the positions when the drive came to rest (zero commanded)
+        self._rest_settled = np.zeros(5)  # reading time from which each joint's drift at rest counts
         self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
         self._fbg_frozen.reset()
         self._handle_frozen.reset()
@@ -194,12 +200,18 @@ class ReadingHealth:
         self._v_pred = v1
         leak = math.exp(-dt / cfg.error_leak_s)
         self._tracking = leak * self._tracking + (dq - predicted)
-        # the positions against the trapezoid of the velocities at both ends, corrected by the drive model's own
-        # departure from its trapezoid over this step: over a late cycle (the follower stalled 20 ms in a
-        # reversal) a real motion is not a straight ramp; over one model step (the nominal rate) the correction
-        # is zero, so nothing is granted that a faulty encoder could bank step after step
+        # the positions against the trapezoid of the velocities at both ends. Over a late cycle's long step (the
+        # follower stalled 20 ms in a reversal) a real motion is not a straight ramp: where the drive model agrees
+        # with the reading's velocities at both ends, its own departure from its trapezoid over the step corrects
+        # it (zero over one model step, the nominal rate: nothing is granted that a faulty encoder could bank
+        # step after step); where it does not (a command that reached the drive late: the stage ran on straight
+        # where the model stopped), only what no motion within the acceleration limit can do counts
+        off_trapezoid = dq - 0.5 * (prev.q_dot + r.q_dot) * dt
         curvature = predicted - 0.5 * (v0 + v1) * dt
-        self._mismatch = leak * self._mismatch + (dq - 0.5 * (prev.q_dot + r.q_dot) * dt - curvature)
+        model_ends = np.maximum(np.abs(prev.q_dot - v0), np.abs(r.q_dot - v1)) * dt <= self._agreement
+        slack = self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
+        beyond = np.sign(off_trapezoid) * np.maximum(np.abs(off_trapezoid) - slack, 0.0)
+        self._mismatch = leak * self._mismatch + np.where(model_ends, off_trapezoid - curvature, beyond)
         # a joint "moved" once its reading is encoder_moved away from where it last moved: a frozen
         # encoder that dithers by a count or two does not count as moving
         moved = np.abs(r.q - self._q_moved) >= self._moved
@@ -207,11 +219,18 @@ class ReadingHealth:
         # signed: a command going back and forth (tremor) about a still reading is not motion unseen
         self._unchanged = np.where(moved, 0.0, leak * self._unchanged + predicted)
         # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put
+        # the rest starts when the drive model stops; a joint still moving then (the stop reached the drive late)
+        # is let stop from its measured speed, within the acceleration limit, before its drift counts (at most
+        # from velocity_error's bound: a reading claiming more is that fault within a few cycles)
         at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
         if not at_rest:
             self._q_rest = None
         elif self._q_rest is None:
             self._q_rest = r.q.copy()
+            speed = np.minimum(np.abs(r.q_dot), self._velocity_bound)
+            self._rest_settled = r.t + speed / self._drive.accel + SETTLE_LAGS * self._drive.lag_s
+        else:
+            self._q_rest = np.where(r.t < self._rest_settled, r.q, self._q_rest)
         ratio = np.abs(r.q_dot - v1) / self._velocity_bound
         self.peaks["velocity_error"] = max(self.peaks["velocity_error"], float(ratio.max()))
         off = ratio > 1.0

@@ -323,3 +323,60 @@ def test_an_fbg_or_handle_stamp_that_goes_back_or_is_not_a_number_faults(stamp):
     health.handle(0.025, WrenchReading(t=0.025, wrench_body=np.full(6, 0.01)))
     with pytest.raises(SensorFault, match="handle_stamp"):
         health.handle(0.025, WrenchReading(t=stamp, wrench_body=np.full(6, 0.02)))
+
+
+def _late_stop(jump_m: float = 0.0) -> dict | str:
+    """The emulated lab's bounds (``SHARED_PC_BOUNDS``); a stage at 5 mm/s along x, read every
+    millisecond; the follower commands a stop and then stalls 52 ms (SCHED_FIFO throttling), and
+    the stop reaches the drive only when the stall ends, so the stage runs on in a straight line
+    across the long step where the drive model has it stop within 10 ms. Returns the checks'
+    peaks, or the kind of the fault."""
+    from common.config import load_config
+    from common.errors import SensorFault
+    from common.kinematics import SherModel
+    from follower.reading_health import ReadingHealth
+    from sim.emulators.lab import SHARED_PC_BOUNDS
+    from sim.robot import SimRobot
+
+    config, model = load_config(SHARED_PC_BOUNDS), SherModel()
+    timeout = config.hardware.galil.watchdog_ms * 1e-3
+    health = ReadingHealth(config.control.readings, model.limits, timeout)
+    robot = SimRobot(model.limits, replace(config.sim.robot, command_timeout_s=timeout), np.zeros(5))
+    run = np.array([0.005, 0, 0, 0, 0])
+    command, t = run, 0.0
+    robot.command_joint_velocity(run)
+    for cycle in range(300):
+        stalled = cycle == 100
+        for _ in range(52 if stalled else 1):
+            robot.advance(1e-3)
+            t += 1e-3
+        reading = robot.read_joints()
+        if stalled:
+            reading = replace(reading, q=reading.q + np.array([jump_m, 0, 0, 0, 0]))
+            robot.command_joint_velocity(np.zeros(5))  # the stop sent before the stall arrives now
+        try:
+            health.joints(t, reading, command)
+        except SensorFault as exc:
+            return exc.kind
+        command = run if cycle < 99 else np.zeros(5)
+        if cycle < 99:
+            robot.command_joint_velocity(command)
+    return health.peaks
+
+
+def test_a_stop_that_reached_the_drive_only_after_a_stall_is_not_a_jump():
+    """Found by CI on the emulated demo (0.110 mm of ``velocity_mismatch`` against 0.100 mm):
+    across a 52 ms step the drive model's curve (-97 um against the trapezoid) was taken from
+    a stage that did not follow the model. The model's curve is used only where the model
+    agrees with the reading's velocities at both ends; elsewhere the positions are held to
+    what any motion within the acceleration limit can do. The stage then runs on for 20 ms
+    with nothing commanded: a deceleration from its measured speed, not a drift at rest."""
+    peaks = _late_stop()
+    assert isinstance(peaks, dict), peaks
+    assert peaks["velocity_mismatch"] < 0.2 and peaks["drift_at_rest"] < 0.2, peaks
+
+
+def test_a_jump_across_a_stall_the_drive_model_did_not_foresee_is_still_seen():
+    """The acceleration limit bounds a 52 ms step to within 0.35 mm of its trapezoid: a 1 mm
+    jump there is seen."""
+    assert _late_stop(jump_m=1e-3) == "velocity_mismatch"
