@@ -156,7 +156,7 @@ class EmulatedGalil:
         self.udp.setblocking(False)
         loop.add_socket(self.tcp, self._accept)
         loop.add_socket(self.udp, self._udp_readable)
-        loop.add_tick(self.tick)  # the lab adds the world's physics, then ``stream``
+        loop.add_tick(self.tick, physics=True)  # the lab adds the world's physics, then ``stream``
 
     # ------------------------------------------------------------ sockets
     def _free_letter(self) -> str | None:

@@ -86,7 +86,7 @@ class EmulatedLab:
         self._gauges = None
         if "galil" in devices:
             self.galil = EmulatedGalil(self.loop, self.world.robot, config.hardware.galil, host=host, port=ports.galil)
-        self.loop.add_tick(lambda t, dt: self.world.advance(dt))
+        self.loop.add_tick(lambda t, dt: self.world.advance(dt), physics=True)
         if self.galil is not None:
             self.loop.add_tick(self._analog_gauges)
             self.loop.add_tick(self.galil.stream)

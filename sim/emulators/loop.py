@@ -3,6 +3,9 @@
 Sockets are served as soon as they are readable (``selectors``); between reads, every
 ``period_s`` the registered tick callbacks run with the time elapsed, in registration order
 (the emulated controllers first, then the world's physics, then the streams that read it).
+A real device does not stall with the PC: after this loop was late (a stalled or throttled
+PC), the physics ticks catch up in steps of ``period_s`` (so a stage decelerating meanwhile
+follows its profile, not one straight step), the stream ticks run once with the newest state.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from collections.abc import Callable
 
 log = logging.getLogger("sher.emulator")
 
+MAX_CATCH_UP_S = 0.1  # after a longer stall of this process the world jumps: it catches up this much at most
+
 
 class EmulatorLoop:
     def __init__(self, period_s: float = 0.001, realtime_priority: int | None = 30, manage_gc: bool = False) -> None:
@@ -24,7 +29,8 @@ class EmulatorLoop:
         self.realtime_priority = realtime_priority  # SCHED_FIFO for this thread if allowed: it plays hardware
         self.manage_gc = manage_gc  # a process of its own: no automatic collections, young ones in the slack
         self.selector = selectors.DefaultSelector()
-        self.ticks: list[Callable[[float, float], None]] = []  # (t, dt)
+        self.ticks: list[tuple[Callable[[float, float], None], bool]] = []  # ((t, dt), physics)
+        self._t_prev: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.t0 = time.monotonic()
@@ -40,8 +46,31 @@ class EmulatorLoop:
         except (KeyError, ValueError):
             pass
 
-    def add_tick(self, tick: Callable[[float, float], None]) -> None:
-        self.ticks.append(tick)
+    def add_tick(self, tick: Callable[[float, float], None], physics: bool = False) -> None:
+        """``tick(t, dt)`` every period; a ``physics`` tick catches up a late period in steps of ``period_s``."""
+        self.ticks.append((tick, physics))
+
+    def tick(self, now: float) -> None:
+        """Run the ticks for the time since the previous call (the first call only starts the clock):
+        the physics ticks in steps of about ``period_s`` (at most ``MAX_CATCH_UP_S`` in all), each
+        step through all of them in order, then the others once."""
+        if self._t_prev is None:
+            self._t_prev = now
+            return
+        elapsed = now - self._t_prev
+        self.tick_gap_max = max(self.tick_gap_max, elapsed)
+        dt = min(elapsed, MAX_CATCH_UP_S)
+        steps = max(1, round(dt / self.period_s))
+        h = dt / steps
+        self._t_prev = now
+        physics = [tick for tick, p in self.ticks if p]
+        for k in range(steps):
+            t = now - (steps - 1 - k) * h
+            for tick in physics:
+                self._call(tick, t, h)
+        for tick, p in self.ticks:
+            if not p:
+                self._call(tick, now, dt)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self.run, name="emulators", daemon=True)
@@ -63,19 +92,15 @@ class EmulatorLoop:
             gc.freeze()
             gc.disable()
         collected_at = time.monotonic()
-        t_prev = time.monotonic()
-        next_tick = t_prev + self.period_s
+        self.tick(time.monotonic())
+        next_tick = time.monotonic() + self.period_s
         while not self._stop.is_set():
             timeout = max(next_tick - time.monotonic(), 0.0)
             for key, _ in self.selector.select(timeout):
                 self._call(key.data)
             now = time.monotonic()
             if now >= next_tick:
-                self.tick_gap_max = max(self.tick_gap_max, now - t_prev)
-                dt = min(now - t_prev, 0.05)  # after a long stall of this process the world jumps at most 50 ms
-                t_prev = now
-                for tick in self.ticks:
-                    self._call(tick, now, dt)
+                self.tick(now)
                 next_tick = max(next_tick + self.period_s, now + 0.2 * self.period_s)
                 if self.manage_gc and now - collected_at > 0.2 and next_tick - time.monotonic() > 0.5 * self.period_s:
                     gc.collect(0)
