@@ -90,6 +90,7 @@ def start_emulated_lab(overrides: list[str], logs: Path, children: list, timeout
     ready, _, _ = select.select([p.stdout], [], [], timeout_s)
     line = p.stdout.readline() if ready else ""
     if not line:
+        stop_children([p])
         raise SherTeleopError(f"the emulated lab did not start; see {logs / 'emulate.log'}")
     return json.loads(line)["follower_args"]
 
@@ -115,8 +116,8 @@ def run_demo(args, overrides: list[str]) -> int:
     if args.scale is not None:
         leader_cmd += ["--scale", str(args.scale)]
     watch = Watch()
+    lab = children[:]
     try:
-        lab = children[:]
         children.append(child(follower_cmd, logs / "follower.log"))
         children.append(child(leader_cmd, logs / "leader.log"))
         config = build_config(args.config, [], [endpoint, leader_endpoint], multicast=False)
@@ -166,7 +167,9 @@ def run_demo(args, overrides: list[str]) -> int:
         summary["logs"] = str(logs)
         summary["rrd"] = str(args.rrd) if args.rrd is not None else None
     finally:
-        stop_children(children[::-1])  # the emulated lab last: the follower stops its robot first
+        # the emulated lab only once the nodes have exited: the follower stops its robot first
+        stop_children([p for p in children if p not in lab][::-1])
+        stop_children(lab)
     print(format_summary(summary) if not args.json else json.dumps(summary, indent=2))
     return 0 if summary["engaged"] else 1
 

@@ -26,4 +26,5 @@ def test_the_demo_runs_through_the_galil_hyperion_and_netft_drivers():
     assert summary["engaged"] and summary["states"].get("following", 0) > 1000
     faults = [line for line in log.splitlines() if "fault" in line.lower()][:5]
     assert "fault" not in summary["states"], (summary["states"], faults)
+    assert "closed the command connection" not in log  # the demo stops the follower before the emulated lab
     assert 0 < summary["max_fs_mN"] < 1000 and summary["rtt_p50_ms"] > 0
