@@ -29,6 +29,7 @@ import re
 import socket
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,7 +126,8 @@ class EmulatedGalil:
                 raise ValueError(f"the emulated {model} has no axis {letter}")
             self.axes[letter].reference = self._counts(j)
         self.variables: dict[str, float] = {}
-        self.analog_counts = [0] * n_axes  # analog input per axis block (set by the lab's handle sensor model)
+        self.analog_counts = [0] * n_axes  # analog input per axis block (set by the lab's handle sensor model) ...
+        self.sample_analog: Callable[[], None] | None = None  # ... by this, called for each record it goes into
         self.program: list[str] = []
         self.labels: dict[str, int] = {}
         self.threads: dict[int, ProgramThread] = {}
@@ -551,6 +553,8 @@ class EmulatedGalil:
 
     def record(self, sample: int) -> bytes:
         """The data record now, packed at gclib_record.h's byte offsets."""
+        if self.sample_analog is not None:
+            self.sample_analog()
         size = 82 + 36 * self.n_axes
         data = bytearray(size)
         data[0] = 0x87  # I, T and S blocks present

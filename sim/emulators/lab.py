@@ -88,7 +88,7 @@ class EmulatedLab:
             self.galil = EmulatedGalil(self.loop, self.world.robot, config.hardware.galil, host=host, port=ports.galil)
         self.loop.add_tick(lambda t, dt: self.world.advance(dt), physics=True)
         if self.galil is not None:
-            self.loop.add_tick(self._analog_gauges)
+            self.galil.sample_analog = self._analog_gauges  # sampled for each record (every 2 ms), not every tick
             self.loop.add_tick(self.galil.stream)
         if "hyperion" in devices:
             from sim.emulators.hyperion import EmulatedHyperion
@@ -102,7 +102,7 @@ class EmulatedLab:
 
             self.netft = EmulatedNetFt(self.loop, self.world, config.hardware.netft, host=host, port=ports.netft)
 
-    def _analog_gauges(self, t: float, dt: float) -> None:
+    def _analog_gauges(self) -> None:
         """The Nano17's six gauge voltages on the Galil's analog inputs: V = M^-1 wrench + offset."""
         if self._gauges is None:
             from common.ati_cal import EXAMPLE_PATH, load_ati_calibration
