@@ -35,44 +35,35 @@ from collections.abc import Callable
 
 import zenoh
 
-from bridge.receivers import CachedDocument, NewestPerSender, Rejections, exact_sample
+from bridge.intake import FOREIGN_LOOK_NS, ServoIntake
+from bridge.receivers import CachedDocument, Rejections, exact_sample
 from bridge.session import CONTROL_QOS
-from common.codec import MAX_SERVO_BYTES, decode_mode, decode_reset, decode_servo
+from common.codec import decode_mode, decode_reset
 from common.errors import InvalidInput
 from common.keys import Keys
-from common.latency import SequenceLoss
-from common.lru import LruDict
-from common.messages import Echo, ServoCr
 from common.modes import Mode
 
 log = logging.getLogger("sher.follower")
 
-FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sample per 10 ms is decoded
 RING_CAPACITY = 64  # samples of servo_cr/* waiting for the drain thread (Zenoh overwrites the oldest)
 DRAIN_PERIOD_S = 0.002
 DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
 DRAIN_ERROR_BACKOFF_S = 0.1
 
 
-class ZenohFollowerLink:
+class ZenohFollowerLink(ServoIntake):
     def __init__(
         self, session: zenoh.Session, keys: Keys, status: Callable[[], dict], max_senders: int = 16,
         mode_requests_per_cycle: int = 2, status_refresh_s: float = 0.1,
     ) -> None:  # fmt: skip
         self.session = session
         self.keys = keys
-        self.rejections = Rejections(log)
-        self.engaged: str | None = None  # set by the node each cycle: its ring and loss are never dropped
-        self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender(max_senders, lambda: self.engaged)
-        self._servo_prefix = keys.root + "/servo_cr"
-        self._t_foreign = -FOREIGN_LOOK_NS  # when another sender's sample was last looked at (ns)
+        ServoIntake.__init__(self, keys, Rejections(log), max_senders)
         self._modes: deque[Mode] = deque(maxlen=8)
         self._resets: deque[str] = deque(maxlen=4)
         self._modes_per_cycle = mode_requests_per_cycle
         self._status = CachedDocument(status, status_refresh_s)
         self._lock = threading.Lock()
-        # per leader, counted on every sample received
-        self.loss: LruDict[str, SequenceLoss] = LruDict(max_senders, lambda: self.engaged)
         self._publisher = session.declare_publisher(keys.measured, **CONTROL_QOS)
         self._ring = session.declare_subscriber(keys.servo_cr_all, zenoh.handlers.RingChannel(RING_CAPACITY))
         self._exact: zenoh.Subscriber | None = None  # on servo_cr/<self._exact_leader>, declared by the drain thread
@@ -125,44 +116,7 @@ class ZenohFollowerLink:
 
     # Zenoh threads -------------------------------------------------------------
     def _on_servo(self, sample: zenoh.Sample) -> None:
-        t_rx = time.monotonic_ns()
-        key = str(sample.key_expr)
-        leader = self.keys.leader_of(key, self._servo_prefix)
-        if leader is None:
-            self.rejections.add("servo_cr_key", f"rejected servo_cr on key {key[:120]!r}: not servo_cr/<leader id>")
-            return
-        if len(sample.payload) > MAX_SERVO_BYTES:  # before copying it out of Zenoh's buffer
-            self.rejections.tally("servo_cr", lambda: f"rejected servo_cr: payload of {len(sample.payload)} bytes")
-            return
-        engaged = self.engaged
-        foreign = engaged is not None and leader != engaged
-        if foreign:  # another sender while a leader is engaged: the core only counts and refuses it, so a
-            if t_rx - self._t_foreign < FOREIGN_LOOK_NS:  # flood costs the loop a key comparison per sample
-                self.rejections.tally("foreign_unread", lambda: f"servo_cr from {leader!r} while {engaged!r} is "
-                                      "engaged: dropped unread (one such sample per 10 ms is looked at)")  # fmt: skip
-                return
-            self._t_foreign = t_rx
-        try:
-            servo, echo = decode_servo(sample.payload.to_bytes())
-        except InvalidInput as exc:
-            self.rejections.add(exc.kind, str(exc))
-            return
-        except Exception as exc:  # never let a payload kill the callback thread
-            self.rejections.add("servo_cr", f"rejected servo_cr: {exc!r}")
-            return
-        if servo.leader != leader:
-            self.rejections.add(
-                "leader_mismatch", f"rejected servo_cr on {key!r}: its payload names leader {servo.leader!r}"
-            )
-            return
-        loss = self.loss.get(leader)
-        if loss is None:  # one counter per leader even if two transports' threads get here at once
-            loss = self.loss.setdefault(leader, SequenceLoss(2000))
-        if foreign:  # most of its samples went unread: not lost on the way
-            loss.resync(servo.seq)
-        else:
-            loss.add(servo.seq)
-        self._servo.put(leader, (servo, echo), t_rx)
+        self.take_servo(str(sample.key_expr), sample.payload, time.monotonic_ns())
 
     def _on_mode(self, sample: zenoh.Sample) -> None:
         if not exact_sample(self.rejections, sample, self.keys.follower_mode, "follower/mode"):
@@ -190,9 +144,6 @@ class ZenohFollowerLink:
         query.reply(self.keys.status_follower, self._status.get("follower"), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # control loop --------------------------------------------------------------
-    def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
-        return self._servo.snapshot()
-
     def mode_requests(self) -> list[Mode]:
         """The oldest few queued mode requests (a flood of them is taken a few per cycle)."""
         with self._lock:

@@ -16,29 +16,26 @@ from collections.abc import Callable
 
 import zenoh
 
+from bridge.intake import MeasuredIntake
 from bridge.receivers import CachedDocument, Newest, Rejections, exact_sample
 from bridge.session import CONTROL_QOS
-from common.codec import decode_measured, decode_scale
+from common.codec import decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
-from common.latency import SequenceLoss
-from common.messages import FollowerMeasured
 
 log = logging.getLogger("sher.leader")
 
 
-class ZenohLeaderLink:
+class ZenohLeaderLink(MeasuredIntake):
     def __init__(
         self, session: zenoh.Session, keys: Keys, leader_id: str, status: Callable[[], dict],
         status_refresh_s: float = 0.1,
     ) -> None:  # fmt: skip
         self.session = session
         self.keys = keys
-        self.rejections = Rejections(log)
-        self.measured: Newest[FollowerMeasured] = Newest()
+        MeasuredIntake.__init__(self, Rejections(log))
         self.scale_request: Newest[float] = Newest()
         self.follower_alive = False
-        self.loss = SequenceLoss(2000)  # of the follower's measured stream, counted on every sample
         self._status = CachedDocument(status, status_refresh_s)
         self._servo = session.declare_publisher(keys.servo_cr_of(leader_id), **CONTROL_QOS)
         self._measured_pub = session.declare_publisher(keys.leader_measured_of(leader_id))
@@ -53,18 +50,8 @@ class ZenohLeaderLink:
 
     def _on_measured(self, sample: zenoh.Sample) -> None:
         t_rx = time.monotonic_ns()
-        if not exact_sample(self.rejections, sample, self.keys.measured, "measured"):
-            return
-        try:
-            measured = decode_measured(sample.payload.to_bytes())
-        except InvalidInput as exc:
-            self.rejections.add(exc.kind, str(exc))
-            return
-        except Exception as exc:
-            self.rejections.add("measured", f"rejected measured: {exc!r}")
-            return
-        self.loss.add(measured.seq)
-        self.measured.put(measured, t_rx)
+        if exact_sample(self.rejections, sample, self.keys.measured, "measured"):
+            self.take_measured(sample.payload, t_rx)
 
     def _on_scale(self, sample: zenoh.Sample) -> None:
         if not exact_sample(self.rejections, sample, self.keys.leader_scale, "leader/scale"):

@@ -1,4 +1,5 @@
-"""An in-process link on a virtual clock, with delay, jitter and loss (for the study and tests).
+"""An in-process link on a virtual clock, with delay, jitter and loss (for the study and tests),
+and ``SimWire``: both nodes' links over such links, through the real codec and intake rules.
 
 ``send(t, item)`` at virtual time ``t`` (s); ``deliver(t)`` returns the items whose arrival
 time has come, in arrival order. Each item is lost with probability ``loss`` and otherwise
@@ -10,9 +11,13 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import logging
 from typing import Generic, TypeVar
 
 import numpy as np
+
+from bridge.intake import MeasuredIntake, Payload, ServoIntake
+from bridge.receivers import Newest, Rejections
 
 T = TypeVar("T")
 
@@ -43,3 +48,111 @@ class SimLink(Generic[T]):
             arrival, _, item = heapq.heappop(self._queue)
             out.append((arrival, item))
         return out
+
+
+class SimWire:
+    """The two nodes' wire in one process, on one clock: the payloads the nodes publish (bytes,
+    through the real codec) cross ``SimLink`` queues with delay, jitter and loss in both
+    directions, and are taken on arrival by the same rules as over Zenoh (``bridge.intake``).
+    ``follower`` is the follower node's link; ``leader(id)`` a leader node's. ``put(key, payload)``
+    is any other publisher on the bus (a test's intruder, a monitor's request)."""
+
+    def __init__(
+        self, clock, keys, delay_s: float = 0.0005, jitter_s: float = 0.0, loss: float = 0.0, seed: int = 0,
+        max_senders: int = 16,
+    ) -> None:  # fmt: skip
+        self.clock, self.keys = clock, keys
+        self.delay_s, self.jitter_s, self.loss, self.seed = delay_s, jitter_s, loss, seed
+        self.up: SimLink[tuple[str, bytes]] = SimLink(delay_s, jitter_s, loss, seed)
+        self.follower = SimFollowerLink(self, max_senders)
+        self.leaders: dict[str, SimLeaderLink] = {}
+
+    def leader(self, leader_id: str) -> SimLeaderLink:
+        if leader_id not in self.leaders:
+            down: SimLink[bytes] = SimLink(self.delay_s, self.jitter_s, self.loss, self.seed + 1 + len(self.leaders))
+            self.leaders[leader_id] = SimLeaderLink(self, leader_id, down)
+        return self.leaders[leader_id]
+
+    def put(self, key: str, payload: bytes) -> None:
+        """A sample put on ``key`` now by a publisher that is neither node (servo_cr keys only)."""
+        self.up.send(self.clock.now(), (key, payload))
+
+
+class SimFollowerLink:
+    """The follower node's ``Link`` on a ``SimWire``."""
+
+    def __init__(self, wire: SimWire, max_senders: int) -> None:
+        self.wire = wire
+        self.intake = ServoIntake(wire.keys, Rejections(logging.getLogger("sher.follower")), max_senders)
+        self.rejections = self.intake.rejections
+        self.loss = self.intake.loss
+        self._modes: list = []
+        self._resets: list[str] = []
+        self.published = 0
+
+    @property
+    def engaged(self) -> str | None:
+        return self.intake.engaged
+
+    @engaged.setter
+    def engaged(self, leader: str | None) -> None:
+        self.intake.engaged = leader
+
+    def servo(self):
+        for arrival, (key, payload) in self.wire.up.deliver(self.wire.clock.now()):
+            self.intake.take_servo(key, Payload(payload), round(arrival * 1e9))
+        return self.intake.servo()
+
+    def request_mode(self, mode) -> None:
+        self._modes.append(mode)
+
+    def request_reset(self, note: str = "") -> None:
+        self._resets.append(note)
+
+    def mode_requests(self) -> list:
+        out, self._modes = self._modes, []
+        return out
+
+    def reset_requests(self) -> list[str]:
+        out, self._resets = self._resets, []
+        return out
+
+    def publish_measured(self, payload: bytes) -> None:
+        self.published += 1
+        now = self.wire.clock.now()
+        for leader in self.wire.leaders.values():
+            leader.down.send(now, payload)
+
+    def close(self) -> None:
+        pass
+
+
+class SimLeaderLink:
+    """A leader node's ``Link`` on a ``SimWire``: ``measured`` takes what has arrived when read."""
+
+    def __init__(self, wire: SimWire, leader_id: str, down: SimLink[bytes]) -> None:
+        self.wire, self.leader_id, self.down = wire, leader_id, down
+        self.intake = MeasuredIntake(Rejections(logging.getLogger("sher.leader")))
+        self.rejections, self.loss = self.intake.rejections, self.intake.loss
+        self.scale_request: Newest[float] = Newest()
+        self.follower_alive = True
+        self.key = wire.keys.servo_cr_of(leader_id)
+        self.leader_measured: list[bytes] = []  # what it published on leader/measured
+
+    @property
+    def measured(self):
+        for arrival, payload in self.down.deliver(self.wire.clock.now()):
+            self.intake.take_measured(Payload(payload), round(arrival * 1e9))
+        return self.intake.measured
+
+    def request_scale(self, scale: float) -> None:
+        self.scale_request.put(scale, self.wire.clock.now_ns())
+
+    def publish_servo(self, payload: bytes) -> None:
+        self.wire.up.send(self.wire.clock.now(), (self.key, payload))
+
+    def publish_measured(self, payload: bytes) -> None:
+        self.leader_measured.append(payload)
+
+    def close(self) -> None:
+        pass

@@ -1,4 +1,9 @@
-"""The periodic loop both nodes run (and the benchmarks' bare baseline runs too).
+"""The clocks and the periodic loop both nodes run (and the benchmarks' bare baseline runs too).
+
+A ``Clock`` says the time and sleeps until a time: ``MONOTONIC`` is the host's
+(``time.monotonic``, ``time.sleep``), a ``VirtualClock`` is moved on by its sleeps, at once
+(the study, the tests: the same node code on simulated time). ``LoopScheduler`` runs several
+loops on one clock, each cycle at its deadline in time order (both nodes in one process).
 
 Deadlines on the monotonic clock: ``cycle(now)`` is called once per period; the loop sleeps
 until the next deadline. A cycle starting more than one period after its deadline is a
@@ -11,12 +16,69 @@ keep the loop in step with a stream that arrives at the same rate.
 
 from __future__ import annotations
 
+import heapq
 import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 REALTIME_PRIORITY = 20  # default SCHED_FIFO priority of the nodes (below the kernel's IRQ threads at 50)
+
+
+class Clock(Protocol):
+    real: bool  # the host's time: a stall of the process is a stall of the clock's time too
+
+    def now(self) -> float:
+        """Seconds, monotonic."""
+        ...
+
+    def now_ns(self) -> int:
+        """The same, in integer nanoseconds (stamps on the wire)."""
+        ...
+
+    def sleep_until(self, t: float) -> None:
+        """Return at ``t`` (s) or later; at once if it has passed."""
+        ...
+
+
+class MonotonicClock:
+    """The host's CLOCK_MONOTONIC: ``time.monotonic``, ``time.sleep``."""
+
+    real = True
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep_until(self, t: float) -> None:
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
+MONOTONIC = MonotonicClock()
+
+
+class VirtualClock:
+    """Simulated time, in integer nanoseconds: it stands still while code runs and a sleep moves
+    it on to the time slept until, at once. It never goes back."""
+
+    real = False
+
+    def __init__(self, t0_s: float = 0.0) -> None:
+        self._ns = round(t0_s * 1e9)
+
+    def now(self) -> float:
+        return self._ns * 1e-9
+
+    def now_ns(self) -> int:
+        return self._ns
+
+    def sleep_until(self, t: float) -> None:
+        self._ns = max(self._ns, round(t * 1e9))
 
 
 class PeriodicLoop:
@@ -44,25 +106,73 @@ class PeriodicLoop:
         stop: threading.Event | None = None,
         duration_s: float | None = None,
         slack: Callable[[float], None] | None = None,
+        clock: Clock = MONOTONIC,
     ) -> None:
-        period = self.period
-        t_next = time.monotonic()
+        t_next = clock.now()
         t_end = t_next + duration_s if duration_s else math.inf
         while stop is None or not stop.is_set():
-            now = time.monotonic()
+            now = clock.now()
             if now >= t_end:
                 return
-            if now - t_next > period:
-                self.misses += 1
-                t_next = now
-            cycle(now)
-            self.cycles += 1
-            t_next = self.next_deadline(t_next)
+            t_next = self.turn(cycle, now, t_next)
             if slack is not None:
-                slack(t_next - time.monotonic())
-            delay = t_next - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+                slack(t_next - clock.now())
+            clock.sleep_until(t_next)
+
+    def turn(self, cycle: Callable[[float], object], now: float, t_next: float) -> float:
+        """One cycle at ``now`` for the deadline ``t_next`` (a miss if more than a period late:
+        the loop then resynchronises); returns the next deadline."""
+        if now - t_next > self.period:
+            self.misses += 1
+            t_next = now
+        cycle(now)
+        self.cycles += 1
+        return self.next_deadline(t_next)
+
+
+class LoopScheduler:
+    """Several loops on one clock: the cycle whose deadline comes first runs next (ties in list
+    order), each at its own deadline; every loop's first cycle is at the scheduler's start. On a
+    ``VirtualClock`` no cycle is ever late, and a run takes the time its cycles compute."""
+
+    def __init__(self, loops: list[tuple[PeriodicLoop, Callable[[float], object]]], clock: Clock) -> None:
+        self.loops, self.clock = loops, clock
+        start = clock.now()
+        self._due = [(start, i) for i in range(len(loops))]
+        heapq.heapify(self._due)
+        self.results: list[object] = [None] * len(loops)  # each loop's last cycle's return value
+
+    def run_until(self, t_end: float, stop: threading.Event | None = None) -> None:
+        """Run every cycle due before ``t_end``."""
+        while self._due[0][0] < t_end and (stop is None or not stop.is_set()):
+            self._next()
+
+    def run_cycle_of(self, index: int) -> object:
+        """Run cycles in time order until loop ``index`` has run one; returns what it returned."""
+        while self._next() != index:
+            pass
+        return self.results[index]
+
+    def _next(self) -> int:
+        t, i = heapq.heappop(self._due)
+        self.clock.sleep_until(t)
+        loop, cycle = self.loops[i]
+
+        def call(now: float) -> None:
+            self.results[i] = cycle(now)
+
+        heapq.heappush(self._due, (loop.turn(call, self.clock.now(), t), i))
+        return i
+
+
+def run_loops(
+    loops: list[tuple[PeriodicLoop, Callable[[float], object]]],
+    clock: Clock,
+    duration_s: float,
+    stop: threading.Event | None = None,
+) -> None:
+    """``LoopScheduler(loops, clock)`` run for ``duration_s`` from now."""
+    LoopScheduler(loops, clock).run_until(clock.now() + duration_s, stop)
 
 
 class PhaseLock:

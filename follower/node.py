@@ -18,13 +18,13 @@ import logging
 import math
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from common.clock import PeriodicLoop, PhaseLock
+from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.latency import LatencyWindow, RingBuffer, order_statistics
 from common.lru import LruDict
@@ -75,9 +75,10 @@ class LoopGuard:
     stall). It needs the interpreter lock to run: a stall inside C code that holds it is seen
     only when the lock is released (the drive's own command timeout covers that)."""
 
-    def __init__(self, bound_s: float, on_stall) -> None:
+    def __init__(self, bound_s: float, on_stall, clock: Clock = MONOTONIC) -> None:
         self.bound_s = bound_s
         self.on_stall = on_stall
+        self.clock = clock
         self.trips = 0
         self.longest_s = 0.0  # longest time without a completed cycle seen while armed
         self._t_beat: float | None = None
@@ -85,7 +86,7 @@ class LoopGuard:
 
     def beat(self) -> None:
         """A cycle completed."""
-        self._t_beat = time.monotonic()
+        self._t_beat = self.clock.now()
         self._tripped = False
 
     @contextmanager
@@ -107,7 +108,7 @@ class LoopGuard:
             t_beat = self._t_beat
             if t_beat is None:
                 continue
-            gap = time.monotonic() - t_beat
+            gap = self.clock.now() - t_beat
             if gap > self.longest_s:
                 self.longest_s = gap
             if gap > self.bound_s and not self._tripped and not stop.is_set():
@@ -190,8 +191,13 @@ def _p50_p99(window: RingBuffer) -> tuple[float, float]:
 
 
 class FollowerNode:
-    def __init__(self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21") -> None:
+    def __init__(
+        self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21", clock: Clock = MONOTONIC
+    ) -> None:
+        """``clock``: the host's (live) or a ``VirtualClock`` (the study, tests: ``run`` then takes
+        the time the cycles compute, and no loop guard thread runs: virtual time cannot stall)."""
         self.core = core
+        self.clock = clock
         self.backend = backend
         self.rate_hz = rate_hz
         self.robot_id = robot_id
@@ -206,7 +212,8 @@ class FollowerNode:
         self._fresh_key: tuple[str, int, int] | None = None
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
-        self.started = time.monotonic()
+        self.last_measured: FollowerMeasured | None = None  # the cycle's measured sample, as published
+        self.started = clock.now()
         self._cycle_us = RingBuffer(2000)
         self._seq = 0
         senders = core.config.security.max_senders  # per-sender tables: bounded, the engaged leader kept
@@ -216,7 +223,7 @@ class FollowerNode:
         self._powered = True
         self.last_reset_request: dict | None = None
         self.exceptions = 0  # cycles that raised since start
-        self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled)
+        self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled, clock)
         self._guard_fault: str | None = None  # set by the guard thread, applied by the next cycle
         self._publish_lock = threading.Lock()
         self._guard_lock = threading.Lock()
@@ -228,9 +235,9 @@ class FollowerNode:
     # ----------------------------------------------------------------- loop
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         assert self.link is not None, "attach a link first"
-        with collect_in_slack() as collect, self.guard.running():
+        with collect_in_slack() as collect, self.guard.running() if self.clock.real else nullcontext():
             try:
-                self.loop.run(self.cycle, stop, duration_s, slack=collect)
+                self.loop.run(self.cycle, stop, duration_s, slack=collect, clock=self.clock)
             finally:
                 self.shutdown()
 
@@ -291,7 +298,8 @@ class FollowerNode:
         self.last_output = out
         with self._publish_lock:
             measured = self.measured(out)
-            link.publish_measured(encode_measured(measured, t_send=time.monotonic_ns()))
+            link.publish_measured(encode_measured(measured, t_send=self.clock.now_ns()))
+        self.last_measured = measured
         for event in out.events:
             log.info("%s", event)
         return out
@@ -347,7 +355,7 @@ class FollowerNode:
         )  # fmt: skip
         if reason is None:
             self.last_output = out
-        self.link.publish_measured(encode_measured(self.measured(out, reason), t_send=time.monotonic_ns()))
+        self.link.publish_measured(encode_measured(self.measured(out, reason), t_send=self.clock.now_ns()))
 
     def _cycle_failed(self, now: float, exc: Exception) -> None:
         self._stop_drives()
@@ -386,7 +394,7 @@ class FollowerNode:
         log.error("%s; zero velocity commanded, drives off", reason)
         if self._publish_lock.acquire(timeout=0.1):  # the stalled cycle may be publishing
             try:
-                self._fault_sample(time.monotonic(), reason)
+                self._fault_sample(self.clock.now(), reason)
             except Exception:
                 log.exception("the loop guard could not publish the fault")
             finally:
@@ -448,12 +456,12 @@ class FollowerNode:
         holder = self.core.leader or next(iter(self._echo_of), None)
         if holder is not None and holder in self._echo_of:
             seq, t_leader, t_rx = self._echo_of.peek(holder)
-            echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=time.monotonic_ns())
+            echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=self.clock.now_ns())
         rejects = dict(self.core.rejected)
         if self.rejections is not None:
             rejects.update({f"wire:{k}": v for k, v in self.rejections.snapshot().items()})
         return measured_sample(
-            out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (time.monotonic, ns)
+            out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (the node's clock, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,
             cycle_us=self._cycle_us.newest(), misses=self.misses, fault=fault,
         )  # fmt: skip
@@ -487,7 +495,7 @@ class FollowerNode:
             "leader": core.leader,
             "scale": self._scale_of.peek(core.leader or self._loss_leader),  # engaged (else last heard) leader
             "fault": core.fault_reason or self._guard_fault,
-            "uptime_s": time.monotonic() - self.started,
+            "uptime_s": self.clock.now() - self.started,
             "rejected": dict(core.rejected),
             "wire_rejected": self.rejections.as_dict() if self.rejections is not None else {},
             "latency": self.latency.as_dict(),

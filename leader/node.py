@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from common.clock import PeriodicLoop
+from common.clock import MONOTONIC, Clock, PeriodicLoop
 from common.codec import encode_leader_measured, encode_servo
 from common.messages import FollowerMeasured
 from leader.core import LeaderCore, LeaderOutput
@@ -37,15 +36,20 @@ class Link(Protocol):
 
 
 class LeaderNode:
-    def __init__(self, core: LeaderCore, device: InputDevice, rate_hz: float, robot_id: str = "sher21") -> None:
+    def __init__(
+        self, core: LeaderCore, device: InputDevice, rate_hz: float, robot_id: str = "sher21", clock: Clock = MONOTONIC
+    ) -> None:
+        """``clock``: the host's (live) or a ``VirtualClock`` (the study, tests)."""
         self.core = core
+        self.clock = clock
         self.device = device
         self.rate_hz = rate_hz
         self.robot_id = robot_id
         self.link = None
         self.loop = PeriodicLoop(rate_hz)
-        self.started = time.monotonic()
+        self.started = clock.now()
         self.last_output: LeaderOutput | None = None
+        self.last_measured = None  # the newest leader/measured sample published
         self.follower_fault: str | None = None  # the follower's fault reason while it is in fault
         self._measured_seq = 0
         self._t_measured = 0.0
@@ -62,7 +66,7 @@ class LeaderNode:
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         try:
-            self.loop.run(self.cycle, stop, duration_s)
+            self.loop.run(self.cycle, stop, duration_s, clock=self.clock)
         finally:
             self.shutdown()
 
@@ -84,16 +88,17 @@ class LeaderNode:
         if request is not None:
             core.request_scale(request[0])
         sample = self.device.read(now)
-        t_ns = time.monotonic_ns()
+        t_ns = self.clock.now_ns()
         out = core.step(t_ns, sample)
-        link.publish_servo(encode_servo(out.servo, out.echo, t_send=time.monotonic_ns()))
+        link.publish_servo(encode_servo(out.servo, out.echo, t_send=self.clock.now_ns()))
         self.device.render_force(out.haptic_device)
         for event in out.events:
             log.info("%s", event)
         if now - self._t_measured >= 1.0 / core.cfg.measured_rate_hz:
             self._t_measured = now
             self._measured_seq += 1
-            link.publish_measured(encode_leader_measured(core.measured(t_ns, self._measured_seq)))
+            self.last_measured = core.measured(t_ns, self._measured_seq)
+            link.publish_measured(encode_leader_measured(self.last_measured))
         self.last_output = out
         return out
 
@@ -115,7 +120,7 @@ class LeaderNode:
             self.device.render_force(np.zeros(3))
             if self.link is not None and self.last_output is not None:
                 last = self.last_output.servo
-                released = self.core.release_sample(time.monotonic_ns())
+                released = self.core.release_sample(self.clock.now_ns())
                 if released is not None and last.engaged:
                     self.link.publish_servo(encode_servo(released))
         finally:
@@ -148,5 +153,5 @@ class LeaderNode:
             "rejected": self.link.rejections.as_dict() if self.link is not None else {},
             "measured_rejected": dict(core.rejected),  # follower samples not taken (order) or not rendered (force)
             "loop": {"rate_hz": self.rate_hz, "cycles": self.cycles, "deadline_misses": self.misses},
-            "uptime_s": time.monotonic() - self.started,
+            "uptime_s": self.clock.now() - self.started,
         }

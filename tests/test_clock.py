@@ -180,3 +180,40 @@ def test_the_follower_node_does_not_lock_to_a_leader_that_is_not_engaged():
     node, starts = _drive_node(release_at=0.0)
     assert node.core.leader is None
     assert np.allclose(np.diff(starts), P, rtol=0, atol=1e-12)
+
+
+def test_a_virtual_clock_moves_only_by_its_sleeps_and_never_back():
+    from common.clock import VirtualClock
+
+    clock = VirtualClock(5.0)
+    assert clock.now() == 5.0 and clock.now_ns() == 5_000_000_000 and not clock.real
+    clock.sleep_until(5.25)
+    clock.sleep_until(4.0)  # a time that has passed: at once, and no step back
+    assert clock.now_ns() == 5_250_000_000
+
+
+def test_the_scheduler_runs_each_loop_at_its_deadlines_in_time_order():
+    from common.clock import LoopScheduler, PeriodicLoop, VirtualClock
+
+    clock, ran = VirtualClock(), []
+    fast, slow = PeriodicLoop(1000.0), PeriodicLoop(250.0)
+    loops = LoopScheduler([(fast, lambda t: ran.append(("fast", round(t * 1e6)))),
+                           (slow, lambda t: ran.append(("slow", round(t * 1e6))) or "s")], clock)  # fmt: skip
+    loops.run_until(0.0045)
+    assert [t for _, t in ran] == sorted(t for _, t in ran)  # in time order, the fast loop first on a tie
+    assert ran[:3] == [("fast", 0), ("slow", 0), ("fast", 1000)]
+    assert fast.cycles == 5 and slow.cycles == 2 and fast.misses == slow.misses == 0
+    assert loops.run_cycle_of(1) == "s" and ran[-1] == ("slow", 8000) and clock.now() == 0.008
+    fast.shift_next(-1e-5)  # asked for before a cycle's end (the phase lock), it moves the deadline after it
+    loops.run_cycle_of(0)
+    loops.run_cycle_of(0)
+    assert ran[-2:] == [("fast", 9000), ("fast", 9990)]
+
+
+def test_a_loop_on_a_virtual_clock_runs_its_duration_at_once():
+    from common.clock import PeriodicLoop, VirtualClock
+
+    clock, loop = VirtualClock(), PeriodicLoop(1000.0)
+    seen = []
+    loop.run(seen.append, duration_s=2.0, clock=clock)
+    assert 1999 <= loop.cycles <= 2001 and loop.misses == 0 and seen[1] - seen[0] == pytest.approx(1e-3)

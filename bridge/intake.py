@@ -1,0 +1,117 @@
+"""What a link does with a sample that arrived, whatever carried it (Zenoh, or the study's
+simulated wire): one copy of the rules of docs/protocol.md for both.
+
+``ServoIntake``: the follower's ``servo_cr`` (key, size, decode, the payload's leader against
+the key's, loss per leader, the newest sample per leader; while a leader is engaged, other
+senders' samples are dropped unread but one per ``FOREIGN_LOOK_NS``). ``MeasuredIntake``: the
+leader's ``measured`` (decode, loss, the newest kept). A payload is anything with ``len`` and
+``to_bytes()`` (a Zenoh ``ZBytes``, or ``Payload`` around bytes): its size is checked before
+it is copied out.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from bridge.receivers import Newest, NewestPerSender, Rejections
+from common.codec import MAX_SERVO_BYTES, decode_measured, decode_servo
+from common.errors import InvalidInput
+from common.keys import Keys
+from common.latency import SequenceLoss
+from common.lru import LruDict
+from common.messages import Echo, FollowerMeasured, ServoCr
+
+FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sample per 10 ms is decoded
+
+
+class PayloadLike(Protocol):
+    def __len__(self) -> int: ...
+
+    def to_bytes(self) -> bytes: ...
+
+
+class Payload(bytes):
+    """Bytes as a Zenoh payload looks (``to_bytes``), for links that carry bytes themselves."""
+
+    def to_bytes(self) -> bytes:
+        return bytes(self)
+
+
+class ServoIntake:
+    """The follower link's ``servo_cr`` rules; ``engaged`` is set by the node every cycle (its
+    ring and loss counter are never dropped), ``servo()`` is what the loop takes."""
+
+    def __init__(self, keys: Keys, rejections: Rejections, max_senders: int = 16) -> None:
+        self.keys = keys
+        self.rejections = rejections
+        self.engaged: str | None = None
+        self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender(max_senders, lambda: self.engaged)
+        self._servo_prefix = keys.root + "/servo_cr"
+        self._t_foreign = -FOREIGN_LOOK_NS  # when another sender's sample was last looked at (ns)
+        # per leader, counted on every sample received
+        self.loss: LruDict[str, SequenceLoss] = LruDict(max_senders, lambda: self.engaged)
+
+    def take_servo(self, key: str, payload: PayloadLike, t_rx: int) -> None:
+        """A sample put on ``key``, received at ``t_rx`` (ns, the node's clock)."""
+        leader = self.keys.leader_of(key, self._servo_prefix)
+        if leader is None:
+            self.rejections.add("servo_cr_key", f"rejected servo_cr on key {key[:120]!r}: not servo_cr/<leader id>")
+            return
+        if len(payload) > MAX_SERVO_BYTES:  # before copying it out of Zenoh's buffer
+            self.rejections.tally("servo_cr", lambda: f"rejected servo_cr: payload of {len(payload)} bytes")
+            return
+        engaged = self.engaged
+        foreign = engaged is not None and leader != engaged
+        if foreign:  # another sender while a leader is engaged: the core only counts and refuses it, so a
+            if t_rx - self._t_foreign < FOREIGN_LOOK_NS:  # flood costs the loop a key comparison per sample
+                self.rejections.tally("foreign_unread", lambda: f"servo_cr from {leader!r} while {engaged!r} is "
+                                      "engaged: dropped unread (one such sample per 10 ms is looked at)")  # fmt: skip
+                return
+            self._t_foreign = t_rx
+        try:
+            servo, echo = decode_servo(payload.to_bytes())
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        except Exception as exc:  # never let a payload kill the callback thread
+            self.rejections.add("servo_cr", f"rejected servo_cr: {exc!r}")
+            return
+        if servo.leader != leader:
+            self.rejections.add(
+                "leader_mismatch", f"rejected servo_cr on {key!r}: its payload names leader {servo.leader!r}"
+            )
+            return
+        loss = self.loss.get(leader)
+        if loss is None:  # one counter per leader even if two transports' threads get here at once
+            loss = self.loss.setdefault(leader, SequenceLoss(2000))
+        if foreign:  # most of its samples went unread: not lost on the way
+            loss.resync(servo.seq)
+        else:
+            loss.add(servo.seq)
+        self._servo.put(leader, (servo, echo), t_rx)
+
+    def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
+        """The newest sample of each leader heard, with its receive time (ns)."""
+        return self._servo.snapshot()
+
+
+class MeasuredIntake:
+    """The leader link's ``measured`` rules: ``measured`` holds the newest sample taken,
+    ``loss`` counts the follower's stream on every sample."""
+
+    def __init__(self, rejections: Rejections) -> None:
+        self.rejections = rejections
+        self.measured: Newest[FollowerMeasured] = Newest()
+        self.loss = SequenceLoss(2000)
+
+    def take_measured(self, payload: PayloadLike, t_rx: int) -> None:
+        try:
+            measured = decode_measured(payload.to_bytes())
+        except InvalidInput as exc:
+            self.rejections.add(exc.kind, str(exc))
+            return
+        except Exception as exc:
+            self.rejections.add("measured", f"rejected measured: {exc!r}")
+            return
+        self.loss.add(measured.seq)
+        self.measured.put(measured, t_rx)

@@ -1,0 +1,91 @@
+"""The live node classes on a virtual clock: the follower and leader nodes of ``sher-teleop
+follower`` / ``leader``, joined by a simulated wire (the real codec and intake rules), run
+together in one process in simulated time (issue 15: one node shell, live and simulated)."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from bridge.simlink import SimWire
+from common.clock import VirtualClock, run_loops
+from common.config import load_config
+from common.keys import Keys
+from common.kinematics import SherModel
+from common.modes import Mode
+from follower.core import FollowerCore
+from follower.node import FollowerNode
+from leader.core import LeaderCore
+from leader.node import LeaderNode
+from sim.live import LiveSimBackend
+from sim.omni import OmniOperator, SimOmni
+
+DELAY_S = 0.0005
+
+
+def _nodes(mode: Mode = Mode.ADAPTIVE_TELEOPERATION, *overrides: str):
+    config, model, keys = load_config(overrides), SherModel(), Keys("sher21")
+    clock = VirtualClock(100.0)
+    backend = LiveSimBackend(config.sim, model, t_start=clock.now())
+    core = FollowerCore(model, config, mode, drive_timeout_s=backend.command_timeout_s)
+    follower = FollowerNode(core, backend, config.control.rate_hz, keys.robot, clock=clock)
+    wire = SimWire(clock, keys, delay_s=DELAY_S)
+    follower.attach(wire.follower)
+    holder: dict = {}
+    operator = OmniOperator(
+        config, vision=lambda: holder["node"].follower(), scale=lambda: holder["node"].core.scale, seed=config.sim.seed
+    )
+    lcore = LeaderCore(config.leader, "L1", epoch_base=0, security=config.security)
+    leader = LeaderNode(lcore, SimOmni(config, operator), config.leader.rate_hz, keys.robot, clock=clock)
+    holder["node"] = leader
+    leader.attach(wire.leader("L1"))
+    return clock, wire, follower, leader
+
+
+def _run(clock, follower, leader, seconds: float) -> None:
+    run_loops([(follower.loop, follower.cycle), (leader.loop, leader.cycle)], clock, seconds)
+
+
+def test_the_live_nodes_run_together_on_a_virtual_clock_with_their_statistics_filled():
+    clock, wire, follower, leader = _nodes()
+    t0 = time.monotonic()
+    _run(clock, follower, leader, 1.5)
+    intruder = msgpack.packb({"leader": "L2"})
+    wire.put("sher/sher21/servo_cr/*", intruder)  # a wildcard put: not a leader's key
+    wire.put(wire.keys.servo_cr_of("L3"), b"\xc1")  # not msgpack
+    _run(clock, follower, leader, 1.5)
+    status, lstatus = follower.status(), leader.status()
+    # simulated time: 3000 cycles each, none late, whatever the machine did meanwhile
+    assert abs(follower.cycles - 3000) <= 2 and abs(leader.cycles - 3000) <= 2
+    assert follower.misses == 0 and leader.misses == 0
+    assert clock.now() == pytest.approx(103.0, abs=2e-3)
+    assert time.monotonic() - t0 < 60  # (no wall-clock claim: only that it did not run in real time for long)
+    assert status["state"] == "following" and status["leader"] == "L1", status["fault"]
+    # latency from the echoes: two crossings of the wire plus the wait for the other's cycle
+    rtt = status["latency"]["rtt_p50_ms"]
+    assert 2 * DELAY_S * 1e3 <= rtt < 2 * DELAY_S * 1e3 + 2.0, status["latency"]
+    assert lstatus["latency"]["rtt_p50_ms"] >= 2 * DELAY_S * 1e3
+    assert status["latency"]["lost"] == 0 and status["latency"]["received"] > 2500
+    # the phase lock: the follower's cycles start the configured lead after the leader's samples arrive
+    loop = status["loop"]
+    assert loop["leader_sample_age_us_p50"] == pytest.approx(loop["phase_lock_lead_us"], abs=25), loop
+    assert loop["fresh_sample_pct"] > 99.0, loop
+    # wire rejections, counted by the same rules as over Zenoh, in status and in measured
+    counts = status["wire_rejected"]["counts"]
+    assert counts.get("servo_cr_key") == 1 and sum(counts.values()) == 2, counts
+    assert wire.follower.published == follower.cycles + 0  # one measured per cycle
+    # the tip moved under the operator's hand
+    assert follower.last_output.kin is not None and np.isfinite(follower.last_output.kin.q).all()
+
+
+def test_a_virtual_run_is_the_same_twice():
+    """Nothing of the host's clock reaches the control: two runs end in the same state, bit for bit."""
+    finals = []
+    for _ in range(2):
+        clock, _, follower, leader = _nodes()
+        _run(clock, follower, leader, 1.0)
+        finals.append((follower.backend.world.robot.q.copy(), follower.core.state, leader.core.scale))
+    assert np.array_equal(finals[0][0], finals[1][0]) and finals[0][1:] == finals[1][1:]
