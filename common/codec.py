@@ -44,7 +44,8 @@ def unpack(payload: bytes, kind: str) -> Any:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise InvalidInput(kind, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}.")
     try:
-        return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+        # arrays as tuples: the messages' fields are tuples, and check_vector takes a tuple of floats at once
+        return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=False)
     except Exception as exc:  # msgpack raises several unrelated exception types
         raise InvalidInput(kind, f"not valid msgpack ({type(exc).__name__}: {exc}).") from None
 
@@ -115,9 +116,6 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
     d = _map(payload, k)
     names = ("leader", "epoch", "seq", "t", "t0", "engaged", "scale", "dp", "dr", "cp", "cr")
     values = {n: _field(d, k, n) for n in names}
-    for n in ("dp", "dr", "cp", "cr"):
-        if isinstance(values[n], list):
-            values[n] = tuple(values[n])
     return ServoCr(**values), _echo_from_wire(d.get("echo"), k, "t_follower")
 
 
@@ -149,9 +147,9 @@ def _nullable(check, kind: str, name: str, value: Any, *args):
 
 
 def _bools(kind: str, name: str, value: Any, n: int) -> tuple[bool, ...]:
-    if not isinstance(value, list) or len(value) != n or not all(isinstance(b, bool) for b in value):
+    if not isinstance(value, tuple) or len(value) != n or not all(isinstance(b, bool) for b in value):
         raise InvalidInput(kind, f"'{name}' must be a list of {n} booleans.")
-    return tuple(value)
+    return value
 
 
 def _optional_str(kind: str, name: str, value: Any) -> str | None:
@@ -173,8 +171,8 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
     counts_ok = isinstance(rejects, dict) and all(type(v) is int for v in rejects.values())
     if not counts_ok:
         raise InvalidInput(k, "'rejects' must map kinds to counts.")
-    active = d.get("active", [])
-    if not isinstance(active, list) or not all(isinstance(a, str) for a in active):
+    active = d.get("active", ())
+    if not isinstance(active, tuple) or not all(isinstance(a, str) for a in active):
         raise InvalidInput(k, "'active' must be a list of strings.")
     leader = d.get("leader")
     if leader is not None:
