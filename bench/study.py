@@ -22,11 +22,10 @@ from study.runner import TrialSpec, prepare, run_study, teleoperation_rig, trial
 
 PARTS = {
     "follower core": ("follower.core", ("step",)),
-    "world and sensors": ("follower.world", ("read_joints", "read_fbg", "read_wrench", "command_joint_velocity",
-                                             "advance")),
-    "leader core": ("leader", ("step", "take_follower", "measured")),
-    "surgeon and Omni": ("device", ("read", "render_force")),
-}  # fmt: skip
+    "world and sensors": ("world", ("read_joints", "read_fbg", "read_wrench", "command_joint_velocity", "advance")),
+    "leader core": ("leader.core", ("step", "take_follower", "measured")),
+    "surgeon and Omni": ("leader.device", ("read", "render_force")),
+}
 
 
 def _timed(totals: dict, part: str, method):
@@ -46,8 +45,9 @@ def breakdown(seconds: float = 5.0, mode: str = "adaptive-teleoperation") -> dic
     """Microseconds of this machine per simulated millisecond, per part of one study trial.
 
     Each part's methods are wrapped with a timer on the rig's objects (about 0.3 us per call
-    of overhead, counted in the part). "rig, links and samples" is the rest of a step: the
-    simulated links, building the ``measured`` sample, the ring of one.
+    of overhead, counted in the part). "node shells, wire and codec" is the rest of a step:
+    the two live nodes' own work (the ``measured`` sample, echoes, latency, phase lock),
+    encoding, the simulated wire, decoding by the links' intake rules.
     """
     config, order, params, seed = prepare(TrialSpec(mode, 1, trial_seed(DEFAULT_SEED, 1), (), ""))
     rig = teleoperation_rig(config, mode, order, params, seed)
@@ -70,7 +70,7 @@ def breakdown(seconds: float = 5.0, mode: str = "adaptive-teleoperation") -> dic
             wall = time.perf_counter() - t0
     simulated_ms = cycles * config.control.dt * 1e3
     us = {part: 1e6 * totals[part] / simulated_ms for part in (*PARTS, "recording row")}
-    us["rig, links and samples"] = 1e6 * wall / simulated_ms - sum(us.values())
+    us["node shells, wire and codec"] = 1e6 * wall / simulated_ms - sum(us.values())
     us["total"] = 1e6 * wall / simulated_ms
     return us
 

@@ -41,6 +41,11 @@ class Clock(Protocol):
         """Return at ``t`` (s) or later; at once if it has passed."""
         ...
 
+    def perf_counter(self) -> float:
+        """For timing code (s): the host's high-resolution counter; on a virtual clock its own time,
+        which stands still while code runs (every computation takes 0, so a run stays reproducible)."""
+        ...
+
 
 class MonotonicClock:
     """The host's CLOCK_MONOTONIC: ``time.monotonic``, ``time.sleep``."""
@@ -57,6 +62,9 @@ class MonotonicClock:
         delay = t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+
+    def perf_counter(self) -> float:
+        return time.perf_counter()
 
 
 MONOTONIC = MonotonicClock()
@@ -79,6 +87,9 @@ class VirtualClock:
 
     def sleep_until(self, t: float) -> None:
         self._ns = max(self._ns, round(t * 1e9))
+
+    def perf_counter(self) -> float:
+        return self.now()
 
 
 class PeriodicLoop:

@@ -17,7 +17,6 @@ import gc
 import logging
 import math
 import threading
-import time
 from contextlib import contextmanager, nullcontext
 from typing import Protocol
 
@@ -263,7 +262,7 @@ class FollowerNode:
 
     def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
-        t0 = time.perf_counter()
+        t0 = self.clock.perf_counter()
         for note in link.reset_requests() if hasattr(link, "reset_requests") else ():
             self._reset(note)
         self._take_guard_fault()
@@ -292,7 +291,7 @@ class FollowerNode:
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
         link.engaged = core.leader  # the link never drops the engaged leader's ring
-        self._cycle_us.append(1e6 * (time.perf_counter() - t0))
+        self._cycle_us.append(1e6 * (self.clock.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)
         self.last_output = out

@@ -1,11 +1,12 @@
 """``sher-teleop study``: the paper's comparative study, in simulation.
 
 Each trial is one simulated surgeon following the four vessels in a random order, in one
-mode, with the real follower core (and, in the teleoperation modes, the real leader core,
-joined by ``bridge.simlink`` links with delay, jitter and loss) on a virtual clock at the
-follower's rate. Every follower sample is written to ``recordings/`` in the recorder's CSV
-format, and the trial's metrics are computed from that file with the same code as
-``analyze``: the study's numbers are what ``analyze`` finds in its recordings.
+mode, with the real follower core (and, in the teleoperation modes, the live follower and
+leader nodes themselves, joined by ``bridge.simlink.SimWire``: the real codec, delay,
+jitter and loss) on a virtual clock at the follower's rate. Every follower sample is
+written to ``recordings/`` in the recorder's CSV format, and the trial's metrics are
+computed from that file with the same code as ``analyze``: the study's numbers are what
+``analyze`` finds in its recordings.
 
 Per trial ``k`` the surgeon's parameters (speed, gains, reaction time, tremor, pivot
 error) are drawn around the configuration's values with a spread of ``study.variation``,
@@ -89,13 +90,14 @@ def prepare(spec: TrialSpec) -> tuple[Config, list[str], SimOperatorConfig, int]
 
 
 def teleoperation_rig(config: Config, mode: str, order, params, seed: int):
-    """The leader and follower cores with the simulated surgeon, Omni and SHER, joined by the study's links."""
-    from study.rigs import TeleopRig
+    """The live leader and follower nodes with the simulated surgeon, Omni and SHER, joined by the
+    study's simulated wire, on a virtual clock (``study.rigs.NodeRig``)."""
+    from study.rigs import NodeRig
 
     study = config.study
-    return TeleopRig(
+    return NodeRig(
         config, follower_mode(mode), delay_s=study.delay_ms / 1e3, jitter_s=study.jitter_ms / 1e3, loss=study.loss,
-        operator={"seed": seed, "order": order, "vessels": len(order), "params": params}, trace=False,
+        operator={"seed": seed, "order": order, "vessels": len(order), "params": params},
     )  # fmt: skip
 
 

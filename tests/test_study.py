@@ -109,12 +109,42 @@ def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_p
     assert haptic["max_fs_N"] != plain["max_fs_N"]
 
 
-def test_a_trial_is_reproducible(tmp_path):
-    spec = TrialSpec("adaptive-cooperative", 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=4"), str(tmp_path))
+def test_a_teleoperation_trial_runs_the_live_nodes_with_their_statistics_filled(tmp_path):
+    """The study's teleoperation trials run the classes ``sher-teleop follower`` and ``leader`` run
+    (issue 15), over the simulated wire: the nodes' latency, phase lock and wire rejections fill
+    as they do live, and the trial's samples are the ones they publish."""
+    from follower.node import FollowerNode
+    from leader.node import LeaderNode
+    from study.runner import prepare, teleoperation_rig
+
+    spec = TrialSpec("adaptive-teleoperation", 1, trial_seed(DEFAULT_SEED, 1), SHORT, str(tmp_path))
+    config, order, params, seed = prepare(spec)
+    rig = teleoperation_rig(config, spec.mode, order, params, seed)
+    assert type(rig.follower) is FollowerNode and type(rig.leader) is LeaderNode
+    for _ in range(2000):
+        rig.step()
+    rig.wire.put(rig.wire.keys.servo_cr_of("intruder"), b"\xc1")  # another publisher's bad sample
+    for _ in range(2000):
+        rig.step()
+    status = rig.follower.status()
+    assert status["state"] == "following" and status["leader"] == "sim-leader"
+    rtt, one_way = status["latency"]["rtt_p50_ms"], config.study.delay_ms
+    assert 2 * one_way <= rtt <= 2 * (one_way + config.study.jitter_ms) + 1.0, status["latency"]
+    loop = status["loop"]
+    assert loop["leader_sample_age_us_p50"] == pytest.approx(loop["phase_lock_lead_us"], abs=100), loop
+    assert status["wire_rejected"]["counts"] == {"servo_cr": 1}
+    assert rig.measured.rejects.get("wire:servo_cr") == 1 and rig.measured is rig.follower.last_measured
+    assert rig.leader.status()["latency"]["rtt_p50_ms"] >= 2 * one_way
+    assert rig.measured.cycle_us == 0.0  # compute time on a virtual clock: none, so trials stay reproducible
+
+
+@pytest.mark.parametrize("mode", ["adaptive-cooperative", "adaptive-teleoperation"])
+def test_a_trial_is_reproducible(tmp_path, mode):
+    spec = TrialSpec(mode, 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=4"), str(tmp_path))
     first = run_trial(spec)
-    text = (tmp_path / "adaptive-cooperative-002.csv").read_text()
+    text = (tmp_path / f"{mode}-002.csv").read_text()
     second = run_trial(spec)
-    assert first == second and (tmp_path / "adaptive-cooperative-002.csv").read_text() == text
+    assert first == second and (tmp_path / f"{mode}-002.csv").read_text() == text
 
 
 def test_surgeon_parameters_vary_per_trial_within_bounds():
