@@ -382,8 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
         "study",
         "the paper's comparative study in simulation: trials, recordings, Table I/II, figures",
         "Run the vessel-following study in simulation: a simulated surgeon follows the phantom's vessels in "
-        "random order, TRIALS times per mode, with the real follower core (and in teleoperation the live "
-        "leader and follower nodes) on a virtual clock. "
+        "random order, TRIALS times per mode, with the live follower node (and in teleoperation the live "
+        "leader node) on a virtual clock. "
         "Writes DIR/trials.csv, DIR/recordings/, DIR/table1.md|csv, DIR/table2.md|csv and DIR/figures/*.png.",
     )
     p.add_argument("--trials", type=int, default=25, metavar="N", help="trials per mode (default: %(default)s)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from typing import Protocol
 
 import numpy as np
 
@@ -23,10 +24,22 @@ from sim.world import HandInput, SimWorld
 MAX_STEP_S = 0.002  # integrate the physics in steps no longer than this
 
 
+class SyncedSurgeon(Protocol):
+    pedal: bool
+
+    def update(self, t: float) -> None: ...
+
+
 class LiveSimBackend:
     name = "sim"
 
-    def __init__(self, cfg: SimConfig, model: SherModel, t_start: float, hand: HandInput | None = None) -> None:
+    def __init__(
+        self, cfg: SimConfig, model: SherModel, t_start: float, hand: HandInput | None = None,
+        surgeon: SyncedSurgeon | None = None,
+    ) -> None:  # fmt: skip
+        """``surgeon``: a simulated hand on the cooperative handle (its ``update(t)`` runs after each
+        ``sync``, before the cycle reads the sensors; its ``pedal`` is the pedal); else a foot stays on it."""
+        self.surgeon = surgeon
         self.world = SimWorld(cfg, model, hand)
         self.command_timeout_s = cfg.robot.command_timeout_s
         self._offset = t_start  # node time at world time 0
@@ -40,6 +53,8 @@ class LiveSimBackend:
             step = min(remaining, MAX_STEP_S)
             self.world.advance(step)
             remaining -= step
+        if self.surgeon is not None:
+            self.surgeon.update(self.world.t)
         faults = self.world.faults
         if faults.kind != "none":
             self._watch_truth(faults)
@@ -72,8 +87,8 @@ class LiveSimBackend:
         return {"kind": f.kind, "magnitude": f.magnitude, "injections": list(self._injections)}
 
     def pedal(self) -> bool:
-        """The simulated surgeon keeps a foot on the cooperative pedal."""
-        return True
+        """The simulated surgeon's pedal (without one, a foot stays on it)."""
+        return True if self.surgeon is None else bool(self.surgeon.pedal)
 
     def read_joints(self) -> JointReading:
         faults = self.world.faults

@@ -245,3 +245,38 @@ class NodeRig:
         self.servo = held[0][0][0] if held else None
         self.leader_measured = self.leader.last_measured
         return out
+
+
+class CooperativeNodeRig:
+    """The live follower node alone (``FollowerNode``) on the simulated SHER, with a simulated
+    surgeon's hand on its handle and foot on its pedal (``sim.live.SyncedSurgeon``), on a
+    virtual clock: the cooperative modes. ``step`` runs one follower cycle; ``measured`` is the
+    sample it published."""
+
+    def __init__(self, config: Config, mode: Mode, surgeon, robot_id: str = "sher21") -> None:
+        from bridge.simlink import SimWire
+        from common.clock import LoopScheduler, VirtualClock
+        from common.keys import Keys
+        from follower.node import FollowerNode
+        from sim.live import LiveSimBackend
+
+        self.config, self.model = config, SherModel()
+        self.clock = VirtualClock()
+        keys = Keys(robot_id)
+        self.backend = LiveSimBackend(config.sim, self.model, self.clock.now(), hand=surgeon.wrench, surgeon=surgeon)
+        self.world = self.backend.world
+        core = FollowerCore(self.model, config, mode, drive_timeout_s=self.backend.command_timeout_s)
+        self.follower = FollowerNode(core, self.backend, config.control.rate_hz, keys.robot, clock=self.clock)
+        self.wire = SimWire(self.clock, keys)
+        self.follower.attach(self.wire.follower)
+        self._loops = LoopScheduler([(self.follower.loop, self.follower.cycle)], self.clock)
+        self.measured: FollowerMeasured | None = None
+
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    def step(self) -> CycleOutput | None:
+        out = self._loops.run_cycle_of(0)
+        self.measured = self.follower.last_measured
+        return out

@@ -1,12 +1,11 @@
 """``sher-teleop study``: the paper's comparative study, in simulation.
 
 Each trial is one simulated surgeon following the four vessels in a random order, in one
-mode, with the real follower core (and, in the teleoperation modes, the live follower and
-leader nodes themselves, joined by ``bridge.simlink.SimWire``: the real codec, delay,
-jitter and loss) on a virtual clock at the follower's rate. Every follower sample is
-written to ``recordings/`` in the recorder's CSV format, and the trial's metrics are
-computed from that file with the same code as ``analyze``: the study's numbers are what
-``analyze`` finds in its recordings.
+mode, with the live follower node (and, in the teleoperation modes, the live leader node,
+joined to it by ``bridge.simlink.SimWire``: the real codec, delay, jitter and loss) on a
+virtual clock at the follower's rate. Every follower sample is written to ``recordings/``
+in the recorder's CSV format, and the trial's metrics are computed from that file with the
+same code as ``analyze``: the study's numbers are what ``analyze`` finds in its recordings.
 
 Per trial ``k`` the surgeon's parameters (speed, gains, reaction time, tremor, pivot
 error) are drawn around the configuration's values with a spread of ``study.variation``,
@@ -24,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import itertools
 import math
 import os
 import sys
@@ -138,23 +136,19 @@ def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: 
 
 
 def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
-    from follower.node import measured_sample
     from sim.hand import HandSurgeon
-    from study.rigs import InProcessRig, ns
+    from study.rigs import CooperativeNodeRig
 
-    last = [None]
-    surgeon = HandSurgeon(config, vision=lambda: last[0], seed=seed, order=order, vessels=len(order), params=params)
-    rig = InProcessRig(config, Mode(mode), hand=surgeon.wrench, trace=False)
-    seq = itertools.count(1)
+    held: dict = {}
+    surgeon = HandSurgeon(config, vision=lambda: held["rig"].measured, seed=seed, order=order, vessels=len(order),
+                          params=params)  # fmt: skip
+    rig = held["rig"] = CooperativeNodeRig(config, Mode(mode), surgeon)
 
     def step() -> None:
-        t = rig.world.t
-        surgeon.update(t)
-        out = rig.cycle(pedal=surgeon.pedal)
-        last[0] = measured_sample(out, rig.core, next(seq), ns(t))
-        writer.write(row(last[0], None, None, trial))
+        rig.step()
+        writer.write(row(rig.measured, None, None, trial))
 
-    return _until_done(lambda: rig.world.t, surgeon, config.study.timeout_s, step)
+    return _until_done(lambda: rig.t, surgeon, config.study.timeout_s, step)
 
 
 def _until_done(now, surgeon, timeout_s: float, step) -> tuple[bool, float]:
