@@ -189,49 +189,36 @@ class TeleopRig:
         return out
 
 
-class NodeRig:
-    """The live follower and leader nodes (``FollowerNode``, ``LeaderNode``: the very classes of
-    ``sher-teleop follower`` / ``leader``) on the simulated SHER, Omni and surgeon, joined by a
-    ``SimWire`` (the real codec and intake rules, delay, jitter and loss), on one virtual clock.
-
-    ``step`` runs the nodes' cycles in time order until the follower's next one has run; then
-    ``measured``, ``servo`` and ``leader_measured`` are the samples a recorder on the bus would
-    have seen. The nodes' own statistics (latency, phase lock, wire rejections) fill as live.
-    """
+class FollowerNodeRig:
+    """The live follower node (``FollowerNode``, the class ``sher-teleop follower`` runs) on the
+    simulated SHER, on a virtual clock, its link a ``SimWire`` (the real codec and intake
+    rules, delay, jitter and loss). With ``surgeon`` (``sim.live.SyncedSurgeon``), a simulated
+    hand on its handle and foot on its pedal: the cooperative modes. ``step`` runs the cycles
+    due, in time order, until the follower's next one has run; ``measured`` is then the sample
+    it published. The node's own statistics (latency, phase lock, wire rejections) fill as live."""
 
     def __init__(
-        self, config: Config, mode: Mode, delay_s: float = 0.0005, jitter_s: float = 0.0, loss: float = 0.0,
-        leader_id: str = "sim-leader", operator: dict | None = None, robot_id: str = "sher21",
+        self, config: Config, mode: Mode, surgeon=None, robot_id: str = "sher21", delay_s: float = 0.0005,
+        jitter_s: float = 0.0, loss: float = 0.0,
     ) -> None:  # fmt: skip
         from bridge.simlink import SimWire
         from common.clock import LoopScheduler, VirtualClock
         from common.keys import Keys
         from follower.node import FollowerNode
-        from leader.core import LeaderCore
-        from leader.node import LeaderNode
         from sim.live import LiveSimBackend
-        from sim.omni import OmniOperator, SimOmni
 
         self.config, self.model = config, SherModel()
         self.clock = VirtualClock()
-        keys = Keys(robot_id)
-        self.backend = LiveSimBackend(config.sim, self.model, t_start=self.clock.now())
+        self.keys = Keys(robot_id)
+        hand = None if surgeon is None else surgeon.wrench
+        self.backend = LiveSimBackend(config.sim, self.model, self.clock.now(), hand=hand, surgeon=surgeon)
         self.world = self.backend.world
         core = FollowerCore(self.model, config, mode, drive_timeout_s=self.backend.command_timeout_s)
-        self.follower = FollowerNode(core, self.backend, config.control.rate_hz, keys.robot, clock=self.clock)
-        self.wire = SimWire(self.clock, keys, delay_s, jitter_s, loss, seed=config.sim.seed)
+        self.follower = FollowerNode(core, self.backend, config.control.rate_hz, self.keys.robot, clock=self.clock)
+        self.wire = SimWire(self.clock, self.keys, delay_s, jitter_s, loss, seed=config.sim.seed)
         self.follower.attach(self.wire.follower)
-        lcore = LeaderCore(config.leader, leader_id, epoch_base=0, security=config.security)
-        self.operator = OmniOperator(
-            config, vision=lambda: self.leader.follower(), scale=lambda: self.leader.core.scale, **(operator or {})
-        )
-        self.leader = LeaderNode(lcore, SimOmni(config, self.operator), config.leader.rate_hz, keys.robot, self.clock)
-        self.leader.attach(self.wire.leader(leader_id))
-        self._loops = LoopScheduler([(self.follower.loop, self.follower.cycle), (self.leader.loop, self.leader.cycle)],
-                                    self.clock)  # fmt: skip
+        self.loops = LoopScheduler([(self.follower.loop, self.follower.cycle)], self.clock)
         self.measured: FollowerMeasured | None = None
-        self.servo: ServoCr | None = None
-        self.leader_measured = None
 
     @property
     def t(self) -> float:
@@ -239,44 +226,42 @@ class NodeRig:
 
     def step(self) -> CycleOutput | None:
         """Cycles in time order up to and including the follower's next."""
-        out = self._loops.run_cycle_of(0)
+        out = self.loops.run_cycle_of(0)
         self.measured = self.follower.last_measured
-        held = self.wire.follower.servo()
-        self.servo = held[0][0][0] if held else None
-        self.leader_measured = self.leader.last_measured
         return out
 
 
-class CooperativeNodeRig:
-    """The live follower node alone (``FollowerNode``) on the simulated SHER, with a simulated
-    surgeon's hand on its handle and foot on its pedal (``sim.live.SyncedSurgeon``), on a
-    virtual clock: the cooperative modes. ``step`` runs one follower cycle; ``measured`` is the
-    sample it published."""
+class NodeRig(FollowerNodeRig):
+    """``FollowerNodeRig`` with the live leader node (``LeaderNode``) on the simulated Omni and
+    surgeon, on the same clock and wire: the teleoperation modes. After each ``step``,
+    ``measured``, ``servo`` and ``leader_measured`` are the samples a recorder on the bus would
+    have seen."""
 
-    def __init__(self, config: Config, mode: Mode, surgeon, robot_id: str = "sher21") -> None:
-        from bridge.simlink import SimWire
-        from common.clock import LoopScheduler, VirtualClock
-        from common.keys import Keys
-        from follower.node import FollowerNode
-        from sim.live import LiveSimBackend
+    def __init__(
+        self, config: Config, mode: Mode, delay_s: float = 0.0005, jitter_s: float = 0.0, loss: float = 0.0,
+        leader_id: str = "sim-leader", operator: dict | None = None, robot_id: str = "sher21",
+    ) -> None:  # fmt: skip
+        from common.clock import LoopScheduler
+        from leader.core import LeaderCore
+        from leader.node import LeaderNode
+        from sim.omni import OmniOperator, SimOmni
 
-        self.config, self.model = config, SherModel()
-        self.clock = VirtualClock()
-        keys = Keys(robot_id)
-        self.backend = LiveSimBackend(config.sim, self.model, self.clock.now(), hand=surgeon.wrench, surgeon=surgeon)
-        self.world = self.backend.world
-        core = FollowerCore(self.model, config, mode, drive_timeout_s=self.backend.command_timeout_s)
-        self.follower = FollowerNode(core, self.backend, config.control.rate_hz, keys.robot, clock=self.clock)
-        self.wire = SimWire(self.clock, keys)
-        self.follower.attach(self.wire.follower)
-        self._loops = LoopScheduler([(self.follower.loop, self.follower.cycle)], self.clock)
-        self.measured: FollowerMeasured | None = None
-
-    @property
-    def t(self) -> float:
-        return self.world.t
+        super().__init__(config, mode, None, robot_id, delay_s, jitter_s, loss)
+        lcore = LeaderCore(config.leader, leader_id, epoch_base=0, security=config.security)
+        self.operator = OmniOperator(
+            config, vision=lambda: self.leader.follower(), scale=lambda: self.leader.core.scale, **(operator or {})
+        )
+        self.leader = LeaderNode(lcore, SimOmni(config, self.operator), config.leader.rate_hz, self.keys.robot,
+                                 self.clock)  # fmt: skip
+        self.leader.attach(self.wire.leader(leader_id))
+        loops = [(self.follower.loop, self.follower.cycle), (self.leader.loop, self.leader.cycle)]
+        self.loops = LoopScheduler(loops, self.clock)
+        self.servo: ServoCr | None = None
+        self.leader_measured = None
 
     def step(self) -> CycleOutput | None:
-        out = self._loops.run_cycle_of(0)
-        self.measured = self.follower.last_measured
+        out = super().step()
+        held = self.wire.follower.servo()
+        self.servo = held[0][0][0] if held else None
+        self.leader_measured = self.leader.last_measured
         return out

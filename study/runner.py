@@ -137,12 +137,12 @@ def _teleoperation(config: Config, mode: str, order, params, seed: int, writer: 
 
 def _cooperative(config: Config, mode: str, order, params, seed: int, writer: RowWriter, trial: str):
     from sim.hand import HandSurgeon
-    from study.rigs import CooperativeNodeRig
+    from study.rigs import FollowerNodeRig
 
     held: dict = {}
     surgeon = HandSurgeon(config, vision=lambda: held["rig"].measured, seed=seed, order=order, vessels=len(order),
                           params=params)  # fmt: skip
-    rig = held["rig"] = CooperativeNodeRig(config, Mode(mode), surgeon)
+    rig = held["rig"] = FollowerNodeRig(config, Mode(mode), surgeon)
 
     def step() -> None:
         rig.step()
