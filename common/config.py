@@ -116,9 +116,11 @@ class ReadingsConfig:
     handle_frozen_ms: float
     handle_saturation_N: tuple[float, float, float]
     handle_saturation_Nm: float
+    late_step_envelope: bool  # late steps against the acceleration envelope only (see defaults.toml)
 
     def __post_init__(self) -> None:
-        names = [f.name for f in dataclasses.fields(self) if f.name != "handle_saturation_N"]
+        not_bounds = ("handle_saturation_N", "late_step_envelope")
+        names = [f.name for f in dataclasses.fields(self) if f.name not in not_bounds]
         _positive(self, *names)
         if len(self.handle_saturation_N) != 3 or min(self.handle_saturation_N) <= 0:
             raise ConfigError("control.readings.handle_saturation_N must hold 3 positive forces (N).")

@@ -47,9 +47,8 @@ def _check_not_future(kind: str, age: float) -> None:
         )
 
 
-MODEL_AGREEMENT = 0.25  # the drive model's curve is trusted over a step when its end velocities are off the reading's
-# by less than this fraction of the mismatch bound per step (off by v over dt: at most v dt of displacement)
-SETTLE_LAGS = 3.0  # a stopping joint's drift at rest counts from its speed / accel plus this many drive lags on
+LATE_STEP_S = 0.005  # readings further apart than this (2.5 Galil records, 5 cycles) are a late step of the loop
+SETTLE_LAGS = 3.0  # a joint still moving when the drive model stops may run on its braking distance plus this many lags
 
 MIN_REPEATS = 5  # a frozen value needs this many new samples besides the first, whatever their spacing
 
@@ -106,7 +105,6 @@ class ReadingHealth:
         p = limits.prismatic
         self._frozen_bound = np.where(p, cfg.encoder_frozen_m, cfg.encoder_frozen_rad)
         self._mismatch_bound = np.where(p, cfg.velocity_mismatch_m, cfg.velocity_mismatch_rad)
-        self._agreement = MODEL_AGREEMENT * self._mismatch_bound
         self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
         self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
         self._drive = DriveModel.from_config(cfg, limits)
@@ -133,7 +131,9 @@ class ReadingHealth:
         self._unchanged = np.zeros(5)  # commanded displacement since each joint's reading last moved
         self._q_moved: np.ndarray | None = None  # each joint's reading when it last moved by encoder_moved
         self._q_rest: np.ndarray | None = None  # the positions when the drive came to rest (zero commanded)
-        self._rest_settled = np.zeros(5)  # reading time from which each joint's drift at rest counts
+        self._rest_allow = np.zeros(5)  # signed run-on granted to each joint from where it came to rest
+        self._cmd_prev = np.zeros(5)  # the command sent before the one applied over the current step
+        self._t_call_prev: float | None = None  # when that one was sent
         self._velocity_off = 0  # consecutive readings whose velocity is off the predicted one
         self._fbg_frozen.reset()
         self._handle_frozen.reset()
@@ -153,7 +153,9 @@ class ReadingHealth:
                 "or its encoders stopped reporting.",
             )
         _check_not_future("joints", age)
-        t_sent, self._t_call = self._t_call, t
+        t_sent_prev, t_sent, self._t_call = self._t_call_prev, self._t_call, t
+        self._t_call_prev = t_sent
+        cmd_prev, self._cmd_prev = self._cmd_prev, np.array(q_dot_cmd, dtype=float)
         prev, self._prev = self._prev, r
         if prev is None:
             self._q_moved = r.q.copy()
@@ -181,37 +183,45 @@ class ReadingHealth:
                     f"joint {JOINT_NAMES[j]}: {scale * drift[j]:.3f} {unit} between its positions and its velocities "
                     f"over a {1e3 * dt:.0f} ms gap (bound {scale * allowed[j]:.3f} {unit})",
                 )
-            self._v_pred = r.q_dot.copy()
+            # at rest before the gap and nothing commanded across it: still at rest, from the same place
+            still = self._q_rest is not None and not q_dot_cmd.any()
+            self._v_pred = np.zeros(5) if still else r.q_dot.copy()
             self._tracking[:] = self._mismatch[:] = self._unchanged[:] = 0.0
             self._velocity_off = 0
             self._q_moved = r.q.copy()
-            self._q_rest = None
+            if still:
+                self._check_rest(r.q)
+            else:
+                self._q_rest = None
             return
         cfg = self.cfg
         dq = r.q - prev.q
         # the drive's velocity loop: first order with lag tau and an acceleration limit
         v0 = self._v_pred
-        # the command holds until the drive's own timeout after it was sent (a stalled loop sends none), then zero
-        held = dt if t_sent is None else min(max(t_sent + self._drive_timeout_s - prev.t, 0.0), dt)
-        v1, predicted = self._drive.travel(v0, q_dot_cmd, held)
-        if held < dt:
-            v1, coasting = self._drive.travel(v1, np.zeros_like(v1), dt - held)
-            predicted = predicted + coasting
+        v1, predicted = self._travel(v0, q_dot_cmd, t_sent, prev.t, dt)
         self._v_pred = v1
         leak = math.exp(-dt / cfg.error_leak_s)
         self._tracking = leak * self._tracking + (dq - predicted)
-        # the positions against the trapezoid of the velocities at both ends. Over a late cycle's long step (the
-        # follower stalled 20 ms in a reversal) a real motion is not a straight ramp: where the drive model agrees
-        # with the reading's velocities at both ends, its own departure from its trapezoid over the step corrects
-        # it (zero over one model step, the nominal rate: nothing is granted that a faulty encoder could bank
-        # step after step); where it does not (a command that reached the drive late: the stage ran on straight
-        # where the model stopped), only what no motion within the acceleration limit can do counts
+        # the positions against the trapezoid of the velocities at both ends, corrected by the drive model's own
+        # departure from its trapezoid over this step: over a late cycle (the follower stalled 20 ms in a
+        # reversal) a real motion is not a straight ramp; over one model step (the nominal rate) the correction
+        # is zero, so nothing is granted that a faulty encoder could bank step after step. Over a late step in
+        # which the command changed, when the new one reached the drive is not known (a loaded PC: it may come
+        # at the step's end, the stage running on where the model stops): any correction between the model's
+        # under the new command from the start and under the previous one throughout is taken
         off_trapezoid = dq - 0.5 * (prev.q_dot + r.q_dot) * dt
         curvature = predicted - 0.5 * (v0 + v1) * dt
-        model_ends = np.maximum(np.abs(prev.q_dot - v0), np.abs(r.q_dot - v1)) * dt <= self._agreement
-        slack = self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
-        beyond = np.sign(off_trapezoid) * np.maximum(np.abs(off_trapezoid) - slack, 0.0)
-        self._mismatch = leak * self._mismatch + np.where(model_ends, off_trapezoid - curvature, beyond)
+        if dt > LATE_STEP_S and cfg.late_step_envelope:  # (a drive whose commands may come tens of ms late)
+            slack = self._trapezoid_slack(r.q_dot - prev.q_dot, dt)
+            explained = np.clip(off_trapezoid, -slack, slack)
+        elif dt > LATE_STEP_S and not np.array_equal(cmd_prev, q_dot_cmd):
+            v1_late, predicted_late = self._travel(v0, cmd_prev, t_sent_prev, prev.t, dt)
+            curvature_late = predicted_late - 0.5 * (v0 + v1_late) * dt
+            explained = np.clip(off_trapezoid, np.minimum(curvature, curvature_late),
+                                np.maximum(curvature, curvature_late))  # fmt: skip
+        else:
+            explained = curvature
+        self._mismatch = leak * self._mismatch + (off_trapezoid - explained)
         # a joint "moved" once its reading is encoder_moved away from where it last moved: a frozen
         # encoder that dithers by a count or two does not count as moving
         moved = np.abs(r.q - self._q_moved) >= self._moved
@@ -220,17 +230,17 @@ class ReadingHealth:
         self._unchanged = np.where(moved, 0.0, leak * self._unchanged + predicted)
         # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put
         # the rest starts when the drive model stops; a joint still moving then (the stop reached the drive late)
-        # is let stop from its measured speed, within the acceleration limit, before its drift counts (at most
-        # from velocity_error's bound: a reading claiming more is that fault within a few cycles)
+        # may run on, in its direction of motion, as far as it brakes from its measured speed within the
+        # acceleration limit and a few lags (that speed at most velocity_error's bound: a reading claiming more
+        # is that fault within a few cycles)
         at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
         if not at_rest:
             self._q_rest = None
         elif self._q_rest is None:
             self._q_rest = r.q.copy()
             speed = np.minimum(np.abs(r.q_dot), self._velocity_bound)
-            self._rest_settled = r.t + speed / self._drive.accel + SETTLE_LAGS * self._drive.lag_s
-        else:
-            self._q_rest = np.where(r.t < self._rest_settled, r.q, self._q_rest)
+            braking = speed / (2.0 * self._drive.accel) + SETTLE_LAGS * self._drive.lag_s
+            self._rest_allow = np.sign(r.q_dot) * speed * braking
         ratio = np.abs(r.q_dot - v1) / self._velocity_bound
         self.peaks["velocity_error"] = max(self.peaks["velocity_error"], float(ratio.max()))
         off = ratio > 1.0
@@ -243,7 +253,7 @@ class ReadingHealth:
                 f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
                 f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
             )
-        drift = np.zeros(5) if self._q_rest is None else r.q - self._q_rest
+        drift = np.zeros(5) if self._q_rest is None else self._rest_drift(r.q)
         for name, value, bound, what in (
             (
                 "encoder_frozen",
@@ -268,6 +278,38 @@ class ReadingHealth:
                     f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
                     f"(bound {scale * bound[j]:.3f} {unit})",
                 )
+
+    def _travel(
+        self, v0: np.ndarray, command: np.ndarray, t_sent: float | None, t0: float, dt: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The modelled drive's velocity and displacement ``dt`` after ``t0`` from ``v0`` under
+        ``command``, sent at ``t_sent``: it holds until the drive's own timeout after it was sent (a
+        stalled loop sends none), then zero."""
+        held = dt if t_sent is None else min(max(t_sent + self._drive_timeout_s - t0, 0.0), dt)
+        v1, travelled = self._drive.travel(v0, command, held)
+        if held < dt:
+            v1, coasting = self._drive.travel(v1, np.zeros_like(v1), dt - held)
+            travelled = travelled + coasting
+        return v1, travelled
+
+    def _rest_drift(self, q: np.ndarray) -> np.ndarray:
+        """Motion since the joints came to rest, less the run-on granted in each one's direction of motion."""
+        drift = q - self._q_rest
+        allow = self._rest_allow
+        return np.where(drift * allow > 0.0, np.sign(drift) * np.maximum(np.abs(drift) - np.abs(allow), 0.0), drift)
+
+    def _check_rest(self, q: np.ndarray) -> None:
+        """``drift_at_rest`` now (across a gap between readings, with nothing commanded)."""
+        drift = self._rest_drift(q)
+        over = np.abs(drift) > self._rest_bound
+        if over.any():
+            j = int(np.argmax(over))
+            scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
+            raise SensorFault(
+                "drift_at_rest",
+                f"joint {JOINT_NAMES[j]}: {scale * abs(drift[j]):.3f} {unit} of motion while nothing was commanded, "
+                f"across a gap between readings (bound {scale * self._rest_bound[j]:.3f} {unit})",
+            )
 
     def _trapezoid_slack(self, dv: np.ndarray, dt: float) -> np.ndarray:
         """The most a motion whose acceleration stays within the drive's limit ``a`` can travel

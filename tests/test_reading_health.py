@@ -380,3 +380,106 @@ def test_a_jump_across_a_stall_the_drive_model_did_not_foresee_is_still_seen():
     """The acceleration limit bounds a 52 ms step to within 0.35 mm of its trapezoid: a 1 mm
     jump there is seen."""
     assert _late_stop(jump_m=1e-3) == "velocity_mismatch"
+
+
+# Found by an adversarial review of the two tests above's first fix (the acceleration envelope wherever the model's
+# end velocities disagreed with the reading's, and the rest re-anchored while a joint stopped): each of these passed
+# unnoticed on it. The default configuration, 1 ms cycles, the simulated drive.
+
+
+def _default_health_and_robot():
+    from common.config import load_config
+    from common.kinematics import SherModel
+    from follower.reading_health import ReadingHealth
+    from sim.robot import SimRobot
+
+    config, model = load_config(), SherModel()
+    health = ReadingHealth(config.control.readings, model.limits, config.sim.robot.command_timeout_s)
+    return health, SimRobot(model.limits, config.sim.robot, np.zeros(5))
+
+
+def test_a_jump_in_a_late_step_under_velocities_a_little_off_the_model_is_still_seen():
+    """A 45 um jump across a 19 ms late step of a stage at 2 mm/s, the two readings around it
+    reporting 0.95 mm/s too much (under velocity_error's 1 mm/s): faults (38 um passes, as before)."""
+    from common.errors import SensorFault
+
+    def run(jump: float) -> str | None:
+        health, robot = _default_health_and_robot()
+        command, t = np.array([0.002, 0, 0, 0, 0]), 0.0
+        robot.command_joint_velocity(command)
+        sent = np.zeros(5)
+        for k in range(400):
+            for _ in range(19 if k == 200 else 1):
+                robot.advance(1e-3)
+                t += 1e-3
+            r = robot.read_joints()
+            q = r.q + np.array([jump if k >= 200 else 0.0, 0, 0, 0, 0])
+            q_dot = r.q_dot + np.array([0.95e-3 if k in (199, 200) else 0.0, 0, 0, 0, 0])
+            try:
+                health.joints(t, replace(r, q=q, q_dot=q_dot), sent)
+            except SensorFault as exc:
+                return exc.kind
+            sent = command
+            robot.command_joint_velocity(command)
+        return None
+
+    assert run(38e-6) is None
+    assert run(45e-6) == "velocity_mismatch"
+
+
+def test_motion_hidden_as_a_stop_at_rest_start_is_bounded_by_the_braking_distance():
+    """The drive model stops; the readings then claim a 4 ms burst at 8.75 mm/s (one cycle short of
+    velocity_error) carrying 35 um of motion: drift_at_rest (its bound 20 um, plus at most the
+    braking distance from 1 mm/s, 10 um)."""
+    from common.errors import SensorFault
+
+    def run(offset: float) -> str | None:
+        health, robot = _default_health_and_robot()
+        run_v, t, sent, hidden, rest_at = np.array([0.005, 0, 0, 0, 0]), 0.0, np.zeros(5), 0.0, None
+        robot.command_joint_velocity(run_v)
+        for k in range(700):
+            robot.advance(1e-3)
+            t += 1e-3
+            r = robot.read_joints()
+            q_dot = r.q_dot.copy()
+            if rest_at is not None and rest_at < k <= rest_at + 4:
+                hidden += offset / 4
+                q_dot[0] += offset / 4e-3
+            if rest_at is not None and k == rest_at:
+                q_dot[0] += 1e-3  # the rest starts with the stage claimed at 1 mm/s: the most braking allowed
+            try:
+                health.joints(t, replace(r, q=r.q + np.array([hidden, 0, 0, 0, 0]), q_dot=q_dot), sent)
+            except SensorFault as exc:
+                return exc.kind
+            if rest_at is None and health._q_rest is not None:
+                rest_at = k + 1  # (the lie starts at the next reading)
+            sent = run_v if k < 200 else np.zeros(5)
+            robot.command_joint_velocity(sent)
+        return None
+
+    assert run(0.0) is None
+    assert run(35e-6) == "drift_at_rest"
+
+
+def test_a_creep_at_rest_across_repeated_stalls_of_the_loop_faults():
+    """Idle, the drive creeping at 0.9 mm/s with an honest encoder, the loop stalling 25 ms every
+    40 cycles (each stall past the resync gap): the checks used to restart at each gap and the
+    stage crept 5.5 mm in 4 s unnoticed; at rest the gap now keeps where the joints came to rest."""
+    from common.errors import SensorFault
+
+    health, robot = _default_health_and_robot()
+    t, crept = 0.0, 0.0
+    for k in range(4000):
+        for _ in range(25 if k >= 205 and (k - 205) % 40 == 0 else 1):
+            robot.advance(1e-3)
+            t += 1e-3
+            if k > 200:
+                crept += 0.9e-6
+        r = robot.read_joints()
+        creep = np.array([crept, 0, 0, 0, 0])
+        try:
+            health.joints(t, replace(r, q=r.q + creep, q_dot=r.q_dot + (creep > 0) * 0.9e-3), np.zeros(5))
+        except SensorFault as exc:
+            assert exc.kind == "drift_at_rest" and crept < 30e-6, (exc.kind, crept)
+            return
+    raise AssertionError(f"no fault after {1e3 * crept:.1f} mm of creep")
