@@ -17,6 +17,7 @@ import gc
 import logging
 import math
 import threading
+from collections.abc import Mapping
 from contextlib import contextmanager, nullcontext
 from typing import Protocol
 
@@ -25,7 +26,7 @@ import pinocchio as pin
 
 from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
-from common.latency import LatencyWindow, RingBuffer, order_statistics
+from common.latency import LatencyWindow, RingBuffer, SequenceLoss, order_statistics
 from common.lru import LruDict
 from common.messages import Echo, FollowerMeasured, ServoCr
 from common.modes import Mode
@@ -129,10 +130,25 @@ class Backend(RobotBackend, FbgBackend, HandleSensorBackend, Protocol):
     def close(self) -> None: ...
 
 
-class Link(Protocol):
-    engaged: str | None  # the node sets it every cycle: the engaged leader's ring is never dropped
+class Counts(Protocol):
+    """A link's rejection counts (``bridge.receivers.Rejections``)."""
 
-    def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]: ...
+    def snapshot(self) -> dict[str, int]: ...
+
+    def as_dict(self) -> dict: ...
+
+
+class Link(Protocol):
+    """What the follower node uses of its link (``bridge.follower_link.ZenohFollowerLink``, or
+    ``bridge.simlink.SimFollowerLink`` on a virtual clock)."""
+
+    engaged: str | None  # the node sets it every cycle: the engaged leader's ring is never dropped
+    rejections: Counts  # samples the link refused before the core saw them, by kind
+    loss: Mapping[str, SequenceLoss]  # per leader, counted on every sample received
+
+    def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
+        """The newest sample of each leader heard, with its receive time (ns, the node's clock)."""
+        ...
 
     def mode_requests(self) -> list[Mode]: ...
 
@@ -229,7 +245,7 @@ class FollowerNode:
 
     def attach(self, link: Link) -> None:
         self.link = link
-        self.rejections = getattr(link, "rejections", None)
+        self.rejections = link.rejections
 
     # ----------------------------------------------------------------- loop
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
@@ -263,7 +279,7 @@ class FollowerNode:
     def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
         t0 = self.clock.perf_counter()
-        for note in link.reset_requests() if hasattr(link, "reset_requests") else ():
+        for note in link.reset_requests():
             self._reset(note)
         self._take_guard_fault()
         for mode in link.mode_requests():
@@ -445,9 +461,8 @@ class FollowerNode:
         if self.phase_lock is not None and in_step:
             self.loop.shift_next(self.phase_lock.correction(now, arrival))
 
-    def _link_loss(self, leader: str):
-        loss = getattr(self.link, "loss", {})
-        return loss.get(leader)
+    def _link_loss(self, leader: str) -> SequenceLoss | None:
+        return self.link.loss.get(leader)
 
     def measured(self, out: CycleOutput, fault: str | None = None) -> FollowerMeasured:
         self._seq += 1

@@ -11,22 +11,41 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 import pinocchio as pin
 
 from common.clock import MONOTONIC, Clock, PeriodicLoop
 from common.codec import encode_leader_measured, encode_servo
+from common.latency import SequenceLoss
 from common.messages import FollowerMeasured
 from leader.core import LeaderCore, LeaderOutput
 from leader.device import InputDevice
 
 log = logging.getLogger("sher.leader")
+T = TypeVar("T")
+
+
+class Newest(Protocol[T]):
+    def get(self) -> tuple[T, int] | None: ...
+
+    def take(self) -> tuple[T, int] | None: ...
+
+
+class Counts(Protocol):
+    def as_dict(self) -> dict: ...
 
 
 class Link(Protocol):
+    """What the leader node uses of its link (``bridge.leader_link.ZenohLeaderLink``, or
+    ``bridge.simlink.SimLeaderLink`` on a virtual clock)."""
+
     follower_alive: bool
+    measured: Newest[FollowerMeasured]  # the newest follower sample taken, with its receive time (ns)
+    scale_request: Newest[float]  # the newest scale request not yet taken
+    rejections: Counts  # samples the link refused, by kind
+    loss: SequenceLoss  # of the follower's measured stream, counted on every sample
 
     def publish_servo(self, payload: bytes) -> None: ...
 
@@ -45,7 +64,7 @@ class LeaderNode:
         self.device = device
         self.rate_hz = rate_hz
         self.robot_id = robot_id
-        self.link = None
+        self.link: Link | None = None
         self.loop = PeriodicLoop(rate_hz)
         self.started = clock.now()
         self.last_output: LeaderOutput | None = None
@@ -54,11 +73,9 @@ class LeaderNode:
         self._measured_seq = 0
         self._t_measured = 0.0
 
-    def attach(self, link) -> None:
+    def attach(self, link: Link) -> None:
         self.link = link
-        loss = getattr(link, "loss", None)
-        if loss is not None:
-            self.core.latency.loss = loss
+        self.core.latency.loss = link.loss  # the latency report's loss is the link's count
 
     def follower(self) -> FollowerMeasured | None:
         """The newest follower sample (what the operator sees through the microscope)."""
@@ -142,7 +159,7 @@ class LeaderNode:
             "scale": core.scale,
             "epoch": core.epoch,
             "refused": core.refused,
-            "follower_alive": bool(getattr(self.link, "follower_alive", False)),
+            "follower_alive": self.link is not None and bool(self.link.follower_alive),
             "follower_state": m.state if m is not None else None,
             "follower_fault": self.follower_fault,
             "follower_mode": m.mode if m is not None else None,

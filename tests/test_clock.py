@@ -7,11 +7,13 @@ arithmetic (``next_deadline``), so no test here depends on this machine's timing
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
 import pytest
 
+from bridge.receivers import Rejections
 from common.clock import PeriodicLoop, PhaseLock
 from common.config import load_config
 from common.kinematics import SherModel
@@ -115,11 +117,17 @@ class _Link:
     def __init__(self) -> None:
         self.held = None
         self.measured = 0
+        self.engaged = None
+        self.rejections = Rejections(logging.getLogger("test"))
+        self.loss: dict = {}
 
     def servo(self):
         return () if self.held is None else (self.held,)
 
     def mode_requests(self):
+        return []
+
+    def reset_requests(self):
         return []
 
     def publish_measured(self, payload: bytes) -> None:

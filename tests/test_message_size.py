@@ -53,6 +53,7 @@ def _follower_status(wire_kinds: int, core_kinds: int) -> dict:
 
 
 def _leader_status(wire_kinds: int, core_kinds: int) -> dict:
+    from common.latency import SequenceLoss
     from leader.core import LeaderCore
     from leader.node import LeaderNode
     from sher_teleop.nodes import make_device
@@ -63,6 +64,8 @@ def _leader_status(wire_kinds: int, core_kinds: int) -> dict:
 
     class Link:
         rejections = _rejections(wire_kinds)
+        loss = SequenceLoss(2000)
+        follower_alive = True
 
     node.attach(Link())
     for k in range(core_kinds):

@@ -3,12 +3,14 @@ visibly, and only a reset clears it (real time, in one process, with a recording
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 import numpy as np
 import pytest
 
+from bridge.receivers import Rejections
 from common.codec import decode_measured
 from common.config import load_config
 from common.kinematics import SherModel
@@ -24,6 +26,9 @@ class RecordingLink:
     def __init__(self) -> None:
         self.published: list = []
         self.resets: list[str] = []
+        self.engaged = None
+        self.rejections = Rejections(logging.getLogger("test"))
+        self.loss: dict = {}
 
     def servo(self):
         return ()
