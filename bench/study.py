@@ -5,12 +5,13 @@ the follower at its control rate on a virtual clock, so ``speedup`` says how muc
 than the robot would the same work runs here. Before the study, one adaptive
 teleoperation trial runs for a few simulated seconds with a timer on each part of a
 simulated millisecond (``breakdown``): where the time goes, in us per simulated ms. Last
-line: JSON with ``speedup``.
+line: JSON with ``speedup`` and ``speedup_per_core``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from collections import defaultdict
@@ -75,9 +76,9 @@ def breakdown(seconds: float = 5.0, mode: str = "adaptive-teleoperation") -> dic
     return us
 
 
-def main(trials: int, jobs: int | None, overrides) -> dict:
-    parts = breakdown()
-    print("one adaptive teleoperation trial (the first 5 simulated s), per simulated ms:")
+def main(trials: int, jobs: int | None, overrides, breakdown_s: float = 5.0) -> dict:
+    parts = breakdown(breakdown_s)
+    print(f"one adaptive teleoperation trial (the first {breakdown_s:g} simulated s), per simulated ms:")
     for part, us in parts.items():
         print(f"  {part:24s} {us:7.1f} us")
     with tempfile.TemporaryDirectory(prefix="sher-bench-study-") as tmp:
@@ -90,9 +91,12 @@ def main(trials: int, jobs: int | None, overrides) -> dict:
         "wall_s": round(s["wall_s"], 1),
         "speedup": round(s["speedup"], 2),
         "per_job_speedup": round(s["speedup"] / s["jobs"], 2),
+        # per core: the jobs share this machine's cores (two jobs on one core are not twice as fast)
+        "speedup_per_core": round(s["speedup"] / min(s["jobs"], os.cpu_count() or 1), 2),
         "incomplete": s["incomplete"],
         "us_per_simulated_ms": {k: round(v, 1) for k, v in parts.items()},
     }
-    print(f"study: {result['simulated_s']} simulated s in {result['wall_s']} wall s on {result['jobs']} jobs")
+    print(f"study: {result['simulated_s']} simulated s in {result['wall_s']} wall s on {result['jobs']} jobs: "
+          f"{result['speedup']:g}x real time, {result['speedup_per_core']:g}x per core (target 10)")  # fmt: skip
     print(json.dumps(result))
     return result

@@ -467,10 +467,13 @@ def build_parser() -> argparse.ArgumentParser:
         "study",
         help="simulated seconds per wall second of the full default study",
         description="Run the full default study (25 trials x 4 modes, every core) into a temporary directory "
-        "and report simulated seconds per wall second (speedup).",
+        "and report simulated seconds per wall second (speedup), in all and per core; first, where a simulated "
+        "millisecond of one adaptive teleoperation trial goes.",
     )
     b.add_argument("--trials", type=int, default=25, help="trials per mode (default: %(default)s)")
     b.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core)")
+    b.add_argument("--breakdown-s", type=float, default=5.0,
+                   help="simulated seconds of the per-part breakdown (default: %(default)s)")  # fmt: skip
     _common(b)
     b = bench.add_parser(
         "record",
@@ -556,7 +559,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace, Config], None]] = {
     "fuzz": _bench("fuzz", lambda m, a, c: m.main(a.examples)),
     "loop": _bench("loop", lambda m, a, c: m.main(a.duration, a.realtime, a.overrides, a.ros_view, a.rounds)),
     "record": _bench("record", lambda m, a, c: m.main(a.rows)),
-    "study": _bench("study", lambda m, a, c: m.main(a.trials, a.jobs, a.overrides)),
+    "study": _bench("study", lambda m, a, c: m.main(a.trials, a.jobs, a.overrides, a.breakdown_s)),
 }
 
 

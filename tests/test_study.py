@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -140,7 +141,7 @@ def test_a_teleoperation_trial_runs_the_live_nodes_with_their_statistics_filled(
 
 @pytest.mark.parametrize("mode", ["adaptive-cooperative", "adaptive-teleoperation"])
 def test_a_trial_is_reproducible(tmp_path, mode):
-    spec = TrialSpec(mode, 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=4"), str(tmp_path))
+    spec = TrialSpec(mode, 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=2"), str(tmp_path))
     first = run_trial(spec)
     text = (tmp_path / f"{mode}-002.csv").read_text()
     second = run_trial(spec)
@@ -191,13 +192,16 @@ def test_study_command_help_and_bad_mode():
 
 def test_bench_study_reports_a_speedup(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2",
+        [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2", "--breakdown-s", "1",
          "--set", "study.vessels=1", "--set", "study.timeout_s=3"],  # 3 simulated s a trial: a speed, not a result
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads(r.stdout.strip().splitlines()[-1])
     assert result["trials"] == 4 and result["speedup"] > 0 and math.isfinite(result["speedup"])
+    assert result["speedup_per_core"] == pytest.approx(result["speedup"] / min(2, os.cpu_count()), abs=0.01)
+    parts = result["us_per_simulated_ms"]
+    assert parts["total"] > 0 and parts["node shells, wire and codec"] > 0
 
 
 @pytest.mark.network  # a Dask LocalCluster: worker processes on loopback ports
