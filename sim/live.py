@@ -95,15 +95,15 @@ class LiveSimBackend:
         if faults.kind == "cycle-exception" and faults.once(self.world.t):
             raise SimulatedFault(f"simulated fault: cycle-exception at t = {self.world.t:.3f} s")
         r = self.world.read_joints()
-        return replace(r, t=r.t + self._offset)
+        return replace(r, t=r.t + self._offset) if self._offset else r
 
     def read_fbg(self) -> FbgReading:
         r = self.world.read_fbg()
-        return replace(r, t=r.t + self._offset)
+        return replace(r, t=r.t + self._offset) if self._offset else r
 
     def read_wrench(self) -> WrenchReading:
         r = self.world.read_wrench()
-        return replace(r, t=r.t + self._offset)
+        return replace(r, t=r.t + self._offset) if self._offset else r
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
         return self.world.command_joint_velocity(q_dot)
