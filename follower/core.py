@@ -53,6 +53,11 @@ class CycleInput:
     servo: tuple[tuple[ServoCr, float], ...] = ()
     pedal: bool = False  # operator-present pedal of the cooperative modes
     backend_fault: str | None = None  # a device's own fault (drive, limit switch, lost stream): faults the core
+    # requests taken before the cycle, in this order (``follower/reset`` notes, a fault found outside the
+    # cycle such as the loop guard's, ``follower/mode``): with them the inputs replay the cycle exactly
+    reset_requests: tuple[str, ...] = ()
+    fault: str | None = None
+    mode_requests: tuple[Mode, ...] = ()
 
 
 class CycleOutput(NamedTuple):
@@ -70,14 +75,19 @@ class CycleOutput(NamedTuple):
     adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
     qp: QpResult | None  # None when nothing was asked (zero twist)
     events: tuple[str, ...] = ()
+    reset_replies: tuple[tuple[str, bool, str | None], ...] = ()  # (note, accepted, the fault it cleared)
+    mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
 
 class FollowerCore:
     """State of the follower controller between cycles, and its step function."""
 
     def __init__(
-        self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION, drive_timeout_s: float | None = None
-    ) -> None:
+        self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION, drive_timeout_s: float | None = None,
+        timer=None,
+    ) -> None:  # fmt: skip
+        """``timer``: what the QP's solve time is measured with (default the host's perf_counter; a
+        virtual clock's holds still, so a run's outputs depend on its inputs alone)."""
         self.model = model
         self.config = config
         self.dt = config.control.dt
@@ -93,7 +103,7 @@ class FollowerCore:
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
-        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity)
+        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity, *(() if timer is None else (timer,)))
         self._qp_builder = QpBuilder(
             model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
         )
@@ -169,6 +179,23 @@ class FollowerCore:
 
     # ----------------------------------------------------------------- the cycle
     def step(self, inp: CycleInput) -> CycleOutput:
+        """One cycle: the requests it carries first (resets, an outside fault, mode changes), then
+        the control step on its readings. Deterministic: the same inputs from the same state give
+        the same outputs."""
+        if not (inp.reset_requests or inp.fault is not None or inp.mode_requests):
+            return self._step(inp)
+        events: list[str] = []
+        resets = []
+        for note in inp.reset_requests:
+            was = self.fault_reason
+            resets.append((note, self.reset_fault(), was))
+        if inp.fault is not None:
+            events.extend(self.fault(inp.fault))
+        modes = tuple((mode, *self.request_mode(mode)) for mode in inp.mode_requests)
+        out = self._step(inp)
+        return out._replace(events=(*events, *out.events), reset_replies=tuple(resets), mode_replies=modes)
+
+    def _step(self, inp: CycleInput) -> CycleOutput:
         events: list[str] = []
         mode = self.mode
         tele = mode.is_teleoperation

@@ -227,6 +227,7 @@ class FollowerNode:
         self._fresh_key: tuple[str, int, int] | None = None
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
+        self.last_input: CycleInput | None = None  # the cycle's whole input: it replays the cycle
         self.last_measured: FollowerMeasured | None = None  # the cycle's measured sample, as published
         self.started = clock.now()
         self._cycle_us = RingBuffer(2000)
@@ -279,13 +280,7 @@ class FollowerNode:
     def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
         t0 = self.clock.perf_counter()
-        for note in link.reset_requests():
-            self._reset(note)
-        self._take_guard_fault()
-        for mode in link.mode_requests():
-            ok, reason = core.request_mode(mode)
-            self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
-            log.info("mode request %s: %s", mode, reason)
+        resets, guard_fault, modes = tuple(link.reset_requests()), self._pop_guard_fault(), tuple(link.mode_requests())
         backend.sync(now)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
@@ -297,8 +292,13 @@ class FollowerNode:
             servo=servo,
             pedal=backend.pedal(),
             backend_fault=backend.fault() if hasattr(backend, "fault") else None,
+            reset_requests=resets,
+            fault=guard_fault,
+            mode_requests=modes,
         )
+        self.last_input = inp
         out = core.step(inp)
+        self._replies(out)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
             tripped = self._guard_fault is not None
             if not tripped:
@@ -319,29 +319,36 @@ class FollowerNode:
             log.info("%s", event)
         return out
 
-    def _take_guard_fault(self) -> bool:
-        """Fault the core with what the loop guard found (if it did)."""
+    def _pop_guard_fault(self) -> str | None:
+        """What the loop guard found since the last cycle (None if nothing)."""
         if self._guard_fault is None:
-            return False
+            return None
         with self._guard_lock:
             reason, self._guard_fault = self._guard_fault, None
+        return reason
+
+    def _take_guard_fault(self) -> bool:
+        """Fault the core now with what the loop guard found (if it did): the guard tripped while a
+        cycle was stalled, after its inputs were taken."""
+        reason = self._pop_guard_fault()
         if reason is None:
             return False
         for event in self.core.fault(reason):
             log.error("%s", event)
         return True
 
-    def _reset(self, note: str) -> None:
-        """A ``follower/reset`` request: clears a fault (then idle: a new engage is needed)."""
-        core = self.core
-        was = core.fault_reason
-        ok = core.reset_fault()
-        reason = f"fault cleared ({was})" if ok else f"refused: the follower is not in fault (state {core.state})"
-        n = 1 + (self.last_reset_request or {"n": 0})["n"]
-        self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
-        log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
-        if ok:
-            self._power(True)
+    def _replies(self, out: CycleOutput) -> None:
+        """The core's answers to this cycle's requests: status and the log (the drives are powered
+        on again by the cycle after a reset, off in fault)."""
+        for note, ok, was in out.reset_replies:
+            state = self.core.state
+            reason = f"fault cleared ({was})" if ok else f"refused: the follower is not in fault (state {state})"
+            n = 1 + (self.last_reset_request or {"n": 0})["n"]
+            self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
+            log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
+        for mode, ok, reason in out.mode_replies:
+            self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
+            log.info("mode request %s: %s", mode, reason)
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""

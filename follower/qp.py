@@ -228,8 +228,10 @@ class ClarabelQp:
 
     _OK = ("Solved", "AlmostSolved")
 
-    def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray) -> None:
+    def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray, timer=time.perf_counter) -> None:
+        """``timer``: what ``solve_time_s`` is measured with (a node on a virtual clock hands its own)."""
         self.joint_names = joint_names
+        self._timer = timer
         self._solver = None
         self._v_max = np.asarray(v_max, dtype=float)
         self._v_max_list = self._v_max.tolist()
@@ -238,7 +240,7 @@ class ClarabelQp:
         self.use_shortcut = True  # False: Clarabel on every cycle (the tests' reference)
 
     def solve(self, problem: QpProblem) -> QpResult:
-        t0 = time.perf_counter()
+        t0 = self._timer()
         free = problem.free
         if not np.isfinite(free).all():
             return self._result(np.zeros(N), False, "NonFinite (the asked twist or the Jacobian)", problem, 0, t0)
@@ -349,7 +351,7 @@ class ClarabelQp:
             status=status,
             active=tuple(active),
             iterations=iterations,
-            solve_time_s=time.perf_counter() - t0,
+            solve_time_s=self._timer() - t0,
             tip_speed=tip_speed,
             scale=problem.prescale * s1,
         )

@@ -213,7 +213,8 @@ class FollowerNodeRig:
         hand = None if surgeon is None else surgeon.wrench
         self.backend = LiveSimBackend(config.sim, self.model, self.clock.now(), hand=hand, surgeon=surgeon)
         self.world = self.backend.world
-        core = FollowerCore(self.model, config, mode, drive_timeout_s=self.backend.command_timeout_s)
+        timeout = self.backend.command_timeout_s
+        core = FollowerCore(self.model, config, mode, drive_timeout_s=timeout, timer=self.clock.perf_counter)
         self.follower = FollowerNode(core, self.backend, config.control.rate_hz, self.keys.robot, clock=self.clock)
         self.wire = SimWire(self.clock, self.keys, delay_s, jitter_s, loss, seed=config.sim.seed)
         self.follower.attach(self.wire.follower)

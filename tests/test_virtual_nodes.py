@@ -4,6 +4,8 @@ together in one process in simulated time (issue 15: one node shell, live and si
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 
 import msgpack
@@ -30,7 +32,7 @@ def _nodes(mode: Mode = Mode.ADAPTIVE_TELEOPERATION, *overrides: str):
     config, model, keys = load_config(overrides), SherModel(), Keys("sher21")
     clock = VirtualClock(100.0)
     backend = LiveSimBackend(config.sim, model, t_start=clock.now())
-    core = FollowerCore(model, config, mode, drive_timeout_s=backend.command_timeout_s)
+    core = FollowerCore(model, config, mode, drive_timeout_s=backend.command_timeout_s, timer=clock.perf_counter)
     follower = FollowerNode(core, backend, config.control.rate_hz, keys.robot, clock=clock)
     wire = SimWire(clock, keys, delay_s=DELAY_S)
     follower.attach(wire.follower)
@@ -89,3 +91,46 @@ def test_a_virtual_run_is_the_same_twice():
         _run(clock, follower, leader, 1.0)
         finals.append((follower.backend.world.robot.q.copy(), follower.core.state, leader.core.scale))
     assert np.array_equal(finals[0][0], finals[1][0]) and finals[0][1:] == finals[1][1:]
+
+
+def _same(a, b) -> bool:
+    """Equal bit for bit, through tuples, named tuples, dataclasses and arrays."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b)) and np.asarray(a).dtype == np.asarray(b).dtype
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(_same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, tuple):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def test_a_cycle_replayed_from_its_recorded_inputs_gives_the_same_outputs_bit_for_bit():
+    """Issue 15: every input of the follower core's cycle is in its CycleInput (readings, leader
+    samples, pedal, device fault, and the requests: reset, an outside fault, mode), so the live
+    node's cycles, recorded, replay exactly on a fresh core."""
+    clock, wire, follower, leader = _nodes()
+    log = []
+    step = follower.core.step
+    follower.core.step = lambda inp: log.append((inp, step(inp))) or log[-1][1]
+    _run(clock, follower, leader, 1.5)
+    wire.follower.request_mode(Mode.TELEOPERATION)  # refused: the operator is engaged
+    _run(clock, follower, leader, 0.01)
+    follower._guard_fault = "loop_stalled: a fault found outside the cycle (test)"
+    _run(clock, follower, leader, 0.01)
+    wire.follower.request_reset("after the test's fault")
+    wire.follower.request_mode(Mode.TELEOPERATION)  # accepted once the fault is cleared
+    _run(clock, follower, leader, 0.5)
+    kinds = [(bool(o.mode_replies), bool(o.reset_replies), i.fault is not None) for i, o in log]
+    assert kinds.count((True, False, False)) == 1 and kinds.count((False, False, True)) == 1
+    assert [o.mode_replies[0][1] for _, o in log if o.mode_replies] == [False, True]
+    assert [o.reset_replies[0][1] for _, o in log if o.reset_replies] == [True]
+    assert follower.core.mode == Mode.TELEOPERATION and len(log) > 1900
+
+    config, model = follower.core.config, follower.core.model
+    fresh = FollowerCore(model, config, Mode.ADAPTIVE_TELEOPERATION, drive_timeout_s=follower.backend.command_timeout_s,
+                         timer=VirtualClock().perf_counter)  # fmt: skip
+    for k, (inp, out) in enumerate(log):
+        again = fresh.step(inp)
+        assert _same(again, out), f"cycle {k} differs"
