@@ -111,7 +111,17 @@ class LeaderCore:
         return math.hypot(fx - hx, fy - hy) <= sec.force_rate_N_s * dt_s + sec.force_margin_N
 
     # ----------------------------------------------------------------- the cycle
-    def step(self, t_ns: int, device: DeviceSample) -> LeaderOutput:
+    def step(
+        self, t_ns: int, device: DeviceSample, follower: tuple[FollowerMeasured, int] | None = None,
+        scale_request: float | None = None,
+    ) -> LeaderOutput:  # fmt: skip
+        """One cycle at ``t_ns`` on the device's sample; ``follower``, the newest follower sample
+        and its receive time (ns), and ``scale_request`` are taken first (``take_follower``,
+        ``request_scale``): with them the inputs replay the cycle exactly."""
+        if follower is not None:
+            self.take_follower(*follower)
+        if scale_request is not None:
+            self.request_scale(scale_request)
         events: list[str] = []
         want = device.engage and not device.clutch
         if want and not self.transmitting:

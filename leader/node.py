@@ -69,6 +69,7 @@ class LeaderNode:
         self.started = clock.now()
         self.last_output: LeaderOutput | None = None
         self.last_measured = None  # the newest leader/measured sample published
+        self.last_input = None  # the cycle's whole input to the core: (t_ns, device sample, follower, scale request)
         self.follower_fault: str | None = None  # the follower's fault reason while it is in fault
         self._measured_seq = 0
         self._t_measured = 0.0
@@ -99,14 +100,14 @@ class LeaderNode:
         link, core = self.link, self.core
         newest = link.measured.get()
         if newest is not None:
-            core.take_follower(*newest)
+            core.take_follower(*newest)  # before the device is read: the operator sees the newest state
             self._show_follower_fault(newest[0])
         request = link.scale_request.take()
-        if request is not None:
-            core.request_scale(request[0])
+        scale = None if request is None else request[0]
         sample = self.device.read(now)
         t_ns = self.clock.now_ns()
-        out = core.step(t_ns, sample)
+        out = core.step(t_ns, sample, scale_request=scale)
+        self.last_input = (t_ns, sample, newest, scale)  # core.step(*last_input) replays the cycle
         link.publish_servo(encode_servo(out.servo, out.echo, t_send=self.clock.now_ns()))
         self.device.render_force(out.haptic_device)
         for event in out.events:

@@ -134,3 +134,28 @@ def test_a_cycle_replayed_from_its_recorded_inputs_gives_the_same_outputs_bit_fo
     for k, (inp, out) in enumerate(log):
         again = fresh.step(inp)
         assert _same(again, out), f"cycle {k} differs"
+
+
+def test_the_leaders_cycles_replay_from_their_inputs_too():
+    """The leader core's inputs (time, device sample, the follower sample it took, a scale request)
+    replay its cycles on a fresh core, bit for bit."""
+    clock, wire, follower, leader = _nodes()
+    log = []
+    step = leader.core.step
+    leader.core.step = lambda *a, **k: log.append(step(*a, **k)) or log[-1]
+    inputs = []
+    cycle = leader.cycle
+
+    def recorded(now):
+        out = cycle(now)
+        inputs.append(leader.last_input)
+        return out
+
+    run_loops([(follower.loop, follower.cycle), (leader.loop, recorded)], clock, 1.0)
+    wire.leader("L1").request_scale(0.1)
+    run_loops([(follower.loop, follower.cycle), (leader.loop, recorded)], clock, 0.5)
+    assert sum(1 for i in inputs if i[3] is not None) == 1 and leader.core.scale == 0.1
+    config = follower.core.config
+    fresh = LeaderCore(config.leader, "L1", epoch_base=0, security=config.security)
+    for k, (inp, out) in enumerate(zip(inputs, log)):
+        assert _same(fresh.step(*inp), out), f"cycle {k} differs"
