@@ -40,6 +40,7 @@ COLUMNS: tuple[str, ...] = (
     "state",
     *(f"q_{j}_{u}" for j, u in JOINTS),
     *(f"qdot_{j}_{u}_s" for j, u in JOINTS),
+    *(f"qdot_applied_{j}_{u}_s" for j, u in JOINTS),
     *(f"tip_{a}_m" for a in AXES3),
     *(f"rot_{a}_rad" for a in AXES3),
     "fs_x_N",
@@ -93,10 +94,10 @@ def _cells(value, n: int):
 
 def follower_cells(m: FollowerMeasured, trial: str) -> list:
     return [
-        m.t / 1e9, m.seq, trial, m.mode, m.state, *_cells(m.q, 5), *m.q_dot, *_cells(m.tip, 3), *_cells(m.rot, 3),
-        *_cells(m.fs, 2), *_cells(m.fs_norm, 1), *_cells(m.ftip, 1), *_cells(m.depth, 1), *_cells(m.wrench, 6),
-        int(m.adaptive[0]), int(m.adaptive[1]), *m.f_des, *m.alpha, m.rejected, m.lost,
-        m.cycle_us / 1e6, m.misses, m.fault or "",
+        m.t / 1e9, m.seq, trial, m.mode, m.state, *_cells(m.q, 5), *m.q_dot, *_cells(m.q_dot_applied, 5),
+        *_cells(m.tip, 3), *_cells(m.rot, 3), *_cells(m.fs, 2), *_cells(m.fs_norm, 1), *_cells(m.ftip, 1),
+        *_cells(m.depth, 1), *_cells(m.wrench, 6), int(m.adaptive[0]), int(m.adaptive[1]), *m.f_des, *m.alpha,
+        m.rejected, m.lost, m.cycle_us / 1e6, m.misses, m.fault or "",
     ]  # fmt: skip
 
 

@@ -132,7 +132,7 @@ def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
             "wrench": _list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
             "alpha": list(m.alpha), "echo": _echo_to_wire(m.echo, "t_leader"), "leader": m.leader,
             "rejected": m.rejected, "rejects": m.rejects, "lost": m.lost, "cycle_us": m.cycle_us,
-            "misses": m.misses, "active": list(m.active), "fault": m.fault,
+            "misses": m.misses, "active": list(m.active), "fault": m.fault, "q_dot_applied": _list(m.q_dot_applied),
         }
     )  # fmt: skip
 
@@ -184,6 +184,7 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
         state=state,
         q=_nullable(check_vector, k, "q", f("q"), 5, BIG),
         q_dot=check_vector(k, "q_dot", d.get("q_dot", [0.0] * 5), 5, BIG),
+        q_dot_applied=_nullable(check_vector, k, "q_dot_applied", d.get("q_dot_applied"), 5, BIG),
         tip=_nullable(check_vector, k, "tip", f("tip"), 3, BIG),
         rot=_nullable(check_vector, k, "rot", f("rot"), 3, 4.0),
         fs=_nullable(check_vector, k, "fs", f("fs"), 2, BIG),

@@ -167,6 +167,7 @@ class FollowerMeasured:
     misses: int  # deadline misses of the loop since start
     active: tuple[str, ...]  # QP limits active in the last cycle
     fault: str | None
+    q_dot_applied: tuple[float, ...] | None = None  # 5 joint rates the backend applied (its clipping); None: none sent
 
 
 @dataclass(frozen=True, slots=True)

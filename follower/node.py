@@ -162,6 +162,7 @@ class Link(Protocol):
 def measured_sample(
     out: CycleOutput, core: FollowerCore, seq: int, t_ns: int, echo: Echo | None = None,
     rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0, fault: str | None = None,
+    applied: np.ndarray | None = None,
 ) -> FollowerMeasured:  # fmt: skip
     """The ``measured`` sample of one cycle (None, null on the wire, where a reading was
     refused this cycle)."""
@@ -194,6 +195,7 @@ def measured_sample(
         misses=misses,
         active=out.qp.active if out.qp is not None else (),
         fault=fault or core.fault_reason,
+        q_dot_applied=None if applied is None else tuple(np.asarray(applied, dtype=float).tolist()),
     )
 
 
@@ -228,6 +230,7 @@ class FollowerNode:
         self.last_mode_request: dict | None = None
         self.last_output: CycleOutput | None = None
         self.last_input: CycleInput | None = None  # the cycle's whole input: it replays the cycle
+        self._applied: np.ndarray | None = None  # what the backend applied of the cycle's command
         self.last_measured: FollowerMeasured | None = None  # the cycle's measured sample, as published
         self.started = clock.now()
         self._cycle_us = RingBuffer(2000)
@@ -301,9 +304,10 @@ class FollowerNode:
         self._replies(out)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
             tripped = self._guard_fault is not None
+            self._applied = None
             if not tripped:
                 self._power(out.state != State.FAULT)
-                backend.command_joint_velocity(out.q_dot)
+                self._applied = backend.command_joint_velocity(out.q_dot)
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
         link.engaged = core.leader  # the link never drops the engaged leader's ring
@@ -352,8 +356,9 @@ class FollowerNode:
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""
+        self._applied = None  # unknown until the zero command is taken
         try:
-            self.backend.command_joint_velocity(np.zeros(5))
+            self._applied = self.backend.command_joint_velocity(np.zeros(5))
         except Exception:
             log.exception("could not command zero joint velocity")
         try:
@@ -484,12 +489,12 @@ class FollowerNode:
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (the node's clock, ns)
             echo=echo, rejects=rejects, lost=self.latency.loss.lost,
-            cycle_us=self._cycle_us.newest(), misses=self.misses, fault=fault,
+            cycle_us=self._cycle_us.newest(), misses=self.misses, fault=fault, applied=self._applied,
         )  # fmt: skip
 
     def shutdown(self) -> None:
         """Hold: zero velocity, core out of following, a last ``measured``, then let go."""
-        self.backend.command_joint_velocity(np.zeros(5))
+        self._applied = self.backend.command_joint_velocity(np.zeros(5))
         events = self.core.stop("the follower node is stopping")
         for event in events:
             log.info("%s", event)

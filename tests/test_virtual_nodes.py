@@ -79,6 +79,10 @@ def test_the_live_nodes_run_together_on_a_virtual_clock_with_their_statistics_fi
     counts = status["wire_rejected"]["counts"]
     assert counts.get("servo_cr_key") == 1 and sum(counts.values()) == 2, counts
     assert wire.follower.published == follower.cycles + 0  # one measured per cycle
+    # the command the backend applied is published beside the one asked (the simulated drive's clip)
+    applied = follower.last_measured.q_dot_applied
+    assert applied == tuple(follower.backend.world.robot.command.tolist()) and any(applied)
+    assert leader.core.follower.q_dot_applied is not None  # through the codec
     # the tip moved under the operator's hand
     assert follower.last_output.kin is not None and np.isfinite(follower.last_output.kin.q).all()
 
