@@ -99,15 +99,21 @@ def test_adaptive_modes_lower_the_sclera_force_in_the_small_study(small_study):
 def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_path, small_study):
     out, summary = small_study  # its teleoperation trial 1: the same surgeon (seed), the same settings
     plain = next(r for r in summary["results"] if r["mode"] == "teleoperation" and r["trial"] == 1)
-    haptic = run_trial(TrialSpec("haptic-teleoperation", 1, trial_seed(DEFAULT_SEED, 1), SHORT, str(tmp_path)))
-    assert haptic["completed"] and plain["completed"] and plain["seed"] == haptic["seed"]
+    seconds = 8.0  # the first 8 simulated s of the haptic trial: the contact and the force come within them
+    spec = TrialSpec("haptic-teleoperation", 1, trial_seed(DEFAULT_SEED, 1), (*SHORT, f"study.timeout_s={seconds}"),
+                     str(tmp_path))  # fmt: skip
+    haptic = run_trial(spec)
+    assert plain["completed"] and plain["seed"] == haptic["seed"] and haptic["simulated_s"] >= seconds
     h = load(tmp_path / "haptic-teleoperation-001.csv")
     p = load(out / "recordings" / "teleoperation-001.csv")
     force = lambda c: np.linalg.norm(np.column_stack([c[f"haptic_{a}_N"] for a in "xyz"]), axis=1)  # noqa: E731
     assert np.nanmax(force(h)) > 0.01 and np.nanmax(force(h)) <= load_config().leader.haptic_max_N + 1e-9
     assert np.nanmax(force(p)) == 0.0
-    # the same surgeon, feeling the force, moves differently
-    assert haptic["max_fs_N"] != plain["max_fs_N"]
+    # the same surgeon, feeling the force, moves differently: the same until the force is first felt, then not
+    n = min(len(h["t_s"]), len(p["t_s"]))
+    felt = int(np.argmax(force(h)[:n] > 0.0))
+    assert felt > 0 and np.array_equal(h["tip_x_m"][:felt], p["tip_x_m"][:felt])
+    assert not np.allclose(h["tip_x_m"][felt:n], p["tip_x_m"][felt:n], atol=1e-6, equal_nan=True)
 
 
 def test_a_teleoperation_trial_runs_the_live_nodes_with_their_statistics_filled(tmp_path):
