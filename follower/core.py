@@ -216,6 +216,7 @@ class FollowerCore:
             self._admittance.update(handle.wrench_body)
         if tele:
             self._leader_events(inp, kin, events)
+            self._pedal = inp.pedal  # a pedal held into a cooperative mode is no press: release it first
         else:
             self._pedal_events(inp, handle, events)
         self._t_prev_cycle = t

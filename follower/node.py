@@ -283,7 +283,9 @@ class FollowerNode:
     def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
         t0 = self.clock.perf_counter()
-        resets, guard_fault, modes = tuple(link.reset_requests()), self._pop_guard_fault(), tuple(link.mode_requests())
+        # the loop guard's fault is taken by the core in this cycle's input; it is cleared only once the core
+        # has it (a cycle that raises before leaves it for _cycle_failed, which applies it first)
+        resets, guard_fault, modes = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
         backend.sync(now)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
@@ -303,6 +305,8 @@ class FollowerNode:
         out = core.step(inp)
         self._replies(out)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
+            if guard_fault is not None and self._guard_fault == guard_fault:
+                self._guard_fault = None  # the core took it
             tripped = self._guard_fault is not None
             self._applied = None
             if not tripped:
@@ -345,8 +349,7 @@ class FollowerNode:
         """The core's answers to this cycle's requests: status and the log (the drives are powered
         on again by the cycle after a reset, off in fault)."""
         for note, ok, was in out.reset_replies:
-            state = self.core.state
-            reason = f"fault cleared ({was})" if ok else f"refused: the follower is not in fault (state {state})"
+            reason = f"fault cleared ({was})" if ok else "refused: the follower was not in fault"
             n = 1 + (self.last_reset_request or {"n": 0})["n"]
             self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
             log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
@@ -386,6 +389,7 @@ class FollowerNode:
 
     def _cycle_failed(self, now: float, exc: Exception) -> None:
         self._stop_drives()
+        self._take_guard_fault()  # a stall the guard found before this cycle failed is the first reason
         self.exceptions += 1
         reason = f"exception: {type(exc).__name__}: {exc}"[:400]
         for event in self.core.fault(reason):

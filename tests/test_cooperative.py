@@ -59,3 +59,23 @@ def test_a_small_oblique_push_moves_along_its_own_direction():
     v = out.v_user_body[:3]
     cosine = v @ push[:3] / np.linalg.norm(v) / np.linalg.norm(push[:3])
     assert np.degrees(np.arccos(min(cosine, 1.0))) < 2.0
+
+
+def test_a_pedal_held_into_a_cooperative_mode_does_not_engage_until_pressed_again():
+    """Found by a review: a switch from teleoperation (where the pedal is not read) into a
+    cooperative mode with the pedal held, or stuck, engaged at once and moved the handle's push
+    through, even straight out of a fault with a reset in the same cycle."""
+    for via_fault in (False, True):
+        r = rig(Mode.TELEOPERATION, hand=constant_push([0.2, 0, 0, 0, 0, 0]))
+        run(r, 0.1, pedal=True)  # a foot resting on the pedal while teleoperated
+        if via_fault:
+            r.core.fault("a fault before the switch (test)")
+            assert r.core.reset_fault()
+        ok, reason = r.core.request_mode(Mode.COOPERATIVE)
+        assert ok, reason
+        start = tip(r)
+        run(r, 0.3, pedal=True)
+        assert r.core.state.value == "idle" and np.linalg.norm(tip(r) - start) < 1e-9
+        run(r, 0.05, pedal=False)
+        run(r, 0.3, pedal=True)  # released and pressed: now it engages
+        assert r.core.state.value == "following" and np.linalg.norm(tip(r) - start) > 1e-5

@@ -124,3 +124,21 @@ def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
     assert not node.backend.world.powered
     assert node.status()["loop_guard"]["trips"] == 1
     assert node.backend.world.t >= 0.3  # it was the injected stall that tripped it
+
+
+def test_a_stall_found_by_the_guard_stays_the_fault_when_the_next_cycle_raises():
+    """Found by a review: the guard's fault, taken at a cycle's start, was lost when that cycle
+    raised before the core took it (the fault then read only the exception)."""
+    node, link, commands = node_for()
+    node.cycle(time.monotonic())
+    node._guard_fault = "loop_stalled: no control cycle completed for 150.0 ms (test)"
+    sync = node.backend.sync
+    node.backend.sync = lambda t: (_ for _ in ()).throw(RuntimeError("sync failed (test)"))
+    node.cycle(time.monotonic())
+    reason = node.core.fault_reason
+    assert node.core.state.value == "fault" and reason.startswith("loop_stalled"), reason
+    assert not commands[-1].any()  # zero commanded
+    node.backend.sync = sync
+    link.resets.append("after the test")
+    node.cycle(time.monotonic())
+    assert node.last_reset_request["accepted"] and node.core.state.value == "idle"
