@@ -103,7 +103,7 @@ class FollowerCore:
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
-        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity, *(() if timer is None else (timer,)))
+        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity, timer)
         self._qp_builder = QpBuilder(
             model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
         )

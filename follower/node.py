@@ -327,18 +327,13 @@ class FollowerNode:
             log.info("%s", event)
         return out
 
-    def _pop_guard_fault(self) -> str | None:
-        """What the loop guard found since the last cycle (None if nothing)."""
-        if self._guard_fault is None:
-            return None
-        with self._guard_lock:
-            reason, self._guard_fault = self._guard_fault, None
-        return reason
-
     def _take_guard_fault(self) -> bool:
         """Fault the core now with what the loop guard found (if it did): the guard tripped while a
-        cycle was stalled, after its inputs were taken."""
-        reason = self._pop_guard_fault()
+        cycle was stalled, after its inputs were taken, or before a cycle that raised."""
+        if self._guard_fault is None:
+            return False
+        with self._guard_lock:
+            reason, self._guard_fault = self._guard_fault, None
         if reason is None:
             return False
         for event in self.core.fault(reason):

@@ -228,10 +228,11 @@ class ClarabelQp:
 
     _OK = ("Solved", "AlmostSolved")
 
-    def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray, timer=time.perf_counter) -> None:
-        """``timer``: what ``solve_time_s`` is measured with (a node on a virtual clock hands its own)."""
+    def __init__(self, joint_names: tuple[str, ...], v_max: np.ndarray, timer=None) -> None:
+        """``timer``: what ``solve_time_s`` is measured with (default ``time.perf_counter``; a node on a
+        virtual clock hands its own)."""
         self.joint_names = joint_names
-        self._timer = timer
+        self._timer = time.perf_counter if timer is None else timer
         self._solver = None
         self._v_max = np.asarray(v_max, dtype=float)
         self._v_max_list = self._v_max.tolist()

@@ -190,7 +190,8 @@ class ReadingHealth:
             self._velocity_off = 0
             self._q_moved = r.q.copy()
             if still:
-                self._check_rest(r.q)
+                self._check("drift_at_rest", self._rest_drift(r.q), self._rest_bound,
+                            "of motion while nothing was commanded, across a gap between readings")  # fmt: skip
             else:
                 self._q_rest = None
             return
@@ -228,11 +229,10 @@ class ReadingHealth:
         self._q_moved = np.where(moved, r.q, self._q_moved)
         # signed: a command going back and forth (tremor) about a still reading is not motion unseen
         self._unchanged = np.where(moved, 0.0, leak * self._unchanged + predicted)
-        # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put
-        # the rest starts when the drive model stops; a joint still moving then (the stop reached the drive late)
-        # may run on, in its direction of motion, as far as it brakes from its measured speed within the
-        # acceleration limit and a few lags (that speed at most velocity_error's bound: a reading claiming more
-        # is that fault within a few cycles)
+        # at rest (nothing commanded, the modelled drive stopped): no leak, the stage must stay put. A joint still
+        # moving when the rest starts (the stop reached the drive late) may run on, in its direction of motion,
+        # as far as it brakes from its measured speed within the acceleration limit and a few lags (that speed
+        # at most velocity_error's bound: a reading claiming more is that fault within a few cycles)
         at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
         if not at_rest:
             self._q_rest = None
@@ -266,18 +266,21 @@ class ReadingHealth:
             # last: a jump at rest is named by the checks above (velocity_mismatch), a creep by this one
             ("drift_at_rest", drift, self._rest_bound, "of motion while nothing was commanded"),
         ):
-            ratio = np.abs(value) / bound
-            self.peaks[name] = max(self.peaks[name], float(ratio.max()))
-            over = ratio > 1.0
-            if over.any():
-                j = int(np.argmax(over))
-                u = self._units[j]
-                scale, unit = (1e3, "mm") if u == "m" else (1e3, "mrad")
-                raise SensorFault(
-                    name,
-                    f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
-                    f"(bound {scale * bound[j]:.3f} {unit})",
-                )
+            self._check(name, value, bound, what)
+
+    def _check(self, name: str, value: np.ndarray, bound: np.ndarray, what: str) -> None:
+        """The peak of ``|value| / bound`` kept; ``SensorFault(name)`` for the first joint beyond its bound."""
+        ratio = np.abs(value) / bound
+        self.peaks[name] = max(self.peaks[name], float(ratio.max()))
+        over = ratio > 1.0
+        if over.any():
+            j = int(np.argmax(over))
+            scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
+            raise SensorFault(
+                name,
+                f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
+                f"(bound {scale * bound[j]:.3f} {unit})",
+            )
 
     def _travel(
         self, v0: np.ndarray, command: np.ndarray, t_sent: float | None, t0: float, dt: float
@@ -297,19 +300,6 @@ class ReadingHealth:
         drift = q - self._q_rest
         allow = self._rest_allow
         return np.where(drift * allow > 0.0, np.sign(drift) * np.maximum(np.abs(drift) - np.abs(allow), 0.0), drift)
-
-    def _check_rest(self, q: np.ndarray) -> None:
-        """``drift_at_rest`` now (across a gap between readings, with nothing commanded)."""
-        drift = self._rest_drift(q)
-        over = np.abs(drift) > self._rest_bound
-        if over.any():
-            j = int(np.argmax(over))
-            scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
-            raise SensorFault(
-                "drift_at_rest",
-                f"joint {JOINT_NAMES[j]}: {scale * abs(drift[j]):.3f} {unit} of motion while nothing was commanded, "
-                f"across a gap between readings (bound {scale * self._rest_bound[j]:.3f} {unit})",
-            )
 
     def _trapezoid_slack(self, dv: np.ndarray, dt: float) -> np.ndarray:
         """The most a motion whose acceleration stays within the drive's limit ``a`` can travel
