@@ -78,30 +78,20 @@ class SimWire:
         self.up.send(self.clock.now(), (key, payload))
 
 
-class SimFollowerLink:
-    """The follower node's ``Link`` on a ``SimWire``."""
+class SimFollowerLink(ServoIntake):
+    """The follower node's ``Link`` on a ``SimWire``: ``servo`` takes what has arrived when read."""
 
     def __init__(self, wire: SimWire, max_senders: int) -> None:
+        super().__init__(wire.keys, Rejections(logging.getLogger("sher.follower")), max_senders)
         self.wire = wire
-        self.intake = ServoIntake(wire.keys, Rejections(logging.getLogger("sher.follower")), max_senders)
-        self.rejections = self.intake.rejections
-        self.loss = self.intake.loss
         self._modes: list = []
         self._resets: list[str] = []
         self.published = 0
 
-    @property
-    def engaged(self) -> str | None:
-        return self.intake.engaged
-
-    @engaged.setter
-    def engaged(self, leader: str | None) -> None:
-        self.intake.engaged = leader
-
     def servo(self):
         for arrival, (key, payload) in self.wire.up.deliver(self.wire.clock.now()):
-            self.intake.take_servo(key, Payload(payload), round(arrival * 1e9))
-        return self.intake.servo()
+            self.take_servo(key, Payload(payload), round(arrival * 1e9))
+        return super().servo()
 
     def request_mode(self, mode) -> None:
         self._modes.append(mode)

@@ -262,7 +262,7 @@ class NodeRig(FollowerNodeRig):
 
     def step(self) -> CycleOutput | None:
         out = super().step()
-        held = self.wire.follower.servo()
-        self.servo = held[0][0][0] if held else None
+        held = self.follower.last_input.servo if self.follower.last_input is not None else ()
+        self.servo = held[0][0] if held else None
         self.leader_measured = self.leader.last_measured
         return out

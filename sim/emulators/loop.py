@@ -29,7 +29,8 @@ class EmulatorLoop:
         self.realtime_priority = realtime_priority  # SCHED_FIFO for this thread if allowed: it plays hardware
         self.manage_gc = manage_gc  # a process of its own: no automatic collections, young ones in the slack
         self.selector = selectors.DefaultSelector()
-        self.ticks: list[tuple[Callable[[float, float], None], bool]] = []  # ((t, dt), physics)
+        self._physics: list[Callable[[float, float], None]] = []  # (t, dt), in registration order
+        self._streams: list[Callable[[float, float], None]] = []
         self._t_prev: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -48,7 +49,7 @@ class EmulatorLoop:
 
     def add_tick(self, tick: Callable[[float, float], None], physics: bool = False) -> None:
         """``tick(t, dt)`` every period; a ``physics`` tick catches up a late period in steps of ``period_s``."""
-        self.ticks.append((tick, physics))
+        (self._physics if physics else self._streams).append(tick)
 
     def tick(self, now: float) -> None:
         """Run the ticks for the time since the previous call (the first call only starts the clock):
@@ -63,14 +64,12 @@ class EmulatorLoop:
         steps = max(1, round(dt / self.period_s))
         h = dt / steps
         self._t_prev = now
-        physics = [tick for tick, p in self.ticks if p]
         for k in range(steps):
             t = now - (steps - 1 - k) * h
-            for tick in physics:
+            for tick in self._physics:
                 self._call(tick, t, h)
-        for tick, p in self.ticks:
-            if not p:
-                self._call(tick, now, dt)
+        for tick in self._streams:
+            self._call(tick, now, dt)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self.run, name="emulators", daemon=True)
