@@ -188,6 +188,14 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> 
             attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}", payload)
             time.sleep(0.001)
 
+    def mimic():  # 20 samples and 40 ms ahead of the real leader: no sample of either is implausible on its own
+        for k in range(1000):
+            r = real()
+            payload = servo(LEADER, r["epoch"], r["seq"] + 20, r["t0"], np.add(r["cp"], [0, 0.004 * k / 1000, 0]),
+                            t=r["t"] + 40_000_000)  # fmt: skip
+            attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}", payload)
+            time.sleep(0.001)
+
     def lockout():
         attacker.put(f"sher/{ROBOT}/servo_cr/{LEADER}", servo(LEADER, 2**53, 2**62, 1, (0, 0, 0), False, 1))
 
@@ -214,6 +222,7 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> 
         "wildcard-scale": wildcard("leader/scale", msgpack.packb(1.0)),
         "wildcard-measured": wildcard("measured", spoofed_measured()),
         "hijack": hijack,
+        "mimic": mimic,
         "lockout": lockout,
         "other-id": other_id,
         "cp-jump": cp_jump,

@@ -14,7 +14,8 @@ one; at most ``security.max_senders`` leaders, least recently heard out, the eng
 never); the core decides what to do with it. A payload that fails validation, a wrong key
 or an id mismatch is dropped, counted by kind and logged once per kind. While a leader is
 engaged, other senders' samples are dropped unread (``foreign_unread``) but one per 10 ms,
-which the core sees (and refuses, ``foreign_leader``).
+which the core sees (and refuses, ``foreign_leader``); every sample of the stream the core
+follows is ordered (``bridge.intake.StreamOrder``: a second sender under its id shows there).
 
 Two subscribers share that handling, so that a flood cannot starve the engaged leader or the
 loop: one on the exact key of the engaged (or last engaged) leader, with a callback, and the

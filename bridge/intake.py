@@ -3,7 +3,8 @@ simulated wire): one copy of the rules of docs/protocol.md for both.
 
 ``ServoIntake``: the follower's ``servo_cr`` (key, size, decode, the payload's leader against
 the key's, loss per leader, the newest sample per leader; while a leader is engaged, other
-senders' samples are dropped unread but one per ``FOREIGN_LOOK_NS``). ``MeasuredIntake``: the
+senders' samples are dropped unread but one per ``FOREIGN_LOOK_NS``; every sample of the
+followed stream goes through ``StreamOrder``). ``MeasuredIntake``: the
 leader's ``measured`` (decode, loss, the newest kept). A payload is anything with ``len`` and
 ``to_bytes()`` (a Zenoh ``ZBytes``, or ``Payload`` around bytes): its size is checked before
 it is copied out.
@@ -11,6 +12,8 @@ it is copied out.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from typing import Protocol
 
 from bridge.receivers import Newest, NewestPerSender, Rejections
@@ -19,9 +22,84 @@ from common.errors import InvalidInput
 from common.keys import Keys
 from common.latency import SequenceLoss
 from common.lru import LruDict
-from common.messages import Echo, FollowerMeasured, ServoCr
+from common.messages import Echo, FollowerMeasured, OutOfOrder, ServoCr
 
 FOREIGN_LOOK_NS = 10_000_000  # while a leader is engaged, one other sender's sample per 10 ms is decoded
+REORDER_DEPTH = 20  # a followed stream's sample may arrive this many seq numbers below the newest (20 ms at 1 kHz)
+
+
+class StreamOrder:
+    """Every sample of the followed stream (leader id, epoch), in arrival order, which the core
+    (taking the newest sample per cycle) cannot see; it counts those that one sender cannot
+    have put. A leader never reuses a seq in an epoch, so a seq seen before with other content
+    is another sender's; a sample more than ``REORDER_DEPTH`` seq numbers below the newest is
+    too (Zenoh keeps one sender's order over a link). Such a sender may be a mimic that stays a
+    few samples ahead of the real leader with a copied id, epoch and start: the real samples
+    then merely look stale to the core. A reordered sample within the depth, and a byte-
+    identical copy (a second route), are one sender's and are not counted. Thread-safe:
+    ``add`` runs on the transport's threads, ``follow`` and ``report`` on the node's."""
+
+    def __init__(self, depth: int = REORDER_DEPTH) -> None:
+        self.depth = depth
+        self._lock = threading.Lock()
+        self._stream: tuple[str, int] | None = None
+        self._count = 0
+        self._newest: ServoCr | None = None  # the newest sample counted
+        self._why = ""  # and why
+        self._report: OutOfOrder | None = None
+        self._max_seq = -1
+        self._recent: OrderedDict[int, ServoCr] = OrderedDict()  # seq -> sample, within depth of the newest
+
+    def follow(self, stream: tuple[str, int] | None) -> None:
+        """The stream the core follows now (None: none); a new one starts from nothing."""
+        if stream == self._stream:
+            return
+        with self._lock:
+            self._stream, self._count, self._newest, self._max_seq = stream, 0, None, -1
+            self._recent.clear()
+
+    def add(self, s: ServoCr) -> None:
+        stream = self._stream
+        if stream is None or s.epoch != stream[1] or s.leader != stream[0]:
+            return
+        with self._lock:
+            if (s.leader, s.epoch) != self._stream:
+                return
+            recent = self._recent
+            seen = recent.get(s.seq)
+            if seen is not None:
+                if seen != s:
+                    self._count, self._newest, self._why = self._count + 1, s, "it came before with other content"
+                return
+            if s.seq < self._max_seq - self.depth:
+                self._count, self._newest = self._count + 1, s
+                self._why = f"it is {self._max_seq - s.seq} below the newest seq seen ({self._max_seq})"
+                return
+            recent[s.seq] = s
+            if s.seq > self._max_seq:
+                self._max_seq = s.seq
+                floor = s.seq - self.depth
+                while recent:  # insertion order is seq order but for reordered samples: at most 2 x depth kept
+                    first = next(iter(recent))
+                    if first >= floor:
+                        break
+                    del recent[first]
+
+    def report(self) -> OutOfOrder | None:
+        """The followed stream's count so far (None while nothing is followed); the same
+        object while nothing changed (the node asks every cycle)."""
+        with self._lock:
+            stream, newest, count = self._stream, self._newest, self._count
+            cached = self._report
+            if stream is None:
+                return None
+            if cached is not None and cached.count == count and (cached.leader, cached.epoch) == stream:
+                return cached
+            if newest is None:
+                self._report = OutOfOrder(stream[0], stream[1], 0, -1, 0, "")
+            else:
+                self._report = OutOfOrder(stream[0], stream[1], count, newest.seq, newest.t, self._why)
+            return self._report
 
 
 class PayloadLike(Protocol):
@@ -45,6 +123,7 @@ class ServoIntake:
         self.keys = keys
         self.rejections = rejections
         self.engaged: str | None = None
+        self.order = StreamOrder()  # the node tells it the followed stream every cycle
         self._servo: NewestPerSender[tuple[ServoCr, Echo | None]] = NewestPerSender(max_senders, lambda: self.engaged)
         self._servo_prefix = keys.root + "/servo_cr"
         self._t_foreign = -FOREIGN_LOOK_NS  # when another sender's sample was last looked at (ns)
@@ -81,6 +160,8 @@ class ServoIntake:
                 "leader_mismatch", f"rejected servo_cr on {key!r}: its payload names leader {servo.leader!r}"
             )
             return
+        if not foreign:
+            self.order.add(servo)
         loss = self.loss.get(leader)
         if loss is None:  # one counter per leader even if two transports' threads get here at once
             loss = self.loss.setdefault(leader, SequenceLoss(2000))
@@ -93,6 +174,14 @@ class ServoIntake:
     def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
         """The newest sample of each leader heard, with its receive time (ns)."""
         return self._servo.snapshot()
+
+    def follow(self, stream: tuple[str, int] | None) -> None:
+        """The node, every cycle: the stream (leader id, epoch) its core follows, or None."""
+        self.engaged = None if stream is None else stream[0]
+        self.order.follow(stream)
+
+    def out_of_order(self) -> OutOfOrder | None:
+        return self.order.report()
 
 
 class MeasuredIntake:

@@ -3,8 +3,9 @@ and ``SimWire``: both nodes' links over such links, through the real codec and i
 
 ``send(t, item)`` at virtual time ``t`` (s); ``deliver(t)`` returns the items whose arrival
 time has come, in arrival order. Each item is lost with probability ``loss`` and otherwise
-delayed by ``delay_s`` plus a uniform jitter in [0, ``jitter_s``]: with jitter, samples
-can arrive out of order, as on a real network.
+delayed by ``delay_s`` plus a uniform jitter in [0, ``jitter_s``], but never delivered before
+an item sent earlier: one Zenoh link (TCP or TLS) keeps a sender's order, and the follower
+takes a sample of the followed stream that arrives below a seq already seen as another sender's.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ class SimLink(Generic[T]):
         self.rng = np.random.default_rng(seed)
         self._queue: list[tuple[float, int, T]] = []
         self._order = itertools.count()
+        self._last_arrival = -float("inf")
         self.sent = 0
         self.dropped = 0
 
@@ -39,6 +41,7 @@ class SimLink(Generic[T]):
             self.dropped += 1
             return
         arrival = t + self.delay_s + (self.rng.random() * self.jitter_s if self.jitter_s else 0.0)
+        arrival = self._last_arrival = max(arrival, self._last_arrival)  # in order, as over one link
         heapq.heappush(self._queue, (arrival, next(self._order), item))
 
     def deliver(self, t: float) -> list[tuple[float, T]]:

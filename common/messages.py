@@ -118,6 +118,21 @@ class ServoCr:
 
 
 @dataclass(frozen=True, slots=True)
+class OutOfOrder:
+    """What the follower's link saw of the followed stream (``leader``, ``epoch``) that the
+    core, which takes the newest sample per cycle, cannot: ``count`` samples since it began to
+    be followed arrived far below the newest seq, or with a seen seq and other
+    content; ``seq``/``t`` are the newest of them, ``why`` says which of the two."""
+
+    leader: str
+    epoch: int
+    count: int
+    seq: int
+    t: int
+    why: str
+
+
+@dataclass(frozen=True, slots=True)
 class Echo:
     """The receiver's echo of the newest sample it took from the other side.
 

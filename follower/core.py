@@ -22,7 +22,7 @@ from common.config import Config
 from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
-from common.messages import ServoCr
+from common.messages import OutOfOrder, ServoCr
 from common.modes import Mode
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
@@ -58,6 +58,7 @@ class CycleInput:
     reset_requests: tuple[str, ...] = ()
     fault: str | None = None
     mode_requests: tuple[Mode, ...] = ()
+    out_of_order: OutOfOrder | None = None  # the link's count for the followed stream (every sample, not the newest)
 
 
 class CycleOutput(NamedTuple):
@@ -127,11 +128,19 @@ class FollowerCore:
         self._last_seen: LruDict[str, tuple[int, int]] = LruDict(senders, lambda: self.leader)
         self._engaged_t0 = 0  # sender time at which the followed epoch began
         self._min_offset_s = 0.0  # smallest arrival minus send time of the followed stream (s)
+        self._ooo_count = 0  # samples of the followed stream the link found no one sender can have put
         self._refused: str | None = None  # the leader last told it is refused
         self._ignored_epoch: tuple[str, int] | None = None  # an epoch refused as already running
         self._pedal = False
         self._bad_cycles = 0
         self._qp_failures = 0
+
+    @property
+    def followed(self) -> tuple[str, int] | None:
+        """The stream the core follows (leader id, epoch), or None."""
+        if self.state != State.FOLLOWING or self.leader is None or self._tracker.epoch is None:
+            return None
+        return self.leader, self._tracker.epoch
 
     # ----------------------------------------------------------------- requests
     def request_mode(self, mode: Mode) -> tuple[bool, str]:
@@ -370,6 +379,8 @@ class FollowerCore:
         for sample, t_rx in inp.servo:
             self._leader_sample(sample, t_rx, kin, events)
         if self.state == State.FOLLOWING:
+            self._out_of_order(inp, events)
+        if self.state == State.FOLLOWING:
             age = inp.t - self._tracker.last_rx
             if age > self._watchdog_s:
                 self.watchdog_trips += 1
@@ -437,6 +448,18 @@ class FollowerCore:
             self.rejected["old_epoch"] += 1
         # a newer epoch that is not engaged: nothing to follow, nothing recorded
 
+    def _out_of_order(self, inp: CycleInput, events: list[str]) -> None:
+        """Another sender under the followed id that stays ahead of it in seq: the link sees
+        every sample of the followed stream and counts those one sender cannot have put
+        (``bridge.intake.StreamOrder``), which the core would see only as stale ones."""
+        report = inp.out_of_order
+        if report is None or report.leader != self.leader or report.epoch != self._tracker.epoch:
+            return
+        if report.count > self._ooo_count:
+            self._ooo_count = report.count
+            why = f"{report.why} (one sender never reuses a seq, and its samples arrive in order)"
+            self._conflict_with(report.leader, report.epoch, report.seq, report.t, why, events)
+
     def _implausible(self, s: ServoCr, t_rx: float) -> str | None:
         """Why ``s`` cannot be the next sample of the followed stream (None if it can): its
         send time must not go back, nor run ahead of the arrival times by more than the
@@ -463,14 +486,17 @@ class FollowerCore:
         return dx * dx + dy * dy + dz * dz <= bound * bound
 
     def _conflict(self, s: ServoCr, reason: str, events: list[str]) -> None:
+        self._conflict_with(s.leader, s.epoch, s.seq, s.t, reason, events)
+
+    def _conflict_with(self, leader: str, epoch: int, seq: int, t: int, reason: str, events: list[str]) -> None:
         """Two streams claim the engaged leader's id: hold, and say which two."""
         tr = self._tracker
         self.rejected["conflicting_stream"] += 1
         self._apply(
             Event.RELEASE,
             events,
-            f"two streams claim leader {s.leader!r}: the followed one (epoch {tr.epoch}, seq {tr.last_seq}, "
-            f"t {tr.last_t_ns}) and another (epoch {s.epoch}, seq {s.seq}, t {s.t}): {reason}; holding, "
+            f"two streams claim leader {leader!r}: the followed one (epoch {tr.epoch}, seq {tr.last_seq}, "
+            f"t {tr.last_t_ns}) and another (epoch {epoch}, seq {seq}, t {t}): {reason}; holding, "
             "re-engage to resume",
         )
 
@@ -502,6 +528,7 @@ class FollowerCore:
         self._tracker.engage(s, kin, t_rx)
         self._engaged_t0 = s.t0
         self._min_offset_s = t_rx - s.t * 1e-9
+        self._ooo_count = 0
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
         self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
         self.leader = s.leader

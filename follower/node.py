@@ -28,7 +28,7 @@ from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.latency import LatencyWindow, RingBuffer, SequenceLoss, order_statistics
 from common.lru import LruDict
-from common.messages import Echo, FollowerMeasured, ServoCr
+from common.messages import Echo, FollowerMeasured, OutOfOrder, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
 from follower.interfaces import FbgBackend, HandleSensorBackend, RobotBackend
@@ -142,12 +142,20 @@ class Link(Protocol):
     """What the follower node uses of its link (``bridge.follower_link.ZenohFollowerLink``, or
     ``bridge.simlink.SimFollowerLink`` on a virtual clock)."""
 
-    engaged: str | None  # the node sets it every cycle: the engaged leader's ring is never dropped
     rejections: Counts  # samples the link refused before the core saw them, by kind
     loss: Mapping[str, SequenceLoss]  # per leader, counted on every sample received
 
     def servo(self) -> tuple[tuple[tuple[ServoCr, Echo | None], int], ...]:
         """The newest sample of each leader heard, with its receive time (ns, the node's clock)."""
+        ...
+
+    def follow(self, stream: tuple[str, int] | None) -> None:
+        """The node, every cycle: the stream its core follows (leader id, epoch), or None. The
+        engaged leader's ring is never dropped, and every sample of that stream is ordered."""
+        ...
+
+    def out_of_order(self) -> OutOfOrder | None:
+        """The followed stream's samples that arrived out of order (``bridge.intake.StreamOrder``)."""
         ...
 
     def mode_requests(self) -> list[Mode]: ...
@@ -300,6 +308,7 @@ class FollowerNode:
             reset_requests=resets,
             fault=guard_fault,
             mode_requests=modes,
+            out_of_order=link.out_of_order(),
         )
         self.last_input = inp
         out = core.step(inp)
@@ -314,7 +323,7 @@ class FollowerNode:
                 self._applied = backend.command_joint_velocity(out.q_dot)
         if tripped and self._take_guard_fault():  # the guard tripped while this cycle was stalled: nothing sent
             out = out._replace(state=core.state, q_dot=np.zeros(5))
-        link.engaged = core.leader  # the link never drops the engaged leader's ring
+        link.follow(core.followed)  # the link never drops the engaged leader's ring, and orders its stream
         self._cycle_us.append(1e6 * (self.clock.perf_counter() - t0))
         self._track_leaders(received)
         self._lock_phase(now, received)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.intake import StreamOrder
 from common.config import Config
 from common.kinematics import SherModel
 from common.messages import FollowerMeasured, ServoCr
@@ -62,11 +63,13 @@ class InProcessRig:
         self.trace = Trace()
         self._tracing = trace
         self._newest: dict[str, tuple[ServoCr, float]] = {}  # ring of one per leader
+        self.order = StreamOrder()  # every sample of the followed stream, as the link orders them
 
     def receive(self, servo: ServoCr) -> None:
         """A leader sample arrives now: it replaces the one held for its leader (a ring of one, as
         in the Zenoh link; the core refuses an older one)."""
         self._newest[servo.leader] = (servo, self.world.t)
+        self.order.add(servo)
 
     def held(self) -> tuple[ServoCr, ...]:
         """The leader samples held now (newest per leader)."""
@@ -85,8 +88,10 @@ class InProcessRig:
             handle=world.read_wrench(),
             servo=tuple(self._newest.values()),
             pedal=pedal,
+            out_of_order=self.order.report(),
         )
         out = self.core.step(inp)
+        self.order.follow(self.core.followed)
         world.power(out.state != "fault")  # as the node does: drives off in fault
         world.command_joint_velocity(out.q_dot)
         if self._tracing:

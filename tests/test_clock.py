@@ -127,6 +127,12 @@ class _Link:
     def mode_requests(self):
         return []
 
+    def follow(self, stream) -> None:
+        self.engaged = None if stream is None else stream[0]
+
+    def out_of_order(self):
+        return None
+
     def reset_requests(self):
         return []
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from bridge.receivers import NewestPerSender
 from common.lru import LruDict
@@ -56,6 +57,44 @@ def test_a_hijack_with_a_later_send_time_and_an_older_seq_holds():
     r.cycle(s)
     out = r.cycle(replace(s, seq=s.seq - 5, t=s.t + 1_000_000, cp=(0.0, 0.004, 0.0)))
     assert out.state.value == "hold" and "an older seq with a later send time" in " ".join(out.events)
+
+
+@pytest.mark.parametrize("lead, ahead_ms", [(1, 2.0), (2, 4.0), (20, 30.0), (21, 30.0), (400, 45.0)])
+def test_a_mimic_that_stays_ahead_of_the_real_leader_holds_and_names_both_streams(lead, ahead_ms):
+    """The copied id, epoch and start, a seq ``lead`` ahead and a send time ``ahead_ms`` ahead
+    (within the clock slack, and later than the real sample of the same seq: no sample of
+    either stream is implausible on its own). The core takes the newest sample: here always
+    the mimic's (the real ones, when it sees them, only look stale)."""
+    r, leader = following()
+    y0 = tip(r)[1]
+    outs = []
+    for k in range(1000):  # 1 s: every real sample arrives, the mimic's right after it, steering 4 mm along y
+        s = leader.sample(r.world.t)
+        r.receive(s)
+        mimic = replace(s, seq=s.seq + lead, t=s.t + int(ahead_ms * 1e6), cp=(s.cp[0], s.cp[1] + 4e-6 * k, s.cp[2]))
+        outs.append(r.cycle(mimic))
+        if outs[-1].state.value != "following":
+            break
+    assert r.core.state.value == "hold"
+    assert len(outs) <= lead + 2  # at the latest when the real leader reaches the mimic's first seq
+    conflict = [e for e in events_of(outs) if "two streams claim leader 'L1'" in e]
+    assert conflict and "epoch 1000" in conflict[0], events_of(outs)
+    assert abs(tip(r)[1] - y0) < 0.2e-3  # the mimic wanted 4 mm
+    assert r.core.rejected["conflicting_stream"] == 1
+
+
+def test_reordered_and_duplicated_samples_of_one_sender_are_not_a_second_stream():
+    """Blocks of 20 samples arriving reversed (the reorder depth), every one twice: the
+    cumulative increments lose no motion, and nothing is taken for another sender."""
+    r, leader = following()
+    x0 = tip(r)[0]
+    samples = [leader.sample(r.world.t + k * r.dt) for k in range(200)]
+    order = [s for i in range(0, 200, 20) for s in reversed(samples[i : i + 20]) for _ in range(2)]
+    outs = [r.cycle(s) for s in order]
+    assert all(o.state.value == "following" for o in outs), [e for e in events_of(outs)][:2]
+    run_leader(r, leader, 0.3)
+    assert r.core.state.value == "following" and r.core.rejected["conflicting_stream"] == 0
+    assert tip(r)[0] - x0 > 0.1e-3  # it followed the leader's 0.5 mm/s along x
 
 
 def test_the_same_epoch_with_another_start_or_a_new_epoch_begun_in_the_past_holds():

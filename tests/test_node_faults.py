@@ -36,6 +36,12 @@ class RecordingLink:
     def mode_requests(self):
         return []
 
+    def follow(self, stream) -> None:
+        self.engaged = None if stream is None else stream[0]
+
+    def out_of_order(self):
+        return None
+
     def reset_requests(self):
         out, self.resets = self.resets, []
         return out

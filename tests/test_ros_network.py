@@ -251,12 +251,13 @@ def device_status(session: zenoh.Session, leader_id: str) -> dict:
 
 def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # (and a 500 ms watchdog and a 1 s loop guard: nodes off real time on a loaded machine stall 50-200 ms now and
-    # then (seen: 201 ms without a leader sample, then a 125 ms stall of the loop), and a hold in mid-move would
-    # need a new press; this test is about the CRTK device, the watchdog and the guard have their own)
+    # (and a 1.5 s watchdog, a 1 s loop guard and a 1 s clock slack: nodes off real time beside two busy cores
+    # stall now and then, up to 0.7 s between two of the leader's samples, and a hold in mid-move would need a
+    # new press; an engage sample delivered late, then the burst after it, look 0.6 s ahead of the stream. This
+    # test is about the CRTK device: the watchdog, the guard and the stream rules have their own)
     follower = procs.start("follower", "--listen", endpoint, "--no-multicast", "--mode", "teleoperation",
-                           "--no-realtime", "--watchdog-ms", "500", "--set", "control.loop_guard_ms=1000",
-                           name="follower")  # fmt: skip
+                           "--no-realtime", "--watchdog-ms", "1500", "--set", "control.loop_guard_ms=1000",
+                           "--set", "security.clock_slack_ms=1000", name="follower")  # fmt: skip
     leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
     leader = procs.start(
         "leader", "--device", "crtk", "--ros-topic", "/MTMR", "--leader-id", "mtm", "--scale", "0.5",

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from bridge.simlink import SimWire
-from common.clock import VirtualClock, run_loops
+from common.clock import LoopScheduler, VirtualClock, run_loops
+from common.codec import encode_servo
 from common.config import load_config
 from common.keys import Keys
 from common.kinematics import SherModel
@@ -163,3 +164,26 @@ def test_the_leaders_cycles_replay_from_their_inputs_too():
     fresh = LeaderCore(config.leader, "L1", epoch_base=0, security=config.security)
     for k, (inp, out) in enumerate(zip(inputs, log)):
         assert _same(fresh.step(*inp), out), f"cycle {k} differs"
+
+
+def test_a_mimic_on_the_wire_under_the_engaged_leaders_id_holds_the_live_follower():
+    """The node hands its link the followed stream and the link's count back to the core: a
+    sender on the bus that copies L1's id, epoch and start and stays 10 samples (5 ms) ahead
+    of it, steering along y, holds the follower within those 10 samples."""
+    clock, wire, follower, leader = _nodes(Mode.TELEOPERATION)
+    loops = LoopScheduler([(follower.loop, follower.cycle), (leader.loop, leader.cycle)], clock)
+    loops.run_until(clock.now() + 1.0)
+    assert follower.core.state.value == "following" and follower.core.leader == "L1"
+    y0 = follower.last_output.kin.p_spatial_tip[1]
+    for k in range(200):
+        real = leader.last_output.servo  # what L1 put last
+        mimic = dataclasses.replace(real, seq=real.seq + 10, t=real.t + 5_000_000,
+                                    cp=(real.cp[0], real.cp[1] + 2e-5 * k, real.cp[2]))  # fmt: skip
+        wire.put(wire.keys.servo_cr_of("L1"), encode_servo(mimic))
+        loops.run_until(clock.now() + 0.001)
+        if follower.core.state.value != "following":
+            break
+    assert follower.core.state.value == "hold" and k <= 12, k
+    assert follower.core.rejected["conflicting_stream"] == 1
+    assert any("two streams claim leader 'L1'" in e for e in follower.last_output.events), follower.last_output.events
+    assert abs(follower.last_output.kin.p_spatial_tip[1] - y0) < 0.2e-3
