@@ -98,6 +98,7 @@ class PeriodicLoop:
         self.max_shift = max_shift_fraction * self.period
         self.cycles = 0
         self.misses = 0
+        self.due: float | None = None  # the deadline of the next cycle, once one has run
         self._shift = 0.0
 
     def shift_next(self, seconds: float) -> float:
@@ -138,25 +139,31 @@ class PeriodicLoop:
             t_next = now
         cycle(now)
         self.cycles += 1
-        return self.next_deadline(t_next)
+        self.due = self.next_deadline(t_next)
+        return self.due
 
 
 class LoopScheduler:
     """Several loops on one clock: the cycle whose deadline comes first runs next (ties in list
-    order), each at its own deadline; every loop's first cycle is at the scheduler's start. On a
+    order), each at its own deadline. A loop's first cycle is at the scheduler's start, or at
+    its next deadline if it ran before (under an earlier scheduler: ``run_loops`` called again
+    goes on where the last call stopped, with no extra cycle at the seam). On a
     ``VirtualClock`` no cycle is ever late, and a run takes the time its cycles compute."""
 
     def __init__(self, loops: list[tuple[PeriodicLoop, Callable[[float], object]]], clock: Clock) -> None:
         self.loops, self.clock = loops, clock
         start = clock.now()
-        self._due = [(start, i) for i in range(len(loops))]
+        self._due = [(start if loop.due is None else max(loop.due, start), i) for i, (loop, _) in enumerate(loops)]
         heapq.heapify(self._due)
         self.results: list[object] = [None] * len(loops)  # each loop's last cycle's return value
 
     def run_until(self, t_end: float, stop: threading.Event | None = None) -> None:
-        """Run every cycle due before ``t_end``."""
-        while self._due[0][0] < t_end and (stop is None or not stop.is_set()):
+        """Run every cycle due before ``t_end``, then wait for ``t_end`` (unless stopped)."""
+        while self._due[0][0] < t_end:
+            if stop is not None and stop.is_set():
+                return
             self._next()
+        self.clock.sleep_until(t_end)
 
     def run_cycle_of(self, index: int) -> object:
         """Run cycles in time order until loop ``index`` has run one; returns what it returned."""

@@ -224,6 +224,25 @@ def test_the_scheduler_runs_each_loop_at_its_deadlines_in_time_order():
     assert ran[-2:] == [("fast", 9000), ("fast", 9990)]
 
 
+def test_run_loops_called_again_goes_on_where_it_stopped():
+    """A thousand 1 ms runs are one 1 s run: no loop runs twice at a seam, the clock advances."""
+    from common.clock import PeriodicLoop, VirtualClock, run_loops
+
+    def run(pieces: int) -> list[tuple[str, int]]:
+        clock, ran = VirtualClock(), []
+        a, b = PeriodicLoop(1000.0), PeriodicLoop(400.0)
+        loops = [(a, lambda t: ran.append(("a", round(t * 1e6)))), (b, lambda t: ran.append(("b", round(t * 1e6))))]
+        for _ in range(pieces):
+            run_loops(loops, clock, 1.0 / pieces)
+        return ran
+
+    whole, pieces = run(1), run(1000)
+    assert pieces == whole
+    for name, period_us in (("a", 1000), ("b", 2500)):  # each loop a period apart all along
+        times = [t for n, t in whole if n == name]
+        assert set(np.diff(times)) == {period_us} and times[-1] >= 1_000_000 - period_us - 1, name
+
+
 def test_a_loop_on_a_virtual_clock_runs_its_duration_at_once():
     from common.clock import PeriodicLoop, VirtualClock
 
