@@ -45,6 +45,8 @@ class GalilConfig:
     connect_timeout_s: float
     program_file: str
     switch_bit_active: bool
+    pedal_input: int  # the general input (1-80) the operator-present pedal is wired to; 0: no pedal
+    pedal_active_low: bool  # the pedal is pressed when that input reads 0
 
     def __post_init__(self) -> None:
         axes = self.axes
@@ -65,6 +67,9 @@ class GalilConfig:
         _positive(self, "record_period_ms", "record_velocity_scale", "watchdog_ms", "reply_timeout_ms")
         _positive(self, "record_timeout_ms", "connect_timeout_s")
         _port(self, "port")
+        if not 0 <= self.pedal_input <= 80:
+            raise ConfigError(f"hardware.galil.pedal_input = {self.pedal_input} must be a general input 1-80, or 0 for "
+                              "no pedal.")  # fmt: skip
         if self.record_timeout_ms < 2 * self.record_period_ms:
             raise ConfigError(
                 f"hardware.galil.record_timeout_ms ({self.record_timeout_ms:g}) must be at least two record periods "

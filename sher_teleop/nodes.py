@@ -136,6 +136,8 @@ def make_follower_backend(args, config: Config, model: SherModel):
     else:
         fbg_backend = sensors
     robot_backend = GalilRobot(config.hardware.galil, model.limits)
+    if config.hardware.galil.pedal_input == 0:
+        log.warning("no pedal on the robot (hardware.galil.pedal_input = 0): the cooperative modes will not engage")
     if handle == "netft":
         from follower.backends.netft import NetFtHandle
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from common.config import load_config
+from common.errors import ConfigError
 from follower.backends.galil import GalilRobot
 from follower.backends.galil_protocol import (
     CommandChannel,
@@ -23,6 +24,7 @@ from follower.backends.galil_protocol import (
     amplifier_faults,
     parse_record,
 )
+from follower.backends.hardware import HardwareBackend
 from sim.emulators.lab import EmulatedLab, LabPorts
 from tests.processes import free_port, wait_until
 
@@ -45,6 +47,7 @@ def golden_record(n_axes=2, positions=(1000, -2000), variable=7) -> bytes:
     b[0], b[1] = 0x87, (1 << n_axes) - 1
     b[2:4] = size.to_bytes(2, "little")
     b[4:6] = (12345).to_bytes(2, "little")  # sample number
+    b[6], b[15] = 0b00000101, 0x80  # general inputs 1 and 3, and 80
     b[50] = 3  # error code
     b[52:56] = (0x00010000 << 1).to_bytes(4, "little")  # peak current on axis B
     for i in range(n_axes):
@@ -67,6 +70,7 @@ def test_record_parses_at_gclib_offsets():
     assert (a.position, a.reference, a.velocity, a.variable) == (1000, 1005, -4096, 7)
     assert (b.position, b.switches, b.stop_code, b.velocity) == (-2000, 0x08, 2, -8192)
     assert amplifier_faults(rec.amplifier_status, "AB") == ["axis B amplifier at peak current"]
+    assert [n for n in range(1, 81) if rec.inputs >> (n - 1) & 1] == [1, 3, 80]
 
 
 @pytest.mark.parametrize(
@@ -402,3 +406,46 @@ def test_a_controller_whose_sample_counter_goes_back_faults_with_that_reason(lab
     reason = _faulted(robot, 10.0)
     assert "counter went back" in reason, reason
     robot.close()
+
+
+def _pedal_after(robot, lab, n, level, want, timeout_s=3.0):
+    """Set input ``n`` on the emulated controller, run cycles until ``robot.pedal()`` is ``want``."""
+    lab.galil.set_input(n, level)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        run_cycles(robot, np.zeros(5), 2)
+        if robot.pedal() == want:
+            return True
+    return False
+
+
+def test_the_pedal_is_read_from_its_general_input_with_its_polarity(lab):
+    robot = robot_for(lab, "hardware.galil.pedal_input=3")  # active low by default
+    robot.connect()
+    backend = HardwareBackend(robot, robot, robot)
+    run_cycles(robot, np.zeros(5), 5)
+    assert not robot.pedal() and not backend.pedal()  # open input: reads 1, released
+    assert _pedal_after(robot, lab, 3, False, True) and backend.pedal()
+    assert _pedal_after(robot, lab, 4, False, True)  # another input changes nothing
+    assert _pedal_after(robot, lab, 3, True, False)
+    robot.close()
+    robot = robot_for(lab, "hardware.galil.pedal_input=3", "hardware.galil.pedal_active_low=false")
+    robot.connect()
+    assert _pedal_after(robot, lab, 3, True, True)
+    lab.galil._dr = None  # the stream stops: a pressed pedal of an old record is not pressed
+    deadline = time.monotonic() + 3.0
+    while robot.pedal() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not robot.pedal()
+    robot.close()
+
+
+def test_without_a_pedal_input_the_pedal_is_never_pressed_and_a_bad_one_is_refused(lab):
+    robot = robot_for(lab)  # pedal_input = 0
+    robot.connect()
+    lab.galil.inputs = 0  # every input low: pressed for an active-low pedal on any of them
+    run_cycles(robot, np.zeros(5), 20)
+    assert not robot.pedal()
+    robot.close()
+    with pytest.raises(ConfigError, match="pedal_input = 81 must be a general input 1-80"):
+        load_config(["hardware.galil.pedal_input=81"])

@@ -378,6 +378,19 @@ class GalilRobot:
         q_dot = velocity * (self.cfg.record_velocity_scale * self._scale)
         return JointReading(t=t, q=q, q_dot=q_dot)
 
+    def pedal(self) -> bool:
+        """The operator-present pedal on general input ``pedal_input``, from the newest data
+        record: released without a pedal, a record, or a fresh one (``record_timeout_ms``), and
+        in fault."""
+        cfg, newest = self.cfg, self._newest
+        if cfg.pedal_input == 0 or newest is None or self._fault is not None:
+            return False
+        arrival, record = newest
+        if self.clock() - arrival > cfg.record_timeout_ms * 1e-3:
+            return False
+        level = bool(record.inputs >> (cfg.pedal_input - 1) & 1)
+        return level != cfg.pedal_active_low
+
     def fault(self) -> str | None:
         """The first fault seen (latched until a new ``connect``), or None."""
         return self._fault

@@ -9,7 +9,8 @@ high bit set are unsolicited program output (``CW`` default) and are dropped.
 The data record (``QR`` once, or ``DR <samples>,<handle>`` streamed over UDP) of the
 DMC-4000, 4200, 4103 and 500x0 (gclib's ``GDataRecord4000``): a 4-byte header (byte 0:
 0x80 plus one bit per I, T, S block; byte 1: one bit per axis block present; bytes 2-3: the
-record size, little-endian), the sample number at byte 4, the error code at 50, the thread
+record size, little-endian), the sample number at byte 4, the general inputs 1-80 at 6-15
+(one bit each, input 1 the lowest bit of byte 6), the error code at 50, the thread
 status at 51, the amplifier status at 52-55, then 36 bytes per axis present from byte 82:
 status (UW), switches, stop code (UB), reference position, motor position, position error,
 auxiliary position, velocity, torque (SL), analog input (UW), halls, reserved (UB), user
@@ -89,6 +90,7 @@ class DataRecord:
     amplifier_status: int
     axes: dict[str, AxisRecord]
     size: int
+    inputs: int = 0  # general inputs 1-80 (bytes 6-15): input n is bit n - 1, as the controller reads its level
 
 
 def parse_record(data: bytes) -> DataRecord:
@@ -115,7 +117,8 @@ def parse_record(data: bytes) -> DataRecord:
     axes = {
         letter: AxisRecord(*_AXIS.unpack_from(data, AXIS_OFFSET + AXIS_BYTES * i)) for i, letter in enumerate(letters)
     }
-    return DataRecord(sample, error_code, thread_status, amplifier, axes, size)
+    inputs = int.from_bytes(data[6:16], "little")
+    return DataRecord(sample, error_code, thread_status, amplifier, axes, size, inputs)
 
 
 class RecordClock:

@@ -46,7 +46,10 @@ class HardwareBackend:
                 follow(self._joints)
 
     def pedal(self) -> bool:
-        return False  # no pedal device on the real robot yet: the cooperative modes do not engage
+        """The robot backend's pedal (the Galil's ``pedal_input``); without one, never pressed,
+        so the cooperative modes do not engage."""
+        pedal = getattr(self.robot, "pedal", None)
+        return bool(pedal()) if pedal is not None else False
 
     def fault(self) -> str | None:
         for device in self._devices:

@@ -126,6 +126,7 @@ class EmulatedGalil:
                 raise ValueError(f"the emulated {model} has no axis {letter}")
             self.axes[letter].reference = self._counts(j)
         self.variables: dict[str, float] = {}
+        self.inputs = (1 << 80) - 1  # general inputs 1-80, bit n - 1; ASSUMPTION: an open opto input reads 1
         self.analog_counts = [0] * n_axes  # analog input per axis block (set by the lab's handle sensor model) ...
         self.sample_analog: Callable[[], None] | None = None  # ... by this, called for each record it goes into
         self.program: list[str] = []
@@ -561,6 +562,7 @@ class EmulatedGalil:
         data[1] = (1 << self.n_axes) - 1
         struct.pack_into("<H", data, 2, size)
         struct.pack_into("<H", data, 4, sample % 65536)
+        data[6:16] = self.inputs.to_bytes(10, "little")
         data[50] = self.error_code
         data[51] = sum(1 << n for n in self.threads if n < 8)
         struct.pack_into("<I", data, 52, self.amplifier_status)
@@ -583,6 +585,11 @@ class EmulatedGalil:
         return bytes(data)
 
     # ------------------------------------------------------------ for the tests
+    def set_input(self, n: int, level: bool) -> None:
+        """General input ``n`` (1-80) reads ``level`` from the next record on (a switch wired to it)."""
+        bit = 1 << (n - 1)
+        self.inputs = self.inputs | bit if level else self.inputs & ~bit
+
     def axis_speeds(self) -> dict[str, float]:
         """Profiled reference velocity per configured axis (counts/s)."""
         return {a: self.axes[a].v_ref for a in self.joint_of}
