@@ -33,11 +33,14 @@ class StreamOrder:
     (taking the newest sample per cycle) cannot see; it counts those that one sender cannot
     have put. A leader never reuses a seq in an epoch, so a seq seen before with other content
     is another sender's; a sample more than ``REORDER_DEPTH`` seq numbers below the newest is
-    too (Zenoh keeps one sender's order over a link). Such a sender may be a mimic that stays a
-    few samples ahead of the real leader with a copied id, epoch and start: the real samples
-    then merely look stale to the core. A reordered sample within the depth, and a byte-
-    identical copy (a second route), are one sender's and are not counted. Thread-safe:
-    ``add`` runs on the transport's threads, ``follow`` and ``report`` on the node's."""
+    too (Zenoh keeps one sender's order over a link), and so is a sample of an older epoch of
+    that id once more than ``REORDER_DEPTH`` of the followed stream's have arrived (one sender
+    never goes back to an older epoch). Such a sender may be a mimic that copies the id, epoch
+    and start and stays a few samples ahead of the real leader, or one that begins a newer
+    epoch under its id: the core, following it, would see the real samples as merely stale
+    or old. A reordered sample within the depth, and a byte-identical copy (a second route),
+    are one sender's and are not counted. Thread-safe: ``add`` runs on the transport's
+    threads, ``follow`` and ``report`` on the node's."""
 
     def __init__(self, depth: int = REORDER_DEPTH) -> None:
         self.depth = depth
@@ -48,6 +51,7 @@ class StreamOrder:
         self._why = ""  # and why
         self._report: OutOfOrder | None = None
         self._max_seq = -1
+        self._arrivals = 0  # samples of the followed stream taken since it began to be followed
         self._recent: OrderedDict[int, ServoCr] = OrderedDict()  # seq -> sample, within depth of the newest
 
     def follow(self, stream: tuple[str, int] | None) -> None:
@@ -56,15 +60,26 @@ class StreamOrder:
             return
         with self._lock:
             self._stream, self._count, self._newest, self._max_seq = stream, 0, None, -1
+            self._arrivals = 0
             self._recent.clear()
+            self._report = None
 
     def add(self, s: ServoCr) -> None:
         stream = self._stream
-        if stream is None or s.epoch != stream[1] or s.leader != stream[0]:
+        if stream is None or s.leader != stream[0] or s.epoch > stream[1]:
             return
         with self._lock:
-            if (s.leader, s.epoch) != self._stream:
+            if self._stream is None or s.leader != self._stream[0]:
                 return
+            if s.epoch < self._stream[1]:  # an older epoch of the followed id
+                if self._arrivals > self.depth:
+                    self._count, self._newest = self._count + 1, s
+                    self._why = (f"it is of epoch {s.epoch}, older than the followed one, {self._arrivals} samples "
+                                 "after that one began (one sender never goes back to an older epoch)")  # fmt: skip
+                return
+            if s.epoch != self._stream[1]:
+                return
+            self._arrivals += 1
             recent = self._recent
             seen = recent.get(s.seq)
             if seen is not None:

@@ -438,6 +438,11 @@ class FollowerCore:
                 self._conflict(s, f"a new epoch that began {(t_last - s.t0) * 1e-6:.1f} ms before "
                                "the followed stream's last sample", events)  # fmt: skip
                 return
+            ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)  # the same sender's new epoch: the same clock
+            if ahead_s > self.config.security.clock_slack_ms * 1e-3:
+                self._conflict(s, f"a new epoch whose send time runs {ahead_s * 1e3:.1f} ms ahead of what the "
+                               "followed stream's arrivals allow", events)  # fmt: skip
+                return
             self._try_engage(s, t_rx, kin, events)
             return
         if s.epoch == tr.epoch:
@@ -525,9 +530,12 @@ class FollowerCore:
         if not self._cp_plausible(s.cp, (0.0, 0.0, 0.0), (s.t - s.t0) * 1e-9):
             self.rejected["cp_jump"] += 1  # an epoch begins at zero motion
             return
+        offset = t_rx - s.t * 1e-9
+        if self.state == State.FOLLOWING and self.leader == s.leader:  # its new epoch: its clock goes on
+            offset = min(offset, self._min_offset_s)
         self._tracker.engage(s, kin, t_rx)
         self._engaged_t0 = s.t0
-        self._min_offset_s = t_rx - s.t * 1e-9
+        self._min_offset_s = offset
         self._ooo_count = 0
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
         self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")

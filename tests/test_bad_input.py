@@ -68,7 +68,8 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     for payload in GARBAGE[:4]:
         list(session.get("sher/sher21/status/*", payload=payload, timeout=1.0))
     # valid samples in the engaged leader's name (without TLS anyone may speak for any leader id:
-    # docs/security.md): a replay of an old sample, and the same sample with an older epoch
+    # docs/security.md): an old sample replayed with another cp, and the same with an older epoch. One
+    # sender never sends a seq twice with other content nor goes back an epoch: the follower holds
     replays = [msgpack.packb({**old, "epoch": epoch, "cp": [0.01, 0, 0]}) for epoch in (old["epoch"], old["epoch"] - 1)]
 
     def replay() -> None:  # the follower reads the newest sample per leader: the real one may displace a replay
@@ -94,8 +95,8 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     def core(kind):
         return (status(session)["follower"] or {}).get("rejected", {}).get(kind, 0)  # None: a reply lost to load
 
-    wait_until(lambda: replay() or (core("old_epoch") >= 1 and core("stale_seq") >= 1), 30,
-               "the replay and the old epoch counted")  # fmt: skip
+    wait_until(lambda: replay() or core("conflicting_stream") >= 1, 30, "the replays taken for a second stream")
+    assert "two streams claim leader 'L1'" in procs.log(follower)
     # every item counted once, and OVERSIZED never reached a callback (it would count 3 more)
     wire = status(session)["follower"]["wire_rejected"]["counts"]
     assert (wire["servo_cr"], wire["follower/mode"]) == (3 * len(GARBAGE), 3 * len(GARBAGE))

@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from bridge.intake import REORDER_DEPTH
 from bridge.receivers import NewestPerSender
 from common.lru import LruDict
 from common.messages import MAX_EPOCH
@@ -81,6 +82,41 @@ def test_a_mimic_that_stays_ahead_of_the_real_leader_holds_and_names_both_stream
     assert conflict and "epoch 1000" in conflict[0], events_of(outs)
     assert abs(tip(r)[1] - y0) < 0.2e-3  # the mimic wanted 4 mm
     assert r.core.rejected["conflicting_stream"] == 1
+
+
+@pytest.mark.parametrize("epochs, ahead_ms", [(1, 0.5), (1, 40.0), (1, 3.6e6), (10**6, 40.0), (10**6, 3.6e6)])
+def test_a_mimic_that_begins_a_newer_epoch_under_the_engaged_id_holds(epochs, ahead_ms):
+    """It starts epoch + ``epochs`` at a send time ``ahead_ms`` ahead, and its samples always
+    arrive last: the core, taking the newest, would follow it and see none of the real ones,
+    which the link still sees (of an older epoch: one sender never goes back to one)."""
+    r, leader = following()
+    y0 = tip(r)[1]
+    ahead = int(ahead_ms * 1e6)
+    first = leader.sample(r.world.t)
+    outs = []
+    for k in range(500):
+        s = leader.sample(r.world.t)
+        r.receive(s)
+        mimic = replace(s, epoch=s.epoch + epochs, seq=k + 1, t=s.t + ahead, t0=first.t + ahead,
+                        cp=(0.0, 4e-6 * k, 0.0))  # fmt: skip
+        outs.append(r.cycle(mimic))
+        if r.core.state.value != "following":
+            break
+    assert r.core.state.value == "hold", [e for e in events_of(outs)]
+    assert len(outs) <= REORDER_DEPTH + 3
+    assert any("two streams claim leader 'L1'" in e for e in events_of(outs))
+    assert abs(tip(r)[1] - y0) < 0.2e-3  # the mimic wanted 2 mm
+
+
+def test_a_late_sample_of_the_previous_epoch_after_a_genuine_re_engage_is_no_second_stream():
+    r, leader = following()
+    old = [leader.sample(r.world.t + k * r.dt) for k in range(3)]
+    again = ScriptedLeader(SLOW, engage_at=r.world.t, leader_id="L1", epoch=leader.epoch + 1)
+    outs = [r.cycle(again.sample(r.world.t)) for _ in range(REORDER_DEPTH)]
+    outs += [r.cycle(s) for s in old]  # still within the depth of the new epoch's start
+    outs += [r.cycle(again.sample(r.world.t)) for _ in range(100)]
+    assert r.core.state.value == "following" and r.core._tracker.epoch == again.epoch, events_of(outs)
+    assert r.core.rejected["conflicting_stream"] == 0
 
 
 def test_reordered_and_duplicated_samples_of_one_sender_are_not_a_second_stream():

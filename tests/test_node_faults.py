@@ -122,7 +122,8 @@ def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
         f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=0.3",
         f"sim.fault.magnitude={stall_ms}",
     )  # fmt: skip
-    run_until(node, lambda: node.guard.trips > 0 and node.core.state.value == "fault")
+    # (time for the stall itself too: on a loaded machine the bound, and so the stall, is long)
+    run_until(node, lambda: node.guard.trips > 0 and node.core.state.value == "fault", 30.0 + 2 * stall_ms / 1e3)
     faults = [m for m in link.published if m.state == "fault"]
     assert faults[0].fault.startswith("loop_stalled: no control cycle completed for")
     # the guard published it while the loop was stalled; the loop took the fault when it came back
