@@ -211,7 +211,12 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
             assert {m["state"] for m in during} <= {"following", "hold"}
             assert {m["leader"] for m in during} <= {"leader", None}
             assert np.linalg.norm(np.array(watch.last()["tip"]) - tip0) < 2e-4  # the hijack would move 4 mm along y
-            s = status(monitor)
+
+            def both():  # a status reply can be lost to load (seen in CI): ask again
+                answer = status(monitor)
+                return answer if answer["follower"] is not None and len(answer["leaders"]) == 1 else None
+
+            s = wait_until(both, 10, "the follower's and the leader's status")
             assert s["follower"]["mode"] == "teleoperation" and s["follower"]["last_mode_request"] is None
             assert s["follower"]["rejected"].get("conflicting_stream", 0) == 0  # nothing reached the core
             (leader_status,) = s["leaders"]
