@@ -69,15 +69,13 @@ class StreamOrder:
         if stream is None or s.leader != stream[0] or s.epoch > stream[1]:
             return
         with self._lock:
-            if self._stream is None or s.leader != self._stream[0]:
+            if self._stream != stream:  # the node followed another stream meanwhile
                 return
-            if s.epoch < self._stream[1]:  # an older epoch of the followed id
+            if s.epoch < stream[1]:  # an older epoch of the followed id
                 if self._arrivals > self.depth:
                     self._count, self._newest = self._count + 1, s
                     self._why = (f"it is of epoch {s.epoch}, older than the followed one, {self._arrivals} samples "
                                  "after that one began (one sender never goes back to an older epoch)")  # fmt: skip
-                return
-            if s.epoch != self._stream[1]:
                 return
             self._arrivals += 1
             recent = self._recent
@@ -105,10 +103,10 @@ class StreamOrder:
         object while nothing changed (the node asks every cycle)."""
         with self._lock:
             stream, newest, count = self._stream, self._newest, self._count
-            cached = self._report
+            cached = self._report  # (follow() drops it for a new stream)
             if stream is None:
                 return None
-            if cached is not None and cached.count == count and (cached.leader, cached.epoch) == stream:
+            if cached is not None and cached.count == count:
                 return cached
             if newest is None:
                 self._report = OutOfOrder(stream[0], stream[1], 0, -1, 0, "")

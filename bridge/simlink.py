@@ -5,7 +5,8 @@ and ``SimWire``: both nodes' links over such links, through the real codec and i
 time has come, in arrival order. Each item is lost with probability ``loss`` and otherwise
 delayed by ``delay_s`` plus a uniform jitter in [0, ``jitter_s``], but never delivered before
 an item sent earlier: one Zenoh link (TCP or TLS) keeps a sender's order, and the follower
-takes a sample of the followed stream that arrives below a seq already seen as another sender's.
+takes a sample of the followed stream that arrives far out of order for another sender's
+(``bridge.intake.StreamOrder``).
 """
 
 from __future__ import annotations

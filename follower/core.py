@@ -438,8 +438,8 @@ class FollowerCore:
                 self._conflict(s, f"a new epoch that began {(t_last - s.t0) * 1e-6:.1f} ms before "
                                "the followed stream's last sample", events)  # fmt: skip
                 return
-            ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)  # the same sender's new epoch: the same clock
-            if ahead_s > self.config.security.clock_slack_ms * 1e-3:
+            ahead_s = self._runs_ahead(s, t_rx)  # the same sender's new epoch: the same clock
+            if ahead_s is not None:
                 self._conflict(s, f"a new epoch whose send time runs {ahead_s * 1e3:.1f} ms ahead of what the "
                                "followed stream's arrivals allow", events)  # fmt: skip
                 return
@@ -474,15 +474,20 @@ class FollowerCore:
         dt_sender_s = (s.t - tr.last_t_ns) * 1e-9
         if dt_sender_s < 0.0:
             return f"its send time is {-dt_sender_s * 1e3:.3f} ms before the followed stream's last"
-        # arrival minus send time is the clock offset plus the delay, so it is never below the
-        # smallest value the stream has shown (tracked downwards, which follows clock drift);
-        # a late arrival only raises it
-        ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)
-        if ahead_s > sec.clock_slack_ms * 1e-3:
+        ahead_s = self._runs_ahead(s, t_rx)
+        if ahead_s is not None:
             return f"its send time runs {ahead_s * 1e3:.1f} ms ahead of what the stream's arrivals allow"
         if s.seq - tr.last_seq > 1 + dt_sender_s * sec.max_sample_rate_hz:
             return f"seq advanced by {s.seq - tr.last_seq} in {dt_sender_s * 1e3:.3f} ms of its clock"
         return None
+
+    def _runs_ahead(self, s: ServoCr, t_rx: float) -> float | None:
+        """How far (s) ``s``'s send time runs ahead of what the followed stream's arrivals allow,
+        if that is more than the clock slack (else None). Arrival minus send time is the clock
+        offset plus the delay, so it is never below the smallest value the stream has shown
+        (tracked downwards, which follows clock drift); a late arrival only raises it."""
+        ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)
+        return ahead_s if ahead_s > self.config.security.clock_slack_ms * 1e-3 else None
 
     def _cp_plausible(self, cp, cp_last, dt_s: float) -> bool:
         """``cp`` moved from ``cp_last`` by at most the tip speed limit over ``dt_s`` plus the margin."""
