@@ -428,7 +428,13 @@ def test_the_pedal_is_read_from_its_general_input_with_its_polarity(lab):
     assert _pedal_after(robot, lab, 3, False, True) and backend.pedal()
     assert _pedal_after(robot, lab, 4, False, True)  # another input changes nothing
     assert _pedal_after(robot, lab, 3, True, False)
+    assert _pedal_after(robot, lab, 3, False, True)
+    z = lab.world.robot.q[2]
+    lab.world.robot.q[2] = lab.galil.switch_high[2] + 1e-4  # a fault with the pedal held: released
+    _faulted(robot)
+    assert not robot.pedal() and not backend.pedal()
     robot.close()
+    lab.world.robot.q[2] = z
     robot = robot_for(lab, "hardware.galil.pedal_input=3", "hardware.galil.pedal_active_low=false")
     robot.connect()
     assert _pedal_after(robot, lab, 3, True, True)
