@@ -484,6 +484,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rows", type=int, default=5000, help="rows to write (default: %(default)s)")
     _common(b)
     b = bench.add_parser(
+        "demo",
+        help="the demo through the emulated hardware against the simulated demo (Welch's t-test per figure)",
+        description="Pairs of `sher-teleop demo --json` runs, simulated and --emulated-hardware, alternating; per "
+        "summary figure the mean and standard deviation of each and Welch's t-test; the sclera force figures are "
+        "within noise when no test rejects equality at 5 %; latency as the ratio of round-trip medians. "
+        "Last line JSON.",
+    )
+    b.add_argument("--runs", type=int, default=4, help="runs of each (at least 2; default: %(default)s)")
+    b.add_argument("--duration", type=_positive, default=20.0, metavar="S",
+                   help="seconds per run (default: %(default)s)")  # fmt: skip
+    _common(b)
+    b = bench.add_parser(
         "loop",
         help="deadline misses of the follower's 1 kHz loop against a bare sleep loop",
         description="Deadline misses of the follower's loop with the leader running, against a bare sleep "
@@ -557,6 +569,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace, Config], None]] = {
     "faults": _bench("faults", lambda m, a, c: m.main(a.injections)),
     "attacks": _bench("attacks", lambda m, a, c: m.main(a.tries, tuple(a.setups or ("tls", "open")))),
     "fuzz": _bench("fuzz", lambda m, a, c: m.main(a.examples)),
+    "demo": _bench("demo", lambda m, a, c: m.main(a.runs, a.duration, a.overrides)),
     "loop": _bench("loop", lambda m, a, c: m.main(a.duration, a.realtime, a.overrides, a.ros_view, a.rounds)),
     "record": _bench("record", lambda m, a, c: m.main(a.rows)),
     "study": _bench("study", lambda m, a, c: m.main(a.trials, a.jobs, a.overrides, a.breakdown_s)),
