@@ -40,7 +40,9 @@ ROBOT = "sher21"
 LEADER = "leader"
 MOVED_M = 2e-4  # the hijack asks 4 mm; a still operator's tracking noise is tens of micrometres
 HAPTIC_N = 0.3  # a spoofed 0.88 N (the Omni's maximum) against the leader's rendering
-LOCKOUT_MARGIN_S = 0.5  # scheduling on a shared 2-core machine, and the leader's own re-engage
+# the simulated surgeon's own re-engage after a hold (it reacts in 0.15 s, presses 0.2 s later), plus
+# scheduling on a loaded 2-core machine; a lockout keeps the leader out for good
+LOCKOUT_MARGIN_S = 1.0
 WATCHDOG_S = load_config().control.watchdog_ms * 1e-3
 STILL = ["--set", "sim.operator.task=line", "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]"]
 
