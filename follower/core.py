@@ -18,8 +18,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common import events as ev
 from common.config import Config
 from common.errors import InvalidInput, SensorFault
+from common.events import CoreEvent, Kind
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
 from common.messages import OutOfOrder, ServoCr
@@ -75,7 +77,7 @@ class CycleOutput(NamedTuple):
     handle: WrenchReading | None
     adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
     qp: QpResult | None  # None when nothing was asked (zero twist)
-    events: tuple[str, ...] = ()
+    events: tuple[CoreEvent, ...] = ()
     reset_replies: tuple[tuple[str, bool, str | None], ...] = ()  # (note, accepted, the fault it cleared)
     mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
@@ -159,11 +161,11 @@ class FollowerCore:
         self.leader = None
         return True, f"mode is now {mode}"
 
-    def stop(self, reason: str) -> tuple[str, ...]:
+    def stop(self, reason: str) -> tuple[CoreEvent, ...]:
         """Stop following (node shutting down): to hold, as a clutch would. Returns the events."""
-        events: list[str] = []
+        events: list[CoreEvent] = []
         if self.state == State.FOLLOWING:
-            self._apply(Event.RELEASE, events, reason)
+            self._apply(Event.RELEASE, events, reason, ev.STOPPING)
         return tuple(events)
 
     def reset_fault(self) -> bool:
@@ -178,11 +180,11 @@ class FollowerCore:
         self._reported.clear()
         return True
 
-    def fault(self, reason: str) -> tuple[str, ...]:
+    def fault(self, reason: str, cause: str = ev.OUTSIDE) -> tuple[CoreEvent, ...]:
         """Fault from outside the cycle (an exception in the node's cycle, a stalled loop):
         nothing moves until ``reset_fault``. Returns the events."""
-        events: list[str] = []
-        self._fault(reason, events)
+        events: list[CoreEvent] = []
+        self._fault(reason, events, cause)
         self._q_dot_sent = ZERO5
         return tuple(events)
 
@@ -193,30 +195,32 @@ class FollowerCore:
         the same outputs."""
         if not (inp.reset_requests or inp.fault is not None or inp.mode_requests):
             return self._step(inp)
-        events: list[str] = []
+        events: list[CoreEvent] = []
         resets = []
         for note in inp.reset_requests:
             was = self.fault_reason
             resets.append((note, self.reset_fault(), was))
         if inp.fault is not None:
-            events.extend(self.fault(inp.fault))
+            events.extend(self.fault(inp.fault, ev.LOOP_STALL))
         modes = tuple((mode, *self.request_mode(mode)) for mode in inp.mode_requests)
         out = self._step(inp)
         return out._replace(events=(*events, *out.events), reset_replies=tuple(resets), mode_replies=modes)
 
     def _step(self, inp: CycleInput) -> CycleOutput:
-        events: list[str] = []
+        events: list[CoreEvent] = []
         mode = self.mode
         tele = mode.is_teleoperation
         t = inp.t
 
         if inp.backend_fault is not None:
-            self._fault(inp.backend_fault, events)
+            self._fault(inp.backend_fault, events, ev.BACKEND)
         joints, fbg, handle, bad = self._checked_readings(inp, events)
         if bad:
             self._bad_cycles += 1
             if self._bad_cycles >= self.config.control.sensor_fault_cycles:
-                self._fault(f"{self._bad_reason} ({self._bad_cycles} consecutive cycles refused)", events)
+                self._fault(
+                    f"{self._bad_reason} ({self._bad_cycles} consecutive cycles refused)", events, ev.READINGS_REFUSED
+                )
             return self._idle_output(inp, joints, fbg, handle, events)
         self._bad_cycles = 0
 
@@ -253,7 +257,9 @@ class FollowerCore:
             for i, axis in enumerate("xy"):
                 if adaptive.active[i] != was_active[i]:
                     word = "on" if adaptive.active[i] else "off"
-                    events.append(f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN")
+                    kind = Kind.ADAPTIVE_ON if adaptive.active[i] else Kind.ADAPTIVE_OFF
+                    text = f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN"
+                    events.append(CoreEvent(kind, axis, text))
             if adaptive.active[0] or adaptive.active[1]:
                 v_des = v_user.copy()
                 if adaptive.active[0]:
@@ -277,11 +283,13 @@ class FollowerCore:
                 q_dot = qp.q_dot
             else:
                 self._qp_failures += 1
-                events.append(f"QP failed ({qp.status}); commanding zero joint velocity")
+                events.append(
+                    CoreEvent(Kind.QP_FAILED, qp.status, f"QP failed ({qp.status}); commanding zero joint velocity")
+                )
                 if self._qp_failures >= self.config.control.qp_fault_cycles:
-                    self._fault(f"{self._qp_failures} consecutive QP failures ({qp.status})", events)
+                    self._fault(f"{self._qp_failures} consecutive QP failures ({qp.status})", events, ev.QP_FAILURES)
         if not self._command_is_safe(q_dot):
-            self._fault(f"computed joint velocity {q_dot} is not within the limits", events)
+            self._fault(f"computed joint velocity {q_dot} is not within the limits", events, ev.LIMITS)
             q_dot = ZERO5
         if self.state == State.FAULT:
             q_dot = ZERO5
@@ -303,7 +311,7 @@ class FollowerCore:
 
     # ----------------------------------------------------------------- helpers
     def _checked_readings(
-        self, inp: CycleInput, events: list[str]
+        self, inp: CycleInput, events: list[CoreEvent]
     ) -> tuple[JointReading | None, FbgReading | None, WrenchReading | None, bool]:
         """Validated readings (None where rejected) and whether a needed one was rejected.
 
@@ -341,40 +349,41 @@ class FollowerCore:
                 fbg, bad = None, self._reject("fbg", exc, events, adaptive) or bad
         return joints, fbg, handle, bad
 
-    def _reject(self, sensor: str, exc: InvalidInput, events: list[str], needed: bool) -> bool:
+    def _reject(self, sensor: str, exc: InvalidInput, events: list[CoreEvent], needed: bool) -> bool:
         """Count a rejected reading and report it (once until that sensor is good again); a
         sensor fault of a needed reading faults the core. Returns whether the cycle needed it."""
         self.rejected[exc.kind] += 1
         key = f"{sensor}:{exc.kind}"
         if key not in self._reported:
             self._reported.add(key)
-            events.append(str(exc))
+            events.append(CoreEvent(Kind.READING_REJECTED, exc.kind, str(exc)))
         if needed:
             self._bad_reason = f"{exc.kind}: {exc.reason}"
             if isinstance(exc, SensorFault):
-                self._fault(self._bad_reason, events)
+                self._fault(self._bad_reason, events, exc.kind)
         return needed
 
     def _good(self, sensor: str) -> None:
         if self._reported:
             self._reported -= {k for k in self._reported if k.startswith(sensor + ":")}
 
-    def _apply(self, event: Event, events: list[str], note: str) -> None:
+    def _apply(self, event: Event, events: list[CoreEvent], note: str, cause: str) -> None:
         before = self.state
         self.state = transition(self.state, event)
-        events.append(f"{event}: {note} ({before} -> {self.state})")
+        text = f"{event}: {note} ({before} -> {self.state})"
+        events.append(CoreEvent(Kind(event.value), cause, text, before.value, self.state.value))
         if self.state != State.FOLLOWING:
             if self.leader is not None:  # the epoch it followed ended with its last accepted sample
                 self._engaged_epochs[self.leader] = (self._tracker.epoch, self._tracker.last_rx)
             self.leader = None
 
-    def _fault(self, reason: str, events: list[str]) -> None:
+    def _fault(self, reason: str, events: list[CoreEvent], cause: str) -> None:
         if self.state != State.FAULT:
             self.fault_reason = reason
-            self._apply(Event.FAULT, events, reason)
+            self._apply(Event.FAULT, events, reason, cause)
             self._adaptive.deactivate()
 
-    def _leader_events(self, inp: CycleInput, kin: Kinematics, events: list[str]) -> None:
+    def _leader_events(self, inp: CycleInput, kin: Kinematics, events: list[CoreEvent]) -> None:
         """Engage / release / refuse / watchdog from the newest sample of each leader."""
         for sample, t_rx in inp.servo:
             self._leader_sample(sample, t_rx, kin, events)
@@ -386,9 +395,9 @@ class FollowerCore:
                 self.watchdog_trips += 1
                 self.last_trip_age_s = age
                 self.last_trip_gap_s = inp.t - self._t_prev_cycle
-                self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms")
+                self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms", ev.WATCHDOG)
 
-    def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+    def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[CoreEvent]) -> None:
         """One leader's newest sample. Its id is the one its key carries (the link drops a
         sample whose payload id differs; under TLS the access control lets only that
         leader's certificate put there). Rules (docs/protocol.md, "Rules the follower applies";
@@ -402,14 +411,15 @@ class FollowerCore:
             self.rejected["foreign_leader"] += 1
             if self._refused != s.leader:
                 self._refused = s.leader
-                events.append(f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement")
+                text = f"refused leader {s.leader!r}: leader {self.leader!r} holds the engagement"
+                events.append(CoreEvent(Kind.LEADER_REFUSED, "foreign_leader", text))
             return
         if self.state == State.FOLLOWING:
             self._engaged_sample(s, t_rx, kin, events)
         elif s.engaged and self.state != State.FAULT:
             self._try_engage(s, t_rx, kin, events)
 
-    def _engaged_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+    def _engaged_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[CoreEvent]) -> None:
         """A sample carrying the engaged leader's id: its stream, a new epoch of it, or another
         stream under the same id (then hold, naming both)."""
         tr = self._tracker
@@ -431,7 +441,7 @@ class FollowerCore:
             tr.update(s, t_rx)
             self._min_offset_s = min(self._min_offset_s, t_rx - s.t * 1e-9)
             if not s.engaged:
-                self._apply(Event.RELEASE, events, f"leader {s.leader!r} released")
+                self._apply(Event.RELEASE, events, f"leader {s.leader!r} released", ev.LEADER_RELEASED)
             return
         if s.epoch > tr.epoch and s.engaged:
             if s.t0 < t_last:  # a new epoch begins after the current one's last sample, in its clock
@@ -453,7 +463,7 @@ class FollowerCore:
             self.rejected["old_epoch"] += 1
         # a newer epoch that is not engaged: nothing to follow, nothing recorded
 
-    def _out_of_order(self, inp: CycleInput, events: list[str]) -> None:
+    def _out_of_order(self, inp: CycleInput, events: list[CoreEvent]) -> None:
         """Another sender under the followed id that stays ahead of it in seq: the link sees
         every sample of the followed stream and counts those one sender cannot have put
         (``bridge.intake.StreamOrder``), which the core would see only as stale ones."""
@@ -495,10 +505,10 @@ class FollowerCore:
         dx, dy, dz = cp[0] - cp_last[0], cp[1] - cp_last[1], cp[2] - cp_last[2]
         return dx * dx + dy * dy + dz * dz <= bound * bound
 
-    def _conflict(self, s: ServoCr, reason: str, events: list[str]) -> None:
+    def _conflict(self, s: ServoCr, reason: str, events: list[CoreEvent]) -> None:
         self._conflict_with(s.leader, s.epoch, s.seq, s.t, reason, events)
 
-    def _conflict_with(self, leader: str, epoch: int, seq: int, t: int, reason: str, events: list[str]) -> None:
+    def _conflict_with(self, leader: str, epoch: int, seq: int, t: int, reason: str, events: list[CoreEvent]) -> None:
         """Two streams claim the engaged leader's id: hold, and say which two."""
         tr = self._tracker
         self.rejected["conflicting_stream"] += 1
@@ -508,9 +518,10 @@ class FollowerCore:
             f"two streams claim leader {leader!r}: the followed one (epoch {tr.epoch}, seq {tr.last_seq}, "
             f"t {tr.last_t_ns}) and another (epoch {epoch}, seq {seq}, t {t}): {reason}; holding, "
             "re-engage to resume",
+            ev.CONFLICTING_STREAM,
         )
 
-    def _try_engage(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[str]) -> None:
+    def _try_engage(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[CoreEvent]) -> None:
         """Engage ``s``'s epoch if it is new: newer than the epoch this leader last engaged, or
         any other one once that epoch has had no accepted sample for the watchdog window (so
         no packet, whatever epoch it claims, keeps a leader out for longer than that)."""
@@ -527,10 +538,9 @@ class FollowerCore:
             if (s.leader, s.epoch) != self._ignored_epoch:
                 self._ignored_epoch = (s.leader, s.epoch)
                 self.rejected["stale_engage"] += 1
-                events.append(
-                    f"ignored epoch {s.epoch} of leader {s.leader!r}: it began "
-                    f"{(s.t - s.t0) * 1e-6:.0f} ms before its first sample seen here; re-engage"
-                )
+                text = (f"ignored epoch {s.epoch} of leader {s.leader!r}: it began "
+                        f"{(s.t - s.t0) * 1e-6:.0f} ms before its first sample seen here; re-engage")  # fmt: skip
+                events.append(CoreEvent(Kind.EPOCH_IGNORED, "stale_engage", text))
             return
         if not self._cp_plausible(s.cp, (0.0, 0.0, 0.0), (s.t - s.t0) * 1e-9):
             self.rejected["cp_jump"] += 1  # an epoch begins at zero motion
@@ -543,21 +553,21 @@ class FollowerCore:
         self._min_offset_s = offset
         self._ooo_count = 0
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
-        self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}")
+        self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}", ev.LEADER_EPOCH)
         self.leader = s.leader
         self._refused = None
 
-    def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[str]) -> None:
+    def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[CoreEvent]) -> None:
         """Cooperative modes: the pedal engages and releases; a stale wrench is a timeout."""
         if inp.pedal and not self._pedal and self.state != State.FAULT:
-            self._apply(Event.ENGAGE, events, "pedal pressed")
+            self._apply(Event.ENGAGE, events, "pedal pressed", ev.PEDAL)
         elif not inp.pedal and self._pedal:
-            self._apply(Event.RELEASE, events, "pedal released")
+            self._apply(Event.RELEASE, events, "pedal released", ev.PEDAL)
         self._pedal = inp.pedal
         if self.state == State.FOLLOWING:
             age = math.inf if handle is None else inp.t - handle.t
             if age > self._watchdog_s:
-                self._apply(Event.TIMEOUT, events, "no valid handle wrench within the watchdog timeout")
+                self._apply(Event.TIMEOUT, events, "no valid handle wrench within the watchdog timeout", ev.WATCHDOG)
 
     def _command_is_safe(self, q_dot: np.ndarray) -> bool:
         """Last line of defence: finite and within the velocity limits (NaN fails the test)."""

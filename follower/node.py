@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from common import events as ev
 from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.latency import LatencyWindow, RingBuffer, SequenceLoss, order_statistics
@@ -333,7 +334,7 @@ class FollowerNode:
             link.publish_measured(encode_measured(measured, t_send=self.clock.now_ns()))
         self.last_measured = measured
         for event in out.events:
-            log.info("%s", event)
+            log.log(event.level, "%s", event)
         return out
 
     def _take_guard_fault(self) -> bool:
@@ -345,7 +346,7 @@ class FollowerNode:
             reason, self._guard_fault = self._guard_fault, None
         if reason is None:
             return False
-        for event in self.core.fault(reason):
+        for event in self.core.fault(reason, ev.LOOP_STALL):
             log.error("%s", event)
         return True
 
@@ -396,7 +397,7 @@ class FollowerNode:
         self._take_guard_fault()  # a stall the guard found before this cycle failed is the first reason
         self.exceptions += 1
         reason = f"exception: {type(exc).__name__}: {exc}"[:400]
-        for event in self.core.fault(reason):
+        for event in self.core.fault(reason, ev.EXCEPTION):
             log.error("%s", event)
         if self.exceptions == 1:
             log.exception("the control cycle raised; the follower is in fault until reset (only the first "

@@ -27,7 +27,9 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from common import events as ev
 from common.config import LeaderConfig, SecurityConfig, load_config
+from common.events import CoreEvent, Kind
 from common.latency import LatencyWindow
 from common.messages import SCALE_MAX, SCALE_MIN, Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
 from common.vec import norm, rpy_matrix
@@ -41,7 +43,7 @@ class LeaderOutput(NamedTuple):
     echo: Echo | None  # echo of the newest follower sample, sent with it
     haptic_device: np.ndarray  # (3,) N, force rendered on the device
     transmitting: bool
-    events: tuple[str, ...]
+    events: tuple[CoreEvent, ...]
 
 
 class LeaderCore:
@@ -122,18 +124,19 @@ class LeaderCore:
             self.take_follower(*follower)
         if scale_request is not None:
             self.request_scale(scale_request)
-        events: list[str] = []
+        events: list[CoreEvent] = []
         want = device.engage and not device.clutch
         if want and not self.transmitting:
             self._begin_epoch(t_ns, device)
-            events.append(f"engage: epoch {self.epoch}")
+            events.append(CoreEvent(Kind.ENGAGE, ev.BUTTON, f"engage: epoch {self.epoch}"))
         elif not want and self.transmitting:
             self.transmitting = False
-            events.append("clutch" if device.engage else "release")
+            kind = Kind.CLUTCH if device.engage else Kind.RELEASE
+            events.append(CoreEvent(kind, ev.BUTTON, kind.value))
         if self._pending_scale is not None:
             if self.transmitting:
                 self._rebase(device)
-            events.append(f"scale {self.scale:g} -> {self._pending_scale:g}")
+            events.append(CoreEvent(Kind.SCALE, ev.REQUEST, f"scale {self.scale:g} -> {self._pending_scale:g}"))
             self.scale, self._pending_scale = self._pending_scale, None
         if self.transmitting:
             self._cp = self._cp_base + self.scale * (self.R_reg @ (device.p_device - self._p_anchor))

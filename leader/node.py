@@ -111,7 +111,7 @@ class LeaderNode:
         link.publish_servo(encode_servo(out.servo, out.echo, t_send=self.clock.now_ns()))
         self.device.render_force(out.haptic_device)
         for event in out.events:
-            log.info("%s", event)
+            log.log(event.level, "%s", event)
         if now - self._t_measured >= 1.0 / core.cfg.measured_rate_hz:
             self._t_measured = now
             self._measured_seq += 1

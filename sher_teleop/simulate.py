@@ -14,6 +14,7 @@ import sys
 import numpy as np
 
 from common.config import Config
+from common.events import Kind
 from common.modes import Mode
 from sim.scripted import ScriptedLeader, triangle_sweep
 from study.rigs import InProcessRig
@@ -45,7 +46,7 @@ def run(config: Config, mode: Mode, duration_s: float, progress: bool = True) ->
         print(file=sys.stderr)
     a = rig.trace.arrays()
     fs = np.linalg.norm(a["fs_body"], axis=1)
-    activations = sum(1 for _, e in rig.trace.events if e.startswith("adaptive") and " on " in e)
+    activations = sum(1 for _, e in rig.trace.events if e.kind == Kind.ADAPTIVE_ON)
     active = np.array([x or y for x, y in a["adaptive_active"]])
     tip_path = float(np.sum(np.linalg.norm(np.diff(a["tip"], axis=0), axis=1)))
     solve = a["qp_solve_s"][np.isfinite(a["qp_solve_s"])]

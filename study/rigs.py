@@ -17,6 +17,7 @@ import numpy as np
 
 from bridge.intake import StreamOrder
 from common.config import Config
+from common.events import CoreEvent
 from common.kinematics import SherModel
 from common.messages import FollowerMeasured, ServoCr
 from common.modes import Mode
@@ -39,7 +40,7 @@ class Trace:
     adaptive_active: list[tuple[bool, bool]] = field(default_factory=list)
     compliance: list[np.ndarray] = field(default_factory=list)
     qp_solve_s: list[float] = field(default_factory=list)
-    events: list[tuple[float, str]] = field(default_factory=list)
+    events: list[tuple[float, CoreEvent]] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.__dict__.items() if k != "events"}

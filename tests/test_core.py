@@ -8,6 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from common import events as ev
+from common.events import Kind
 from common.modes import Mode
 from follower.core import CycleInput
 from follower.interfaces import FbgReading, JointReading, WrenchReading
@@ -56,8 +58,10 @@ def test_bad_sensor_input_is_refused_clearly_and_never_reaches_the_robot(mode, n
     j, f, h = BAD_INPUTS[name](*readings(r))
     out = r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=h, servo=tuple(r._newest.values()), pedal=True))
     assert np.array_equal(out.q_dot, np.zeros(5))
-    assert any(e.startswith("rejected ") for e in out.events), out.events
-    reason = next(e for e in out.events if e.startswith("rejected "))
+    rejections = [e for e in out.events if e.kind == Kind.READING_REJECTED]
+    assert rejections, out.events
+    assert rejections[0].cause in r.core.rejected  # the counter's kind
+    reason = rejections[0].text
     assert len(reason) > 25 and ("'" in reason or "timestamp" in reason)  # names the field
     assert sum(r.core.rejected.values()) >= 1
 
@@ -87,6 +91,29 @@ def test_a_run_of_bad_readings_faults_and_only_a_reset_clears_it():
     assert all(o.state.value == "fault" and not o.q_dot.any() for o in outs)
     assert r.core.request_mode(Mode.COOPERATIVE)[0] is False
     assert r.core.reset_fault() and r.core.state.value == "idle"
+
+
+def test_every_state_change_is_one_typed_event_with_its_cause_and_both_states():
+    r = rig(Mode.TELEOPERATION)
+    leader = ScriptedLeader(MOVING, engage_at=0.0)
+    outs = run_leader(r, leader, 0.1)  # engage
+    outs += [r.cycle(None) for _ in range(100)]  # the leader goes silent: the watchdog
+    leader.epoch += 1
+    leader.engage_at = r.world.t
+    outs += run_leader(r, leader, 0.05)  # a new epoch
+    outs.append(r.core.step(CycleInput(t=r.world.t, joints=r.world.read_joints(), fbg=r.world.read_fbg(),
+                                       handle=r.world.read_wrench(), fault="the loop stalled 80 ms")))  # fmt: skip
+    changes = [(e.kind, e.cause, e.before, e.after) for o in outs for e in o.events if e.before is not None]
+    assert changes == [
+        (Kind.ENGAGE, ev.LEADER_EPOCH, "idle", "following"),
+        (Kind.TIMEOUT, ev.WATCHDOG, "following", "hold"),
+        (Kind.ENGAGE, ev.LEADER_EPOCH, "hold", "following"),
+        (Kind.FAULT, ev.LOOP_STALL, "following", "fault"),
+    ]
+    # as many changes as the states the cycles went through, and each names its reason for people
+    states = [o.state.value for o in outs]
+    assert sum(a != b for a, b in zip(["idle", *states], states)) == len(changes)
+    assert "the loop stalled 80 ms" in outs[-1].events[-1].text == str(outs[-1].events[-1])
 
 
 def test_invalid_leader_samples_cannot_even_be_built():
@@ -143,7 +170,8 @@ def test_a_second_leader_is_refused_while_the_first_is_engaged():
         out = r.cycle(s2)  # the intruder's sample is the newest in the ring
     assert r.core.leader == "scripted"
     assert r.core.rejected["foreign_leader"] >= 50
-    refusals = [e for _, e in r.trace.events if "refused leader 'other'" in e]
+    refusals = [e for _, e in r.trace.events if e.kind == Kind.LEADER_REFUSED]
+    assert "'other'" in refusals[0].text
     assert len(refusals) == 1  # reported once, counted every time
     assert out.state.value == "following"
 

@@ -13,6 +13,7 @@ import pytest
 
 from bridge.intake import REORDER_DEPTH
 from bridge.receivers import NewestPerSender
+from common.events import CONFLICTING_STREAM, Kind
 from common.lru import LruDict
 from common.messages import MAX_EPOCH
 from common.modes import Mode
@@ -31,7 +32,12 @@ def following(leader_id="L1", epoch=1000):
 
 
 def events_of(outs) -> list[str]:
-    return [e for o in outs for e in o.events]
+    return [e.text for o in outs for e in o.events]
+
+
+def conflicts_of(outs) -> list[str]:
+    """The holds for two streams under one leader id (their sentences)."""
+    return [e.text for o in outs for e in o.events if e.kind == Kind.RELEASE and e.cause == CONFLICTING_STREAM]
 
 
 def test_a_hijack_with_the_copied_id_and_epoch_holds_and_names_both_streams():
@@ -46,7 +52,7 @@ def test_a_hijack_with_the_copied_id_and_epoch_holds_and_names_both_streams():
         outs.append(r.cycle(attack))
     assert outs[0].state.value == "hold"
     assert all(o.state.value == "hold" for o in outs)
-    conflict = [e for e in events_of(outs) if "two streams claim leader 'L1'" in e]
+    conflict = [e for e in conflicts_of(outs) if "leader 'L1'" in e]
     assert conflict and "seq advanced by" in conflict[0] and f"seq {real.seq + 10**9}" in conflict[0]
     assert abs(tip(r)[1] - y0) < 1e-5  # the attacker wanted 4 mm
     assert r.core.rejected["conflicting_stream"] >= 1
@@ -57,7 +63,7 @@ def test_a_hijack_with_a_later_send_time_and_an_older_seq_holds():
     s = leader.sample(r.world.t)
     r.cycle(s)
     out = r.cycle(replace(s, seq=s.seq - 5, t=s.t + 1_000_000, cp=(0.0, 0.004, 0.0)))
-    assert out.state.value == "hold" and "an older seq with a later send time" in " ".join(out.events)
+    assert out.state.value == "hold" and "an older seq with a later send time" in " ".join(conflicts_of([out]))
 
 
 @pytest.mark.parametrize("lead, ahead_ms", [(1, 2.0), (2, 4.0), (20, 30.0), (21, 30.0), (400, 45.0)])
@@ -78,7 +84,7 @@ def test_a_mimic_that_stays_ahead_of_the_real_leader_holds_and_names_both_stream
             break
     assert r.core.state.value == "hold"
     assert len(outs) <= lead + 2  # at the latest when the real leader reaches the mimic's first seq
-    conflict = [e for e in events_of(outs) if "two streams claim leader 'L1'" in e]
+    conflict = [e for e in conflicts_of(outs) if "leader 'L1'" in e]
     assert conflict and "epoch 1000" in conflict[0], events_of(outs)
     assert abs(tip(r)[1] - y0) < 0.2e-3  # the mimic wanted 4 mm
     assert r.core.rejected["conflicting_stream"] == 1
@@ -104,7 +110,7 @@ def test_a_mimic_that_begins_a_newer_epoch_under_the_engaged_id_holds(epochs, ah
             break
     assert r.core.state.value == "hold", [e for e in events_of(outs)]
     assert len(outs) <= REORDER_DEPTH + 3
-    assert any("two streams claim leader 'L1'" in e for e in events_of(outs))
+    assert any("leader 'L1'" in e for e in conflicts_of(outs))
     assert abs(tip(r)[1] - y0) < 0.2e-3  # the mimic wanted 2 mm
 
 
@@ -139,14 +145,14 @@ def test_the_same_epoch_with_another_start_or_a_new_epoch_begun_in_the_past_hold
         s = leader.sample(r.world.t)
         out = r.cycle(replace(s, seq=s.seq + 1, **change))
         assert out.state.value == "hold", change
-        assert any("two streams claim leader" in e for e in out.events)
+        assert conflicts_of([out])
 
 
 def test_a_send_time_far_ahead_of_its_arrival_holds():
     r, leader = following()
     s = leader.sample(r.world.t)
     out = r.cycle(replace(s, t=s.t + 10**12))  # 1000 s ahead of its arrival
-    assert out.state.value == "hold" and "ahead of what the stream" in " ".join(out.events)
+    assert out.state.value == "hold" and "ahead of what the stream" in " ".join(conflicts_of([out]))
 
 
 def test_one_not_engaged_packet_with_the_largest_epoch_locks_no_one_out():

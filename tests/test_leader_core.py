@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 
 from common.config import load_config
+from common.events import Kind
 from common.latency import LatencyWindow, SequenceLoss
 from common.messages import Echo, FollowerMeasured
 from common.readings import DeviceSample
@@ -47,7 +48,7 @@ def test_nothing_is_transmitted_until_the_operator_engages_and_each_engage_is_a_
     assert not out.servo.engaged and out.servo.epoch == 1001
     out = c.step(4 * MS, sample(0.004, p=(0.05, 0, 0), clutch=False))
     assert out.servo.engaged and out.servo.epoch == 1002 and out.servo.cp == (0.0, 0.0, 0.0)
-    assert out.events == ("engage: epoch 1002",)
+    assert [(e.kind, e.cause, e.text) for e in out.events] == [(Kind.ENGAGE, "button", "engage: epoch 1002")]
 
 
 def test_increments_are_scaled_and_registered_into_the_follower_frame():

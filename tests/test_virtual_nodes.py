@@ -16,6 +16,7 @@ from bridge.simlink import SimWire
 from common.clock import LoopScheduler, VirtualClock, run_loops
 from common.codec import encode_servo
 from common.config import load_config
+from common.events import CONFLICTING_STREAM, Kind
 from common.keys import Keys
 from common.kinematics import SherModel
 from common.modes import Mode
@@ -185,5 +186,6 @@ def test_a_mimic_on_the_wire_under_the_engaged_leaders_id_holds_the_live_followe
             break
     assert follower.core.state.value == "hold" and k <= 12, k
     assert follower.core.rejected["conflicting_stream"] == 1
-    assert any("two streams claim leader 'L1'" in e for e in follower.last_output.events), follower.last_output.events
+    held = [e for e in follower.last_output.events if e.kind == Kind.RELEASE and e.cause == CONFLICTING_STREAM]
+    assert held and "leader 'L1'" in held[0].text, follower.last_output.events
     assert abs(follower.last_output.kin.p_spatial_tip[1] - y0) < 0.2e-3
