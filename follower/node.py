@@ -250,6 +250,7 @@ class FollowerNode:
         self._loss_leader: str | None = None
         self._powered = True
         self.last_reset_request: dict | None = None
+        self._unanswered: tuple[tuple, tuple] = ((), ())  # requests a cycle took and the core has not answered yet
         self.exceptions = 0  # cycles that raised since start
         self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled, clock)
         self._guard_fault: str | None = None  # set by the guard thread, applied by the next cycle
@@ -295,6 +296,7 @@ class FollowerNode:
         # the loop guard's fault is taken by the core in this cycle's input; it is cleared only once the core
         # has it (a cycle that raises before leaves it for _cycle_failed, which applies it first)
         resets, guard_fault, modes = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
+        self._unanswered = (resets, modes)  # answered by _replies, or refused by _cycle_failed
         backend.sync(now)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
@@ -313,7 +315,7 @@ class FollowerNode:
         )
         self.last_input = inp
         out = core.step(inp)
-        self._replies(out)
+        self._replies(out.reset_replies, out.mode_replies)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
             if guard_fault is not None and self._guard_fault == guard_fault:
                 self._guard_fault = None  # the core took it
@@ -350,17 +352,26 @@ class FollowerNode:
             log.error("%s", event)
         return True
 
-    def _replies(self, out: CycleOutput) -> None:
+    def _replies(self, resets, modes, refused: str = "refused: the follower was not in fault") -> None:
         """The core's answers to this cycle's requests: status and the log (the drives are powered
         on again by the cycle after a reset, off in fault)."""
-        for note, ok, was in out.reset_replies:
-            reason = f"fault cleared ({was})" if ok else "refused: the follower was not in fault"
+        self._unanswered = ((), ())
+        for note, ok, was in resets:
+            reason = f"fault cleared ({was})" if ok else refused
             n = 1 + (self.last_reset_request or {"n": 0})["n"]
             self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
             log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
-        for mode, ok, reason in out.mode_replies:
+        for mode, ok, reason in modes:
             self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
             log.info("mode request %s: %s", mode, reason)
+
+    def _refuse_unanswered(self) -> None:
+        """Requests taken by a cycle that raised before the core answered them: refused, and
+        said so (the follower is in fault; the operator asks again after a reset)."""
+        resets, modes = self._unanswered
+        self._unanswered = ((), ())
+        why = "refused: the cycle that took it raised (the follower is in fault; ask again after a reset)"
+        self._replies(tuple((note, False, None) for note in resets), tuple((mode, False, why) for mode in modes), why)
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""
@@ -395,6 +406,7 @@ class FollowerNode:
     def _cycle_failed(self, now: float, exc: Exception) -> None:
         self._stop_drives()
         self._take_guard_fault()  # a stall the guard found before this cycle failed is the first reason
+        self._refuse_unanswered()
         self.exceptions += 1
         reason = f"exception: {type(exc).__name__}: {exc}"[:400]
         for event in self.core.fault(reason, ev.EXCEPTION):

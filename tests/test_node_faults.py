@@ -149,3 +149,40 @@ def test_a_stall_found_by_the_guard_stays_the_fault_when_the_next_cycle_raises()
     link.resets.append("after the test")
     node.cycle(time.monotonic())
     assert node.last_reset_request["accepted"] and node.core.state.value == "idle"
+
+
+class RaisingOnce:
+    """A backend's reading that raises in one cycle (an FBG driver's bug)."""
+
+    def __init__(self, read, at: int) -> None:
+        self.read, self.at, self.calls = read, at, 0
+
+    def __call__(self):
+        self.calls += 1
+        if self.calls == self.at:
+            raise ValueError("simulated driver bug")
+        return self.read()
+
+
+def test_requests_taken_by_a_cycle_that_raises_are_answered_refused_not_lost():
+    """Before: the reset and mode requests a failing cycle had drained got no reply at all."""
+    node, link, _ = node_for(mode=Mode.TELEOPERATION)
+    node.backend.read_fbg = RaisingOnce(node.backend.read_fbg, at=3)
+    modes = [[], [], [Mode.COOPERATIVE], []]
+    link.mode_requests = lambda: modes.pop(0) if modes else []
+    now = time.monotonic()
+    for k in range(2):
+        node.cycle(now + 1e-3 * k)
+    link.resets.append("operator checked")
+    assert node.cycle(now + 2e-3) is None  # the cycle raised
+    assert node.core.state.value == "fault" and node.exceptions == 1
+    reset, mode = node.last_reset_request, node.last_mode_request
+    assert reset is not None and not reset["accepted"] and "raised" in reset["reason"]
+    assert reset["note"] == "operator checked"
+    assert mode == {"mode": "cooperative", "accepted": False, "reason": mode["reason"]} and "raised" in mode["reason"]
+    assert node.core.mode == Mode.TELEOPERATION
+    # asked again, after the fault: taken
+    link.resets.append("again")
+    node.cycle(now + 3e-3)
+    assert node.last_reset_request["accepted"] and node.last_reset_request["n"] == 2
+    assert node.core.state.value == "idle"
