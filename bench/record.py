@@ -17,12 +17,12 @@ from bridge.recording import RowWriter, row
 from bridge.rosbag import BagWriter
 from common.config import load_config
 from common.modes import Mode
-from study.rigs import TeleopRig
+from study.rigs import NodeRig
 
 
 def rows_of_a_run(cycles: int) -> list[list]:
-    """``cycles`` follower samples of the simulated rig, as recorder rows."""
-    rig = TeleopRig(load_config(), Mode.ADAPTIVE_TELEOPERATION, trace=False)
+    """``cycles`` follower samples of the simulated rig (the live nodes on a virtual clock), as recorder rows."""
+    rig = NodeRig(load_config(), Mode.ADAPTIVE_TELEOPERATION)
     out = []
     for _ in range(cycles):
         rig.step()

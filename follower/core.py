@@ -144,6 +144,11 @@ class FollowerCore:
             return None
         return self.leader, self._tracker.epoch
 
+    @property
+    def compliance(self) -> tuple[float, float]:
+        """The adaptive controller's current estimate of the sclera's compliance (m/N, x and y of {B})."""
+        return tuple(self._adaptive.compliance)
+
     # ----------------------------------------------------------------- requests
     def request_mode(self, mode: Mode) -> tuple[bool, str]:
         """Switch the control mode; refused (with the reason) while engaged or faulted."""

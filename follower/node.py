@@ -194,7 +194,7 @@ def measured_sample(
         wrench=tuple(handle.wrench_body.tolist()) if handle is not None else None,
         adaptive=adaptive.active if adaptive is not None else (False, False),
         f_des=adaptive.f_des if adaptive is not None else (0.0, 0.0),
-        alpha=tuple(core._adaptive.compliance),
+        alpha=core.compliance,
         echo=echo,
         leader=core.leader,
         rejected=sum(rejects.values()),

@@ -1,4 +1,4 @@
-"""``sher-teleop simulate``: the follower on the simulated SHER, in virtual time.
+"""``sher-teleop simulate``: the live follower node on the simulated SHER, in virtual time.
 
 A scripted operator sweeps the tool laterally, which loads the sclera (the pivot is not
 kept at the trocar): in the teleoperation modes it sends increments that move the tip back
@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
 import numpy as np
 
+from common.codec import encode_servo
 from common.config import Config
 from common.events import Kind
 from common.modes import Mode
 from sim.scripted import ScriptedLeader, triangle_sweep
-from study.rigs import InProcessRig
+from study.rigs import FollowerNodeRig, Trace
 
 PUSH_N = 1.0  # cooperative hand force
 PUSH_PERIOD_S = 4.0
@@ -29,24 +31,27 @@ def _hand(t: float, world) -> np.ndarray:
 
 
 def run(config: Config, mode: Mode, duration_s: float, progress: bool = True) -> dict:
-    """Run the scenario for ``duration_s`` simulated seconds and return the summary."""
-    rig = InProcessRig(config, mode, hand=None if mode.is_teleoperation else _hand)
+    """Run the scenario for ``duration_s`` simulated seconds and return the summary: the live
+    follower node on the simulated SHER and a virtual clock, the scripted leader's samples
+    crossing the simulated wire (the real codec and intake); the QP timed on the host's clock."""
+    rig = FollowerNodeRig(config, mode, hand=None if mode.is_teleoperation else _hand, timer=time.perf_counter)
     leader = ScriptedLeader(lambda t: np.array([triangle_sweep(t), 0.0, 0.0]), engage_at=0.01)
-    n = int(round(duration_s / rig.dt))
+    trace = Trace()
+    n = int(round(duration_s / config.control.dt))
     step = max(n // 20, 1)
     for k in range(n):
-        t = rig.world.t
-        if mode.is_teleoperation:
-            rig.cycle(leader.sample(t))
-        else:
-            rig.cycle(pedal=t >= 0.01)
+        sample = leader.sample(rig.t) if mode.is_teleoperation else None
+        if sample is not None:
+            rig.wire.put(rig.keys.servo_cr_of(sample.leader), encode_servo(sample))
+        out = rig.step()
+        trace.record(out, rig.world, rig.follower.core.compliance)
         if progress and (k % step == 0 or k == n - 1):
             print(f"\rsimulating {mode}: {100 * (k + 1) / n:5.1f} %", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    a = rig.trace.arrays()
+    a = trace.arrays()
     fs = np.linalg.norm(a["fs_body"], axis=1)
-    activations = sum(1 for _, e in rig.trace.events if e.kind == Kind.ADAPTIVE_ON)
+    activations = sum(1 for _, e in trace.events if e.kind == Kind.ADAPTIVE_ON)
     active = np.array([x or y for x, y in a["adaptive_active"]])
     tip_path = float(np.sum(np.linalg.norm(np.diff(a["tip"], axis=0), axis=1)))
     solve = a["qp_solve_s"][np.isfinite(a["qp_solve_s"])]
@@ -63,7 +68,7 @@ def run(config: Config, mode: Mode, duration_s: float, progress: bool = True) ->
         "compliance_estimate_m_per_N": [float(x) for x in a["compliance"][-1]],
         "true_compliance_m_per_N": 1.0 / config.sim.eye.sclera_stiffness_N_m,
         "qp_solve_p50_us": 1e6 * float(np.median(solve)) if solve.size else math.nan,
-        "rejected": dict(rig.core.rejected),
+        "rejected": dict(rig.follower.core.rejected),
         "adaptive_activations": activations,
     }
 

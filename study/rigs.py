@@ -1,11 +1,16 @@
-"""The cores on the simulated world, in one process, on a virtual clock (the in-process rigs).
+"""The simulated world on a virtual clock, with the follower core alone or the live nodes.
 
-Used by the study, the tests, the ``simulate`` command and the benchmarks. ``InProcessRig``:
-the follower core on the simulated SHER; each ``cycle`` samples the
-simulated sensors, runs one ``FollowerCore.step``, sends its command to the simulated robot
-and advances the world by one control period. The receiver side of the link keeps only the
-newest leader sample (ring of one), as the Zenoh node does. ``TeleopRig``: the leader core
-and the simulated Omni and surgeon added, joined by simulated links.
+``FollowerNodeRig`` and ``NodeRig`` (the study, ``bench record``, most end-to-end tests): the
+live ``FollowerNode`` (and ``LeaderNode``, with the simulated Omni and surgeon) on the
+simulated SHER, joined by ``bridge.simlink.SimWire`` (the real codec and intake rules, with
+delay, jitter and loss); the code that runs live, phase lock and latency accounting included.
+
+``InProcessRig`` (the core's own tests, ``simulate``, the scenarios, ``bench cycle``): the
+follower core alone on the simulated SHER, without a node or a wire, for tests that hand the
+core one exact sample at a time; each ``cycle`` samples the simulated sensors, runs one
+``FollowerCore.step``, sends its command to the simulated robot and advances the world by one
+control period. It holds the newest sample per leader (ring of one) and orders the followed
+stream with the intake's ``StreamOrder``, as the node's link does.
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ from common.kinematics import SherModel
 from common.messages import FollowerMeasured, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
-from follower.node import measured_sample
 from sim.world import HandInput, SimWorld
 
 
@@ -44,6 +48,21 @@ class Trace:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.__dict__.items() if k != "events"}
+
+    def record(self, out: CycleOutput, world: SimWorld, compliance: tuple[float, float]) -> None:
+        """The cycle ``out`` (its command sent, the world not yet advanced) and the world's truth."""
+        kin, contact = world.truth()
+        self.t.append(out.t)
+        self.tip.append(kin.p_spatial_tip)
+        self.fs_body.append((kin.R_spatial_body.T @ contact.fs_spatial)[:2])
+        self.fs_measured.append(out.fbg.fs_body if out.fbg is not None else np.full(2, np.nan))
+        self.q.append(world.robot.q.copy())
+        self.q_dot_cmd.append(out.q_dot)
+        self.state.append(out.state.value)
+        self.adaptive_active.append(out.adaptive.active if out.adaptive else (False, False))
+        self.compliance.append(np.array(compliance))
+        self.qp_solve_s.append(out.qp.solve_time_s if out.qp else math.nan)
+        self.events.extend((out.t, e) for e in out.events)
 
 
 class InProcessRig:
@@ -96,102 +115,8 @@ class InProcessRig:
         world.power(out.state != "fault")  # as the node does: drives off in fault
         world.command_joint_velocity(out.q_dot)
         if self._tracing:
-            self._record(out)
+            self.trace.record(out, world, self.core.compliance)
         world.advance(self.dt)
-        return out
-
-    def _record(self, out: CycleOutput) -> None:
-        kin, contact = self.world.truth()
-        tr = self.trace
-        tr.t.append(out.t)
-        tr.tip.append(kin.p_spatial_tip)
-        tr.fs_body.append((kin.R_spatial_body.T @ contact.fs_spatial)[:2])
-        tr.fs_measured.append(out.fbg.fs_body if out.fbg is not None else np.full(2, np.nan))
-        tr.q.append(self.world.robot.q.copy())
-        tr.q_dot_cmd.append(out.q_dot)
-        tr.state.append(out.state.value)
-        tr.adaptive_active.append(out.adaptive.active if out.adaptive else (False, False))
-        tr.compliance.append(np.array(self.core._adaptive.compliance))
-        tr.qp_solve_s.append(out.qp.solve_time_s if out.qp else math.nan)
-        tr.events.extend((out.t, e) for e in out.events)
-
-
-def ns(t_s: float) -> int:
-    return int(round(t_s * 1e9))
-
-
-class TeleopRig:
-    """Leader core + simulated Omni and surgeon, and follower core + simulated SHER, in one
-    process on a virtual clock, joined by ``SimLink``s in both directions.
-
-    The follower runs every control period; the leader at its own rate and publishes its
-    ``leader/measured`` at ``measured_rate_hz``. Samples cross the links as objects (the codec
-    is tested on its own); the receivers keep the newest. After each ``step``, ``measured``,
-    ``servo`` (the newest leader sample the follower holds) and ``leader_measured`` are the
-    samples a recorder on the bus would have seen.
-    """
-
-    def __init__(
-        self,
-        config: Config,
-        mode: Mode,
-        delay_s: float = 0.0005,
-        jitter_s: float = 0.0,
-        loss: float = 0.0,
-        device=None,
-        leader_id: str = "sim-leader",
-        operator: dict | None = None,
-        trace: bool = True,
-    ) -> None:
-        from bridge.simlink import SimLink
-        from leader.core import LeaderCore
-        from sim.omni import OmniOperator, SimOmni
-
-        self.follower = InProcessRig(config, mode, trace=trace)
-        self.leader = LeaderCore(config.leader, leader_id, epoch_base=0, security=config.security)
-        if device is None:
-            self.operator = OmniOperator(
-                config, vision=lambda: self.leader.follower, scale=lambda: self.leader.scale, **(operator or {})
-            )
-            device = SimOmni(config, self.operator)
-        self.device = device
-        self.uplink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed)
-        self.downlink: SimLink = SimLink(delay_s, jitter_s, loss, seed=config.sim.seed + 1)
-        self.leader_period = 1.0 / config.leader.rate_hz
-        self._measured_every = max(int(round(config.leader.rate_hz / config.leader.measured_rate_hz)), 1)
-        self._t_leader = 0.0
-        self._leader_cycles = 0
-        self._seq = 0
-        self.measured: FollowerMeasured | None = None
-        self.servo: ServoCr | None = None
-        self.leader_measured = None
-
-    @property
-    def t(self) -> float:
-        return self.follower.world.t
-
-    def step(self) -> CycleOutput:
-        """One follower period (and the leader cycles that fall in it)."""
-        t = self.t
-        for arrival, m in self.downlink.deliver(t):
-            self.leader.take_follower(m, ns(arrival))
-        while self._t_leader <= t + 1e-12:
-            sample = self.device.read(self._t_leader)
-            out = self.leader.step(ns(self._t_leader), sample)
-            self.device.render_force(out.haptic_device)
-            self.uplink.send(self._t_leader, out.servo)
-            self._leader_cycles += 1
-            if self._leader_cycles % self._measured_every == 0:
-                self.leader_measured = self.leader.measured(ns(self._t_leader), self._leader_cycles)
-            self._t_leader += self.leader_period
-        for _, servo in self.uplink.deliver(t):
-            self.follower.receive(servo)
-        out = self.follower.cycle()
-        self._seq += 1
-        held = self.follower.held()
-        self.servo = held[0] if held else None
-        self.measured = measured_sample(out, self.follower.core, self._seq, ns(t))
-        self.downlink.send(t, self.measured)
         return out
 
 
@@ -205,8 +130,11 @@ class FollowerNodeRig:
 
     def __init__(
         self, config: Config, mode: Mode, surgeon=None, robot_id: str = "sher21", delay_s: float = 0.0005,
-        jitter_s: float = 0.0, loss: float = 0.0,
+        jitter_s: float = 0.0, loss: float = 0.0, hand: HandInput | None = None, timer=None,
     ) -> None:  # fmt: skip
+        """``hand``: a scripted wrench on the handle (with no ``surgeon``; its foot then stays on
+        the pedal). ``timer``: what the QP's solve time is measured with (default the virtual
+        clock's, which holds still: a run's outputs then depend on its inputs alone)."""
         from bridge.simlink import SimWire
         from common.clock import LoopScheduler, VirtualClock
         from common.keys import Keys
@@ -216,11 +144,12 @@ class FollowerNodeRig:
         self.config, self.model = config, SherModel()
         self.clock = VirtualClock()
         self.keys = Keys(robot_id)
-        hand = None if surgeon is None else surgeon.wrench
+        hand = hand if surgeon is None else surgeon.wrench
         self.backend = LiveSimBackend(config.sim, self.model, self.clock.now(), hand=hand, surgeon=surgeon)
         self.world = self.backend.world
         timeout = self.backend.command_timeout_s
-        core = FollowerCore(self.model, config, mode, drive_timeout_s=timeout, timer=self.clock.perf_counter)
+        timer = self.clock.perf_counter if timer is None else timer
+        core = FollowerCore(self.model, config, mode, drive_timeout_s=timeout, timer=timer)
         self.follower = FollowerNode(core, self.backend, config.control.rate_hz, self.keys.robot, clock=self.clock)
         self.wire = SimWire(self.clock, self.keys, delay_s, jitter_s, loss, seed=config.sim.seed)
         self.follower.attach(self.wire.follower)

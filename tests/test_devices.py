@@ -14,7 +14,7 @@ from common.config import load_config
 from common.modes import Mode
 from leader.keyboard import KeyboardDevice
 from leader.omni import DeviceError, OmniDevice
-from study.rigs import TeleopRig
+from study.rigs import NodeRig
 from tests.processes import ROOT
 
 
@@ -56,8 +56,8 @@ def test_omni_without_the_sdk_says_what_is_missing():
 
 @pytest.mark.slow
 def test_the_simulated_surgeon_brings_the_tip_onto_the_vessel_and_follows_it():
-    rig = TeleopRig(load_config(), Mode.ADAPTIVE_TELEOPERATION)
-    for _ in range(int(12.0 / rig.follower.dt)):
+    rig = NodeRig(load_config(), Mode.ADAPTIVE_TELEOPERATION)
+    for _ in range(int(12.0 / rig.config.control.dt)):
         out = rig.step()
     operator = rig.operator
     target, _ = operator.target()
@@ -66,9 +66,10 @@ def test_the_simulated_surgeon_brings_the_tip_onto_the_vessel_and_follows_it():
     assert np.linalg.norm(target - out.kin.p_spatial_tip) < 2e-3
     assert out.fbg.depth > 0.02  # deep in the eye, near the retina
     # the simulated Omni recorded every force it was asked to render, within its limits
-    assert rig.device.rendered_count > 10000
-    forces = np.array([f for _, f in rig.device.rendered])
-    assert np.linalg.norm(forces, axis=1).max() <= rig.leader.cfg.haptic_max_N + 1e-12
+    device = rig.leader.device
+    assert device.rendered_count > 10000
+    forces = np.array([f for _, f in device.rendered])
+    assert np.linalg.norm(forces, axis=1).max() <= rig.leader.core.cfg.haptic_max_N + 1e-12
     assert np.linalg.norm(forces, axis=1).max() > 0.0
 
 
