@@ -8,7 +8,6 @@ a node counts and drops such a sample. The field names are those of docs/protoco
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -122,15 +121,14 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
 # ----------------------------------------------------------------------------- measured
 def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
     """``measured``; ``t_send`` (ns, just before sending) replaces the echo's ``t_tx``."""
-    if t_send is not None and m.echo is not None:
-        m = replace(m, echo=Echo(m.echo.seq, m.echo.t_origin, m.echo.t_rx, t_send))
+    echo = m.echo if t_send is None or m.echo is None else Echo(m.echo.seq, m.echo.t_origin, m.echo.t_rx, t_send)
     return _pack(
         {
             "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "mode": m.mode, "state": m.state,
             "q": _list(m.q), "q_dot": list(m.q_dot), "tip": _list(m.tip), "rot": _list(m.rot),
             "fs": _list(m.fs), "fs_norm": m.fs_norm, "ftip": m.ftip, "depth": m.depth,
             "wrench": _list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
-            "alpha": list(m.alpha), "echo": _echo_to_wire(m.echo, "t_leader"), "leader": m.leader,
+            "alpha": list(m.alpha), "echo": _echo_to_wire(echo, "t_leader"), "leader": m.leader,
             "rejected": m.rejected, "rejects": m.rejects, "lost": m.lost, "cycle_us": m.cycle_us,
             "misses": m.misses, "active": list(m.active), "fault": m.fault, "q_dot_applied": _list(m.q_dot_applied),
         }

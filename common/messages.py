@@ -27,9 +27,10 @@ MAX_ID_LENGTH = 64
 
 def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> tuple[float, ...]:
     """A tuple of ``n`` finite floats whose Euclidean norm is at most ``bound``."""
-    if value.__class__ is tuple and len(value) == n and all(x.__class__ is float for x in value):
-        # fast path (every sample the leader core builds): a NaN or inf makes the sum fail the test
-        if sum(x * x for x in value) <= bound * bound:
+    if value.__class__ is tuple and len(value) == n and list(map(type, value)).count(float) == n:
+        # fast path (every decoded sample, every sample the leader core builds): a NaN or inf makes the
+        # norm fail the test, and the checks below say which
+        if math.hypot(*value) <= bound:
             return value
     if not isinstance(value, (tuple, list)) or len(value) != n:
         raise InvalidInput(kind, f"'{name}' must be a list of {n} numbers, got {value!r:.80}.")

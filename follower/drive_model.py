@@ -28,7 +28,7 @@ class DriveModel(NamedTuple):
     def step(self, v: np.ndarray, command: np.ndarray, dt: float) -> np.ndarray:
         """The joint velocities ``dt`` after ``v`` under ``command``."""
         reach = self.accel * dt
-        return v + np.clip((1.0 - math.exp(-dt / self.lag_s)) * (command - v), -reach, reach)
+        return v + np.minimum(np.maximum((1.0 - math.exp(-dt / self.lag_s)) * (command - v), -reach), reach)
 
     def travel(
         self, v: np.ndarray, command: np.ndarray, dt: float, substep_s: float = 1e-3

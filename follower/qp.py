@@ -325,7 +325,7 @@ class ClarabelQp:
         if ok and problem.previous is not None and problem.step_max is not None:
             q_dot, shaped = _shaped(q_dot, problem)
         # a product rounded one unit up must not pass a limit: clip (by at most an ulp)
-        q_dot = np.clip(q_dot, -problem.v_max, problem.v_max)
+        q_dot = np.minimum(np.maximum(q_dot, -problem.v_max), problem.v_max)
         tip_speed = norm(problem.J_tip @ q_dot)
         if tip_speed > problem.tip_speed_max:
             q_dot = q_dot * (problem.tip_speed_max / tip_speed)
@@ -400,7 +400,7 @@ def _shaped(q_dot: np.ndarray, problem: QpProblem) -> tuple[np.ndarray, bool]:
     change = q_dot - previous
     lead = float(np.max(np.abs(change) / step_max))
     line = q_dot if lead <= 1.0 else previous + change * (1.0 / lead)
-    line = np.clip(line, problem.box[0], problem.box[1])
+    line = np.minimum(np.maximum(line, problem.box[0]), problem.box[1])
     line_into_eye = into_eye(line)
     if line_into_eye > allowed:  # clipped into the box (the joints run towards a position limit): off the
         # segment, so the line may bend too; then whichever of the two goes into the eye least (both keep the limits)

@@ -36,7 +36,7 @@ class SimRobot:
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
         """Take a velocity command; the loop clips it to the velocity limits and returns that."""
-        applied = np.clip(np.asarray(q_dot, dtype=float), -self.limits.velocity, self.limits.velocity)
+        applied = np.minimum(np.maximum(np.asarray(q_dot, dtype=float), -self.limits.velocity), self.limits.velocity)
         if not np.isfinite(applied).all():
             applied = np.zeros(5)
         self.command = applied
@@ -47,13 +47,13 @@ class SimRobot:
         """Integrate the joint dynamics over ``dt`` seconds."""
         target = self.command if self.t - self._t_command <= self.cfg.command_timeout_s else np.zeros(5)
         blend = 1.0 - math.exp(-dt / self.cfg.velocity_time_constant_s)
-        dv = np.clip(blend * (target - self.v), -self.accel_limit * dt, self.accel_limit * dt)
+        dv = np.minimum(np.maximum(blend * (target - self.v), -self.accel_limit * dt), self.accel_limit * dt)
         v_new = self.v + dv
         q_new = self.q + 0.5 * (self.v + v_new) * dt
         hit = (q_new < self.stop_lower) | (q_new > self.stop_upper)
         if hit.any():
             self.hard_stop_hits += int(hit.sum())
-            q_new = np.clip(q_new, self.stop_lower, self.stop_upper)
+            q_new = np.minimum(np.maximum(q_new, self.stop_lower), self.stop_upper)
             v_new = np.where(hit, 0.0, v_new)
         self.q, self.v = q_new, v_new
         self.t += dt
