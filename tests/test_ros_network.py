@@ -329,7 +329,13 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             assert mtm.forces, "no servo_cf from the leader"
             f = mtm.forces[-1]
             assert f.attachment is not None and len(f.attachment.to_bytes()) == 33
-            STORE.deserialize_cdr(f.payload.to_bytes(), "geometry_msgs/msg/WrenchStamped")
+            # the force the leader renders (the sclera's reaction after the lateral moves), not a zero wrench
+            felt = [STORE.deserialize_cdr(s.payload.to_bytes(), "geometry_msgs/msg/WrenchStamped").wrench
+                    for s in list(mtm.forces)]  # fmt: skip
+            felt_N = max(np.linalg.norm([w.force.x, w.force.y, w.force.z]) for w in felt)
+            rendered_N = max(np.linalg.norm(m["haptic"]) for m in watch.since(0.0, "leader"))
+            assert 1e-3 < felt_N <= 0.88 and felt_N == pytest.approx(rendered_N, rel=0.2), (felt_N, rendered_N)
+            assert all(w.torque.x == w.torque.y == w.torque.z == 0.0 for w in felt)  # a force at the stylus tip
 
             with mtm.lock:  # the device goes quiet: the leader disengages, the follower holds
                 mtm.publishing = False
