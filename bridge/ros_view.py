@@ -1,7 +1,9 @@
 """``sher-teleop ros``: a live ROS 2 view of the follower over rmw_zenoh, a tap on the bus.
 
 Subscribes ``measured``, ``servo_cr`` and ``leader/measured`` like the recorder (best effort:
-the nodes never wait for it) and keeps only the newest payload of each, undecoded. At
+the nodes never wait for it) into rings of one (Zenoh keeps the newest sample of each, with no
+Python callback per sample: this process takes no CPU from the nodes for the 2 kHz it does
+not publish). At
 ``rate_hz`` it decodes the newest follower sample (if a new one came), builds the same ROS 2
 messages as the rosbag2 recording (``bridge.ros_messages.RowMessages``) and publishes them in
 rmw_zenoh's format (``bridge.rmw_zenoh``) under ``/<namespace>/``, with the liveliness tokens
@@ -46,19 +48,21 @@ class RosView:
         }
         self.rejections = Rejections(log)
         self.rows = 0
-        self._lock = threading.Lock()
-        self._raw = {"measured": None, "servo": None, "leader": None}
+        self._raw: dict[str, bytes | None] = {"measured": None, "servo": None, "leader": None}
         self._last_seq = None
-        self._subs = [
-            session.declare_subscriber(keys.measured, lambda s: self._keep("measured", s)),
-            session.declare_subscriber(keys.servo_cr_all, lambda s: self._keep("servo", s)),
-            session.declare_subscriber(keys.leader_measured_all, lambda s: self._keep("leader", s)),
-        ]
+        self._rings = {
+            which: session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+            for which, key in (("measured", keys.measured), ("servo", keys.servo_cr_all),
+                               ("leader", keys.leader_measured_all))
+        }  # fmt: skip
+        self._subs = list(self._rings.values())
 
-    def _keep(self, which: str, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        with self._lock:
-            self._raw[which] = payload
+    def _take_newest(self) -> None:
+        """The newest payload of each stream since the last tick (the one before stays otherwise)."""
+        for which, ring in self._rings.items():
+            sample = ring.try_recv()
+            if sample is not None:
+                self._raw[which] = sample.payload.to_bytes()
 
     def _decode(self, decode, payload: bytes | None):
         if payload is None:
@@ -71,8 +75,8 @@ class RosView:
 
     def tick(self) -> bool:
         """Publish the newest follower sample if it is new; True if it did."""
-        with self._lock:
-            raw = dict(self._raw)
+        self._take_newest()
+        raw = self._raw
         m = self._decode(decode_measured, raw["measured"])
         if m is None or m.seq == self._last_seq:
             return False
