@@ -28,6 +28,15 @@ def _port(owner: object, *names: str) -> None:
             raise ConfigError(f"hardware: {type(owner).__name__}.{name} = {value} is not a TCP/UDP port (1-65535).")
 
 
+def _backoff(owner: object, section: str) -> None:
+    _positive(owner, "reconnect_min_s", "reconnect_max_s")
+    if owner.reconnect_max_s < owner.reconnect_min_s:
+        raise ConfigError(
+            f"hardware.{section}.reconnect_max_s ({owner.reconnect_max_s:g}) must be at least reconnect_min_s "
+            f"({owner.reconnect_min_s:g})."
+        )
+
+
 @dataclass(frozen=True)
 class GalilConfig:
     address: str
@@ -87,10 +96,15 @@ class HyperionConfig:
     tare_samples: int
     stale_ms: float
     connect_timeout_s: float
+    command_timeout_s: float  # a command's reply must have come within this
+    lost_after_s: float  # no peak frame for this long: the connection is lost, made anew in the background
+    reconnect_min_s: float  # the first attempt after a lost connection; then twice as long each time ...
+    reconnect_max_s: float  # ... up to this
 
     def __post_init__(self) -> None:
         _port(self, "command_port", "peaks_port")
-        _positive(self, "tare_samples", "stale_ms", "connect_timeout_s")
+        _positive(self, "tare_samples", "stale_ms", "connect_timeout_s", "command_timeout_s", "lost_after_s")
+        _backoff(self, "hyperion")
 
 
 @dataclass(frozen=True)
@@ -103,11 +117,14 @@ class NetFtConfig:
     bias_samples: int
     stale_ms: float
     connect_timeout_s: float
+    reconnect_min_s: float  # no record for stale_ms: the streaming request is sent again now, after this, ...
+    reconnect_max_s: float  # ... then at twice the interval each time up to this
     rotation_rpy_deg: tuple[float, float, float]
 
     def __post_init__(self) -> None:
         _port(self, "port")
         _positive(self, "counts_per_force", "counts_per_torque", "bias_samples", "stale_ms", "connect_timeout_s")
+        _backoff(self, "netft")
         if len(self.rotation_rpy_deg) != 3:
             raise ConfigError("hardware.netft.rotation_rpy_deg must hold roll, pitch, yaw (deg).")
 

@@ -298,6 +298,11 @@ class FollowerNode:
         resets, guard_fault, modes = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
         self._unanswered = (resets, modes)  # answered by _replies, or refused by _cycle_failed
         backend.sync(now)
+        if resets:
+            still = self._backend_still_faulted()
+            if still is not None:  # the core stays in fault: a reset is taken only with every device good again
+                self._replies(tuple((note, False, None) for note in resets), (), f"refused: {still}")
+                resets, self._unanswered = (), ((), modes)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
         inp = CycleInput(
@@ -338,6 +343,17 @@ class FollowerNode:
         for event in out.events:
             log.log(event.level, "%s", event)
         return out
+
+    def _backend_still_faulted(self) -> str | None:
+        """The operator's reset, given to the backend first: what still faults it (None: nothing).
+        A device that lost its connection and made it anew stays in fault until this reset, which
+        it refuses while it is not streaming good readings again."""
+        backend = self.backend
+        reset = getattr(backend, "reset_fault", None)
+        still = reset() if reset is not None else None
+        if still is None and hasattr(backend, "fault"):
+            still = backend.fault()
+        return None if still is None else f"{still} (the device is still in fault)"
 
     def _take_guard_fault(self) -> bool:
         """Fault the core now with what the loop guard found (if it did): the guard tripped while a

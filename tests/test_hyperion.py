@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import math
 import socket
 import struct
 import threading
@@ -11,12 +13,20 @@ import time
 import numpy as np
 import pytest
 
+from bridge.receivers import Rejections
 from common.config import load_config
 from common.errors import ConfigError
 from common.fbg_model import EXAMPLE_PATH, FbgForceModel, example_calibration, load_calibration
+from common.kinematics import SherModel
+from common.modes import Mode
+from follower.backends.hardware import HardwareBackend
 from follower.backends.hyperion import HyperionClient, HyperionError, HyperionFbg, _Stream, parse_peaks
+from follower.core import FollowerCore
+from follower.node import FollowerNode
+from follower.state_machine import State
 from sher_teleop.cli import main
 from sim.emulators.lab import EmulatedLab
+from sim.live import LiveSimBackend
 from tests.processes import wait_until
 
 
@@ -203,3 +213,181 @@ def test_fbg_tare_writes_the_base_wavelengths(lab, tmp_path, capsys):
     base = np.array(json.loads(out.read_text())["base_wavelengths_nm"])
     assert np.abs(base - lab.hyperion.wavelengths()).max() < 0.001  # the free tool's wavelengths, within 1 pm
     assert "base wavelengths written" in capsys.readouterr().out
+
+
+FAST = (  # short bounds for the outage tests (the defaults suit a lab: docs/hardware.md)
+    "hardware.hyperion.reconnect_min_s=0.05",
+    "hardware.hyperion.reconnect_max_s=0.2",
+    "hardware.hyperion.lost_after_s=0.5",
+    "hardware.hyperion.stale_ms=200",
+    "hardware.hyperion.tare_samples=20",
+)
+
+
+def attempts_bound(elapsed_s: float, first_s: float, most_s: float) -> int:
+    """Most attempts a doubling delay from ``first_s`` to ``most_s`` can make in ``elapsed_s``: the
+    ramp up to the cap, then one per ``most_s``, plus one for the boundaries."""
+    return math.ceil(math.log2(most_s / first_s)) + 1 + math.floor(elapsed_s / most_s) + 1
+
+
+@pytest.mark.network
+def test_a_command_never_answered_raises_within_the_configured_timeout(lab):
+    lab.hyperion.stall.add("#GetDutChannelCount")
+    fbg = backend_for(lab, "hardware.hyperion.command_timeout_s=0.2")
+    t0 = time.monotonic()
+    with pytest.raises(HyperionError, match=r"did not answer #GetDutChannelCount within 0\.2 s \(hardware"):
+        fbg.connect()
+    assert 0.2 <= time.monotonic() - t0 < 0.2 + 3.0  # the bound, plus a generous margin for a loaded machine
+    client = HyperionClient("127.0.0.1", lab.hyperion.command_port, timeout_s=0.2)
+    client.connect(2.0)
+    with pytest.raises(HyperionError, match="did not answer #GetDutChannelCount"):
+        client.execute("#GetDutChannelCount")
+    # the connection is dropped: a late reply cannot be taken for the next command's
+    with pytest.raises(HyperionError, match="command connection is closed"):
+        client.execute("#GetSerialNumber")
+
+
+@pytest.mark.network
+def test_replies_in_pieces_and_a_reply_cut_by_a_close(lab):
+    lab.hyperion.trickle_bytes = 3  # 3 bytes per emulator tick
+    client = HyperionClient("127.0.0.1", lab.hyperion.command_port, timeout_s=5.0)
+    client.connect(2.0)
+    assert client.execute("#GetSerialNumber")[1] == b"HYP-EMU-0001"
+    assert client.execute("#GetDutChannelCount")[1] == struct.pack("<I", 4)
+    assert client._stream.reads >= 8  # 20 + 12 bytes did come in pieces
+    lab.hyperion.trickle_bytes = 0
+    lab.hyperion.close_mid_reply.add("#GetFirmwareVersion")
+    with pytest.raises(HyperionError, match="closed the connection in the middle of a reply"):
+        client.execute("#GetFirmwareVersion")
+    assert client.sock is None
+
+
+@pytest.mark.network
+def test_a_lost_interrogator_reconnects_keeps_the_tare_and_refuses_another_one(lab, caplog):
+    fbg = backend_for(lab, *FAST)
+    fbg.connect()
+    base = fbg.model.cal.base_wavelengths_nm.copy()
+    lab.hyperion.power_off()
+    assert "connection lost" in wait_until(fbg.fault, 2.0, "the fault")  # latched by the stream thread at once
+    robot = lab.world.robot
+    robot.q[0] += 0.0004  # the tool is loaded while the interrogator is away: about 80 mN at the trocar
+    lab.world._cache = None
+    assert "connection lost" in fbg.reset_fault()  # refused while it is away
+    lab.hyperion.power_on()
+    wait_until(lambda: fbg.reconnects == 1, 3.0, "the reconnection")
+    assert fbg.fault() is not None  # still latched: only a reset clears it
+
+    def loaded_and_read():
+        fbg.sync(time.monotonic())
+        truth, got = lab.world.read_fbg(), fbg.read_fbg()
+        return np.linalg.norm(truth.fs_body) > 0.05 and np.allclose(got.fs_body, truth.fs_body, atol=0.005)
+
+    wait_until(loaded_and_read, 3.0, "the loaded force through the tare of the start")  # a re-tare would read 0
+    assert np.array_equal(fbg.model.cal.base_wavelengths_nm, base)
+    assert fbg.reset_fault() is None and fbg.fault() is None
+    # rebooted as another instrument: refused, with bounded retries
+    attempts0, accepts0, t0 = fbg.reconnect_attempts, lab.hyperion.command_accepts, time.monotonic()
+    lab.hyperion.power_off()
+    lab.hyperion.power_on(serial="HYP-EMU-0002")
+    wait_until(lambda: fbg.reconnect_attempts - attempts0 >= 2, 3.0, "two attempts")
+    time.sleep(0.4)  # counting attempts, not synchronising
+    attempts, accepts = fbg.reconnect_attempts - attempts0, lab.hyperion.command_accepts - accepts0
+    bound = attempts_bound(time.monotonic() - t0, 0.05, 0.2)
+    assert 2 <= attempts <= bound and accepts <= attempts, (attempts, accepts, bound)
+    why = fbg.reset_fault()
+    assert "is now serial HYP-EMU-0002, not HYP-EMU-0001" in why and fbg.fault() is not None
+    fbg.close()
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("reconnecting in the background" in m for m in said) == 2  # once per outage
+    assert sum("is now serial HYP-EMU-0002" in m for m in said) == 1  # once, however many attempts
+
+
+class _Link:
+    """What the follower node needs of a link, recording nothing but the operator's resets."""
+
+    def __init__(self) -> None:
+        self.resets: list[str] = []
+        self.rejections = Rejections(logging.getLogger("test"))
+        self.loss: dict = {}
+
+    def servo(self):
+        return ()
+
+    def mode_requests(self):
+        return []
+
+    def follow(self, stream) -> None:
+        pass
+
+    def out_of_order(self):
+        return None
+
+    def reset_requests(self):
+        out, self.resets = self.resets, []
+        return out
+
+    def publish_measured(self, payload: bytes) -> None:
+        pass
+
+
+@pytest.mark.network
+def test_the_follower_stays_in_fault_through_a_reconnection_until_a_reset_taken_only_then(lab):
+    """The follower's whole chain: the loss faults it at once, a reset while the interrogator is away
+    is refused, the reconnection clears nothing, the operator's reset then does, and a second loss
+    faults it again."""
+    cfg = load_config([*lab.overrides(), *FAST, "control.fbg_stale_ms=200"])
+    model = SherModel()
+    live = LiveSimBackend(cfg.sim, model, t_start=time.monotonic())
+    fbg = HyperionFbg(cfg.hardware.hyperion)
+    backend = HardwareBackend(live, fbg, live)
+    backend.connect()
+    node = FollowerNode(FollowerCore(model, cfg, Mode.TELEOPERATION), backend, cfg.control.rate_hz)
+    link = _Link()
+    node.attach(link)
+
+    def cycle_until(predicate, what: str, timeout_s: float = 3.0):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            node.cycle(time.monotonic())
+            if predicate():
+                return
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.001)
+
+    try:
+        cycle_until(lambda: node.last_output.fbg is not None, "a good FBG reading")
+        assert node.core.state == State.IDLE
+        lab.hyperion.power_off()
+        cycle_until(lambda: node.core.state == State.FAULT, "the fault")
+        assert node.core.fault_reason.startswith("hyperion: connection lost")
+        link.resets.append("too early")
+        cycle_until(lambda: node.last_reset_request is not None, "the reply")
+        early = node.last_reset_request
+        assert not early["accepted"] and early["reason"].startswith("refused: hyperion: connection lost")
+        assert node.core.state == State.FAULT
+        lab.hyperion.power_on()
+        cycle_until(lambda: fbg.reconnects == 1, "the reconnection")
+        for _ in range(20):
+            assert node.cycle(time.monotonic()).state == State.FAULT  # the reconnection clears nothing
+        link.resets.append("operator checked")
+        cycle_until(lambda: node.last_reset_request["n"] == 2, "the reply")
+        assert node.last_reset_request["accepted"] and node.core.state == State.IDLE
+        cycle_until(lambda: node.last_output.fbg is not None and node.core.fault_reason is None, "good readings")
+        lab.hyperion.power_off()
+        cycle_until(lambda: node.core.state == State.FAULT, "the fault of a second loss")
+    finally:
+        backend.close()
+
+
+@pytest.mark.network
+def test_a_silent_stream_is_a_fault_then_a_lost_connection_made_anew(lab):
+    """No peak frame, the connection open (a hung instrument, a cable pulled): stale at once,
+    then, after ``lost_after_s``, connected and streaming again."""
+    fbg = backend_for(lab, *FAST)
+    fbg.connect()
+    lab.hyperion.streaming = False
+    assert "no peak frame for" in wait_until(lambda: (fbg.sync(time.monotonic()), fbg.fault())[1], 2.0, "a fault")
+    wait_until(lambda: fbg.reconnects == 1, 3.0, "the reconnection")
+    assert lab.hyperion.streaming and lab.hyperion.command_accepts == 2
+    assert wait_until(lambda: fbg.reset_fault() is None, 2.0, "the reset taken") is True
+    fbg.close()

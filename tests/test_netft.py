@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 import time
 
@@ -45,7 +46,7 @@ def test_bias_at_start_removes_the_gauge_offset_and_counts_scale_to_si(lab):
     wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the biased reading")  # noise 1.5 mN RMS
     handle.close()
     raw = handle_for(lab, "hardware.netft.bias_at_start=false", "hardware.netft.counts_per_force=2e6")
-    lab.netft.bias[:] = 0.0
+    assert not lab.netft.bias.any()  # the bias above was the backend's own: the box's is not used
     lab.netft.scale[:3] = 2e6  # the box's cfgcpf
     raw.connect()
     time.sleep(0.02)
@@ -116,3 +117,40 @@ def test_the_analog_variant_reads_the_gauges_from_the_galil_record():
         wait_until(lambda: np.allclose(handle.read_wrench().wrench_body, lab.world.read_wrench().wrench_body,
                                        atol=[0.02] * 3 + [0.0005] * 3), 2.0, "the analog wrench")  # fmt: skip
         robot.close()
+
+
+FAST = (  # short bounds for the outage test (the defaults suit a lab: docs/hardware.md)
+    "hardware.netft.reconnect_min_s=0.05",
+    "hardware.netft.reconnect_max_s=0.2",
+    "hardware.netft.stale_ms=200",
+    "hardware.netft.bias_samples=20",
+)
+
+
+@pytest.mark.network
+def test_a_box_that_stops_sending_is_asked_again_keeps_the_bias_and_waits_for_a_reset(lab, caplog):
+    handle = handle_for(lab, *FAST)
+    handle.connect()
+    wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the biased reading")
+    lab.netft.power_off()  # rebooting: its port closed
+    assert "no RDT record" in wait_until(handle.fault, 2.0, "the stale fault")
+    assert "no RDT record" in handle.reset_fault() and handle.fault() is not None  # refused while silent
+    records = handle.records
+    lab.netft.power_on()  # booted: streams to no one, its own bias gone
+    wait_until(lambda: handle.records > records + 20, 3.0, "records again")
+    assert handle.fault() is not None  # records again, and still in fault: only a reset clears it
+    assert handle.reset_fault() is None
+    handle.sync(time.monotonic())
+    assert handle.fault() is None
+    wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the reading with the bias of the start")
+    # a box that hears but does not answer: the requests are bounded, not a busy loop
+    lab.netft.mute = True
+    t0, heard0 = time.monotonic(), lab.netft.requests_received
+    wait_until(lambda: lab.netft.requests_received - heard0 >= 2, 3.0, "two requests")
+    time.sleep(0.4)  # counting requests, not synchronising
+    heard = lab.netft.requests_received - heard0
+    bound = math.ceil(math.log2(0.2 / 0.05)) + 2 + math.floor((time.monotonic() - t0) / 0.2) + 1
+    assert 2 <= heard <= bound, (heard, bound)
+    handle.close()
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("asking it to stream again" in m for m in said) == 2  # once per outage

@@ -2,7 +2,8 @@
 
 ``sher_teleop`` picks each (``--robot``, ``--fbg``, ``--handle``) and hands this object to
 the node. ``sync`` checks the devices (and moves simulated sensors along with the measured
-joints); ``fault`` is the first fault any device reports; ``close`` stops the robot first.
+joints); ``fault`` is the first fault any device reports (each device latches its own);
+``reset_fault`` passes the operator's reset on; ``close`` stops the robot first.
 """
 
 from __future__ import annotations
@@ -57,6 +58,19 @@ class HardwareBackend:
             reason = fault() if fault is not None else None
             if reason is not None:
                 return f"{device.name}: {reason}"
+        return None
+
+    def reset_fault(self) -> str | None:
+        """The operator's reset, passed to each device that can take one: None if every device is
+        without fault now; else the first refusal or remaining fault (``name: reason``)."""
+        for device in self._devices:
+            reset = getattr(device, "reset_fault", None)
+            why = reset() if reset is not None else None
+            if why is None:
+                fault = getattr(device, "fault", None)
+                why = fault() if fault is not None else None
+            if why is not None:
+                return f"{device.name}: {why}"
         return None
 
     def read_joints(self) -> JointReading:

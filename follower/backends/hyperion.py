@@ -15,12 +15,15 @@ The protocol, after Luna's ``hyperion.py`` (MicronOptics/hyperion-api-python3) a
 ``connect`` checks the instrument, opens the stream, and (``tare_at_start``) averages
 ``tare_samples`` frames into the base wavelengths (tool free). Each frame is turned into
 forces by ``common.fbg_model``; ``fault()`` reports a stale stream, a frame without the
-calibration's gratings, or a broken connection.
+calibration's gratings, or a broken connection, latched until the operator's reset
+(``reset_fault``), which it accepts only while good frames arrive. A lost connection is made
+anew in the background (same serial number required, the start's tare kept).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import select
 import socket
 import struct
@@ -73,43 +76,62 @@ class _Stream:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.buffer = bytearray()
+        self._in_reply = False
+        self.reads = 0  # recv calls so far
 
-    def read(self, n: int, deadline: float | None) -> bytes:
+    def read(self, n: int, deadline: float | None, what: str = "in time") -> bytes:
         while len(self.buffer) < n:
             timeout = None if deadline is None else deadline - time.monotonic()
             if timeout is not None and (timeout <= 0 or not select.select([self.sock], [], [], timeout)[0]):
-                raise HyperionError("the HYPERION did not answer in time.")
+                raise HyperionError(f"the HYPERION did not answer {what}.")
             chunk = self.sock.recv(65536)
+            self.reads += 1
             if not chunk:
-                raise HyperionError("the HYPERION closed the connection.")
+                mid = " in the middle of a reply" if self.buffer or self._in_reply else ""
+                raise HyperionError(f"the HYPERION closed the connection{mid}.")
             self.buffer += chunk
         data = bytes(self.buffer[:n])
         del self.buffer[:n]
         return data
 
-    def reply(self, deadline: float | None) -> tuple[int, str, bytes]:
-        status, _, message_length, content_length = HEADER.unpack(self.read(HEADER.size, deadline))
-        message = self.read(message_length, deadline).decode("ascii", "replace") if message_length else ""
-        content = self.read(content_length, deadline) if content_length else b""
+    def reply(self, deadline: float | None, what: str = "in time") -> tuple[int, str, bytes]:
+        """(status, message, content) of the next reply; ``what`` completes the timeout's sentence."""
+        status, _, message_length, content_length = HEADER.unpack(self.read(HEADER.size, deadline, what))
+        self._in_reply = True
+        message = self.read(message_length, deadline, what).decode("ascii", "replace") if message_length else ""
+        content = self.read(content_length, deadline, what) if content_length else b""
+        self._in_reply = False
         return status, message, content
 
 
 class HyperionClient:
-    """The command connection."""
+    """The command connection. A command not answered within ``timeout_s``, or a connection
+    broken during one, raises ``HyperionError`` and closes the connection (a late reply would
+    otherwise be taken for the next command's)."""
 
     def __init__(self, host: str, port: int, timeout_s: float = 2.0) -> None:
         self.host, self.port, self.timeout_s = host, port, timeout_s
         self.sock: socket.socket | None = None
         self._stream: _Stream | None = None
 
-    def connect(self, timeout_s: float) -> None:
-        self.sock = _connect(self.host, self.port, timeout_s, "command")
+    def connect(self, timeout_s: float, retry: bool = True) -> None:
+        self.close()
+        self.sock = _connect(self.host, self.port, timeout_s, "command", retry)
         self._stream = _Stream(self.sock)
 
     def execute(self, command: str, argument: str = "") -> tuple[str, bytes]:
         """(message, content) of a successful command; ``HyperionError`` with the message otherwise."""
-        self.sock.sendall(request(command, argument))
-        status, message, content = self._stream.reply(time.monotonic() + self.timeout_s)
+        if self.sock is None:
+            raise HyperionError(f"the HYPERION's command connection is closed ({command} not sent).")
+        what = f"{command} within {self.timeout_s:g} s (hardware.hyperion.command_timeout_s)"
+        try:
+            self.sock.sendall(request(command, argument))
+            status, message, content = self._stream.reply(time.monotonic() + self.timeout_s, what)
+        except (HyperionError, OSError) as exc:
+            self.close()
+            if isinstance(exc, HyperionError):
+                raise
+            raise HyperionError(f"the HYPERION's command connection failed during {command}: {exc}") from exc
         if status != SUCCESS:
             raise HyperionError(f"the HYPERION refused {command} {argument}: {message or f'status {status}'}".strip())
         return message, content
@@ -120,10 +142,11 @@ class HyperionClient:
             self.sock = None
 
 
-def _connect(host: str, port: int, timeout_s: float, what: str) -> socket.socket:
+def _connect(host: str, port: int, timeout_s: float, what: str, retry: bool = True) -> socket.socket:
+    """A TCP connection, tried again every 50 ms until ``timeout_s`` (``retry``) or tried once."""
     deadline = time.monotonic() + timeout_s
     last: Exception | None = None
-    while time.monotonic() < deadline:
+    while True:
         try:
             sock = socket.create_connection((host, port), timeout=max(deadline - time.monotonic(), 0.05))
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -131,15 +154,42 @@ def _connect(host: str, port: int, timeout_s: float, what: str) -> socket.socket
             return sock
         except OSError as exc:
             last = exc
-            time.sleep(0.05)
+        if not retry or time.monotonic() + 0.05 >= deadline:
+            break
+        time.sleep(0.05)
     raise HyperionError(
         f"could not connect to the HYPERION's {what} port {host}:{port} within {timeout_s:g} s ({last}); check "
         "hardware.hyperion.address and the ports."
     )
 
 
+class _Outage:
+    """A lost connection being made anew: since when, why, the attempts so far and the next delay."""
+
+    def __init__(self, start: float, lost: str, delay: float) -> None:
+        self.start, self.lost, self.delay = start, lost, delay
+        self.attempts = 0
+        self.said: set[str] = set()  # refusals logged (each once per outage)
+
+    def failed(self, fbg: HyperionFbg, why: str) -> None:
+        fbg._lost = f"{self.lost}; reconnecting: attempt {self.attempts} failed ({why})"
+        if why.startswith("refused") and why not in self.said:
+            self.said.add(why)
+            log.error("HYPERION: %s", why)
+        else:
+            log.debug("HYPERION reconnection attempt %d failed: %s", self.attempts, why)
+
+
 class HyperionFbg:
-    """``FbgBackend`` over a HYPERION interrogator and a calibrated FBG tool."""
+    """``FbgBackend`` over a HYPERION interrogator and a calibrated FBG tool.
+
+    A lost connection (closed, broken, or no peak frame for ``lost_after_s``) is remade by the
+    stream thread in the background: bounded retries with a doubling delay, each one checking
+    that it is the same instrument (serial number) with enough channels, then streaming again.
+    The base wavelengths of the start are kept (no re-tare on a tool that may be loaded). The
+    fault stays latched through the reconnection: ``reset_fault`` (the operator's reset) clears
+    it, and only while good frames arrive again.
+    """
 
     name = "hyperion"
 
@@ -155,41 +205,35 @@ class HyperionFbg:
         self.calibration = calibration
         self.model = FbgForceModel(calibration)
         self.clock = clock
-        self.client = HyperionClient(cfg.address, cfg.command_port)
+        self.client = HyperionClient(cfg.address, cfg.command_port, cfg.command_timeout_s)
         self.serial_number = ""
         self._peaks_sock: socket.socket | None = None
-        self._rx: threading.Thread | None = None
+        self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._newest: tuple[float, np.ndarray] | None = None  # (arrival time, the 9 wavelengths)
         self.frames = 0
         self.frames_lost = 0
-        self._fault: str | None = None
+        self.reconnect_attempts = 0  # since start, over all outages
+        self.reconnects = 0  # outages ended by a reconnection
+        self._lost: str | None = None  # why the connection is down (the stream thread sets and clears it)
+        self._outage: _Outage | None = None  # the outage being recovered
+        self._bad_frame: str | None = None  # why the newest frame was unusable (cleared by a good one)
+        self._fault: str | None = None  # latched: cleared only by reset_fault
+        self._fault_lock = threading.Lock()  # latched by the cycle's sync or the receiving thread
         self._since: float | None = None
-        self._stream_fault: str | None = None
         self._reading: FbgReading | None = None
         self._reading_of: float | None = None
 
     def connect(self) -> None:
         cfg = self.cfg
         deadline = self.clock() + cfg.connect_timeout_s
-        self.client.connect(cfg.connect_timeout_s)
         try:
-            self.serial_number = self.client.execute("#GetSerialNumber")[1].decode("ascii", "replace").strip()
-            _, content = self.client.execute("#GetDutChannelCount")
-            channels = struct.unpack("<I", content[:4])[0]
-            needed = max(c for c, _ in self.calibration.gratings)
-            if channels < needed:
-                raise HyperionError(
-                    f"the HYPERION {self.serial_number} has {channels} channels; the tool needs {needed}."
-                )
-            self.client.execute("#SetPeakDataStreamingDivider", "1")
-            self.client.execute("#EnablePeakDataStreaming")
-            self._peaks_sock = _connect(cfg.address, cfg.peaks_port, max(deadline - self.clock(), 0.1), "peak stream")
+            channels = self._open(deadline, retry=True)
             self._stop.clear()
-            self._rx = threading.Thread(target=self._receive, name="hyperion-peaks", daemon=True)
-            self._rx.start()
-            if not self._wait(lambda: self._newest is not None or self._stream_fault, deadline) or self._stream_fault:
-                raise HyperionError(self._stream_fault or "no peak frame arrived from the HYPERION.")
+            self._thread = threading.Thread(target=self._run, name="hyperion-peaks", daemon=True)
+            self._thread.start()
+            if not self._wait(lambda: self._newest is not None or self._problem(), deadline) or self._problem():
+                raise HyperionError(self._problem() or "no peak frame arrived from the HYPERION.")
             if cfg.tare_at_start:
                 self.model = FbgForceModel(self.calibration.with_base(self.tare(cfg.tare_samples, deadline)))
         except Exception:
@@ -197,13 +241,41 @@ class HyperionFbg:
             raise
         log.info("HYPERION %s connected: %d channels, tool %s", self.serial_number, channels, self.calibration.tool)
 
+    def _open(self, deadline: float, retry: bool) -> int:
+        """The command connection, the instrument's checks, streaming on, the peak connection;
+        returns the channel count. The serial number must be the one of the first connection."""
+        cfg = self.cfg
+        self.client.connect(max(deadline - self.clock(), 0.1), retry)
+        serial = self.client.execute("#GetSerialNumber")[1].decode("ascii", "replace").strip()
+        if self.serial_number and serial != self.serial_number:
+            raise HyperionError(
+                f"refused: the HYPERION at {cfg.address}:{cfg.command_port} is now serial {serial}, not "
+                f"{self.serial_number} the follower started with (and tared on); restart the follower, with the "
+                "tool free, to use another instrument."
+            )
+        _, content = self.client.execute("#GetDutChannelCount")
+        channels = struct.unpack("<I", content[:4])[0]
+        needed = max(c for c, _ in self.calibration.gratings)
+        if channels < needed:
+            raise HyperionError(f"the HYPERION {serial} has {channels} channels; the tool needs {needed}.")
+        self.serial_number = serial
+        self.client.execute("#SetPeakDataStreamingDivider", "1")
+        self.client.execute("#EnablePeakDataStreaming")
+        self._peaks_sock = _connect(
+            cfg.address, cfg.peaks_port, max(deadline - self.clock(), 0.1), "peak stream", retry
+        )
+        return channels
+
+    def _problem(self) -> str | None:
+        return self._lost or self._bad_frame
+
     def tare(self, samples: int, deadline: float | None = None) -> np.ndarray:
         """Average ``samples`` new frames (the tool free of contact): the base wavelengths (nm)."""
         deadline = deadline if deadline is not None else self.clock() + self.cfg.connect_timeout_s
         total, n, last = np.zeros(9), 0, None
         while n < samples:
-            if self.clock() > deadline or self._stream_fault:
-                raise HyperionError(self._stream_fault or f"only {n} of {samples} peak frames for the tare in time.")
+            if self.clock() > deadline or self._problem():
+                raise HyperionError(self._problem() or f"only {n} of {samples} peak frames for the tare in time.")
             newest = self._newest
             if newest is not None and newest[0] != last:
                 last = newest[0]
@@ -220,50 +292,134 @@ class HyperionFbg:
             time.sleep(0.002)
         return bool(predicate())
 
-    def _receive(self) -> None:
+    # ------------------------------------------------------------ the stream thread
+    def _run(self) -> None:
+        """Read the peak stream; when it is lost, reconnect; until ``close``."""
+        while not self._stop.is_set():
+            reason = self._receive()
+            if self._stop.is_set():
+                return
+            self._close_links()
+            if self._outage is None:  # a new outage (else: a connection made anew failed before its first frame)
+                self._lost = f"connection lost ({reason.rstrip('.')})"
+                self._latch(self._lost)  # at once: the reconnection may be quicker than the next cycle
+                self._outage = _Outage(self.clock(), self._lost, self.cfg.reconnect_min_s)
+                log.warning("HYPERION %s: %s; the FBG reading is in fault; reconnecting in the background",
+                            self.serial_number, self._lost)  # fmt: skip
+            else:
+                self._outage.failed(self, f"the stream closed before its first frame ({reason.rstrip('.')})")
+            self._reconnect(self._outage)
+
+    def _receive(self) -> str:
+        """Frames of the current peak connection, until it fails: why it did."""
         stream = _Stream(self._peaks_sock)
         previous = None
         gratings = self.calibration.gratings
+        lost_after = self.cfg.lost_after_s
+        what = f"with a peak frame for {lost_after:g} s (hardware.hyperion.lost_after_s)"
         while not self._stop.is_set():
             try:
-                status, message, content = stream.reply(None)
+                status, message, content = stream.reply(time.monotonic() + lost_after, what)
                 t = self.clock()
                 if status != SUCCESS:
-                    raise HyperionError(f"the peak stream reported an error: {message or status}")
+                    return f"the peak stream reported an error: {message or status}"
                 serial, _, channels = parse_peaks(content)
-                try:
-                    wavelengths = np.array([channels[c - 1][p] for c, p in gratings])
-                except IndexError:
-                    counts = [len(ch) for ch in channels]
-                    raise HyperionError(
-                        f"a peak frame has {counts} peaks per channel; the calibration's gratings "
-                        f"{[list(g) for g in gratings]} are not all there (a broken fibre or a grating out of range?)"
-                    ) from None
             except (HyperionError, OSError, struct.error) as exc:
-                if not self._stop.is_set():
-                    self._stream_fault = str(exc)
-                return
+                return str(exc)
+            if self._lost is not None:
+                self._back()  # the new connection streams
+            try:
+                wavelengths = np.array([channels[c - 1][p] for c, p in gratings])
+            except IndexError:  # the connection is fine, the frame is not: no reconnect
+                counts = [len(ch) for ch in channels]
+                self._bad_frame = (
+                    f"a peak frame has {counts} peaks per channel; the calibration's gratings "
+                    f"{[list(g) for g in gratings]} are not all there (a broken fibre or a grating out of range?)"
+                )
+                self._latch(self._bad_frame)
+                continue
             if previous is not None:
                 self.frames_lost += max(serial - previous - 1, 0)
             previous = serial
             self.frames += 1
+            self._bad_frame = None
             self._newest = (t, wavelengths)
+        return "closed"
+
+    def _reconnect(self, outage: _Outage) -> None:
+        """Attempts with a doubling delay (``reconnect_min_s`` to ``reconnect_max_s``) until one
+        opens the stream again (its first good frame ends the outage) or ``close``."""
+        cfg = self.cfg
+        while not self._stop.wait(outage.delay):
+            outage.delay = min(2 * outage.delay, cfg.reconnect_max_s)
+            outage.attempts += 1
+            self.reconnect_attempts += 1
+            try:
+                self._open(self.clock() + cfg.command_timeout_s, retry=False)
+                return
+            except (HyperionError, OSError) as exc:
+                self._close_links()
+                outage.failed(self, str(exc))
+
+    def _back(self) -> None:
+        outage, self._outage = self._outage, None
+        self.reconnects += 1
+        self._lost = None
+        log.warning(
+            "HYPERION %s reconnected after %d attempt(s), %.1f s; the base wavelengths of the start are kept; the "
+            "follower stays in fault until the operator resets it", self.serial_number, outage.attempts,
+            self.clock() - outage.start,
+        )  # fmt: skip
+
+    def _close_links(self) -> None:
+        if self._peaks_sock is not None:
+            self._peaks_sock.close()
+            self._peaks_sock = None
+        self.client.close()
+
+    # ------------------------------------------------------------ the follower's side
+    def _condition(self, t: float) -> str | None:
+        """What is wrong now (None: good frames arrive)."""
+        problem = self._problem()
+        if problem is not None:
+            return problem
+        age = t - max(self._newest[0], self._since if self._since is not None else -math.inf)
+        if age > self.cfg.stale_ms * 1e-3:
+            return f"no peak frame for {1e3 * age:.0f} ms (hardware.hyperion.stale_ms)"
+        return None
 
     def sync(self, t: float) -> None:
         if self._fault is not None or self._newest is None:
             return
         if self._since is None:
             self._since = t  # ages count from the first cycle (the node's start-up may pause the process)
-        age = t - max(self._newest[0], self._since)
-        if self._stream_fault is not None:
-            self._fault = self._stream_fault
-        elif age > self.cfg.stale_ms * 1e-3:
-            self._fault = f"no peak frame for {1e3 * age:.0f} ms (hardware.hyperion.stale_ms)"
-        if self._fault is not None:
-            log.error("HYPERION fault: %s", self._fault)
+        self._latch(self._condition(t))
+
+    def _latch(self, reason: str | None) -> None:
+        if reason is None:
+            return
+        with self._fault_lock:
+            if self._fault is not None:
+                return
+            self._fault = reason
+        log.error("HYPERION fault: %s", reason)
 
     def fault(self) -> str | None:
+        """The first fault since the start or the last accepted reset (latched)."""
         return self._fault
+
+    def reset_fault(self) -> str | None:
+        """The operator's reset: clears the fault if good frames arrive now (None); otherwise
+        says why not, and the fault stays."""
+        with self._fault_lock:
+            if self._fault is None:
+                return None
+            why = self._condition(self.clock()) if self._newest is not None else "no peak frame yet"
+            if why is not None:
+                return why
+            was, self._fault = self._fault, None
+        log.warning("HYPERION fault cleared by the operator's reset (it was: %s)", was)
+        return None
 
     def read_fbg(self) -> FbgReading:
         t, wavelengths = self._newest
@@ -275,16 +431,25 @@ class HyperionFbg:
 
     def close(self) -> None:
         self._stop.set()
-        if self._peaks_sock is not None:
+        peaks = self._peaks_sock
+        if peaks is not None:
             try:
-                self._peaks_sock.shutdown(socket.SHUT_RDWR)
+                peaks.shutdown(socket.SHUT_RDWR)  # wakes the stream thread
             except OSError:
                 pass
+        if self._thread is not None:
+            self._thread.join(0.5)
+            command = self.client.sock
+            if self._thread.is_alive() and command is not None:  # inside a reconnection attempt: cut it short
+                try:
+                    command.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+            self._thread.join(self.cfg.command_timeout_s + 1.0)
+            self._thread = None
+        if self._peaks_sock is not None:
             self._peaks_sock.close()
             self._peaks_sock = None
-        if self._rx is not None:
-            self._rx.join(1.0)
-            self._rx = None
         if self.client.sock is not None:
             try:
                 self.client.execute("#DisablePeakDataStreaming")

@@ -7,13 +7,16 @@ status, then Fx, Fy, Fz, Tx, Ty, Tz in counts; force = counts / ``counts_per_for
 (``cfgcpf`` of the box's ``/netftapi2.xml``), torque = counts / ``counts_per_torque``
 (``cfgcpt``). The wrench is turned from the sensor's frame into {B} by ``rotation_rpy_deg``.
 
-``connect`` biases the box (``bias_at_start``: hand off the handle), starts the stream and
-waits for a record with status 0. ``fault()``: a non-zero status word, a stale stream.
+``connect`` starts the stream and (``bias_at_start``: hand off the handle) averages
+``bias_samples`` records into the bias, kept by the backend (the box's own bias, 0x0042, is
+not used: a reboot of the box would lose it). ``fault()``: a non-zero status word, a stale
+stream, latched until the operator's reset; the stream is asked for again while it is silent.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import threading
@@ -47,6 +50,16 @@ def parse_rdt(data: bytes) -> tuple[int, int, int, np.ndarray]:
 
 
 class NetFtHandle:
+    """``HandleSensorBackend`` over a Net F/T box.
+
+    UDP has no connection to lose: when the box stops sending (rebooted, cable pulled), the
+    reading goes stale (a fault) and the receiving thread sends the streaming request again at
+    once, then with a doubling interval (``reconnect_min_s`` to ``reconnect_max_s``) until
+    records arrive. The bias of the start is the backend's own (not the box's, which a reboot
+    loses) and is kept. The fault stays latched until ``reset_fault`` (the operator's reset),
+    which it accepts only while good records arrive.
+    """
+
     name = "netft"
 
     def __init__(self, cfg: NetFtConfig, clock=time.monotonic) -> None:
@@ -55,49 +68,64 @@ class NetFtHandle:
         R = pin.rpy.rpyToMatrix(*np.radians(cfg.rotation_rpy_deg))
         self.R_body_sensor = R
         self.scale = np.array([1.0 / cfg.counts_per_force] * 3 + [1.0 / cfg.counts_per_torque] * 3)
+        self.bias_counts = np.zeros(6)  # subtracted from every record (bias_at_start: the mean at start)
         self.sock: socket.socket | None = None
         self._rx: threading.Thread | None = None
         self._stop = threading.Event()
         self._newest: tuple[float, np.ndarray, int] | None = None  # (arrival, counts, status)
+        self._collect: list[np.ndarray] | None = None  # records taken for the bias
         self.records = 0
         self.records_lost = 0
-        self._fault: str | None = None
+        self.requests = 0  # streaming requests sent, at start and in outages
+        self.outages = 0  # silences that made the backend ask again
+        self._watching = False  # after connect: the receiving thread asks again when the box falls silent
+        self._outage: list[float] | None = None  # [start, requests, interval, next request] of the silence
+        self._fault: str | None = None  # latched: cleared only by reset_fault
+        self._fault_lock = threading.Lock()  # latched by the cycle's sync or the receiving thread
         self._since: float | None = None
 
     def connect(self) -> None:
         cfg = self.cfg
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.connect((cfg.address, cfg.port))
-        sock.settimeout(0.1)
+        sock.settimeout(min(0.1, cfg.reconnect_min_s))
         self.sock = sock
         deadline = self.clock() + cfg.connect_timeout_s
+        needed = cfg.bias_samples if cfg.bias_at_start else 1
         try:
+            self._collect = [] if cfg.bias_at_start else None
             self._stop.clear()
             self._rx = threading.Thread(target=self._receive, name="netft-rdt", daemon=True)
             self._rx.start()
             last_request = -1.0
-            while self._newest is None or self.records < cfg.bias_samples:
+            while self.records < needed or (self._collect is not None and len(self._collect) < needed):
                 if self._newest is None and self.clock() - last_request > 0.1:  # UDP: ask again until it streams
                     last_request = self.clock()
-                    try:
-                        if cfg.bias_at_start:
-                            sock.send(REQUEST.pack(RDT_HEADER, CMD_BIAS, 0))
-                        sock.send(REQUEST.pack(RDT_HEADER, CMD_START, 0))
-                    except OSError:
-                        pass  # nothing listens yet
+                    self._request()
                 if self.clock() > deadline:
                     raise NetFtError(
                         f"{self.records} RDT records from the Net F/T at {cfg.address}:{cfg.port} within "
-                        f"{cfg.connect_timeout_s:g} s ({cfg.bias_samples} needed); check the address and that "
+                        f"{cfg.connect_timeout_s:g} s ({needed} needed); check the address and that "
                         "RDT is enabled on the box."
                     )
                 time.sleep(0.002)
             if self._newest[2] != 0:
                 raise NetFtError(f"the Net F/T reports status 0x{self._newest[2]:08x} (see its web page).")
+            if self._collect is not None:
+                self.bias_counts = np.mean(self._collect[:needed], axis=0)
+                self._collect = None
+            self._watching = True
         except Exception:
             self.close()
             raise
         log.info("Net F/T connected at %s:%d (biased: %s)", cfg.address, cfg.port, cfg.bias_at_start)
+
+    def _request(self) -> None:
+        self.requests += 1
+        try:
+            self.sock.send(REQUEST.pack(RDT_HEADER, CMD_START, 0))
+        except OSError:
+            pass  # nothing listens (yet)
 
     def _receive(self) -> None:
         previous = None
@@ -105,9 +133,11 @@ class NetFtHandle:
             try:
                 data = self.sock.recv(512)
             except TimeoutError:
+                self._silence()
                 continue
-            except ConnectionRefusedError:  # nothing listens (yet): the connect timeout says so
+            except ConnectionRefusedError:  # nothing listens (yet): the connect timeout or the outage says so
                 time.sleep(0.01)
+                self._silence()
                 continue
             except OSError:
                 return
@@ -120,33 +150,100 @@ class NetFtHandle:
                 self.records_lost += max(rdt_seq - previous - 1, 0)
             previous = rdt_seq
             self.records += 1
+            collect = self._collect
+            if collect is not None:
+                collect.append(counts)
             self._newest = (t, counts, status)
+            if self._outage is not None:
+                self._back()
+            if status != 0 and self._watching:  # latched here too: the next record may be good again
+                self._latch(self._condition(t))
+
+    def _silence(self) -> None:
+        """No record came: past ``stale_ms`` (after connect), ask the box again, at growing intervals."""
+        newest, cfg = self._newest, self.cfg
+        if not self._watching or newest is None:
+            return
+        now = self.clock()
+        if now - newest[0] <= cfg.stale_ms * 1e-3:
+            return
+        if self._outage is None:
+            self._latch(f"no RDT record for {1e3 * (now - newest[0]):.0f} ms (hardware.netft.stale_ms)")
+            self.outages += 1
+            self._outage = [now, 0, cfg.reconnect_min_s, now]
+            log.warning(
+                "Net F/T at %s:%d sent no record for %.0f ms: the handle reading is in fault; asking it to stream "
+                "again (every %g s at first, %g s at most)", cfg.address, cfg.port, 1e3 * (now - newest[0]),
+                cfg.reconnect_min_s, cfg.reconnect_max_s,
+            )  # fmt: skip
+        outage = self._outage
+        if now >= outage[3]:
+            self._request()
+            outage[1] += 1
+            outage[3] = now + outage[2]
+            outage[2] = min(2 * outage[2], cfg.reconnect_max_s)
+
+    def _back(self) -> None:
+        start, requests = self._outage[:2]
+        self._outage = None
+        log.warning(
+            "Net F/T streams again after %d request(s), %.1f s; the bias of the start is kept (a new bias needs the "
+            "handle free: restart the follower); the follower stays in fault until the operator resets it",
+            int(requests), self.clock() - start,
+        )  # fmt: skip
+
+    def _condition(self, t: float) -> str | None:
+        """What is wrong now (None: good records arrive)."""
+        arrival, _, status = self._newest
+        arrival = max(arrival, self._since if self._since is not None else -math.inf)
+        if status != 0:
+            return f"the Net F/T reports status 0x{status:08x} (saturation or a gauge fault)"
+        if t - arrival > self.cfg.stale_ms * 1e-3:
+            return f"no RDT record for {1e3 * (t - arrival):.0f} ms (hardware.netft.stale_ms)"
+        return None
 
     def sync(self, t: float) -> None:
         if self._fault is not None or self._newest is None:
             return
-        arrival, _, status = self._newest
         if self._since is None:
             self._since = t  # ages count from the first cycle (the node's start-up may pause the process)
-        arrival = max(arrival, self._since)
-        if status != 0:
-            self._fault = f"the Net F/T reports status 0x{status:08x} (saturation or a gauge fault)"
-        elif t - arrival > self.cfg.stale_ms * 1e-3:
-            self._fault = f"no RDT record for {1e3 * (t - arrival):.0f} ms (hardware.netft.stale_ms)"
-        if self._fault is not None:
-            log.error("Net F/T fault: %s", self._fault)
+        self._latch(self._condition(t))
+
+    def _latch(self, reason: str | None) -> None:
+        if reason is None:
+            return
+        with self._fault_lock:
+            if self._fault is not None:
+                return
+            self._fault = reason
+        log.error("Net F/T fault: %s", reason)
 
     def fault(self) -> str | None:
+        """The first fault since the start or the last accepted reset (latched)."""
         return self._fault
+
+    def reset_fault(self) -> str | None:
+        """The operator's reset: clears the fault if good records arrive now (None); otherwise
+        says why not, and the fault stays."""
+        with self._fault_lock:
+            if self._fault is None:
+                return None
+            why = self._condition(self.clock())
+            if why is not None:
+                return why
+            was, self._fault = self._fault, None
+        log.warning("Net F/T fault cleared by the operator's reset (it was: %s)", was)
+        return None
 
     def read_wrench(self) -> WrenchReading:
         t, counts, _ = self._newest
-        w = counts * self.scale
+        w = (counts - self.bias_counts) * self.scale
         R = self.R_body_sensor
         return WrenchReading(t=t, wrench_body=np.concatenate([R @ w[:3], R @ w[3:]]))
 
     def close(self) -> None:
         self._stop.set()
+        self._watching = False
         if self.sock is not None:
             try:
                 self.sock.send(REQUEST.pack(RDT_HEADER, CMD_STOP, 0))

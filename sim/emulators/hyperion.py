@@ -10,6 +10,11 @@ temperature drift per section and white noise; channels without gratings carry n
 Commands: ``#GetSerialNumber``, ``#GetFirmwareVersion``, ``#isready``, ``#GetDutChannelCount``,
 ``#GetPeaks``, ``#SetPeakDataStreamingDivider n``, ``#EnablePeakDataStreaming``,
 ``#DisablePeakDataStreaming``; anything else is refused (status 1 with a message).
+
+Fault injection for the tests: ``stall`` (commands never answered), ``trickle_bytes`` (replies
+sent that many bytes per tick), ``close_mid_reply`` (commands answered by half a reply, then
+the connection closed), ``power_off`` / ``power_on`` (every connection dropped, the ports
+closed, then open again on the same ports, streaming off, possibly as another instrument).
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ class _Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.buffer = bytearray()
+        self.out = bytearray()  # reply bytes not sent yet (trickle_bytes)
 
 
 class EmulatedHyperion:
@@ -67,8 +73,13 @@ class EmulatedHyperion:
         self.streams: list[socket.socket] = []
         self.refuse_all = False  # fault injection: every command refused
         self.drop_grating: tuple[int, int] | None = None  # fault injection: (channel, peak) missing
+        self.stall: set[str] = set()  # fault injection: commands whose reply never comes
+        self.trickle_bytes = 0  # fault injection: replies sent this many bytes per tick (0: at once)
+        self.close_mid_reply: set[str] = set()  # fault injection: half a reply, then the connection closed
         self.frames_sent = 0
         self.frames_dropped = 0
+        self.command_accepts = 0  # command connections accepted
+        self.host = host
         self.command_server = self._listen(host, command_port, self._accept_command)
         self.peaks_server = self._listen(host, peaks_port, self._accept_stream)
         self.command_port = self.command_server.getsockname()[1]
@@ -90,7 +101,9 @@ class EmulatedHyperion:
             conn, _ = server.accept()
         except BlockingIOError:
             return
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.setblocking(False)
+        self.command_accepts += 1
         client = _Client(conn)
         self.clients.append(client)
         self.loop.add_socket(conn, lambda: self._command_readable(client))
@@ -121,11 +134,21 @@ class EmulatedHyperion:
             command = bytes(buf[HEADER.size : HEADER.size + command_length]).decode("ascii", "replace")
             argument = bytes(buf[HEADER.size + command_length : end]).decode("ascii", "replace")
             del buf[:end]
+            if command in self.stall:
+                continue
             status, message, content = self.execute(command, argument)
             reply = HEADER.pack(status, 0, len(message), len(content)) + message + content
+            if command in self.close_mid_reply:
+                reply = reply[: len(reply) // 2]
             try:
-                client.sock.sendall(reply)
+                if self.trickle_bytes:
+                    client.out += reply
+                else:
+                    client.sock.sendall(reply)
             except OSError:
+                self._drop(client)
+                return
+            if command in self.close_mid_reply:
                 self._drop(client)
                 return
 
@@ -193,8 +216,21 @@ class EmulatedHyperion:
         peaks = [w for c in per_channel for w in c]
         return header + struct.pack(f"<{CHANNELS}h", *counts) + struct.pack(f"<{len(peaks)}d", *peaks)
 
+    def _trickle(self) -> None:
+        for client in list(self.clients):
+            if client.out:
+                try:
+                    sent = client.sock.send(client.out[: self.trickle_bytes])
+                    del client.out[:sent]
+                except BlockingIOError:
+                    pass
+                except OSError:
+                    self._drop(client)
+
     def stream(self, t: float, dt: float) -> None:
         self.t += dt
+        if self.trickle_bytes:
+            self._trickle()
         if not self.streaming or not self.streams:
             return
         self.frame_serial += 1
@@ -216,11 +252,37 @@ class EmulatedHyperion:
                 sock.close()
         self.frames_sent += 1
 
-    def close(self) -> None:
+    def _drop_connections(self) -> None:
         for client in list(self.clients):
             self._drop(client)
         for sock, _ in self.streams:
             sock.close()
+        self.streams.clear()
+
+    def power_off(self) -> None:
+        """Every connection dropped and both ports closed (a reboot, a cable pulled)."""
+        self.loop.call(self._power_off)
+
+    def power_on(self, serial: str | None = None) -> None:
+        """Listening again on the same ports (after ``power_off``), possibly as another instrument."""
+        self.loop.call(lambda: self._power_on(serial))
+
+    def _power_off(self) -> None:
+        self._drop_connections()
+        for server in (self.command_server, self.peaks_server):
+            self.loop.remove_socket(server)
+            server.close()
+        self.streaming = False
+        self.frame_serial = 0
+
+    def _power_on(self, serial: str | None) -> None:
+        if serial is not None:
+            self.serial = serial
+        self.command_server = self._listen(self.host, self.command_port, self._accept_command)
+        self.peaks_server = self._listen(self.host, self.peaks_port, self._accept_stream)
+
+    def close(self) -> None:
+        self._drop_connections()
         for server in (self.command_server, self.peaks_server):
             self.loop.remove_socket(server)
             server.close()

@@ -16,6 +16,7 @@ import os
 import selectors
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 log = logging.getLogger("sher.emulator")
@@ -34,6 +35,7 @@ class EmulatorLoop:
         self._t_prev: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._calls: deque[Callable[[], None]] = deque()  # run in the loop's thread (see ``call``)
         self.t0 = time.monotonic()
         self.errors = 0
         self.tick_gap_max = 0.0  # worst time between two ticks (s): the scheduling noise seen
@@ -46,6 +48,28 @@ class EmulatorLoop:
             self.selector.unregister(sock)
         except (KeyError, ValueError):
             pass
+
+    def call(self, fn: Callable[[], object], timeout_s: float = 2.0) -> object:
+        """``fn()`` run in the loop's thread (the emulators are not thread-safe: a test that changes
+        their sockets goes through here); its result. Without a running loop, run here."""
+        if self._thread is None or not self._thread.is_alive():
+            return fn()
+        done, box = threading.Event(), {}
+
+        def run() -> None:
+            try:
+                box["value"] = fn()
+            except BaseException as exc:  # raised again in the caller's thread
+                box["error"] = exc
+            finally:
+                done.set()
+
+        self._calls.append(run)
+        if not done.wait(timeout_s):
+            raise TimeoutError(f"the emulator loop did not run {fn} within {timeout_s:g} s")
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
 
     def add_tick(self, tick: Callable[[float, float], None], physics: bool = False) -> None:
         """``tick(t, dt)`` every period; a ``physics`` tick catches up a late period in steps of ``period_s``."""
@@ -97,6 +121,8 @@ class EmulatorLoop:
             timeout = max(next_tick - time.monotonic(), 0.0)
             for key, _ in self.selector.select(timeout):
                 self._call(key.data)
+            while self._calls:
+                self._calls.popleft()()
             now = time.monotonic()
             if now >= next_tick:
                 self.tick(now)

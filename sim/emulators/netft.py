@@ -4,7 +4,9 @@ A request ``!HHI`` (0x1234, command, count) from a peer: 0x0002 streams ``count`
 until stopped) to it, one per tick; 0x0000 stops; 0x0042 takes the current raw reading as
 the bias. Records ``!IIIiiiiii`` in counts (``counts_per_force``, ``counts_per_torque``), in
 the sensor's frame (``rotation_rpy_deg`` from {B}), with a constant raw offset that only the
-bias removes, status 0 unless a test sets ``status``.
+bias removes, status 0 unless a test sets ``status``. Fault injection: ``mute`` (requests
+heard and counted, nothing sent), ``power_off`` / ``power_on`` (the port closed, then open
+again on the same port as a box just booted: no peer, no bias).
 """
 
 from __future__ import annotations
@@ -37,12 +39,33 @@ class EmulatedNetFt:
         self.remaining = 0  # records left to send (-1: forever)
         self.rdt_seq = 0
         self.ft_seq = 0
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
-        self.sock.setblocking(False)
+        self.mute = False
+        self.requests_received = 0
+        self.host = host
+        self.sock = self._open(port)
         self.port = self.sock.getsockname()[1]
-        loop.add_socket(self.sock, self._readable)
         loop.add_tick(self.stream)
+
+    def _open(self, port: int) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((self.host, port))
+        sock.setblocking(False)
+        self.loop.add_socket(sock, self._readable)
+        return sock
+
+    def power_off(self) -> None:
+        """The box gone (rebooting, cable pulled): its port closed."""
+        self.loop.call(self.close)
+
+    def power_on(self) -> None:
+        """The box back on the same port, just booted: it streams to no one, and its bias is gone."""
+
+        def boot() -> None:
+            self.peer, self.remaining, self.rdt_seq, self.ft_seq = None, 0, 0, 0
+            self.bias = np.zeros(6)
+            self.sock = self._open(self.port)
+
+        self.loop.call(boot)
 
     def raw(self) -> np.ndarray:
         w = self.world.read_wrench().wrench_body
@@ -59,6 +82,9 @@ class EmulatedNetFt:
         header, command, count = REQUEST.unpack(data)
         if header != 0x1234:
             return
+        self.requests_received += 1
+        if self.mute:
+            return
         if command == 0x0002:
             self.peer, self.remaining = peer, (count if count else -1)
         elif command == 0x0000:
@@ -68,7 +94,7 @@ class EmulatedNetFt:
 
     def stream(self, t: float, dt: float) -> None:
         self.ft_seq += 1
-        if self.peer is None or self.remaining == 0:
+        if self.peer is None or self.remaining == 0 or self.mute:
             return
         counts = np.round((self.raw() - self.bias) * self.scale).astype(int)
         self.rdt_seq += 1
