@@ -106,6 +106,16 @@ def run_cycles(robot, q_dot, n, period_s=0.001):
         time.sleep(period_s)
 
 
+@pytest.mark.parametrize(("model", "message"), [
+    ("DMC30010", "drives one axis, and SHER 2.1 has five joints"),
+    ("DMC2143", "DMC-40x0, 41x3, 42x0 and 500x0 only"),
+])  # fmt: skip
+def test_a_controller_of_another_family_is_refused_saying_why(lab, model, message):
+    lab.galil.model = model
+    with pytest.raises(GalilError, match=message):
+        robot_for(lab).connect()
+
+
 def test_refusal_then_tc1_code_and_partial_reads(lab):
     lab.galil.fragment = True  # every reply byte in its own TCP segment
     ch = CommandChannel("127.0.0.1", lab.galil.port, 1.0)

@@ -177,6 +177,12 @@ class GalilRobot:
     def _check_model(self) -> None:
         revision = self._setup("\x12\x16")
         match = FAMILY.search(revision)
+        if match is None and re.search(r"DMC\s*-?\s*3\d{4}", revision):
+            raise GalilError(
+                f"the controller says it is {revision.strip()!r}: a DMC-30000-series controller drives one axis, and "
+                "SHER 2.1 has five joints on one controller. Use a DMC-40x0, 41x3, 42x0 or 500x0 with at least five "
+                "axes (this backend reads their data record, gclib's GDataRecord4000)."
+            )
         if match is None:
             raise GalilError(
                 f"the controller says it is {revision.strip()!r}; this backend reads the data record of the "
