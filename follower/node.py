@@ -593,4 +593,5 @@ class FollowerNode:
             "adaptive": None if out is None or out.adaptive is None else list(out.adaptive.active),
             "leaders_seen": sorted(self._echo_of),
             "sim_fault": self.backend.fault_report() if hasattr(self.backend, "fault_report") else None,
+            "devices": self.backend.device_status() if hasattr(self.backend, "device_status") else None,
         }

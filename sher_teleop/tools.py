@@ -139,6 +139,10 @@ def run_status(args) -> int:
             )
             if f.get("fault"):
                 print(f"  FAULT: {f['fault']} (clear it with `sher-teleop reset`)")
+            for name, device in (f.get("devices") or {}).items():
+                if device.get("fault"):
+                    now = device.get("now", device["fault"])
+                    print(f"  {name}: " + (f"still in fault: {now}" if now else "good again; a reset is taken now"))
             rtt = f"RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}, p99 {_fmt(lat.get('rtt_p99_ms'), ' ms', 3)}"
             print(
                 f"  latency {rtt}, "

@@ -365,10 +365,13 @@ def test_the_follower_stays_in_fault_through_a_reconnection_until_a_reset_taken_
         early = node.last_reset_request
         assert not early["accepted"] and early["reason"].startswith("refused: hyperion: connection lost")
         assert node.core.state == State.FAULT
+        assert node.status()["devices"]["hyperion"]["now"].startswith("connection lost")
         lab.hyperion.power_on()
         cycle_until(lambda: fbg.reconnects == 1, "the reconnection")
         for _ in range(20):
             assert node.cycle(time.monotonic()).state == State.FAULT  # the reconnection clears nothing
+        device = node.status()["devices"]["hyperion"]
+        assert device["now"] is None and device["fault"].startswith("connection lost")  # the operator sees it
         link.resets.append("operator checked")
         cycle_until(lambda: node.last_reset_request["n"] == 2, "the reply")
         assert node.last_reset_request["accepted"] and node.core.state == State.IDLE

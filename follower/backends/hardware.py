@@ -73,6 +73,17 @@ class HardwareBackend:
                 return f"{device.name}: {why}"
         return None
 
+    def device_status(self) -> dict:
+        """Per real device, for the status document: its own ``status()``, else its latched fault."""
+        out = {}
+        for device in self._devices:
+            status, fault = getattr(device, "status", None), getattr(device, "fault", None)
+            if status is not None:
+                out[device.name] = status()
+            elif fault is not None:
+                out[device.name] = {"fault": fault()}
+        return out
+
     def read_joints(self) -> JointReading:
         return self._joints if self._joints is not None else self.robot.read_joints()
 

@@ -421,6 +421,16 @@ class HyperionFbg:
         log.warning("HYPERION fault cleared by the operator's reset (it was: %s)", was)
         return None
 
+    def status(self) -> dict:
+        """For the follower's status document: the latched fault, what is wrong now (None: good
+        frames arrive), and the stream's counts."""
+        now = self._condition(self.clock()) if self._newest is not None else "no peak frame yet"
+        return {
+            "fault": self._fault, "now": now, "serial": self.serial_number, "frames": self.frames,
+            "frames_lost": self.frames_lost, "reconnects": self.reconnects,
+            "reconnect_attempts": self.reconnect_attempts,
+        }  # fmt: skip
+
     def read_fbg(self) -> FbgReading:
         t, wavelengths = self._newest
         if self._reading_of != t:  # one force computation per frame

@@ -235,6 +235,15 @@ class NetFtHandle:
         log.warning("Net F/T fault cleared by the operator's reset (it was: %s)", was)
         return None
 
+    def status(self) -> dict:
+        """For the follower's status document: the latched fault, what is wrong now (None: good
+        records arrive), and the stream's counts."""
+        now = self._condition(self.clock()) if self._newest is not None else "no RDT record yet"
+        return {
+            "fault": self._fault, "now": now, "records": self.records, "records_lost": self.records_lost,
+            "outages": self.outages, "requests": self.requests,
+        }  # fmt: skip
+
     def read_wrench(self) -> WrenchReading:
         t, counts, _ = self._newest
         w = (counts - self.bias_counts) * self.scale
