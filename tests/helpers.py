@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from bridge.receivers import Rejections
+from common.codec import decode_measured
 from common.config import load_config
 from common.modes import Mode
 from sim.scripted import ScriptedLeader
@@ -50,3 +53,39 @@ def on_both_cores(fn, args: list) -> dict:
     ``fn`` must be a module-level function and its results picklable."""
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
         return dict(zip(args, pool.map(fn, *zip(*args))))
+
+
+class RecordingLink:
+    """The follower link's interface, fed by the test: ``held`` is the newest leader sample (a
+    ``((sample, echo), arrival_ns)`` pair, or None), ``resets`` the operator's reset notes to hand
+    over; every ``measured`` the node publishes is decoded (it must decode) and kept."""
+
+    def __init__(self) -> None:
+        self.held = None
+        self.resets: list[str] = []
+        self.published: list = []
+        self.engaged = None
+        self.rejections = Rejections(logging.getLogger("test"))
+        self.loss: dict = {}
+
+    def servo(self):
+        return () if self.held is None else (self.held,)
+
+    def mode_requests(self):
+        return []
+
+    def follow(self, stream) -> None:
+        self.engaged = None if stream is None else stream[0]
+
+    def out_of_order(self):
+        return None
+
+    def reset_requests(self):
+        out, self.resets = self.resets, []
+        return out
+
+    def publish_measured(self, payload: bytes) -> None:
+        self.published.append(decode_measured(payload))
+
+    def close(self) -> None:
+        pass

@@ -7,13 +7,11 @@ arithmetic (``next_deadline``), so no test here depends on this machine's timing
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
 import pytest
 
-from bridge.receivers import Rejections
 from common.clock import PeriodicLoop, PhaseLock
 from common.config import load_config
 from common.kinematics import SherModel
@@ -22,6 +20,7 @@ from follower.core import FollowerCore
 from follower.node import FollowerNode
 from sim.live import LiveSimBackend
 from sim.scripted import ScriptedLeader
+from tests.helpers import RecordingLink
 
 P = 1e-3
 
@@ -111,35 +110,6 @@ def test_a_phase_lock_outside_its_range_is_refused(lead, gain):
         PhaseLock(P, lead, gain)
 
 
-class _Link:
-    """The follower link's interface, fed by the test: newest sample per leader, with its arrival."""
-
-    def __init__(self) -> None:
-        self.held = None
-        self.measured = 0
-        self.engaged = None
-        self.rejections = Rejections(logging.getLogger("test"))
-        self.loss: dict = {}
-
-    def servo(self):
-        return () if self.held is None else (self.held,)
-
-    def mode_requests(self):
-        return []
-
-    def follow(self, stream) -> None:
-        self.engaged = None if stream is None else stream[0]
-
-    def out_of_order(self):
-        return None
-
-    def reset_requests(self):
-        return []
-
-    def publish_measured(self, payload: bytes) -> None:
-        self.measured += 1
-
-
 def _drive_node(
     release_at: float, cycles: int = 400, phase_s: float = 0.63e-3, delay_s: float = 0.15e-3, every=P, jitter_s=0.0
 ):
@@ -149,7 +119,7 @@ def _drive_node(
     model = SherModel()
     t0 = 100.0
     node = FollowerNode(FollowerCore(model, config, Mode("teleoperation")), LiveSimBackend(config.sim, model, t0), 1e3)
-    link = _Link()
+    link = RecordingLink()
     node.attach(link)
     leader = ScriptedLeader(lambda tau: np.zeros(3), engage_at=t0, release_at=release_at)
     rng = np.random.default_rng(5)

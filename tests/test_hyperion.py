@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import math
 import socket
 import struct
@@ -13,7 +12,6 @@ import time
 import numpy as np
 import pytest
 
-from bridge.receivers import Rejections
 from common.config import load_config
 from common.errors import ConfigError
 from common.fbg_model import EXAMPLE_PATH, FbgForceModel, example_calibration, load_calibration
@@ -27,6 +25,7 @@ from follower.state_machine import State
 from sher_teleop.cli import main
 from sim.emulators.lab import EmulatedLab
 from sim.live import LiveSimBackend
+from tests.helpers import RecordingLink
 from tests.processes import wait_until
 
 
@@ -302,34 +301,6 @@ def test_a_lost_interrogator_reconnects_keeps_the_tare_and_refuses_another_one(l
     assert sum("is now serial HYP-EMU-0002" in m for m in said) == 1  # once, however many attempts
 
 
-class _Link:
-    """What the follower node needs of a link, recording nothing but the operator's resets."""
-
-    def __init__(self) -> None:
-        self.resets: list[str] = []
-        self.rejections = Rejections(logging.getLogger("test"))
-        self.loss: dict = {}
-
-    def servo(self):
-        return ()
-
-    def mode_requests(self):
-        return []
-
-    def follow(self, stream) -> None:
-        pass
-
-    def out_of_order(self):
-        return None
-
-    def reset_requests(self):
-        out, self.resets = self.resets, []
-        return out
-
-    def publish_measured(self, payload: bytes) -> None:
-        pass
-
-
 @pytest.mark.network
 def test_the_follower_stays_in_fault_through_a_reconnection_until_a_reset_taken_only_then(lab):
     """The follower's whole chain: the loss faults it at once, a reset while the interrogator is away
@@ -342,7 +313,7 @@ def test_the_follower_stays_in_fault_through_a_reconnection_until_a_reset_taken_
     backend = HardwareBackend(live, fbg, live)
     backend.connect()
     node = FollowerNode(FollowerCore(model, cfg, Mode.TELEOPERATION), backend, cfg.control.rate_hz)
-    link = _Link()
+    link = RecordingLink()
     node.attach(link)
 
     def cycle_until(predicate, what: str, timeout_s: float = 3.0):

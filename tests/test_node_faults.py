@@ -3,54 +3,21 @@ visibly, and only a reset clears it (real time, in one process, with a recording
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from bridge.receivers import Rejections
-from common.codec import decode_measured
 from common.config import load_config
 from common.kinematics import SherModel
 from common.modes import Mode
 from follower.core import FollowerCore
 from follower.node import FollowerNode
 from sim.live import LiveSimBackend
+from tests.helpers import RecordingLink
 
 pytestmark = pytest.mark.slow  # real time, threads
-
-
-class RecordingLink:
-    def __init__(self) -> None:
-        self.published: list = []
-        self.resets: list[str] = []
-        self.engaged = None
-        self.rejections = Rejections(logging.getLogger("test"))
-        self.loss: dict = {}
-
-    def servo(self):
-        return ()
-
-    def mode_requests(self):
-        return []
-
-    def follow(self, stream) -> None:
-        self.engaged = None if stream is None else stream[0]
-
-    def out_of_order(self):
-        return None
-
-    def reset_requests(self):
-        out, self.resets = self.resets, []
-        return out
-
-    def publish_measured(self, payload: bytes) -> None:
-        self.published.append(decode_measured(payload))  # every sample must decode
-
-    def close(self) -> None:
-        pass
 
 
 def node_for(*overrides: str, mode=Mode.ADAPTIVE_COOPERATIVE):

@@ -23,7 +23,6 @@ anew in the background (same serial number required, the start's tare kept).
 from __future__ import annotations
 
 import logging
-import math
 import select
 import socket
 import struct
@@ -36,6 +35,7 @@ from common.errors import SherTeleopError
 from common.fbg_model import FbgCalibration, FbgForceModel, load_calibration
 from common.hardware_config import HyperionConfig
 from common.readings import FbgReading
+from follower.backends.latch import LatchedDevice
 
 log = logging.getLogger("sher.hyperion")
 
@@ -180,7 +180,7 @@ class _Outage:
             log.debug("HYPERION reconnection attempt %d failed: %s", self.attempts, why)
 
 
-class HyperionFbg:
+class HyperionFbg(LatchedDevice):
     """``FbgBackend`` over a HYPERION interrogator and a calibrated FBG tool.
 
     A lost connection (closed, broken, or no peak frame for ``lost_after_s``) is remade by the
@@ -192,6 +192,7 @@ class HyperionFbg:
     """
 
     name = "hyperion"
+    device, no_data, _log = "HYPERION", "no peak frame yet", log
 
     def __init__(self, cfg: HyperionConfig, calibration: FbgCalibration | None = None, clock=time.monotonic) -> None:
         self.cfg = cfg
@@ -218,9 +219,7 @@ class HyperionFbg:
         self._lost: str | None = None  # why the connection is down (the stream thread sets and clears it)
         self._outage: _Outage | None = None  # the outage being recovered
         self._bad_frame: str | None = None  # why the newest frame was unusable (cleared by a good one)
-        self._fault: str | None = None  # latched: cleared only by reset_fault
-        self._fault_lock = threading.Lock()  # latched by the cycle's sync or the receiving thread
-        self._since: float | None = None
+        self._init_latch()
         self._reading: FbgReading | None = None
         self._reading_of: float | None = None
 
@@ -383,50 +382,16 @@ class HyperionFbg:
         problem = self._problem()
         if problem is not None:
             return problem
-        age = t - max(self._newest[0], self._since if self._since is not None else -math.inf)
+        age = t - self._stale_from(self._newest[0])
         if age > self.cfg.stale_ms * 1e-3:
             return f"no peak frame for {1e3 * age:.0f} ms (hardware.hyperion.stale_ms)"
-        return None
-
-    def sync(self, t: float) -> None:
-        if self._fault is not None or self._newest is None:
-            return
-        if self._since is None:
-            self._since = t  # ages count from the first cycle (the node's start-up may pause the process)
-        self._latch(self._condition(t))
-
-    def _latch(self, reason: str | None) -> None:
-        if reason is None:
-            return
-        with self._fault_lock:
-            if self._fault is not None:
-                return
-            self._fault = reason
-        log.error("HYPERION fault: %s", reason)
-
-    def fault(self) -> str | None:
-        """The first fault since the start or the last accepted reset (latched)."""
-        return self._fault
-
-    def reset_fault(self) -> str | None:
-        """The operator's reset: clears the fault if good frames arrive now (None); otherwise
-        says why not, and the fault stays."""
-        with self._fault_lock:
-            if self._fault is None:
-                return None
-            why = self._condition(self.clock()) if self._newest is not None else "no peak frame yet"
-            if why is not None:
-                return why
-            was, self._fault = self._fault, None
-        log.warning("HYPERION fault cleared by the operator's reset (it was: %s)", was)
         return None
 
     def status(self) -> dict:
         """For the follower's status document: the latched fault, what is wrong now (None: good
         frames arrive), and the stream's counts."""
-        now = self._condition(self.clock()) if self._newest is not None else "no peak frame yet"
         return {
-            "fault": self._fault, "now": now, "serial": self.serial_number, "frames": self.frames,
+            "fault": self._fault, "now": self._condition_now(), "serial": self.serial_number, "frames": self.frames,
             "frames_lost": self.frames_lost, "reconnects": self.reconnects,
             "reconnect_attempts": self.reconnect_attempts,
         }  # fmt: skip

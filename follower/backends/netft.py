@@ -16,7 +16,6 @@ stream, latched until the operator's reset; the stream is asked for again while 
 from __future__ import annotations
 
 import logging
-import math
 import socket
 import struct
 import threading
@@ -28,6 +27,7 @@ import pinocchio as pin
 from common.errors import SherTeleopError
 from common.hardware_config import NetFtConfig
 from common.readings import WrenchReading
+from follower.backends.latch import LatchedDevice
 
 log = logging.getLogger("sher.netft")
 
@@ -49,7 +49,7 @@ def parse_rdt(data: bytes) -> tuple[int, int, int, np.ndarray]:
     return rdt_seq, ft_seq, status, np.array(counts, dtype=float)
 
 
-class NetFtHandle:
+class NetFtHandle(LatchedDevice):
     """``HandleSensorBackend`` over a Net F/T box.
 
     UDP has no connection to lose: when the box stops sending (rebooted, cable pulled), the
@@ -61,6 +61,7 @@ class NetFtHandle:
     """
 
     name = "netft"
+    device, no_data, _log = "Net F/T", "no RDT record yet", log
 
     def __init__(self, cfg: NetFtConfig, clock=time.monotonic) -> None:
         self.cfg = cfg
@@ -80,9 +81,7 @@ class NetFtHandle:
         self.outages = 0  # silences that made the backend ask again
         self._watching = False  # after connect: the receiving thread asks again when the box falls silent
         self._outage: list[float] | None = None  # [start, requests, interval, next request] of the silence
-        self._fault: str | None = None  # latched: cleared only by reset_fault
-        self._fault_lock = threading.Lock()  # latched by the cycle's sync or the receiving thread
-        self._since: float | None = None
+        self._init_latch()
 
     def connect(self) -> None:
         cfg = self.cfg
@@ -195,53 +194,19 @@ class NetFtHandle:
     def _condition(self, t: float) -> str | None:
         """What is wrong now (None: good records arrive)."""
         arrival, _, status = self._newest
-        arrival = max(arrival, self._since if self._since is not None else -math.inf)
+        arrival = self._stale_from(arrival)
         if status != 0:
             return f"the Net F/T reports status 0x{status:08x} (saturation or a gauge fault)"
         if t - arrival > self.cfg.stale_ms * 1e-3:
             return f"no RDT record for {1e3 * (t - arrival):.0f} ms (hardware.netft.stale_ms)"
         return None
 
-    def sync(self, t: float) -> None:
-        if self._fault is not None or self._newest is None:
-            return
-        if self._since is None:
-            self._since = t  # ages count from the first cycle (the node's start-up may pause the process)
-        self._latch(self._condition(t))
-
-    def _latch(self, reason: str | None) -> None:
-        if reason is None:
-            return
-        with self._fault_lock:
-            if self._fault is not None:
-                return
-            self._fault = reason
-        log.error("Net F/T fault: %s", reason)
-
-    def fault(self) -> str | None:
-        """The first fault since the start or the last accepted reset (latched)."""
-        return self._fault
-
-    def reset_fault(self) -> str | None:
-        """The operator's reset: clears the fault if good records arrive now (None); otherwise
-        says why not, and the fault stays."""
-        with self._fault_lock:
-            if self._fault is None:
-                return None
-            why = self._condition(self.clock())
-            if why is not None:
-                return why
-            was, self._fault = self._fault, None
-        log.warning("Net F/T fault cleared by the operator's reset (it was: %s)", was)
-        return None
-
     def status(self) -> dict:
         """For the follower's status document: the latched fault, what is wrong now (None: good
         records arrive), and the stream's counts."""
-        now = self._condition(self.clock()) if self._newest is not None else "no RDT record yet"
         return {
-            "fault": self._fault, "now": now, "records": self.records, "records_lost": self.records_lost,
-            "outages": self.outages, "requests": self.requests,
+            "fault": self._fault, "now": self._condition_now(), "records": self.records,
+            "records_lost": self.records_lost, "outages": self.outages, "requests": self.requests,
         }  # fmt: skip
 
     def read_wrench(self) -> WrenchReading:
