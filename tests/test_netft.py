@@ -13,6 +13,7 @@ from common.config import load_config
 from follower.backends.netft import NetFtError, NetFtHandle, parse_rdt
 from sim.emulators.lab import EmulatedLab
 from sim.emulators.netft import RAW_OFFSET
+from tests.helpers import RecordingLink
 from tests.processes import free_port, wait_until
 
 
@@ -132,25 +133,126 @@ def test_a_box_that_stops_sending_is_asked_again_keeps_the_bias_and_waits_for_a_
     handle = handle_for(lab, *FAST)
     handle.connect()
     wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the biased reading")
-    lab.netft.power_off()  # rebooting: its port closed
+    records = handle.records
+    wait_until(lambda: handle.records > records + 100, 2.0, "0.1 s of records (the box's sample rate)")
+    lab.netft.mute = True  # the cable pulled: the box runs on, and hears nothing of ours
     assert "no RDT record" in wait_until(handle.fault, 2.0, "the stale fault")
     assert "no RDT record" in handle.reset_fault() and handle.fault() is not None  # refused while silent
+    # the requests while it is away are bounded, not a busy loop
+    t0, heard0 = time.monotonic(), lab.netft.requests_received  # (a mute emulator counts what it hears)
+    wait_until(lambda: lab.netft.requests_received - heard0 >= 2, 3.0, "two requests")
+    time.sleep(0.4)  # counting requests, not synchronising
+    heard = lab.netft.requests_received - heard0
+    bound = math.ceil(math.log2(0.2 / 0.05)) + 2 + math.floor((time.monotonic() - t0) / 0.2) + 1
+    assert 2 <= heard <= bound, (heard, bound)
     records = handle.records
-    lab.netft.power_on()  # booted: streams to no one, its own bias gone
+    lab.netft.mute = False  # the cable back: the next request is answered
     wait_until(lambda: handle.records > records + 20, 3.0, "records again")
     assert handle.fault() is not None  # records again, and still in fault: only a reset clears it
     assert handle.reset_fault() is None
     handle.sync(time.monotonic())
     assert handle.fault() is None
     wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the reading with the bias of the start")
-    # a box that hears but does not answer: the requests are bounded, not a busy loop
-    lab.netft.mute = True
-    t0, heard0 = time.monotonic(), lab.netft.requests_received
-    wait_until(lambda: lab.netft.requests_received - heard0 >= 2, 3.0, "two requests")
-    time.sleep(0.4)  # counting requests, not synchronising
-    heard = lab.netft.requests_received - heard0
-    bound = math.ceil(math.log2(0.2 / 0.05)) + 2 + math.floor((time.monotonic() - t0) / 0.2) + 1
-    assert 2 <= heard <= bound, (heard, bound)
     handle.close()
     said = [r.getMessage() for r in caplog.records]
-    assert sum("asking it to stream again" in m for m in said) == 2  # once per outage
+    assert sum("asking it to stream again" in m for m in said) == 1  # once per outage
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("biased_by_the_box", [False, True])
+def test_a_box_that_restarted_stays_in_fault_until_the_follower_restarts(lab, biased_by_the_box):
+    """Found by review: a box that held a bias of its own (an earlier session's 0x0042, its web page's
+    button) loses it when it restarts, and the bias of the start no longer removes the gauges'
+    offset; the reset was accepted and a free handle drove the robot at about 4 mm/s. A restart is
+    seen by the box's sample counter going back: refused until the follower restarts (and biases)."""
+    if biased_by_the_box:
+        lab.netft.loop.call(lambda: setattr(lab.netft, "bias", lab.netft.raw()))
+        time.sleep(0.05)
+    handle = handle_for(lab, *FAST)
+    handle.connect()
+    wait_until(lambda: close_to_truth(handle, lab, 0.01), 2.0, "the biased reading")
+    lab.netft.power_off()
+    wait_until(handle.fault, 2.0, "the stale fault")
+    records = handle.records
+    lab.netft.power_on()  # booted: its own bias gone, its sample counter from zero
+    wait_until(lambda: handle.records > records + 20, 3.0, "records again")
+    for _ in range(3):
+        why = handle.reset_fault()
+        assert why is not None and "restarted" in why and "restart the follower" in why, why
+        handle.sync(time.monotonic())
+        assert handle.fault() is not None
+        time.sleep(0.05)
+    assert handle.status()["now"] is not None
+    handle.close()
+
+
+@pytest.mark.network
+def test_after_a_restart_of_a_box_that_held_a_bias_the_reset_is_refused_and_a_free_handle_moves_nothing(lab):
+    """Found by review, the follower's whole chain in cooperative mode (the handle free throughout):
+    the reset was taken after the restart, and the box's lost bias drove the tip 1.23 mm in 0.3 s."""
+    from common.kinematics import SherModel
+    from common.modes import Mode
+    from follower.backends.hardware import HardwareBackend
+    from follower.core import FollowerCore
+    from follower.node import FollowerNode
+    from follower.state_machine import State
+    from sim.live import LiveSimBackend
+
+    lab.netft.loop.call(lambda: setattr(lab.netft, "bias", lab.netft.raw()))  # biased by an earlier session
+    time.sleep(0.05)
+    cfg = load_config([*lab.overrides(), *FAST, "control.readings.handle_stale_ms=50"])
+    model = SherModel()
+    live = LiveSimBackend(cfg.sim, model, t_start=time.monotonic())
+    netft = NetFtHandle(cfg.hardware.netft)
+    backend = HardwareBackend(live, live, netft)
+    pedal = [True]
+    live.pedal = lambda: pedal[0]
+    backend.connect()
+    node = FollowerNode(FollowerCore(model, cfg, Mode.COOPERATIVE), backend, cfg.control.rate_hz)
+    link = RecordingLink()
+    node.attach(link)
+
+    def run(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            node.cycle(time.monotonic())
+            time.sleep(0.001)
+
+    def tip():
+        return np.array(node.last_measured.tip)
+
+    def cycle_until(predicate, what, timeout_s=3.0):
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            node.cycle(time.monotonic())
+            assert time.monotonic() < deadline, what
+            time.sleep(0.001)
+
+    try:
+        cycle_until(lambda: node.last_output is not None and node.last_output.handle is not None, "a wrench")
+        pedal[0] = False
+        run(0.05)
+        pedal[0] = True
+        run(0.05)
+        assert node.core.state == State.FOLLOWING
+        before = tip()
+        run(0.3)
+        still = np.linalg.norm(tip() - before)
+        assert still < 5e-5, still  # before the reboot: the free handle moves nothing
+        lab.netft.power_off()
+        cycle_until(lambda: node.core.state == State.FAULT, "the fault")
+        records = netft.records
+        lab.netft.power_on()
+        cycle_until(lambda: netft.records > records + 20, "records again")
+        pedal[0] = False
+        link.resets.append("operator checked the handle is free")
+        cycle_until(lambda: node.last_reset_request is not None, "the reply")
+        assert not node.last_reset_request["accepted"] and "restarted" in node.last_reset_request["reason"]
+        pedal[0] = True
+        run(0.05)
+        before = tip()
+        run(0.3)
+        moved = np.linalg.norm(tip() - before)
+        assert moved < 5e-5, f"the tip moved {1e3 * moved:.2f} mm in 0.3 s with no hand on the handle"
+    finally:
+        backend.close()

@@ -74,7 +74,12 @@ class NetFtHandle(LatchedDevice):
         self._rx: threading.Thread | None = None
         self._stop = threading.Event()
         self._newest: tuple[float, np.ndarray, int] | None = None  # (arrival, counts, status)
-        self._collect: list[np.ndarray] | None = None  # records taken for the bias
+        self._collect: list[tuple[np.ndarray, int]] | None = None  # records taken for the bias (counts, status)
+        # (arrival, the box's own sample counter) of the first and the newest record: the counter runs from the
+        # box's power-up at its internal rate, streaming or not, so after an outage it shows whether the box ran on
+        self._ft_first: tuple[float, int] | None = None
+        self._ft_newest: tuple[float, int] | None = None
+        self._restarted: str | None = None  # the box restarted under us: the bias of the start may no longer hold
         self.records = 0
         self.records_lost = 0
         self.requests = 0  # streaming requests sent, at start and in outages
@@ -108,10 +113,12 @@ class NetFtHandle(LatchedDevice):
                         "RDT is enabled on the box."
                     )
                 time.sleep(0.002)
-            if self._newest[2] != 0:
-                raise NetFtError(f"the Net F/T reports status 0x{self._newest[2]:08x} (see its web page).")
+            statuses = [status for _, status in self._collect or ()] + [self._newest[2]]
+            bad = next((status for status in statuses if status != 0), None)
+            if bad is not None:
+                raise NetFtError(f"the Net F/T reports status 0x{bad:08x} (see its web page).")
             if self._collect is not None:
-                self.bias_counts = np.mean(self._collect[:needed], axis=0)
+                self.bias_counts = np.mean([counts for counts, _ in self._collect[:needed]], axis=0)
                 self._collect = None
             self._watching = True
         except Exception:
@@ -142,16 +149,20 @@ class NetFtHandle(LatchedDevice):
                 return
             t = self.clock()
             try:
-                rdt_seq, _, status, counts = parse_rdt(data)
+                rdt_seq, ft_seq, status, counts = parse_rdt(data)
             except NetFtError:
                 continue
+            if self._outage is not None:
+                self._check_ran_on(t, ft_seq)
+            self._ft_first = self._ft_first or (t, ft_seq)
+            self._ft_newest = (t, ft_seq)
             if previous is not None:
                 self.records_lost += max(rdt_seq - previous - 1, 0)
             previous = rdt_seq
             self.records += 1
             collect = self._collect
             if collect is not None:
-                collect.append(counts)
+                collect.append((counts, status))
             self._newest = (t, counts, status)
             if self._outage is not None:
                 self._back()
@@ -182,6 +193,23 @@ class NetFtHandle(LatchedDevice):
             outage[3] = now + outage[2]
             outage[2] = min(2 * outage[2], cfg.reconnect_max_s)
 
+    def _check_ran_on(self, t: float, ft_seq: int) -> None:
+        """After an outage: unless the box's sample counter advanced as a box running all along would
+        have (at least 90 % of its rate before, times the outage), the box restarted (or may have): a
+        bias it held is gone, and the bias of the start may no longer hold. That is latched for good."""
+        (t0, seq0), (t1, seq1) = self._ft_first, self._ft_newest
+        rate = (seq1 - seq0) % 2**32 / (t1 - t0) if t1 - t0 > 0.05 else None
+        advance = (ft_seq - seq1) % 2**32
+        if rate is not None and advance < 2**31 and advance >= 0.9 * rate * (t - t1):
+            return
+        expected = "unknown" if rate is None else f"about {rate * (t - t1):.0f}"
+        self._restarted = (
+            f"the Net F/T may have restarted: its sample counter went from {seq1} to {ft_seq} over {t - t1:.1f} s "
+            f"({expected} expected); a bias it held would be gone and the bias of the start may no longer hold: "
+            "restart the follower with the handle free to bias it again"
+        )
+        self._latch(self._restarted)
+
     def _back(self) -> None:
         start, requests = self._outage[:2]
         self._outage = None
@@ -193,6 +221,8 @@ class NetFtHandle(LatchedDevice):
 
     def _condition(self, t: float) -> str | None:
         """What is wrong now (None: good records arrive)."""
+        if self._restarted is not None:
+            return self._restarted
         arrival, _, status = self._newest
         arrival = self._stale_from(arrival)
         if status != 0:
