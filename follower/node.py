@@ -251,6 +251,7 @@ class FollowerNode:
         self._powered = True
         self.last_reset_request: dict | None = None
         self._unanswered: tuple[tuple, tuple] = ((), ())  # requests a cycle took and the core has not answered yet
+        self._device_fault_given: str | None = None  # the backend's fault in the last cycle's input
         self.exceptions = 0  # cycles that raised since start
         self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled, clock)
         self._guard_fault: str | None = None  # set by the guard thread, applied by the next cycle
@@ -298,6 +299,9 @@ class FollowerNode:
         resets, guard_fault, modes = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
         self._unanswered = (resets, modes)  # answered by _replies, or refused by _cycle_failed
         backend.sync(now)
+        # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it
+        latched = backend.fault() if hasattr(backend, "fault") else None
+        unseen = latched if latched != self._device_fault_given else None
         if resets:
             still = self._backend_still_faulted()
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
@@ -312,13 +316,14 @@ class FollowerNode:
             handle=backend.read_wrench(),
             servo=servo,
             pedal=backend.pedal(),
-            backend_fault=backend.fault() if hasattr(backend, "fault") else None,
+            backend_fault=unseen or (backend.fault() if hasattr(backend, "fault") else None),
             reset_requests=resets,
             fault=guard_fault,
             mode_requests=modes,
             out_of_order=link.out_of_order(),
         )
         self.last_input = inp
+        self._device_fault_given = inp.backend_fault
         out = core.step(inp)
         self._replies(out.reset_replies, out.mode_replies)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
