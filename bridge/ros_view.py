@@ -58,9 +58,13 @@ class RosView:
         self._subs = list(self._rings.values())
 
     def _take_newest(self) -> None:
-        """The newest payload of each stream since the last tick (the one before stays otherwise)."""
+        """The newest payload of each stream since the last tick (the one before stays otherwise);
+        nothing once the session or the view is closed (Zenoh then deletes the rings)."""
         for which, ring in self._rings.items():
-            sample = ring.try_recv()
+            try:
+                sample = ring.try_recv()
+            except zenoh.ZError:
+                continue
             if sample is not None:
                 self._raw[which] = sample.payload.to_bytes()
 
