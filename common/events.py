@@ -20,6 +20,8 @@ class Kind(StrEnum):
     RELEASE = "release"
     TIMEOUT = "timeout"
     FAULT = "fault"
+    RESET = "reset"  # the operator's reset took the follower out of fault
+    MODE_CHANGE = "mode_change"  # the operator's mode request (out of hold into idle, or idle again)
     # the follower's other reports
     READING_REJECTED = "reading_rejected"  # first refusal of a reading of that kind until the sensor is good again
     ADAPTIVE_ON = "adaptive_on"  # an axis of the adaptive sclera force controller took over (cause: "x" or "y")
@@ -47,7 +49,7 @@ READINGS_REFUSED = "readings_refused"  # fault: a needed reading refused for too
 QP_FAILURES = "qp_failures"  # fault: the QP failed for too many cycles
 LIMITS = "limits"  # fault: a computed command was not within the limits
 BUTTON = "button"  # the leader's engage button / clutch
-REQUEST = "request"  # the leader's scale: an operator's request
+REQUEST = "request"  # an operator's request: the follower's reset or mode, the leader's scale
 
 
 @dataclass(frozen=True, slots=True)

@@ -150,15 +150,16 @@ class FollowerCore:
         return tuple(self._adaptive.compliance)
 
     # ----------------------------------------------------------------- requests
-    def request_mode(self, mode: Mode) -> tuple[bool, str]:
-        """Switch the control mode; refused (with the reason) while engaged or faulted."""
+    def request_mode(self, mode: Mode, events: list[CoreEvent] | None = None) -> tuple[bool, str]:
+        """Switch the control mode; refused (with the reason) while engaged or faulted. The change
+        of state it makes is added to ``events``."""
         if mode == self.mode:
             return True, f"already in {mode}"
         if not accepts_mode_change(self.state):
             if self.state == State.FAULT:
                 return False, f"refused: the follower is in fault ({self.fault_reason}); reset it first"
             return False, "refused: the operator is engaged; release (clutch) before changing mode"
-        self.state = transition(self.state, Event.MODE_CHANGE)
+        self._apply(Event.MODE_CHANGE, [] if events is None else events, f"mode {self.mode} -> {mode}", ev.REQUEST)
         if not (self.mode.is_adaptive and mode.is_adaptive):  # between adaptive modes a relief carries on
             self._adaptive.deactivate()
         self.mode = mode
@@ -173,11 +174,11 @@ class FollowerCore:
             self._apply(Event.RELEASE, events, reason, ev.STOPPING)
         return tuple(events)
 
-    def reset_fault(self) -> bool:
-        """Clear a fault: back to idle, a new engage is needed."""
+    def reset_fault(self, events: list[CoreEvent] | None = None) -> bool:
+        """Clear a fault: back to idle, a new engage is needed. The change of state is added to ``events``."""
         if self.state != State.FAULT:
             return False
-        self.state = transition(self.state, Event.RESET)
+        self._apply(Event.RESET, [] if events is None else events, f"fault cleared ({self.fault_reason})", ev.REQUEST)
         self.fault_reason = None
         self._bad_cycles = self._qp_failures = 0
         self._adaptive.deactivate()
@@ -204,10 +205,10 @@ class FollowerCore:
         resets = []
         for note in inp.reset_requests:
             was = self.fault_reason
-            resets.append((note, self.reset_fault(), was))
+            resets.append((note, self.reset_fault(events), was))
         if inp.fault is not None:
             events.extend(self.fault(inp.fault, ev.LOOP_STALL))
-        modes = tuple((mode, *self.request_mode(mode)) for mode in inp.mode_requests)
+        modes = tuple((mode, *self.request_mode(mode, events)) for mode in inp.mode_requests)
         out = self._step(inp)
         return out._replace(events=(*events, *out.events), reset_replies=tuple(resets), mode_replies=modes)
 

@@ -112,8 +112,37 @@ def test_every_state_change_is_one_typed_event_with_its_cause_and_both_states():
     ]
     # as many changes as the states the cycles went through, and each names its reason for people
     states = [o.state.value for o in outs]
-    assert sum(a != b for a, b in zip(["idle", *states], states)) == len(changes)
+    assert sum(a != b for a, b in zip(["idle", *states], states)) == sum(b != a for _, _, b, a in changes)
     assert "the loop stalled 80 ms" in outs[-1].events[-1].text == str(outs[-1].events[-1])
+
+
+def step_now(r, **requests):
+    w = r.world
+    return r.core.step(CycleInput(t=w.t, joints=w.read_joints(), fbg=w.read_fbg(), handle=w.read_wrench(), **requests))
+
+
+def changes_of(out):
+    return [(e.kind, e.before, e.after) for e in out.events if e.before is not None]
+
+
+def test_a_reset_and_a_mode_change_are_events_too_and_a_reset_with_a_new_fault_is_two():
+    """Found by review: a reset (fault -> idle) and a mode change (hold -> idle) changed the state
+    with no event, and a reset with a new fault in its cycle gave one event for two changes."""
+    r = rig(Mode.TELEOPERATION)
+    step_now(r, fault="the loop stalled 80 ms")
+    out = step_now(r, reset_requests=("operator",))
+    assert out.reset_replies[0][1] and changes_of(out) == [(Kind.RESET, "fault", "idle")]
+    step_now(r, fault="first")
+    out = step_now(r, reset_requests=("operator",), backend_fault="galil: the drive faulted")
+    assert changes_of(out) == [(Kind.RESET, "fault", "idle"), (Kind.FAULT, "idle", "fault")]
+    assert out.events[-1].cause == ev.BACKEND
+    step_now(r, reset_requests=("operator",))
+    run_leader(r, ScriptedLeader(MOVING, engage_at=r.world.t, epoch=7), 0.1)
+    [r.cycle(None) for _ in range(100)]  # the watchdog: hold
+    assert r.core.state.value == "hold"
+    out = step_now(r, mode_requests=(Mode.COOPERATIVE,))
+    assert out.mode_replies[0][1] and changes_of(out) == [(Kind.MODE_CHANGE, "hold", "idle")]
+    assert out.events[0].cause == ev.REQUEST and "teleoperation -> cooperative" in out.events[0].text
 
 
 def test_invalid_leader_samples_cannot_even_be_built():
