@@ -29,8 +29,9 @@ def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> t
     """A tuple of ``n`` finite floats whose Euclidean norm is at most ``bound``."""
     if value.__class__ is tuple and len(value) == n and list(map(type, value)).count(float) == n:
         # fast path (every decoded sample, every sample the leader core builds): a NaN or inf makes the
-        # norm fail the test, and the checks below say which
-        if math.hypot(*value) <= bound:
+        # norm NaN or inf (hypot(nan, inf) is inf), and the checks below say which
+        norm = math.hypot(*value)
+        if norm <= bound and norm < math.inf:
             return value
     if not isinstance(value, (tuple, list)) or len(value) != n:
         raise InvalidInput(kind, f"'{name}' must be a list of {n} numbers, got {value!r:.80}.")
@@ -42,7 +43,7 @@ def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> t
         if not math.isfinite(x):
             raise InvalidInput(kind, f"'{name}' holds a non-finite value ({x}).")
         out.append(x)
-    norm = math.sqrt(sum(x * x for x in out))
+    norm = math.hypot(*out)  # as the fast path: no overflow of the squares' sum for large values
     if norm > bound:
         raise InvalidInput(kind, f"'{name}' has norm {norm:.6g}, above the bound {bound:.6g}.")
     return tuple(out)
