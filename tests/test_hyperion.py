@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+import follower.backends.hyperion as hyperion_backend
 from common.config import load_config
 from common.errors import ConfigError
 from common.fbg_model import EXAMPLE_PATH, FbgForceModel, example_calibration, load_calibration
@@ -365,3 +366,69 @@ def test_a_silent_stream_is_a_fault_then_a_lost_connection_made_anew(lab):
     assert lab.hyperion.streaming and lab.hyperion.command_accepts == 2
     assert wait_until(lambda: fbg.reset_fault() is None, 2.0, "the reset taken") is True
     fbg.close()
+
+
+class Holding:
+    """A stream socket that sends nothing while ``held`` (a congested link, a paused reader)."""
+
+    def __init__(self, sock) -> None:
+        self.sock, self.held = sock, True
+
+    def send(self, data):
+        if self.held:
+            raise BlockingIOError
+        return self.sock.send(data)
+
+    def __getattr__(self, name):
+        return getattr(self.sock, name)
+
+
+class OneFramePerTick(Holding):
+    """After the stall, the link carries the instrument's rate and no more: the backlog stays."""
+
+    def __init__(self, sock, frame_bytes: int) -> None:
+        super().__init__(sock)
+        self.frame_bytes = frame_bytes
+
+    def send(self, data):
+        if self.held:
+            raise BlockingIOError
+        return self.sock.send(data[: self.frame_bytes])
+
+
+@pytest.mark.network
+def test_a_stream_running_300_ms_behind_after_a_stall_shows_its_age_and_the_reset_is_refused(lab, monkeypatch):
+    """Found by review: frames were stamped on arrival, so after a 300 ms stall a link carrying the
+    instrument's rate kept the backlog for good, its frames looked fresh, and the reset was taken
+    on a sclera force 300 ms old. They are now stamped with the instrument's time."""
+    seen = []
+    parse = hyperion_backend.parse_peaks
+
+    def recording(content):
+        serial, t_instrument, channels = parse(content)
+        seen.append((time.monotonic(), t_instrument))
+        return serial, t_instrument, channels
+
+    monkeypatch.setattr(hyperion_backend, "parse_peaks", recording)
+    fbg = backend_for(lab, *FAST, "hardware.hyperion.stale_ms=20")
+    fbg.connect()
+    try:
+        wait_until(lambda: lab.hyperion.streams, 2.0, "the stream")
+        frame_bytes = lab.hyperion.loop.call(lambda: len(lab.hyperion.frame()) + 8)
+        holder = lab.hyperion.loop.call(lambda: OneFramePerTick(lab.hyperion.streams[0][0], frame_bytes))
+        lab.hyperion.loop.call(lambda: lab.hyperion.streams[0].__setitem__(0, holder))
+        wait_until(lambda: (fbg.sync(time.monotonic()), fbg.fault())[1], 2.0, "the stale fault")
+        time.sleep(0.28)
+        offset = min(a - ti for a, ti in seen)  # arrival minus instrument time before the stall
+        lab.hyperion.loop.call(lambda: setattr(holder, "held", False))
+        time.sleep(0.5)  # a steady state: one frame per tick
+        fbg.sync(time.monotonic())
+        accepted = fbg.reset_fault() is None
+        arrival, t_instrument = seen[-1]
+        lag = (arrival - offset) - t_instrument
+        print(f"\nreset accepted: {accepted}; the newest frame is {1e3 * lag:.0f} ms behind the instrument")
+        assert lag > 0.2  # the link still runs that far behind
+        assert not accepted, f"reset accepted on a stream {1e3 * lag:.0f} ms behind (stale_ms 20)"
+        assert time.monotonic() - fbg.read_fbg().t > 0.2  # and the reading says how old it is
+    finally:
+        fbg.close()

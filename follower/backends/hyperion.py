@@ -23,6 +23,7 @@ anew in the background (same serial number required, the start's tare kept).
 from __future__ import annotations
 
 import logging
+import math
 import select
 import socket
 import struct
@@ -42,6 +43,9 @@ log = logging.getLogger("sher.hyperion")
 HEADER = struct.Struct("<BBHI")
 PEAKS_HEADER = struct.Struct("<HBBIQII")
 SUCCESS = 0
+
+
+CLOCK_DRIFT = 2e-4  # s/s the instrument's clock may drift against the host's (crystals: tens of ppm; as the Galil's)
 
 
 class HyperionError(SherTeleopError):
@@ -211,7 +215,10 @@ class HyperionFbg(LatchedDevice):
         self._peaks_sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._newest: tuple[float, np.ndarray] | None = None  # (arrival time, the 9 wavelengths)
+        self._newest: tuple[float, np.ndarray] | None = None  # (when it was measured, the 9 wavelengths)
+        # the smallest arrival minus instrument time seen (allowed to rise by CLOCK_DRIFT), and when: a frame's
+        # instrument time plus it is when it was measured, on this host's clock, as early as the fastest delivery
+        self._offset: tuple[float, float] | None = None
         self.frames = 0
         self.frames_lost = 0
         self.reconnect_attempts = 0  # since start, over all outages
@@ -322,7 +329,7 @@ class HyperionFbg(LatchedDevice):
                 t = self.clock()
                 if status != SUCCESS:
                     return f"the peak stream reported an error: {message or status}"
-                serial, _, channels = parse_peaks(content)
+                serial, t_instrument, channels = parse_peaks(content)
             except (HyperionError, OSError, struct.error) as exc:
                 return str(exc)
             if self._lost is not None:
@@ -342,8 +349,22 @@ class HyperionFbg(LatchedDevice):
             previous = serial
             self.frames += 1
             self._bad_frame = None
-            self._newest = (t, wavelengths)
+            self._newest = (self._measured_at(t, t_instrument), wavelengths)
         return "closed"
+
+    def _measured_at(self, arrival: float, t_instrument: float) -> float:
+        """When a frame was measured, on this host's clock: its instrument time plus the smallest
+        arrival-minus-instrument time seen (which may rise by ``CLOCK_DRIFT`` a second: the two
+        clocks' drift), never before the previous frame's. A stream that runs behind (a backlog
+        after a stall, carried at the instrument's rate) then shows its frames' true age, which
+        arrival times hide."""
+        offset = arrival - t_instrument
+        if self._offset is not None:
+            floor, since = self._offset
+            offset = min(floor + CLOCK_DRIFT * max(arrival - since, 0.0), offset)
+        self._offset = (offset, arrival)
+        previous = self._newest[0] if self._newest is not None else -math.inf
+        return min(max(t_instrument + offset, previous), arrival)
 
     def _reconnect(self, outage: _Outage) -> None:
         """Attempts with a doubling delay (``reconnect_min_s`` to ``reconnect_max_s``) until one

@@ -228,7 +228,7 @@ class EmulatedHyperion:
                     self._drop(client)
 
     def stream(self, t: float, dt: float) -> None:
-        self.t += dt
+        self.t = t - self.loop.t0  # the instrument's clock runs on while this process stalls
         if self.trickle_bytes:
             self._trickle()
         if not self.streaming or not self.streams:
