@@ -37,6 +37,11 @@ RDT_HEADER = 0x1234
 CMD_STOP, CMD_START, CMD_BIAS = 0x0000, 0x0002, 0x0042
 
 
+RATE_WINDOW_S = 1.0  # the box's counter rate is measured over the last window this long
+STRAGGLER_S = 1.0  # a record this far behind the newest, by the counter, is a late one of the same box
+COUNTER_SLACK_S = 0.05  # arrival jitter allowed when comparing the counter's advance with the time between records
+
+
 class NetFtError(SherTeleopError):
     """The Net F/T did not stream, or reported an error in its status word."""
 
@@ -77,8 +82,9 @@ class NetFtHandle(LatchedDevice):
         self._collect: list[tuple[np.ndarray, int]] | None = None  # records taken for the bias (counts, status)
         # (arrival, the box's own sample counter) of the first and the newest record: the counter runs from the
         # box's power-up at its internal rate, streaming or not, so after an outage it shows whether the box ran on
-        self._ft_first: tuple[float, int] | None = None
         self._ft_newest: tuple[float, int] | None = None
+        self._ft_mark: tuple[float, int] | None = None  # the start of the counter's rate window
+        self._ft_rate: float | None = None  # the counter's rate (1/s) over its last full window
         self._restarted: str | None = None  # the box restarted under us: the bias of the start may no longer hold
         self.records = 0
         self.records_lost = 0
@@ -152,10 +158,12 @@ class NetFtHandle(LatchedDevice):
                 rdt_seq, ft_seq, status, counts = parse_rdt(data)
             except NetFtError:
                 continue
-            if self._outage is not None:
-                self._check_ran_on(t, ft_seq)
-            self._ft_first = self._ft_first or (t, ft_seq)
-            self._ft_newest = (t, ft_seq)
+            verdict = self._counter(t, ft_seq)
+            if verdict == "straggler":  # a copy or a late record of the stream before: not news
+                continue
+            if verdict is not None and self._watching:
+                self._restarted = verdict
+                self._latch(verdict)
             if previous is not None:
                 self.records_lost += max(rdt_seq - previous - 1, 0)
             previous = rdt_seq
@@ -193,22 +201,47 @@ class NetFtHandle(LatchedDevice):
             outage[3] = now + outage[2]
             outage[2] = min(2 * outage[2], cfg.reconnect_max_s)
 
-    def _check_ran_on(self, t: float, ft_seq: int) -> None:
-        """After an outage: unless the box's sample counter advanced as a box running all along would
-        have (at least 90 % of its rate before, times the outage), the box restarted (or may have): a
-        bias it held is gone, and the bias of the start may no longer hold. That is latched for good."""
-        (t0, seq0), (t1, seq1) = self._ft_first, self._ft_newest
-        rate = (seq1 - seq0) % 2**32 / (t1 - t0) if t1 - t0 > 0.05 else None
+    def _counter(self, t: float, ft_seq: int) -> str | None:
+        """The box's sample counter in a record arriving at ``t``, against the newest one's: None
+        (it ran on as a running box's does), "straggler" (a copy, or a record the box sent before
+        the newest: UDP may duplicate and reorder) or why the box restarted, or may have (a bias it
+        held is then gone, and the bias of the start may no longer hold: latched for good). The
+        counter runs from the box's power-up at its internal rate, streaming or not: over any
+        interval it must advance by the rate (over its last full window of ``RATE_WINDOW_S``) times
+        the interval, within 10 % and ``COUNTER_SLACK_S`` of arrival jitter; after an outage with
+        the rate not yet known, nothing shows that it ran on."""
+        newest, self._ft_newest = self._ft_newest, (t, ft_seq)
+        if newest is None:
+            self._ft_mark = (t, ft_seq)
+            return None
+        t1, seq1 = newest
+        mark_t, mark_seq = self._ft_mark
+        rate = self._ft_rate
+        if rate is None and t1 - mark_t > 0.05:
+            rate = (seq1 - mark_seq) % 2**32 / (t1 - mark_t)
+        back = (seq1 - ft_seq) % 2**32
+        if back < 2**31 and (back == 0 or (rate is not None and back <= rate * STRAGGLER_S)):
+            self._ft_newest = newest
+            return "straggler"
+        if t - mark_t >= RATE_WINDOW_S and back >= 2**31 and self._outage is None:
+            self._ft_rate, self._ft_mark = (ft_seq - mark_seq) % 2**32 / (t - mark_t), (t, ft_seq)
         advance = (ft_seq - seq1) % 2**32
-        if rate is not None and advance < 2**31 and advance >= 0.9 * rate * (t - t1):
-            return
-        expected = "unknown" if rate is None else f"about {rate * (t - t1):.0f}"
-        self._restarted = (
-            f"the Net F/T may have restarted: its sample counter went from {seq1} to {ft_seq} over {t - t1:.1f} s "
+        dt = max(t - t1, 0.0)
+        after_outage = self._outage is not None
+        if rate is None:
+            ok = not after_outage and back >= 2**31
+            expected = "unknown"
+        else:
+            slack = rate * (0.1 * dt + COUNTER_SLACK_S)
+            ok = back >= 2**31 and advance <= rate * dt + slack and (not after_outage or advance >= rate * dt - slack)
+            expected = f"about {rate * dt:.0f}"
+        if ok:
+            return None
+        return (
+            f"the Net F/T may have restarted: its sample counter went from {seq1} to {ft_seq} over {dt:.1f} s "
             f"({expected} expected); a bias it held would be gone and the bias of the start may no longer hold: "
             "restart the follower with the handle free to bias it again"
         )
-        self._latch(self._restarted)
 
     def _back(self) -> None:
         start, requests = self._outage[:2]
