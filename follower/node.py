@@ -251,7 +251,7 @@ class FollowerNode:
         self._powered = True
         self.last_reset_request: dict | None = None
         self._unanswered: tuple[tuple, tuple] = ((), ())  # requests a cycle took and the core has not answered yet
-        self._device_fault_given: str | None = None  # the backend's fault in the last cycle's input
+        self._latches_given: tuple[int, ...] | None = None  # the devices' latch counts handed on with the last input
         self.exceptions = 0  # cycles that raised since start
         self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled, clock)
         self._guard_fault: str | None = None  # set by the guard thread, applied by the next cycle
@@ -300,10 +300,12 @@ class FollowerNode:
         self._unanswered = (resets, modes)  # answered by _replies, or refused by _cycle_failed
         backend.sync(now)
         # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it
+        # (counted by latch, not by text: the same fault again, or a second device's behind a first one's)
+        counts = backend.latches() if hasattr(backend, "latches") else None
         latched = backend.fault() if hasattr(backend, "fault") else None
-        unseen = latched if latched != self._device_fault_given else None
+        unseen = latched if counts is not None and counts != self._latches_given else None
         if resets:
-            still = self._backend_still_faulted()
+            still = self._backend_still_faulted(counts)
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
                 self._replies(tuple((note, False, None) for note in resets), (), f"refused: {still}")
                 resets, self._unanswered = (), ((), modes)
@@ -323,7 +325,7 @@ class FollowerNode:
             out_of_order=link.out_of_order(),
         )
         self.last_input = inp
-        self._device_fault_given = inp.backend_fault
+        self._latches_given = counts
         out = core.step(inp)
         self._replies(out.reset_replies, out.mode_replies)
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
@@ -349,13 +351,13 @@ class FollowerNode:
             log.log(event.level, "%s", event)
         return out
 
-    def _backend_still_faulted(self) -> str | None:
+    def _backend_still_faulted(self, latches: tuple[int, ...] | None = None) -> str | None:
         """The operator's reset, given to the backend first: what still faults it (None: nothing).
         A device that lost its connection and made it anew stays in fault until this reset, which
         it refuses while it is not streaming good readings again."""
         backend = self.backend
         reset = getattr(backend, "reset_fault", None)
-        still = reset() if reset is not None else None
+        still = (reset() if latches is None else reset(latches)) if reset is not None else None
         if still is None and hasattr(backend, "fault"):
             still = backend.fault()
         return None if still is None else f"{still} (the device is still in fault)"

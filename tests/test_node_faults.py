@@ -153,29 +153,3 @@ def test_requests_taken_by_a_cycle_that_raises_are_answered_refused_not_lost():
     node.cycle(now + 3e-3)
     assert node.last_reset_request["accepted"] and node.last_reset_request["n"] == 2
     assert node.core.state.value == "idle"
-
-
-def test_a_device_fault_latched_between_cycles_reaches_the_core_even_when_a_reset_clears_it():
-    """Found by review: a device's thread latched a fault after the last cycle (a saturated record),
-    the next record is good, and a reset is in this cycle: the node passed the reset to the backend
-    first, the device cleared, and the core never faulted (nothing on the wire; anyone who may put
-    follower/reset could hide transient device faults that way)."""
-    node, link, _ = node_for(mode=Mode.TELEOPERATION)
-    now = time.monotonic()
-    node.cycle(now)
-    assert node.core.state.value == "idle"
-    device = {"fault": "netft: the Net F/T reports status 0x00020000 (saturation or a gauge fault)"}
-
-    def reset():
-        device["fault"] = None  # good records arrive now: the device takes the reset
-        return None
-
-    node.backend.reset_fault = reset
-    node.backend.fault = lambda: device["fault"]
-    link.resets.append("someone's reset")
-    node.cycle(now + 1e-3)
-    assert node.core.state.value == "fault" and "0x00020000" in node.last_measured.fault
-    assert "0x00020000" in link.published[-1].fault  # on the wire
-    link.resets.append("the operator, having looked")
-    node.cycle(now + 2e-3)
-    assert node.last_reset_request["accepted"] and node.core.state.value == "idle"

@@ -53,19 +53,28 @@ class HardwareBackend:
         return bool(pedal()) if pedal is not None else False
 
     def fault(self) -> str | None:
+        """Every device's fault (``name: reason``, joined by ``; ``), or None."""
+        faults = []
         for device in self._devices:
             fault = getattr(device, "fault", None)
             reason = fault() if fault is not None else None
             if reason is not None:
-                return f"{device.name}: {reason}"
-        return None
+                faults.append(f"{device.name}: {reason}")
+        return "; ".join(faults) or None
 
-    def reset_fault(self) -> str | None:
+    def latches(self) -> tuple[int, ...]:
+        """How many faults each device latched since the start (0 for one that does not count)."""
+        return tuple(getattr(device, "latches", 0) for device in self._devices)
+
+    def reset_fault(self, latches: tuple[int, ...] | None = None) -> str | None:
         """The operator's reset, passed to each device that can take one: None if every device is
-        without fault now; else the first refusal or remaining fault (``name: reason``)."""
-        for device in self._devices:
+        without fault now; else the first refusal or remaining fault (``name: reason``).
+        ``latches`` (from ``latches()``, read with the faults handed on): a device that latched
+        another fault since keeps it."""
+        for k, device in enumerate(self._devices):
             reset = getattr(device, "reset_fault", None)
-            why = reset() if reset is not None else None
+            counted = latches is not None and hasattr(device, "latches")
+            why = (reset(latches[k]) if counted else reset()) if reset is not None else None
             if why is None:
                 fault = getattr(device, "fault", None)
                 why = fault() if fault is not None else None

@@ -26,6 +26,7 @@ class LatchedDevice:
         self._fault: str | None = None  # latched: cleared only by reset_fault
         self._fault_lock = threading.Lock()  # latched by the cycle's sync or the receiving thread
         self._since: float | None = None  # the first cycle's time: ages count from it
+        self.latches = 0  # faults latched since the start: the node tells a new one from one it has given the core
 
     def _condition(self, t: float) -> str | None:
         raise NotImplementedError
@@ -52,18 +53,22 @@ class LatchedDevice:
             if self._fault is not None:
                 return
             self._fault = reason
+            self.latches += 1
         self._log.error("%s fault: %s", self.device, reason)
 
     def fault(self) -> str | None:
         """The first fault since the start or the last accepted reset (latched)."""
         return self._fault
 
-    def reset_fault(self) -> str | None:
+    def reset_fault(self, latches: int | None = None) -> str | None:
         """The operator's reset: clears the fault if good data arrive now (None); otherwise says
-        why not, and the fault stays."""
+        why not, and the fault stays. ``latches``: the count the caller read with the fault it
+        handed on; a fault latched since is not cleared (no one has seen it yet)."""
         with self._fault_lock:
             if self._fault is None:
                 return None
+            if latches is not None and latches != self.latches:
+                return f"a fault latched while the reset was taken: {self._fault}"
             why = self._condition_now()
             if why is not None:
                 return why
