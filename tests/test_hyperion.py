@@ -410,7 +410,7 @@ def test_a_stream_running_300_ms_behind_after_a_stall_shows_its_age_and_the_rese
         return serial, t_instrument, channels
 
     monkeypatch.setattr(hyperion_backend, "parse_peaks", recording)
-    fbg = backend_for(lab, *FAST, "hardware.hyperion.stale_ms=20")
+    fbg = backend_for(lab, *FAST, "hardware.hyperion.stale_ms=20", "hardware.hyperion.lost_after_s=1.0")
     fbg.connect()
     try:
         wait_until(lambda: lab.hyperion.streams, 2.0, "the stream")
@@ -421,14 +421,17 @@ def test_a_stream_running_300_ms_behind_after_a_stall_shows_its_age_and_the_rese
         time.sleep(0.28)
         offset = min(a - ti for a, ti in seen)  # arrival minus instrument time before the stall
         lab.hyperion.loop.call(lambda: setattr(holder, "held", False))
-        time.sleep(0.5)  # a steady state: one frame per tick
+        time.sleep(0.3)  # one frame per tick: the backlog stays (below lost_after_s)
         fbg.sync(time.monotonic())
         accepted = fbg.reset_fault() is None
         arrival, t_instrument = seen[-1]
         lag = (arrival - offset) - t_instrument
-        print(f"\nreset accepted: {accepted}; the newest frame is {1e3 * lag:.0f} ms behind the instrument")
         assert lag > 0.2  # the link still runs that far behind
         assert not accepted, f"reset accepted on a stream {1e3 * lag:.0f} ms behind (stale_ms 20)"
         assert time.monotonic() - fbg.read_fbg().t > 0.2  # and the reading says how old it is
+        # frames older than stale_ms for lost_after_s: the stream is made anew, without the backlog
+        wait_until(lambda: fbg.reconnects == 1, 5.0, "a new connection")
+        assert wait_until(lambda: fbg.reset_fault() is None, 3.0, "the reset taken on the new stream") is True
+        assert time.monotonic() - fbg.read_fbg().t < 0.1
     finally:
         fbg.close()

@@ -45,6 +45,7 @@ PEAKS_HEADER = struct.Struct("<HBBIQII")
 SUCCESS = 0
 
 
+CONFIRM_FRAMES = 3  # frames in a row that a step down of the instrument-to-host offset needs
 CLOCK_DRIFT = 2e-4  # s/s the instrument's clock may drift against the host's (crystals: tens of ppm; as the Galil's)
 
 
@@ -219,6 +220,9 @@ class HyperionFbg(LatchedDevice):
         # the smallest arrival minus instrument time seen (allowed to rise by CLOCK_DRIFT), and when: a frame's
         # instrument time plus it is when it was measured, on this host's clock, as early as the fastest delivery
         self._offset: tuple[float, float] | None = None
+        self._behind_since: float | None = None  # since when the frames arrive older than stale_ms
+        self._lower: list[float] | None = None  # offsets far below the smallest, in a row (not yet confirmed)
+        self._remade_behind = False  # the stream was made anew for running behind (once per episode)
         self.frames = 0
         self.frames_lost = 0
         self.reconnect_attempts = 0  # since start, over all outages
@@ -228,7 +232,7 @@ class HyperionFbg(LatchedDevice):
         self._bad_frame: str | None = None  # why the newest frame was unusable (cleared by a good one)
         self._init_latch()
         self._reading: FbgReading | None = None
-        self._reading_of: float | None = None
+        self._reading_of: tuple | None = None  # the frame the reading was computed from
 
     def connect(self) -> None:
         cfg = self.cfg
@@ -270,6 +274,7 @@ class HyperionFbg(LatchedDevice):
         self._peaks_sock = _connect(
             cfg.address, cfg.peaks_port, max(deadline - self.clock(), 0.1), "peak stream", retry
         )
+        self._behind_since = None  # the smallest offset is kept: a new stream that still runs behind shows it
         return channels
 
     def _problem(self) -> str | None:
@@ -349,22 +354,59 @@ class HyperionFbg(LatchedDevice):
             previous = serial
             self.frames += 1
             self._bad_frame = None
-            self._newest = (self._measured_at(t, t_instrument), wavelengths)
+            measured = self._measured_at(t, t_instrument)
+            self._newest = (measured, wavelengths)
+            behind = self._behind(t, measured)
+            if behind is not None:
+                return behind
         return "closed"
 
     def _measured_at(self, arrival: float, t_instrument: float) -> float:
         """When a frame was measured, on this host's clock: its instrument time plus the smallest
-        arrival-minus-instrument time seen (which may rise by ``CLOCK_DRIFT`` a second: the two
-        clocks' drift), never before the previous frame's. A stream that runs behind (a backlog
-        after a stall, carried at the instrument's rate) then shows its frames' true age, which
-        arrival times hide."""
+        arrival-minus-instrument time seen, never before the previous frame's. A stream that runs
+        behind (a backlog after a stall, carried at the instrument's rate) then shows its frames'
+        true age, which arrival times hide. The smallest offset may rise by ``CLOCK_DRIFT`` a second
+        (the two clocks' drift) only while frames come within ``stale_ms`` of it: a stream behind
+        is never taken for drift. It drops at once to a smaller offset only when ``CONFIRM_FRAMES``
+        frames in a row show it within ``stale_ms`` of each other (one frame with a wrong instrument
+        time does not throw every later stamp into the past)."""
         offset = arrival - t_instrument
-        if self._offset is not None:
+        stale = self.cfg.stale_ms * 1e-3
+        if self._offset is None:
+            floor = offset
+        else:
             floor, since = self._offset
-            offset = min(floor + CLOCK_DRIFT * max(arrival - since, 0.0), offset)
-        self._offset = (offset, arrival)
+            if offset - floor <= stale:
+                floor = floor + CLOCK_DRIFT * max(arrival - since, 0.0)
+            if offset < floor - stale:  # far below: a step of the instrument's clock, or one wrong time
+                lower = self._lower
+                self._lower = [o for o in (lower or []) if abs(o - offset) <= stale] + [offset]
+                floor = max(self._lower) if len(self._lower) >= CONFIRM_FRAMES else floor
+            else:
+                self._lower = None
+                floor = min(floor, offset) if offset - floor <= stale else floor
+        self._offset = (floor, arrival)
         previous = self._newest[0] if self._newest is not None else -math.inf
-        return min(max(t_instrument + offset, previous), arrival)
+        return min(max(t_instrument + floor, previous), arrival)
+
+    def _behind(self, arrival: float, measured: float) -> str | None:
+        """Why the stream is to be made anew (None: it is not): its frames have arrived older than
+        ``stale_ms`` for ``lost_after_s``: a backlog the link carries at the instrument's rate (it never
+        clears by itself; a new connection has none), or the instrument's clock stepped back (then
+        the new stream runs behind too, and stays stale: restart the follower). Once per episode."""
+        cfg = self.cfg
+        if arrival - measured <= cfg.stale_ms * 1e-3:
+            self._behind_since, self._remade_behind = None, False
+            return None
+        if self._behind_since is None:
+            self._behind_since = arrival
+        if arrival - self._behind_since < cfg.lost_after_s or self._remade_behind:
+            return None  # (a new stream that still runs behind: the instrument's clock stepped; it stays stale)
+        self._remade_behind = True
+        return (
+            f"the peak frames arrived more than {cfg.stale_ms:g} ms old for {cfg.lost_after_s:g} s (now "
+            f"{1e3 * (arrival - measured):.0f} ms): a backlog on the link or the instrument's clock stepped"
+        )
 
     def _reconnect(self, outage: _Outage) -> None:
         """Attempts with a doubling delay (``reconnect_min_s`` to ``reconnect_max_s``) until one
@@ -418,11 +460,12 @@ class HyperionFbg(LatchedDevice):
         }  # fmt: skip
 
     def read_fbg(self) -> FbgReading:
-        t, wavelengths = self._newest
-        if self._reading_of != t:  # one force computation per frame
+        newest = self._newest
+        t, wavelengths = newest
+        if self._reading_of is not newest:  # one force computation per frame (frames may share a stamp)
             fs, ftip, depth = self.model.forces(wavelengths)
             self._reading = FbgReading(t=t, fs_body=fs, ftip=float(np.hypot(*ftip)), depth=depth)
-            self._reading_of = t
+            self._reading_of = newest
         return self._reading
 
     def close(self) -> None:
