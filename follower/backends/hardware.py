@@ -2,7 +2,7 @@
 
 ``sher_teleop`` picks each (``--robot``, ``--fbg``, ``--handle``) and hands this object to
 the node. ``sync`` checks the devices (and moves simulated sensors along with the measured
-joints); ``fault`` is the first fault any device reports (each device latches its own);
+joints); ``fault`` names every device in fault (each device latches its own);
 ``reset_fault`` passes the operator's reset on; ``close`` stops the robot first.
 """
 
