@@ -164,6 +164,8 @@ class NetFtHandle(LatchedDevice):
             if verdict is not None and self._watching:
                 self._restarted = verdict
                 self._latch(verdict)
+            elif verdict is not None and self._collect is not None:  # restarted while biasing: average anew
+                self._collect.clear()
             if previous is not None:
                 self.records_lost += max(rdt_seq - previous - 1, 0)
             previous = rdt_seq
