@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass
 
 from common.errors import SherTeleopError
+from follower.backends.stamps import MinDelayOffset
 
 AXIS_LETTERS = "ABCDEFGH"
 AXIS_OFFSET = 82  # byte offset of the first axis block (DMC-4000 family)
@@ -139,8 +140,8 @@ class RecordClock:
     offset predicts now (no record comes from the future), so a record up to three quarters of
     a wrap late (49 s at TM 1000, 2.9 s at TM 62) keeps its true time however long the gap
     since the previous one; an older one looks newer by a whole wrap (a receiver stalled that
-    long has long since faulted the backend on the record timeout). Not in a library: gclib
-    stamps nothing; this is a one-way minimum-delay filter, as in NTP.
+    long has long since faulted the backend on the record timeout). gclib stamps nothing; the
+    filter is ``stamps.MinDelayOffset``.
     """
 
     WRAP = 65536
@@ -149,11 +150,14 @@ class RecordClock:
         if not sample_s > 0.0:
             raise ValueError(f"the sample time must be positive, got {sample_s!r}")
         self.sample_s = sample_s
-        self.drift = drift
+        self._offset = MinDelayOffset(drift)
         self._raw: int | None = None
         self._samples = 0  # unwrapped sample number of the last record taken
-        self._t_rx = 0.0
-        self.offset: float | None = None
+
+    @property
+    def offset(self) -> float | None:
+        """The host time minus the device time of the least-delayed record (None before one)."""
+        return self._offset.offset
 
     def take(self, sample: int, t_rx: float) -> tuple[float, int] | None:
         """A record numbered ``sample`` arrived at ``t_rx``: its sample time on the host's clock
@@ -168,13 +172,9 @@ class RecordClock:
             if step <= 0:
                 return None
         device_t = samples * self.sample_s
-        candidate = t_rx - device_t
-        if self.offset is None or candidate < self.offset:
-            self.offset = candidate
-        else:
-            self.offset = min(candidate, self.offset + self.drift * max(t_rx - self._t_rx, 0.0))
-        self._raw, self._samples, self._t_rx = sample, samples, t_rx
-        return device_t + self.offset, step
+        offset = self._offset.take(t_rx, device_t)
+        self._raw, self._samples = sample, samples
+        return device_t + offset, step
 
 
 def amplifier_faults(amplifier_status: int, letters: str) -> list[str]:

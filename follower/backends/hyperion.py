@@ -37,6 +37,7 @@ from common.fbg_model import FbgCalibration, FbgForceModel, load_calibration
 from common.hardware_config import HyperionConfig
 from common.readings import FbgReading
 from follower.backends.latch import LatchedDevice
+from follower.backends.stamps import MinDelayOffset
 
 log = logging.getLogger("sher.hyperion")
 
@@ -217,11 +218,10 @@ class HyperionFbg(LatchedDevice):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._newest: tuple[float, np.ndarray] | None = None  # (when it was measured, the 9 wavelengths)
-        # the smallest arrival minus instrument time seen (allowed to rise by CLOCK_DRIFT), and when: a frame's
-        # instrument time plus it is when it was measured, on this host's clock, as early as the fastest delivery
-        self._offset: tuple[float, float] | None = None
+        # a frame's instrument time plus the smallest arrival minus instrument time seen is when it was measured,
+        # on this host's clock (kept across reconnections: a new stream that still runs behind shows it)
+        self._offset = MinDelayOffset(CLOCK_DRIFT, hold_beyond=cfg.stale_ms * 1e-3, confirm=CONFIRM_FRAMES)
         self._behind_since: float | None = None  # since when the frames arrive older than stale_ms
-        self._lower: list[float] | None = None  # offsets far below the smallest, in a row (not yet confirmed)
         self._remade_behind = False  # the stream was made anew for running behind (once per episode)
         self.frames = 0
         self.frames_lost = 0
@@ -367,25 +367,10 @@ class HyperionFbg(LatchedDevice):
         behind (a backlog after a stall, carried at the instrument's rate) then shows its frames'
         true age, which arrival times hide. The smallest offset may rise by ``CLOCK_DRIFT`` a second
         (the two clocks' drift) only while frames come within ``stale_ms`` of it: a stream behind
-        is never taken for drift. It drops at once to a smaller offset only when ``CONFIRM_FRAMES``
-        frames in a row show it within ``stale_ms`` of each other (one frame with a wrong instrument
-        time does not throw every later stamp into the past)."""
-        offset = arrival - t_instrument
-        stale = self.cfg.stale_ms * 1e-3
-        if self._offset is None:
-            floor = offset
-        else:
-            floor, since = self._offset
-            if offset - floor <= stale:
-                floor = floor + CLOCK_DRIFT * max(arrival - since, 0.0)
-            if offset < floor - stale:  # far below: a step of the instrument's clock, or one wrong time
-                lower = self._lower
-                self._lower = [o for o in (lower or []) if abs(o - offset) <= stale] + [offset]
-                floor = max(self._lower) if len(self._lower) >= CONFIRM_FRAMES else floor
-            else:
-                self._lower = None
-                floor = min(floor, offset) if offset - floor <= stale else floor
-        self._offset = (floor, arrival)
+        is never taken for drift. It drops by more than ``stale_ms`` only when ``CONFIRM_FRAMES``
+        frames in a row agree (one frame with a wrong instrument time does not throw every later
+        stamp into the past). ``MinDelayOffset``, as the Galil's records."""
+        floor = self._offset.take(arrival, t_instrument)
         previous = self._newest[0] if self._newest is not None else -math.inf
         return min(max(t_instrument + floor, previous), arrival)
 
