@@ -302,8 +302,7 @@ class FollowerNode:
         # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it
         # (counted by latch, not by text: the same fault again, or a second device's behind a first one's)
         counts = backend.latches() if hasattr(backend, "latches") else None
-        latched = backend.fault() if hasattr(backend, "fault") else None
-        unseen = latched if counts is not None and counts != self._latches_given else None
+        unseen = backend.fault() if counts is not None and counts != self._latches_given else None
         if resets:
             still = self._backend_still_faulted(counts)
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
