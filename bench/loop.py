@@ -6,9 +6,14 @@ way and resynchronise after a stall). The three processes (follower, leader, bar
 share this machine's cores for the same ``--duration``, under the same scheduling policy
 (the nodes' default: all three SCHED_FIFO at priority 20; ``--no-realtime``: all three on
 the normal scheduler); last line JSON with ``ratio`` = our
-miss rate / the bare loop's miss rate. ``--ros-view HZ`` alternates runs without and with
-``sher-teleop ros`` publishing at HZ beside the nodes (``--rounds`` pairs) and reports the
-follower's miss rate with the view on over off.
+miss rate / the bare loop's miss rate. ``--ros-view HZ`` starts the nodes and the bare loop once, then
+runs ``--rounds`` pairs of windows of ``--duration`` without and with ``sher-teleop ros``
+publishing at HZ beside them (the order counterbalanced, off-on then on-off; each window begins
+``SETTLE_S`` after the view was started or stopped, so its start-up is in no window). It reports
+the follower's miss rate with the view on over off, pooled over the pairs, with a 95 % bootstrap
+interval over the pairs, and the same over the quiet pairs only: those in which the bare loop,
+which runs through every window and sees only the machine's load, missed at most
+``QUIET_BARE_PCT`` in both windows (another process's burst is then in neither).
 """
 
 from __future__ import annotations
@@ -18,23 +23,44 @@ import os
 import sys
 import time
 
+import numpy as np
+
 from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session, query_status
 from common.clock import PeriodicLoop
 from common.keys import Keys
 
 
-def bare_loop(seconds: float, rate_hz: float = 1000.0) -> tuple[int, int]:
-    """(cycles, misses) of the nodes' own loop with nothing to do in its cycles."""
+SETTLE_S = 4.0  # after the ROS view is started (its imports take a core for a second or two) or stopped
+QUIET_BARE_PCT = 0.2  # a window whose bare loop missed more than this was disturbed by something else
+
+
+def bare_loop(seconds: float, rate_hz: float = 1000.0, timeline=None) -> tuple[int, int]:
+    """(cycles, misses) of the nodes' own loop with nothing to do in its cycles; with
+    ``timeline``, called with (monotonic s, cycles, misses) every 0.5 s."""
     loop = PeriodicLoop(rate_hz)
-    loop.run(lambda now: None, duration_s=seconds)
+    if timeline is None:
+        loop.run(lambda now: None, duration_s=seconds)
+    else:
+        marks = {"next": 0.0}
+
+        def cycle(now: float) -> None:
+            if now >= marks["next"]:
+                timeline(now, loop.cycles, loop.misses)
+                marks["next"] = now + 0.5
+
+        loop.run(cycle, duration_s=seconds)
+        timeline(time.monotonic(), loop.cycles, loop.misses)
     return loop.cycles, loop.misses
 
 
-if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "bare":
+if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] in ("bare", "bare-timeline"):
     if len(sys.argv) == 4:  # same scheduling as the nodes under test
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[3])))
-    print(json.dumps(dict(zip(("cycles", "misses"), bare_loop(float(sys.argv[2]))))))
+    if sys.argv[1] == "bare":
+        print(json.dumps(dict(zip(("cycles", "misses"), bare_loop(float(sys.argv[2]))))))
+    else:  # one line per half second: the windows are cut out of it afterwards (CLOCK_MONOTONIC is the host's)
+        bare_loop(float(sys.argv[2]), timeline=lambda t, c, m: print(f"{t:.6f} {c} {m}", flush=True))
     sys.exit(0)
 
 
@@ -89,39 +115,132 @@ def _print(result: dict, label: str = "") -> None:
     print(f"{label}ratio           {result['ratio']:.2f}  (target <= 2)")
 
 
+def ros_view_stats(pairs: list[dict], quiet_bare_pct: float = QUIET_BARE_PCT, resamples: int = 2000,
+                   seed: int = 0) -> dict:  # fmt: skip
+    """The view's effect from paired windows: each pair ``{"off": w, "on": w}`` with, per window,
+    ``cycles``/``misses`` of the follower and ``bare_cycles``/``bare_misses`` of the bare loop.
+
+    ``ratio``: the follower's pooled miss rate on over off; ``ci95``: its 2.5 and 97.5
+    percentiles over ``resamples`` bootstrap draws of the pairs (None with fewer than 3 pairs);
+    ``quiet_*``: the same over the pairs whose two windows' bare loops missed at most
+    ``quiet_bare_pct``. A ratio whose off rate is zero is inf (nan if on is zero too)."""
+
+    def pooled(ps: list[dict]) -> dict:
+        out = {}
+        for which in ("off", "on"):
+            misses = sum(p[which]["misses"] for p in ps)
+            cycles = sum(p[which]["cycles"] for p in ps)
+            bare = sum(p[which]["bare_misses"] for p in ps), sum(p[which]["bare_cycles"] for p in ps)
+            out[f"{which}_miss_pct"] = 100.0 * misses / max(cycles, 1)
+            out[f"{which}_bare_miss_pct"] = 100.0 * bare[0] / max(bare[1], 1)
+        off, on = out["off_miss_pct"], out["on_miss_pct"]
+        out["ratio"] = on / off if off > 0 else (float("nan") if on == 0 else float("inf"))
+        return out
+
+    def interval(ps: list[dict]) -> list[float] | None:
+        if len(ps) < 3:
+            return None
+        rng = np.random.default_rng(seed)
+        draws = [pooled([ps[j] for j in rng.integers(len(ps), size=len(ps))])["ratio"] for _ in range(resamples)]
+        return [float(x) for x in np.nanpercentile(draws, [2.5, 97.5])]
+
+    def bare_pct(w: dict) -> float:
+        return 100.0 * w["bare_misses"] / max(w["bare_cycles"], 1)
+
+    quiet = [p for p in pairs if max(bare_pct(p["off"]), bare_pct(p["on"])) <= quiet_bare_pct]
+    result = {"pairs": len(pairs), **pooled(pairs), "ci95": interval(pairs), "quiet_bare_pct": quiet_bare_pct,
+              "quiet_pairs": len(quiet)}  # fmt: skip
+    if quiet:
+        q = pooled(quiet)
+        result.update({"quiet_ratio": q["ratio"], "quiet_off_miss_pct": q["off_miss_pct"],
+                       "quiet_on_miss_pct": q["on_miss_pct"], "quiet_ci95": interval(quiet)})  # fmt: skip
+    return result
+
+
+def _bare_at(timeline: list[tuple[float, int, int]], t: float) -> tuple[float, float]:
+    """The bare loop's (cycles, misses) at monotonic time ``t``, interpolated in its timeline."""
+    times = [row[0] for row in timeline]
+    return (float(np.interp(t, times, [row[1] for row in timeline])),
+            float(np.interp(t, times, [row[2] for row in timeline])))  # fmt: skip
+
+
+def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: float, rounds: int) -> dict:
+    """The nodes and the bare loop started once; ``rounds`` pairs of windows without and with the
+    ROS view (off-on, then on-off, ...); ``ros_view_stats`` of them, with every window listed."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("sher21")
+    windows: list[dict] = []
+    with Children() as kids:
+        start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
+        with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
+            deadline = time.monotonic() + 90  # a loaded machine takes long to import and connect
+            while time.monotonic() < deadline:
+                f = query_status(session, keys, 1.0)["follower"]
+                if f and f["state"] == "following":
+                    break
+                time.sleep(0.2)
+            else:
+                raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
+            total = 2 * rounds * (seconds + SETTLE_S + 2.0) + 30.0
+            bare = kids.start("bare", "bare-timeline", str(total), *(("20",) if realtime else ()), module="bench.loop")
+            time.sleep(2.0)
+            for i in range(rounds):
+                for which in (("off", "on") if i % 2 == 0 else ("on", "off")):
+                    view = None
+                    if which == "on":
+                        view = kids.start(f"ros{i}", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
+                                          "--no-multicast", "--rate", str(ros_view_hz))  # fmt: skip
+                    time.sleep(SETTLE_S)
+                    if view is not None and view.poll() is not None:
+                        raise RuntimeError(f"sher-teleop ros exited; its log: {kids.dir}/ros{i}.log")
+                    t0, start = time.monotonic(), query_status(session, keys, 2.0)["follower"]["loop"]
+                    time.sleep(seconds)
+                    t1, end = time.monotonic(), query_status(session, keys, 2.0)["follower"]["loop"]
+                    if view is not None:
+                        view.terminate()
+                        view.wait(10)
+                    windows.append({"round": i + 1, "view": which, "t0": t0, "t1": t1,
+                                    "cycles": end["cycles"] - start["cycles"],
+                                    "misses": end["deadline_misses"] - start["deadline_misses"]})  # fmt: skip
+            bare.terminate()
+            bare.wait(10)
+        timeline = [tuple(float(x) for x in line.split()) for line in (kids.dir / "bare.log").read_text().splitlines()
+                    if line.count(" ") == 2]  # fmt: skip
+    if len(timeline) < 2:
+        raise RuntimeError(f"the bare loop reported nothing; its log: {kids.dir}/bare.log")
+    pairs: dict[int, dict] = {}
+    for w in windows:
+        (c0, m0), (c1, m1) = _bare_at(timeline, w["t0"]), _bare_at(timeline, w["t1"])
+        w["bare_cycles"], w["bare_misses"] = round(c1 - c0), round(m1 - m0)
+        pairs.setdefault(w["round"], {})[w["view"]] = w
+        print(f"round {w['round']} ROS view {w['view']:3} follower {w['misses']:4} misses in {w['cycles']} cycles "
+              f"({100 * w['misses'] / max(w['cycles'], 1):.3f} %), bare loop {w['bare_misses']} in "
+              f"{w['bare_cycles']}")  # fmt: skip
+    stats = ros_view_stats(list(pairs.values()))
+    return {"bench": "loop", "realtime": realtime, "seconds": seconds, "rounds": rounds, "ros_view_hz": ros_view_hz,
+            **stats, "windows": [{k: v for k, v in w.items() if k not in ("t0", "t1")} for w in windows]}  # fmt: skip
+
+
 def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz: float | None = None,
          rounds: int = 2) -> dict:  # fmt: skip
-    """The follower's deadline misses against the bare loop; with ``ros_view_hz``, ``rounds`` runs
-    without and with the ROS 2 view beside the nodes, alternating, and the ratio of their miss rates."""
+    """The follower's deadline misses against the bare loop; with ``ros_view_hz``, ``rounds`` pairs
+    of windows without and with the ROS 2 view beside the nodes (``compare_ros_view``)."""
     if ros_view_hz is None:
         result = measure(seconds, realtime, overrides)
         _print(result)
         print(json.dumps(result))
         return result
-    runs = {"off": [], "on": []}
-    for i in range(rounds):
-        for which in ("off", "on"):
-            r = measure(seconds, realtime, overrides, ros_view_hz if which == "on" else None)
-            runs[which].append(r)
-            _print(r, f"round {i + 1} ROS view {which:3} ")
-
-    def pct(rs, kind):
-        return 100.0 * sum(r[f"{kind}_misses"] for r in rs) / max(sum(r[f"{kind}_cycles"] for r in rs), 1)
-
-    result = {"bench": "loop", "realtime": realtime, "seconds": seconds, "rounds": rounds, "ros_view_hz": ros_view_hz}
-    for which, rs in runs.items():
-        result[f"{which}_miss_pct"] = pct(rs, "ours")
-        result[f"{which}_baseline_miss_pct"] = pct(rs, "baseline")
-    off = result["off_miss_pct"]
-    result["ros_view_ratio"] = result["on_miss_pct"] / off if off > 0 else float("inf")
-    # the same, each against the bare loop of its own runs (the machine's load changes between runs)
-    rel = {w: result[f"{w}_miss_pct"] / result[f"{w}_baseline_miss_pct"] if result[f"{w}_baseline_miss_pct"] else
-           float("inf") for w in ("off", "on")}  # fmt: skip
-    result["ros_view_ratio_vs_bare"] = rel["on"] / rel["off"] if rel["off"] > 0 else float("inf")
-    on, bare_off, bare_on = result["on_miss_pct"], result["off_baseline_miss_pct"], result["on_baseline_miss_pct"]
-    print(f"follower misses, ROS view off {off:.3f} % (bare loop {bare_off:.3f} %), "
-          f"on at {ros_view_hz:g} Hz {on:.3f} % (bare loop {bare_on:.3f} %)")  # fmt: skip
-    print(f"ratio on / off  {result['ros_view_ratio']:.2f}  (target <= 1.2); each against its bare loop "
-          f"{result['ros_view_ratio_vs_bare']:.2f}")  # fmt: skip
+    result = compare_ros_view(seconds, realtime, overrides, ros_view_hz, rounds)
+    ci = result["ci95"]
+    print(f"follower misses, ROS view off {result['off_miss_pct']:.3f} % (bare loop {result['off_bare_miss_pct']:.3f} "
+          f"%), on at {ros_view_hz:g} Hz {result['on_miss_pct']:.3f} % (bare loop {result['on_bare_miss_pct']:.3f} %)")
+    print(f"ratio on / off  {result['ratio']:.2f}  (target <= 1.2)"
+          + (f", 95 % interval over the pairs {ci[0]:.2f}-{ci[1]:.2f}" if ci else ""))  # fmt: skip
+    if result["quiet_pairs"]:
+        qci = result["quiet_ci95"]
+        print(f"quiet pairs (bare loop <= {QUIET_BARE_PCT} % in both): {result['quiet_pairs']} of {result['pairs']}, "
+              f"ratio {result['quiet_ratio']:.2f}" + (f", 95 % interval {qci[0]:.2f}-{qci[1]:.2f}" if qci else ""))
+    else:
+        print(f"no quiet pair (bare loop <= {QUIET_BARE_PCT} % in both windows): the machine was busy throughout")
     print(json.dumps(result))
     return result

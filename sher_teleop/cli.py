@@ -507,7 +507,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--ros-view", type=_positive, default=None, metavar="HZ", help="alternate runs without and with "
                    "`sher-teleop ros --rate HZ` beside the nodes; report the miss rate on / off")  # fmt: skip
-    b.add_argument("--rounds", type=int, default=2, help="--ros-view: pairs of runs (default: %(default)s)")
+    b.add_argument("--rounds", type=int, default=6,
+                   help="--ros-view: pairs of windows of --duration, off and on (default: %(default)s)")
     _common(b)
     return parser
 
