@@ -30,7 +30,6 @@ from bridge.session import build_config, open_session, query_status
 from common.clock import PeriodicLoop
 from common.keys import Keys
 
-
 SETTLE_S = 4.0  # after the ROS view is started (its imports take a core for a second or two) or stopped
 QUIET_BARE_PCT = 0.2  # a window whose bare loop missed more than this was disturbed by something else
 
@@ -185,7 +184,7 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
             bare = kids.start("bare", "bare-timeline", str(total), *(("20",) if realtime else ()), module="bench.loop")
             time.sleep(2.0)
             for i in range(rounds):
-                for which in (("off", "on") if i % 2 == 0 else ("on", "off")):
+                for which in ("off", "on") if i % 2 == 0 else ("on", "off"):
                     view = None
                     if which == "on":
                         view = kids.start(f"ros{i}", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
@@ -232,14 +231,18 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz
         return result
     result = compare_ros_view(seconds, realtime, overrides, ros_view_hz, rounds)
     ci = result["ci95"]
-    print(f"follower misses, ROS view off {result['off_miss_pct']:.3f} % (bare loop {result['off_bare_miss_pct']:.3f} "
-          f"%), on at {ros_view_hz:g} Hz {result['on_miss_pct']:.3f} % (bare loop {result['on_bare_miss_pct']:.3f} %)")
+    print(
+        f"follower misses, ROS view off {result['off_miss_pct']:.3f} % (bare loop {result['off_bare_miss_pct']:.3f} "
+        f"%), on at {ros_view_hz:g} Hz {result['on_miss_pct']:.3f} % (bare loop {result['on_bare_miss_pct']:.3f} %)"
+    )
     print(f"ratio on / off  {result['ratio']:.2f}  (target <= 1.2)"
           + (f", 95 % interval over the pairs {ci[0]:.2f}-{ci[1]:.2f}" if ci else ""))  # fmt: skip
     if result["quiet_pairs"]:
         qci = result["quiet_ci95"]
-        print(f"quiet pairs (bare loop <= {QUIET_BARE_PCT} % in both): {result['quiet_pairs']} of {result['pairs']}, "
-              f"ratio {result['quiet_ratio']:.2f}" + (f", 95 % interval {qci[0]:.2f}-{qci[1]:.2f}" if qci else ""))
+        print(
+            f"quiet pairs (bare loop <= {QUIET_BARE_PCT} % in both): {result['quiet_pairs']} of {result['pairs']}, "
+            f"ratio {result['quiet_ratio']:.2f}" + (f", 95 % interval {qci[0]:.2f}-{qci[1]:.2f}" if qci else "")
+        )
     else:
         print(f"no quiet pair (bare loop <= {QUIET_BARE_PCT} % in both windows): the machine was busy throughout")
     print(json.dumps(result))
