@@ -464,6 +464,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--examples", type=int, default=10_000, help="examples per key (default: %(default)s)")
     _common(b)
     b = bench.add_parser(
+        "codec",
+        help="decode and encode time of each payload kind against a bare msgpack unpackb / packb",
+        description="Decode and encode time of each payload kind of the wire codec (validation included) against "
+        "a bare msgpack.unpackb / packb of the same bytes in the same run; us per call and ratios. Last line JSON.",
+    )
+    b.add_argument("--calls", type=int, default=20_000, help="calls per round (default: %(default)s)")
+    b.add_argument("--rounds", type=int, default=7, help="rounds, the best is kept (default: %(default)s)")
+    _common(b)
+    b = bench.add_parser(
         "study",
         help="simulated seconds per wall second of the full default study",
         description="Run the full default study (25 trials x 4 modes, every core) into a temporary directory "
@@ -570,6 +579,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace, Config], None]] = {
     "faults": _bench("faults", lambda m, a, c: m.main(a.injections)),
     "attacks": _bench("attacks", lambda m, a, c: m.main(a.tries, tuple(a.setups or ("tls", "open")))),
     "fuzz": _bench("fuzz", lambda m, a, c: m.main(a.examples)),
+    "codec": _bench("codec", lambda m, a, c: m.main(a.calls, a.rounds)),
     "demo": _bench("demo", lambda m, a, c: m.main(a.runs, a.duration, a.overrides)),
     "loop": _bench("loop", lambda m, a, c: m.main(a.duration, a.realtime, a.overrides, a.ros_view, a.rounds)),
     "record": _bench("record", lambda m, a, c: m.main(a.rows)),
