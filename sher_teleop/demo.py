@@ -4,8 +4,9 @@ Both run the simulated devices (SHER 2.1 and the eye phantom; the Omni and its s
 This process watches the bus, records it with the rerun monitor (to ``demo.rrd`` by default;
 ``--viewer`` shows it live), prints progress, and at the end prints
 the summary: round-trip latency p50/p99, one-way estimate, samples lost, sclera force max
-and mean, percent of time above 120 mN. The children are stopped with SIGTERM (then killed
-if they do not exit), whatever happens here.
+and mean, percent of time above 120 mN, and the study's Table I metrics of the run
+(``study.metrics.trial_metrics`` over its ``following`` window, as for a study trial). The
+children are stopped with SIGTERM (then killed if they do not exit), whatever happens here.
 """
 
 from __future__ import annotations
@@ -18,19 +19,27 @@ import sys
 import tempfile
 import threading
 import time
+from array import array
 from pathlib import Path
 
 import numpy as np
 
 from bridge.monitor import attach
 from bridge.session import build_config, free_port, open_session, query_status
-from common.config import load_config
+from common.config import Config, load_config
 from common.errors import SherTeleopError
 from common.keys import Keys
 from common.messages import FollowerMeasured
+from common.phantom import eye_and_vessels
 from sher_teleop.monitor import make_logger, open_recording
 from sim.emulators.lab import SHARED_PC_BOUNDS as EMULATED_STALE_BOUNDS
-from study.metrics import SAFETY_N
+from study.metrics import DISPLAY, METRICS, SAFETY_N, trial_metrics
+
+METRIC_SAMPLES = 600_000  # the study metrics are over at most the first 10 minutes at 1 kHz (about 60 MB)
+# per sample, for the study metrics: t, |Fs|, the handle wrench, the tip (NaN where the reading was refused)
+_METRIC_FIELDS = ("t_s", "fs_norm_N", *(f"handle_{c}_{u}" for c, u in (("fx", "N"), ("fy", "N"), ("fz", "N"),
+                  ("tx", "Nm"), ("ty", "Nm"), ("tz", "Nm"))), "tip_x_m", "tip_y_m", "tip_z_m")  # fmt: skip
+_NAN6, _NAN3 = (math.nan,) * 6, (math.nan,) * 3
 
 
 class Watch:
@@ -45,6 +54,8 @@ class Watch:
         self.last = None
         self.count = 0
         self.engaged_once = False
+        self.metric_values = array("d")  # len(_METRIC_FIELDS) per sample, the first METRIC_SAMPLES samples
+        self.metric_states: list[str] = []
 
     def __call__(self, m: FollowerMeasured) -> None:
         with self.lock:
@@ -57,6 +68,20 @@ class Watch:
             self.engaged_once = self.engaged_once or m.state == "following"
             if self.engaged_once and m.fs_norm is not None:
                 self.fs.append(m.fs_norm)
+            if len(self.metric_states) < METRIC_SAMPLES:
+                fs = m.fs_norm if m.fs_norm is not None else math.nan
+                self.metric_values.extend((m.t / 1e9, fs, *(m.wrench or _NAN6), *(m.tip or _NAN3)))
+                self.metric_states.append(m.state)
+
+    def study_metrics(self, config: Config) -> dict[str, float]:
+        """The study's Table I metrics of the samples watched (``trial_metrics``, as a trial's)."""
+        with self.lock:
+            values = np.frombuffer(self.metric_values, dtype=float).reshape(-1, len(_METRIC_FIELDS)).copy()
+            states = np.array(self.metric_states, dtype=object)
+        cols = {name: values[:, i] for i, name in enumerate(_METRIC_FIELDS)}
+        cols["state"] = states
+        eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
+        return trial_metrics(cols, eye, vessels)
 
 
 def child(command: list[str], log_path: Path) -> subprocess.Popen:
@@ -162,6 +187,8 @@ def run_demo(args, overrides: list[str]) -> int:
                 rec.flush()
                 rec.disconnect()
         summary = _summary(watch, status, time.monotonic() - t_start)
+        summary["study_metrics"] = watch.study_metrics(load_config(overrides))
+        summary["study_metrics_samples"] = len(watch.metric_states)
         summary["backend"] = (status.get("follower") or {}).get("backend")
         summary["widened_bounds"] = list(EMULATED_STALE_BOUNDS) if hardware else []
         summary["logs"] = str(logs)
@@ -248,6 +275,7 @@ def format_summary(s: dict) -> str:
             f"   mean {f(s['mean_fs_mN'], 1)} mN",
             f"time above 120 mN                         {f(s['pct_time_above_120mN'], 1)} %",
             f"follower loop deadline misses             {s['follower_deadline_misses']}",
+            *_metric_lines(s.get("study_metrics") or {}, f),
             *(
                 [f"widened for the emulators (same PC)      {', '.join(s['widened_bounds'])}"]
                 if s.get("widened_bounds")
@@ -258,3 +286,13 @@ def format_summary(s: dict) -> str:
             + ("  (open it with: rerun " + s["rrd"] + ")" if s["rrd"] else ""),
         ]
     )
+
+
+def _metric_lines(metrics: dict, f) -> list[str]:
+    """The study's Table I metrics of the run, one line each, in the study's display units."""
+    lines = []
+    for key in METRICS:
+        if key in metrics:
+            heading, unit, factor = DISPLAY[key]
+            lines.append(f"{'study: ' + heading:42s}{f(factor * metrics[key], 3)} {unit}")
+    return lines

@@ -1,0 +1,56 @@
+"""The demo's study metrics: the same ``trial_metrics`` as a study trial's recording of the
+same samples, bit for bit (the demo keeps its own columns rather than a CSV file)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from bridge.recording import RowWriter, load, row
+from common.phantom import eye_and_vessels
+from sher_teleop.demo import _METRIC_FIELDS, METRIC_SAMPLES, Watch
+from study.metrics import METRICS, trial_metrics
+from study.modes import DEFAULT_SEED
+from study.runner import TrialSpec, prepare, teleoperation_rig, trial_seed
+
+
+@pytest.mark.slow  # 1.8 simulated s of the live nodes
+def test_the_demo_metrics_are_the_study_metrics_of_the_same_samples(tmp_path):
+    mode = "adaptive-teleoperation"
+    config, order, params, seed = prepare(TrialSpec(mode, 1, trial_seed(DEFAULT_SEED, 1), (), ""))
+    rig = teleoperation_rig(config, mode, order, params, seed)
+    watch = Watch()
+    refused = 0
+    with RowWriter(tmp_path / "r.csv") as writer:
+        while rig.t < 1.8:
+            rig.step()
+            m = rig.measured
+            if rig.t > 1.5 and m.wrench is not None:  # a refused handle and FBG reading (null on the wire)
+                m, refused = dataclasses.replace(m, wrench=None, fs_norm=None, fs=None), refused + 1
+            watch(m)
+            writer.write(row(m, None, None))
+    assert refused > 0 and watch.states.get("following", 0) > 100
+    eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
+    expected = trial_metrics(load(tmp_path / "r.csv"), eye, vessels)
+    got = watch.study_metrics(config)
+    assert set(got) == set(METRICS)
+    for key in METRICS:
+        assert got[key] == expected[key] or (math.isnan(got[key]) and math.isnan(expected[key])), key
+    assert not math.isnan(got["tracking_error_rms_m"]) and got["completion_time_s"] > 0.5
+
+
+def test_the_demo_keeps_at_most_its_bound_of_samples(monkeypatch):
+    import sher_teleop.demo as demo
+
+    monkeypatch.setattr(demo, "METRIC_SAMPLES", 3)
+    mode = "teleoperation"
+    config, order, params, seed = prepare(TrialSpec(mode, 1, trial_seed(DEFAULT_SEED, 1), (), ""))
+    rig = teleoperation_rig(config, mode, order, params, seed)
+    watch = Watch()
+    for _ in range(10):
+        rig.step()
+        watch(rig.measured)
+    assert watch.count == 10 and len(watch.metric_states) == 3 and len(watch.metric_values) == 3 * len(_METRIC_FIELDS)
+    assert METRIC_SAMPLES >= 600_000  # ten minutes at 1 kHz
