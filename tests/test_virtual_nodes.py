@@ -142,6 +142,38 @@ def test_a_cycle_replayed_from_its_recorded_inputs_gives_the_same_outputs_bit_fo
         assert _same(again, out), f"cycle {k} differs"
 
 
+@pytest.mark.slow  # 2 simulated s
+def test_a_run_with_a_cycle_that_raised_replays_from_the_cores_recorded_calls():
+    """The one call into the follower core besides ``step`` is ``fault`` (a cycle that raised
+    outside the core, or a loop stall found mid-cycle): recorded with the cycles' inputs, the
+    run replays on a fresh core bit for bit, the exception's fault and the reset after it included."""
+    clock, wire, follower, leader = _nodes()
+    log = []
+    core, step, fault = follower.core, follower.core.step, follower.core.fault
+    core.step = lambda inp: log.append(("step", inp, step(inp))) or log[-1][2]
+    core.fault = lambda reason, cause: log.append(("fault", (reason, cause), fault(reason, cause))) or log[-1][2]
+    _run(clock, follower, leader, 1.0)
+    backend, read_fbg = follower.backend, follower.backend.read_fbg
+    backend.read_fbg = lambda: (_ for _ in ()).throw(OSError("the interrogator's socket broke (test)"))
+    _run(clock, follower, leader, 0.005)  # every one of these cycles raises before the core runs
+    backend.read_fbg = read_fbg
+    _run(clock, follower, leader, 0.01)
+    wire.follower.request_reset("after the test's exception")
+    _run(clock, follower, leader, 1.0)
+    faults = [entry for entry in log if entry[0] == "fault"]
+    assert len(faults) >= 5 and all("OSError" in reason for _, (reason, _c), _e in faults)
+    assert [e.kind for e in faults[0][2]] == [Kind.FAULT] and all(not e for _, _a, e in faults[1:])
+    assert any(o.reset_replies and o.reset_replies[0][1] for kind, _i, o in log if kind == "step")
+    assert follower.core.state.value == "following", follower.core.fault_reason
+
+    config, model = core.config, core.model
+    fresh = FollowerCore(model, config, Mode.ADAPTIVE_TELEOPERATION, drive_timeout_s=backend.command_timeout_s,
+                         timer=VirtualClock().perf_counter)  # fmt: skip
+    for k, (kind, args, out) in enumerate(log):
+        again = fresh.step(args) if kind == "step" else fresh.fault(*args)
+        assert _same(again, out), f"call {k} ({kind}) differs"
+
+
 def test_the_leaders_cycles_replay_from_their_inputs_too():
     """The leader core's inputs (time, device sample, the follower sample it took, a scale request)
     replay its cycles on a fresh core, bit for bit."""
