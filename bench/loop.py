@@ -163,6 +163,16 @@ def _bare_at(timeline: list[tuple[float, int, int]], t: float) -> tuple[float, f
             float(np.interp(t, times, [row[2] for row in timeline])))  # fmt: skip
 
 
+def _loop_counters(session, keys: Keys, tries: int = 5) -> tuple[float, dict]:
+    """(monotonic s, the follower's ``loop`` status); asked again if a reply is late (a loaded machine)."""
+    for _ in range(tries):
+        t = time.monotonic()
+        follower = query_status(session, keys, 2.0)["follower"]
+        if follower is not None:
+            return t, follower["loop"]
+    raise RuntimeError(f"the follower did not answer its status {tries} times in a row")
+
+
 def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: float, rounds: int) -> dict:
     """The nodes and the bare loop started once; ``rounds`` pairs of windows without and with the
     ROS view (off-on, then on-off, ...); ``ros_view_stats`` of them, with every window listed."""
@@ -192,9 +202,9 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
                     time.sleep(SETTLE_S)
                     if view is not None and view.poll() is not None:
                         raise RuntimeError(f"sher-teleop ros exited; its log: {kids.dir}/ros{i}.log")
-                    t0, start = time.monotonic(), query_status(session, keys, 2.0)["follower"]["loop"]
+                    t0, start = _loop_counters(session, keys)
                     time.sleep(seconds)
-                    t1, end = time.monotonic(), query_status(session, keys, 2.0)["follower"]["loop"]
+                    t1, end = _loop_counters(session, keys)
                     if view is not None:
                         view.terminate()
                         view.wait(10)
