@@ -78,7 +78,8 @@ class CycleOutput(NamedTuple):
     adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
     qp: QpResult | None  # None when nothing was asked (zero twist)
     events: tuple[CoreEvent, ...] = ()
-    reset_replies: tuple[tuple[str, bool, str | None], ...] = ()  # (note, accepted, the fault it cleared)
+    # (note, accepted, the fault it cleared, the fault the same cycle then found: None if none)
+    reset_replies: tuple[tuple[str, bool, str | None, str | None], ...] = ()
     mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
 
@@ -210,7 +211,9 @@ class FollowerCore:
             events.extend(self.fault(inp.fault, ev.LOOP_STALL))
         modes = tuple((mode, *self.request_mode(mode, events)) for mode in inp.mode_requests)
         out = self._step(inp)
-        return out._replace(events=(*events, *out.events), reset_replies=tuple(resets), mode_replies=modes)
+        again = self.fault_reason if self.state == State.FAULT else None  # a reset taken, then a new fault
+        replies = tuple((note, ok, was, again if ok else None) for note, ok, was in resets)
+        return out._replace(events=(*events, *out.events), reset_replies=replies, mode_replies=modes)
 
     def _step(self, inp: CycleInput) -> CycleOutput:
         events: list[CoreEvent] = []

@@ -306,7 +306,7 @@ class FollowerNode:
         if resets:
             still = self._backend_still_faulted(counts)
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
-                self._replies(tuple((note, False, None) for note in resets), (), f"refused: {still}")
+                self._replies(tuple((note, False, None, None) for note in resets), (), f"refused: {still}")
                 resets, self._unanswered = (), ((), modes)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
@@ -378,8 +378,10 @@ class FollowerNode:
         """The core's answers to this cycle's requests: status and the log (the drives are powered
         on again by the cycle after a reset, off in fault)."""
         self._unanswered = ((), ())
-        for note, ok, was in resets:
+        for note, ok, was, again in resets:
             reason = f"fault cleared ({was})" if ok else refused
+            if again is not None:  # taken, but the follower is in fault again: not a reset the operator can act on
+                ok, reason = False, f"fault cleared ({was}), then the same cycle faulted again: {again}"
             n = 1 + (self.last_reset_request or {"n": 0})["n"]
             self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note}
             log.warning("reset request%s: %s", f" ({note})" if note else "", reason)
@@ -393,7 +395,8 @@ class FollowerNode:
         resets, modes = self._unanswered
         self._unanswered = ((), ())
         why = "refused: the cycle that took it raised (the follower is in fault; ask again after a reset)"
-        self._replies(tuple((note, False, None) for note in resets), tuple((mode, False, why) for mode in modes), why)
+        self._replies(tuple((note, False, None, None) for note in resets), tuple((mode, False, why) for mode in modes),
+                      why)  # fmt: skip
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""

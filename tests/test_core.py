@@ -135,6 +135,7 @@ def test_a_reset_and_a_mode_change_are_events_too_and_a_reset_with_a_new_fault_i
     step_now(r, fault="first")
     out = step_now(r, reset_requests=("operator",), backend_fault="galil: the drive faulted")
     assert changes_of(out) == [(Kind.RESET, "fault", "idle"), (Kind.FAULT, "idle", "fault")]
+    assert out.reset_replies == (("operator", True, "first", "galil: the drive faulted"),)  # the reply says both
     assert out.events[-1].cause == ev.BACKEND
     step_now(r, reset_requests=("operator",))
     run_leader(r, ScriptedLeader(MOVING, engage_at=r.world.t, epoch=7), 0.1)

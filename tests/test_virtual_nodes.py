@@ -174,6 +174,36 @@ def test_a_run_with_a_cycle_that_raised_replays_from_the_cores_recorded_calls():
         assert _same(again, out), f"call {k} ({kind}) differs"
 
 
+def test_a_reset_whose_cycle_faults_again_is_answered_not_accepted_saying_why():
+    """Found by review: a reset taken in a cycle in which a device faulted anew was answered
+    "accepted" while the follower was back in fault."""
+    clock, wire, follower, leader = _nodes()
+    _run(clock, follower, leader, 0.5)
+    follower._guard_fault = "loop_stalled: a fault found outside the cycle (test)"
+    _run(clock, follower, leader, 0.01)
+    assert follower.core.state.value == "fault"
+    # a device that latched a fault just before the cycle that takes the reset (the reset clears its latch)
+    backend, link, latched = follower.backend, follower.link, {"n": 0, "reason": None}
+    backend.latches = lambda: (latched["n"],)
+    backend.fault = lambda: latched["reason"]
+    backend.reset_fault = lambda latches=None: latched.update(reason=None)  # None: taken, the device is good
+    take = link.reset_requests
+
+    def reset_requests():
+        resets = take()
+        if resets:  # the device latches as the reset arrives: both reach the same cycle
+            latched.update(n=1, reason="the drive's amplifier faulted (test)")
+        return resets
+
+    link.reset_requests = reset_requests
+    wire.follower.request_reset("operator")
+    _run(clock, follower, leader, 0.01)
+    reply = follower.last_reset_request
+    assert reply is not None and not reply["accepted"], reply
+    assert "loop_stalled" in reply["reason"] and "amplifier faulted" in reply["reason"], reply
+    assert follower.core.state.value == "fault" and follower.status()["last_reset_request"] == reply
+
+
 def test_the_leaders_cycles_replay_from_their_inputs_too():
     """The leader core's inputs (time, device sample, the follower sample it took, a scale request)
     replay its cycles on a fresh core, bit for bit."""
