@@ -14,6 +14,7 @@ import msgpack
 
 from common.errors import InvalidInput
 from common.messages import (
+    MAX_INT,
     SCALE_MAX,
     SCALE_MIN,
     SCHEMA_VERSION,
@@ -53,7 +54,7 @@ def _map(payload: bytes, kind: str) -> dict:
     data = unpack(payload, kind)
     if not isinstance(data, dict):
         raise InvalidInput(kind, f"payload must be a msgpack map, got {type(data).__name__}.")
-    if data.get("v") != SCHEMA_VERSION:
+    if type(data.get("v")) is not int or data["v"] != SCHEMA_VERSION:  # 2.0 == 2 in Python: not on the wire
         raise InvalidInput(kind, f"schema version {data.get('v')!r} is not the supported {SCHEMA_VERSION}.")
     return data
 
@@ -166,7 +167,7 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
     if state not in STATES:
         raise InvalidInput(k, f"'state' {state!r} is not one of {', '.join(STATES)}.")
     rejects = d.get("rejects", {})
-    counts_ok = isinstance(rejects, dict) and all(type(v) is int for v in rejects.values())
+    counts_ok = isinstance(rejects, dict) and all(type(v) is int and 0 <= v <= MAX_INT for v in rejects.values())
     if not counts_ok:
         raise InvalidInput(k, "'rejects' must map kinds to counts.")
     active = d.get("active", ())

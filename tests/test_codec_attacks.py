@@ -112,7 +112,8 @@ BAD_SERVO = [
     ("leader int", servo(leader=1), "'leader' must be a printable string"),
     *[(f"without {n}", without(n), f"field '{n}' is missing") for n in RAW if n not in ("v", "echo")],
     ("without v", without("v"), "schema version None is not the supported 2"),
-    *[(f"v {v!r}", servo(v=v), "schema version .* is not the supported 2") for v in (1, 3, "2", None, True, -2, [2])],
+    *[(f"v {v!r}", servo(v=v), "schema version .* is not the supported 2")
+      for v in (1, 3, "2", None, True, -2, [2], 2.0)],  # 2.0: equal to 2 in Python, not an int on the wire
     ("echo list", servo(echo=[3, 99, 100, 200]), "'echo' must be a map or nil"),
     ("echo int", servo(echo=3), "'echo' must be a map or nil"),
     ("echo string", servo(echo="seq"), "'echo' must be a map or nil"),
@@ -237,6 +238,8 @@ BAD_MEASURED = [
     ("rejected negative", measured(rejected=-1), "'rejected' = -1 is outside"),
     ("rejects bool count", measured(rejects={"fbg": True}), "'rejects' must map kinds to counts"),
     ("rejects float count", measured(rejects={"fbg": 2.0}), "'rejects' must map kinds to counts"),
+    ("rejects negative count", measured(rejects={"fbg": -1}), "'rejects' must map kinds to counts"),
+    ("rejects count past 2^63", measured(rejects={"fbg": 2**64 - 1}), "'rejects' must map kinds to counts"),
     ("rejects list", measured(rejects=[["fbg", 2]]), "'rejects' must map kinds to counts"),
     ("rejects int key", measured(rejects={1: 2}), "not valid msgpack"),
     ("active int", measured(active=[1]), "'active' must be a list of strings"),
@@ -249,6 +252,7 @@ BAD_MEASURED = [
     ("echo.t_leader bool", measured(echo={**MEASURED_RAW["echo"], "t_leader": True}), "'echo.t_leader' must be an"),
     ("echo without t_leader", measured(echo={"seq": 1, "t_rx": 1, "t_tx": 1}), "field 't_leader' is missing"),
     ("v 1", measured(v=1), "schema version 1 is not the supported 2"),
+    ("v 2.0", measured(v=2.0), "schema version 2.0 is not the supported 2"),
     *[
         (f"without {n}", msgpack.packb({k: v for k, v in MEASURED_RAW.items() if k != n}), f"field '{n}' is missing")
         for n in REQUIRED_MEASURED
