@@ -112,8 +112,10 @@ BAD_SERVO = [
     ("leader int", servo(leader=1), "'leader' must be a printable string"),
     *[(f"without {n}", without(n), f"field '{n}' is missing") for n in RAW if n not in ("v", "echo")],
     ("without v", without("v"), "schema version None is not the supported 2"),
-    *[(f"v {v!r}", servo(v=v), "schema version .* is not the supported 2")
-      for v in (1, 3, "2", None, True, -2, [2], 2.0)],  # 2.0: equal to 2 in Python, not an int on the wire
+    *[
+        (f"v {v!r}", servo(v=v), "schema version .* is not the supported 2")
+        for v in (1, 3, "2", None, True, -2, [2], 2.0)
+    ],  # 2.0: equal to 2 in Python, not an int on the wire
     ("echo list", servo(echo=[3, 99, 100, 200]), "'echo' must be a map or nil"),
     ("echo int", servo(echo=3), "'echo' must be a map or nil"),
     ("echo string", servo(echo="seq"), "'echo' must be a map or nil"),
