@@ -63,25 +63,25 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] in ("bare", "ba
     sys.exit(0)
 
 
-def measure(seconds: float, realtime: bool, overrides=(), ros_view_hz: float | None = None) -> dict:
-    """One run: the nodes (and, with ``ros_view_hz``, ``sher-teleop ros`` beside them) and the bare loop."""
+def _wait_following(session, keys: Keys, kids: Children) -> dict:
+    """The follower's status once it follows the leader (``RuntimeError`` after 90 s)."""
+    deadline = time.monotonic() + 90  # a loaded machine takes long to import and connect
+    while time.monotonic() < deadline:
+        f = query_status(session, keys, 1.0)["follower"]
+        if f and f["state"] == "following":
+            return f
+        time.sleep(0.2)
+    raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
+
+
+def measure(seconds: float, realtime: bool, overrides=()) -> dict:
+    """One run: the nodes and the bare loop."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
     with Children() as kids:
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
-        if ros_view_hz is not None:
-            kids.start("ros", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast",
-                       "--rate", str(ros_view_hz))  # fmt: skip
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
-            deadline = time.monotonic() + 90  # a loaded machine takes long to import and connect
-            while time.monotonic() < deadline:
-                f = query_status(session, keys, 1.0)["follower"]
-                if f and f["state"] == "following":
-                    break
-                time.sleep(0.2)
-            else:
-                raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
-            start = f["loop"]
+            start = _wait_following(session, keys, kids)["loop"]
             bare = kids.start("bare", "bare", str(seconds), *(("20",) if realtime else ()), module="bench.loop")
             time.sleep(seconds)
             end = query_status(session, keys, 2.0)["follower"]["loop"]
@@ -182,14 +182,7 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
     with Children() as kids:
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
-            deadline = time.monotonic() + 90  # a loaded machine takes long to import and connect
-            while time.monotonic() < deadline:
-                f = query_status(session, keys, 1.0)["follower"]
-                if f and f["state"] == "following":
-                    break
-                time.sleep(0.2)
-            else:
-                raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
+            _wait_following(session, keys, kids)
             total = 2 * rounds * (seconds + SETTLE_S + 2.0) + 30.0
             bare = kids.start("bare", "bare-timeline", str(total), *(("20",) if realtime else ()), module="bench.loop")
             time.sleep(2.0)
