@@ -204,9 +204,15 @@ class FollowerCore:
             return self._step(inp)
         events: list[CoreEvent] = []
         resets = []
-        for note in inp.reset_requests:
+        cleared = None  # the fault a reset of this cycle cleared: a second one (two operators, a repeated put) is
+        for note in inp.reset_requests:  # answered the same, not "not in fault" over the reply that cleared it
             was = self.fault_reason
-            resets.append((note, self.reset_fault(events), was))
+            ok = self.reset_fault(events)
+            if ok:
+                cleared = was
+            elif cleared is not None:
+                ok, was = True, cleared
+            resets.append((note, ok, was))
         if inp.fault is not None:
             events.extend(self.fault(inp.fault, ev.LOOP_STALL))
         modes = tuple((mode, *self.request_mode(mode, events)) for mode in inp.mode_requests)

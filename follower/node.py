@@ -251,6 +251,7 @@ class FollowerNode:
         self._powered = True
         self.last_reset_request: dict | None = None
         self._unanswered: tuple[tuple, tuple] = ((), ())  # requests a cycle took and the core has not answered yet
+        self._answers: tuple[tuple, tuple] = ((), ())  # the core's answers, given once the cycle has ended
         self._latches_given: tuple[int, ...] | None = None  # the devices' latch counts handed on with the last input
         self.exceptions = 0  # cycles that raised since start
         self.guard = LoopGuard(core.config.control.loop_guard_ms * 1e-3, self._loop_stalled, clock)
@@ -326,7 +327,7 @@ class FollowerNode:
         self.last_input = inp
         self._latches_given = counts
         out = core.step(inp)
-        self._replies(out.reset_replies, out.mode_replies)
+        self._unanswered, self._answers = ((), ()), (out.reset_replies, out.mode_replies)  # given at the cycle's end
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
             if guard_fault is not None and self._guard_fault == guard_fault:
                 self._guard_fault = None  # the core took it
@@ -348,6 +349,7 @@ class FollowerNode:
         self.last_measured = measured
         for event in out.events:
             log.log(event.level, "%s", event)
+        self._answer()
         return out
 
     def _backend_still_faulted(self, latches: tuple[int, ...] | None = None) -> str | None:
@@ -388,6 +390,17 @@ class FollowerNode:
         for mode, ok, reason in modes:
             self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
             log.info("mode request %s: %s", mode, reason)
+
+    def _answer(self) -> None:
+        """The core's answers to this cycle's requests, once the cycle has ended (or raised): a reset
+        the core took is not accepted if the follower ends the cycle in fault (a device's fault in
+        the same cycle, a stall the loop guard found after the core's step, an exception after it)."""
+        (resets, modes), self._answers = self._answers, ((), ())
+        if resets or modes:
+            core = self.core
+            now = core.fault_reason if core.state == State.FAULT else self._guard_fault
+            self._replies(tuple((note, ok, was, again or (now if ok else None)) for note, ok, was, again in resets),
+                          modes)  # fmt: skip
 
     def _refuse_unanswered(self) -> None:
         """Requests taken by a cycle that raised before the core answered them: refused, and
@@ -436,6 +449,7 @@ class FollowerNode:
         reason = f"exception: {type(exc).__name__}: {exc}"[:400]
         for event in self.core.fault(reason, ev.EXCEPTION):
             log.error("%s", event)
+        self._answer()  # what the core answered before the cycle raised: a reset it took is not accepted
         if self.exceptions == 1:
             log.exception("the control cycle raised; the follower is in fault until reset (only the first "
                           "traceback is logged, later ones are counted in status)")  # fmt: skip

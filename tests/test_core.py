@@ -146,6 +146,18 @@ def test_a_reset_and_a_mode_change_are_events_too_and_a_reset_with_a_new_fault_i
     assert out.events[0].cause == ev.REQUEST and "teleoperation -> cooperative" in out.events[0].text
 
 
+def test_resets_asked_twice_in_one_cycle_get_one_answer_and_a_reset_without_a_fault_is_refused():
+    """Found by review: the second of two resets in one cycle read "not in fault" and, the
+    status holding the newest reply, made the reset that had cleared the fault look refused."""
+    r = rig(Mode.TELEOPERATION)
+    step_now(r, fault="first")
+    out = step_now(r, reset_requests=("A", "B"))
+    assert out.reset_replies == (("A", True, "first", None), ("B", True, "first", None))
+    assert changes_of(out) == [(Kind.RESET, "fault", "idle")]  # one reset, not two
+    out = step_now(r, reset_requests=("C", "D"))
+    assert out.reset_replies == (("C", False, None, None), ("D", False, None, None))
+
+
 def test_invalid_leader_samples_cannot_even_be_built():
     from common.errors import InvalidInput
     from common.messages import ServoCr

@@ -153,3 +153,69 @@ def test_requests_taken_by_a_cycle_that_raises_are_answered_refused_not_lost():
     node.cycle(now + 3e-3)
     assert node.last_reset_request["accepted"] and node.last_reset_request["n"] == 2
     assert node.core.state.value == "idle"
+
+
+def _faulted(node) -> None:
+    """The node's follower in fault from outside its cycle (as an exception or a stall leaves it)."""
+    node.cycle(time.monotonic())
+    node.core.fault("first (test)")
+    assert node.core.state.value == "fault"
+
+
+def test_a_reset_whose_cycle_raises_after_the_cores_step_is_not_answered_accepted():
+    """Found by review: the reply was given right after the core's step; the command to the
+    drive raising later in that cycle left the follower in fault with the reply saying accepted."""
+    node, link, _ = node_for()
+    _faulted(node)
+    command = node.backend.command_joint_velocity
+    calls = []
+
+    def raising_once(q):
+        calls.append(q)
+        if len(calls) == 1:
+            raise OSError("the drive's socket broke (test)")
+        return command(q)
+
+    node.backend.command_joint_velocity = raising_once
+    link.resets.append("operator")
+    assert node.cycle(time.monotonic()) is None  # the cycle raised after the core took the reset
+    reply = node.last_reset_request
+    assert node.core.state.value == "fault" and "OSError" in node.core.fault_reason
+    assert reply["n"] == 1 and not reply["accepted"] and "OSError" in reply["reason"], reply
+    link.resets.append("again")  # the device is good now: taken
+    node.cycle(time.monotonic())
+    assert node.last_reset_request["accepted"] and node.last_reset_request["n"] == 2
+    assert node.core.state.value == "idle"
+
+
+def test_a_reset_whose_cycle_the_loop_guard_faults_after_the_cores_step_is_not_answered_accepted():
+    """The guard's thread finding a stall while the core steps (a long solve) faults the follower
+    in that cycle, after the core answered: the reply must not say accepted."""
+    node, link, commands = node_for()
+    _faulted(node)
+    step = node.core.step
+    stall = "loop_stalled: no control cycle completed for 150.0 ms (test)"
+
+    def stalled_step(inp):
+        out = step(inp)
+        node._guard_fault = stall  # what the guard's thread sets when it trips
+        return out
+
+    node.core.step = stalled_step
+    link.resets.append("operator")
+    node.cycle(time.monotonic())
+    reply = node.last_reset_request
+    assert node.core.state.value == "fault" and node.core.fault_reason == stall
+    assert not reply["accepted"] and "loop_stalled" in reply["reason"], reply
+
+
+def test_two_resets_in_one_cycle_that_cleared_the_fault_both_say_accepted():
+    """Two operators (or a repeated put) asking in the same cycle: the first cleared the fault; the
+    second's "not in fault" overwrote the status's reply, so a reset that cleared everything read refused."""
+    node, link, _ = node_for()
+    _faulted(node)
+    link.resets.extend(["operator A", "operator B"])
+    node.cycle(time.monotonic())
+    reply = node.last_reset_request
+    assert node.core.state.value == "idle"
+    assert reply["n"] == 2 and reply["accepted"] and "first (test)" in reply["reason"], reply
