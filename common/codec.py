@@ -15,6 +15,7 @@ import msgpack
 from common.errors import InvalidInput
 from common.messages import (
     MAX_INT,
+    MAX_TIME_NS,
     SCALE_MAX,
     SCALE_MIN,
     SCHEMA_VERSION,
@@ -81,11 +82,11 @@ def _echo_from_wire(value: Any, kind: str, origin_name: str) -> Echo | None:
         return None
     if not isinstance(value, dict):
         raise InvalidInput(kind, "'echo' must be a map or nil.")
-    return Echo(
+    return Echo(  # its times are at most 2^62, as every time on the wire
         seq=check_int(kind, "echo.seq", _field(value, kind, "seq")),
-        t_origin=check_int(kind, f"echo.{origin_name}", _field(value, kind, origin_name)),
-        t_rx=check_int(kind, "echo.t_rx", _field(value, kind, "t_rx")),
-        t_tx=check_int(kind, "echo.t_tx", _field(value, kind, "t_tx")),
+        t_origin=check_int(kind, f"echo.{origin_name}", _field(value, kind, origin_name), high=MAX_TIME_NS),
+        t_rx=check_int(kind, "echo.t_rx", _field(value, kind, "t_rx"), high=MAX_TIME_NS),
+        t_tx=check_int(kind, "echo.t_tx", _field(value, kind, "t_tx"), high=MAX_TIME_NS),
     )
 
 
@@ -167,7 +168,9 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
     if state not in STATES:
         raise InvalidInput(k, f"'state' {state!r} is not one of {', '.join(STATES)}.")
     rejects = d.get("rejects", {})
-    counts_ok = isinstance(rejects, dict) and all(type(v) is int and 0 <= v <= MAX_INT for v in rejects.values())
+    counts_ok = isinstance(rejects, dict) and all(
+        type(k) is str and type(v) is int and 0 <= v <= MAX_INT for k, v in rejects.items()
+    )  # string keys: msgpack's bin keys pass strict_map_key
     if not counts_ok:
         raise InvalidInput(k, "'rejects' must map kinds to counts.")
     active = d.get("active", ())
@@ -197,7 +200,7 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
         echo=_echo_from_wire(f("echo"), k, "t_leader"),
         leader=leader,
         rejected=check_int(k, "rejected", f("rejected")),
-        rejects={str(key): v for key, v in rejects.items()},
+        rejects=dict(rejects),
         lost=check_int(k, "lost", d.get("lost", 0)),
         cycle_us=check_float(k, "cycle_us", d.get("cycle_us", 0.0), 0.0, BIG),
         misses=check_int(k, "misses", d.get("misses", 0)),

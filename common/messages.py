@@ -72,9 +72,13 @@ def check_bool(kind: str, name: str, value: object) -> bool:
     return value
 
 
+ID_CHARACTERS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")  # common.keys' ids
+
+
 def check_id(kind: str, name: str, value: object) -> str:
-    if not isinstance(value, str) or not 0 < len(value) <= MAX_ID_LENGTH or not value.isprintable():
-        raise InvalidInput(kind, f"'{name}' must be a printable string of 1-{MAX_ID_LENGTH} characters.")
+    """A leader id as docs/protocol.md has it (the keys' alphabet: no space, '/', wildcard or look-alike)."""
+    if value.__class__ is not str or not 0 < len(value) <= MAX_ID_LENGTH or not ID_CHARACTERS.issuperset(value):
+        raise InvalidInput(kind, f"'{name}' must be 1-{MAX_ID_LENGTH} letters, digits, '-' or '_'.")
     return value
 
 

@@ -28,6 +28,8 @@ RAW = msgpack.unpackb(encode_servo(SERVO, ECHO))
 INTS = ("epoch", "seq", "t", "t0")
 VECTORS = ("dp", "dr", "cp", "cr")
 ECHO_INTS = ("seq", "t_follower", "t_rx", "t_tx")
+ECHO_TIMES = ECHO_INTS[1:]  # times: at most 2^62, as every time on the wire
+LEADER_ID = "'leader' must be 1-64 letters, digits, '-' or '_'"
 
 
 def _pack_pairs(pairs: list[tuple[object, object]]) -> bytes:
@@ -105,11 +107,15 @@ BAD_SERVO = [
     ("dr above pi", servo(dr=[2.0, 2.0, 2.0]), "'dr' has norm .* above the bound"),
     ("cr above pi", servo(cr=[0.0, -3.2, 0.0]), "'cr' has norm .* above the bound"),
     ("cp of 1e300s", servo(cp=[1e300, 1e300, 1e300]), "'cp' has norm .* above the bound"),
-    ("leader empty", servo(leader=""), "'leader' must be a printable string"),
-    ("leader 65 characters", servo(leader="L" * 65), "'leader' must be a printable string"),
-    ("leader not printable", servo(leader="omni\n1"), "'leader' must be a printable string"),
-    ("leader bin", servo(leader=b"omni-1"), "'leader' must be a printable string"),
-    ("leader int", servo(leader=1), "'leader' must be a printable string"),
+    ("leader empty", servo(leader=""), LEADER_ID),
+    ("leader 65 characters", servo(leader="L" * 65), LEADER_ID),
+    ("leader not printable", servo(leader="omni\n1"), LEADER_ID),
+    ("leader bin", servo(leader=b"omni-1"), LEADER_ID),
+    ("leader int", servo(leader=1), LEADER_ID),
+    # docs/protocol.md: a leader id is 1-64 letters, digits, '-', '_' (printable was taken: a space, a
+    # '/', a wildcard, a look-alike letter)
+    *[(f"leader {v!r}", servo(leader=v), LEADER_ID) for v in ("omni 1", "omni/1", "*", "omni.1", "\uff4fmni-1")],
+    *[(f"echo.{n} above 2^62", echo(**{n: MAX_TIME_NS + 1}), f"'echo.{n}' = \\d+ is outside") for n in ECHO_TIMES],
     *[(f"without {n}", without(n), f"field '{n}' is missing") for n in RAW if n not in ("v", "echo")],
     ("without v", without("v"), "schema version None is not the supported 2"),
     *[
@@ -216,6 +222,7 @@ def measured(**changes) -> bytes:
     return msgpack.packb({**MEASURED_RAW, **changes})
 
 
+ECHO_M = MEASURED_RAW["echo"]
 REQUIRED_MEASURED = "seq t mode state q tip rot fs fs_norm ftip depth wrench adaptive echo rejected".split()
 BAD_MEASURED = [
     ("mode unknown", measured(mode="sideways"), "'mode' 'sideways' is not one of"),
@@ -246,7 +253,10 @@ BAD_MEASURED = [
     ("rejects int key", measured(rejects={1: 2}), "not valid msgpack"),
     ("active int", measured(active=[1]), "'active' must be a list of strings"),
     ("active string", measured(active="tip_speed"), "'active' must be a list of strings"),
-    ("leader empty", measured(leader=""), "'leader' must be a printable string"),
+    ("leader empty", measured(leader=""), LEADER_ID),
+    ("leader with a space", measured(leader="omni 1"), LEADER_ID),
+    ("rejects bin key", measured(rejects={b"fbg": 2}), "'rejects' must map kinds to counts"),  # map string -> int
+    ("echo.t_leader above 2^62", measured(echo={**ECHO_M, "t_leader": MAX_TIME_NS + 1}), r"'echo.t_leader' = \d+ is"),
     ("fault too long", measured(fault="f" * 513), "'fault' must be a string"),
     ("fault int", measured(fault=1), "'fault' must be a string"),
     ("cycle_us NaN", measured(cycle_us=math.nan), "'cycle_us' = nan is outside"),
@@ -288,6 +298,7 @@ BAD_LEADER = [
     ("latency list", leader(latency=[0.0] * 6), "'latency' must be a map"),
     ("epoch float", leader(epoch=5.0), "'epoch' must be an integer"),
     ("without leader", msgpack.packb({k: v for k, v in LEADER_RAW.items() if k != "leader"}), "'leader' is missing"),
+    ("leader with a space", leader(leader="omni 1"), LEADER_ID),
 ]
 
 
