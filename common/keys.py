@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 from common.errors import ConfigError
 
-_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # robot and leader ids, in keys and in payloads
 
 
 def check_id(kind: str, value: str) -> str:
     """A robot or leader id: 1-64 of letters, digits, '-' and '_' (safe inside a key)."""
-    if not isinstance(value, str) or not _ID.fullmatch(value):
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
         raise ConfigError(f"{kind} {value!r} must be 1-64 letters, digits, '-' or '_'.")
     return value
 
@@ -93,4 +93,4 @@ class Keys:
         if not key.startswith(prefix) or key[len(prefix) : len(prefix) + 1] != "/":
             return None
         leader = key[len(prefix) + 1 :]
-        return leader if _ID.fullmatch(leader) else None
+        return leader if ID_PATTERN.fullmatch(leader) else None

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 from common.errors import InvalidInput
+from common.keys import ID_PATTERN
 
 SCHEMA_VERSION = 2  # 2: measured carries null for a reading refused this cycle (no NaN on the wire);
 # servo_cr, leader/measured and the leader's status keyed by the leader id, t0 required
@@ -72,12 +73,9 @@ def check_bool(kind: str, name: str, value: object) -> bool:
     return value
 
 
-ID_CHARACTERS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")  # common.keys' ids
-
-
 def check_id(kind: str, name: str, value: object) -> str:
     """A leader id as docs/protocol.md has it (the keys' alphabet: no space, '/', wildcard or look-alike)."""
-    if value.__class__ is not str or not 0 < len(value) <= MAX_ID_LENGTH or not ID_CHARACTERS.issuperset(value):
+    if value.__class__ is not str or not ID_PATTERN.fullmatch(value):
         raise InvalidInput(kind, f"'{name}' must be 1-{MAX_ID_LENGTH} letters, digits, '-' or '_'.")
     return value
 
