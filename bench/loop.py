@@ -9,7 +9,7 @@ the normal scheduler); last line JSON with ``ratio`` = our
 miss rate / the bare loop's miss rate. ``--ros-view HZ`` starts the nodes and the bare loop once, then
 runs ``--rounds`` pairs of windows of ``--duration`` without and with ``sher-teleop ros``
 publishing at HZ beside them (the order counterbalanced, off-on then on-off; each window begins
-``SETTLE_S`` after the view was started or stopped, so its start-up is in no window). It reports
+``SETTLE_S`` after the view said it runs, or was stopped, so its start-up is in no window). It reports
 the follower's miss rate with the view on over off, pooled over the pairs, with a 95 % bootstrap
 interval over the pairs, and the same over the quiet pairs only: those in which the bare loop,
 which runs through every window and sees only the machine's load, missed at most
@@ -22,6 +22,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +32,8 @@ from common.clock import PeriodicLoop
 from common.keys import Keys
 
 SETTLE_S = 4.0  # after the ROS view is started (its imports take a core for a second or two) or stopped
+READY_S = 90.0  # the ROS view's start-up (imports, session, publishers) on a loaded machine, at most
+VIEW_READY = "ROS 2 view of"  # what ``sher-teleop ros`` logs once its session and publishers are up
 QUIET_BARE_PCT = 0.2  # a window whose bare loop missed more than this was disturbed by something else
 
 
@@ -141,7 +144,8 @@ def ros_view_stats(pairs: list[dict], quiet_bare_pct: float = QUIET_BARE_PCT, re
             return None
         rng = np.random.default_rng(seed)
         draws = [pooled([ps[j] for j in rng.integers(len(ps), size=len(ps))])["ratio"] for _ in range(resamples)]
-        return [float(x) for x in np.nanpercentile(draws, [2.5, 97.5])]
+        # not interpolated: between two infinite draws (no off miss in the resample) linear gives nan, not inf
+        return [float(x) for x in np.nanpercentile(draws, [2.5, 97.5], method="inverted_cdf")]
 
     def bare_pct(w: dict) -> float:
         return 100.0 * w["bare_misses"] / max(w["bare_cycles"], 1)
@@ -168,9 +172,35 @@ def _loop_counters(session, keys: Keys, tries: int = 5) -> tuple[float, dict]:
     for _ in range(tries):
         t = time.monotonic()
         follower = query_status(session, keys, 2.0)["follower"]
-        if follower is not None:
-            return t, follower["loop"]
+        if follower is not None:  # read by the follower between the query and its reply (seconds when loaded)
+            return (t + time.monotonic()) / 2, follower["loop"]
     raise RuntimeError(f"the follower did not answer its status {tries} times in a row")
+
+
+def _timeline(text: str) -> list[tuple[float, ...]]:
+    """The bare loop's timeline in its log: (monotonic s, cycles, misses) lines, anything else skipped."""
+    rows = []
+    for line in text.splitlines():
+        try:
+            row = tuple(float(x) for x in line.split())
+        except ValueError:
+            continue
+        if len(row) == 3:
+            rows.append(row)
+    return rows
+
+
+def _wait_logged(proc, log: Path, ready, name: str) -> None:
+    """Until ``ready`` (of the text) holds for what ``proc`` logged (the ROS view that it runs, the bare
+    loop its first line): a start-up longer than ``SETTLE_S`` on a loaded machine ends before a window."""
+    deadline = time.monotonic() + READY_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{name} exited; its log: {log}")
+        if log.exists() and ready(log.read_text(errors="replace")):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"{name} did not start within {READY_S:g} s; its log: {log}")
 
 
 def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: float, rounds: int) -> dict:
@@ -183,8 +213,9 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             _wait_following(session, keys, kids)
-            total = 2 * rounds * (seconds + SETTLE_S + 2.0) + 30.0
+            total = 2 * rounds * (seconds + SETTLE_S + READY_S + 40.0) + 30.0  # stopped below, after the windows
             bare = kids.start("bare", "bare-timeline", str(total), *(("20",) if realtime else ()), module="bench.loop")
+            _wait_logged(bare, kids.dir / "bare.log", _timeline, "the bare loop")  # its timeline begins (imports first)
             time.sleep(2.0)
             for i in range(rounds):
                 for which in ("off", "on") if i % 2 == 0 else ("on", "off"):
@@ -192,6 +223,7 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
                     if which == "on":
                         view = kids.start(f"ros{i}", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
                                           "--no-multicast", "--rate", str(ros_view_hz))  # fmt: skip
+                        _wait_logged(view, kids.dir / f"ros{i}.log", lambda text: VIEW_READY in text, "sher-teleop ros")
                     time.sleep(SETTLE_S)
                     if view is not None and view.poll() is not None:
                         raise RuntimeError(f"sher-teleop ros exited; its log: {kids.dir}/ros{i}.log")
@@ -204,14 +236,16 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
                     windows.append({"round": i + 1, "view": which, "t0": t0, "t1": t1,
                                     "cycles": end["cycles"] - start["cycles"],
                                     "misses": end["deadline_misses"] - start["deadline_misses"]})  # fmt: skip
+            time.sleep(1.0)  # the bare loop's timeline (a line every 0.5 s) past the last window's end
             bare.terminate()
             bare.wait(10)
-        timeline = [tuple(float(x) for x in line.split()) for line in (kids.dir / "bare.log").read_text().splitlines()
-                    if line.count(" ") == 2]  # fmt: skip
+        timeline = _timeline((kids.dir / "bare.log").read_text(errors="replace"))
     if len(timeline) < 2:
         raise RuntimeError(f"the bare loop reported nothing; its log: {kids.dir}/bare.log")
     pairs: dict[int, dict] = {}
     for w in windows:
+        if not timeline[0][0] <= w["t0"] < w["t1"] <= timeline[-1][0]:  # np.interp would clamp: 0 misses, "quiet"
+            raise RuntimeError(f"the bare loop's timeline does not cover round {w['round']}; see {kids.dir}/bare.log")
         (c0, m0), (c1, m1) = _bare_at(timeline, w["t0"]), _bare_at(timeline, w["t1"])
         w["bare_cycles"], w["bare_misses"] = round(c1 - c0), round(m1 - m0)
         pairs.setdefault(w["round"], {})[w["view"]] = w
