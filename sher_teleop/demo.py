@@ -71,7 +71,7 @@ class Watch:
             if len(self.metric_states) < METRIC_SAMPLES:
                 fs = m.fs_norm if m.fs_norm is not None else math.nan
                 self.metric_values.extend((m.t / 1e9, fs, *(m.wrench or _NAN6), *(m.tip or _NAN3)))
-                self.metric_states.append(m.state)
+                self.metric_states.append(sys.intern(m.state))  # one string per state, not one per sample (40 MB)
 
     def study_metrics(self, config: Config) -> dict[str, float]:
         """The study's Table I metrics of the samples watched (``trial_metrics``, as a trial's)."""

@@ -54,3 +54,16 @@ def test_the_demo_keeps_at_most_its_bound_of_samples(monkeypatch):
         watch(rig.measured)
     assert watch.count == 10 and len(watch.metric_states) == 3 and len(watch.metric_values) == 3 * len(_METRIC_FIELDS)
     assert METRIC_SAMPLES >= 600_000  # ten minutes at 1 kHz
+
+
+def test_the_demo_keeps_one_string_per_state_not_one_per_sample():
+    """Found by review: every decoded sample's state is a string of its own (58 bytes): kept per
+    sample, 35 MB more than METRIC_SAMPLES' 'about 60 MB' over ten minutes."""
+    from common.codec import decode_measured, encode_measured
+    from tests.test_codec import MEASURED
+
+    watch = Watch()
+    for k in range(1000):
+        m = dataclasses.replace(MEASURED, seq=k, state=("idle", "following")[k % 2])
+        watch(decode_measured(encode_measured(m)))
+    assert len(watch.metric_states) == 1000 and len({id(s) for s in watch.metric_states}) == 2
