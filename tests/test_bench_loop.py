@@ -2,6 +2,10 @@
 
 import contextlib
 import math
+import os
+import signal
+
+import pytest
 
 from bench.loop import ros_view_stats
 
@@ -158,8 +162,43 @@ def test_a_ros_view_slower_to_start_than_the_settling_time_is_in_no_window(monke
 def test_a_window_the_bare_loop_did_not_cover_is_refused_not_counted_quiet(monkeypatch, tmp_path):
     """np.interp clamps past the timeline's end: a window after the bare loop ended read 0 of its
     misses in 0 cycles, and so a quiet pair."""
-    import pytest
-
     loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=1.0, bare_s=12.0)
     with pytest.raises(RuntimeError, match="does not cover"):
         loop.compare_ros_view(5.0, False, (), 10.0, 2)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.network  # starts processes
+def test_a_bench_stopped_with_sigterm_stops_its_children():
+    """Found by review: SIGTERM (a timeout, the lead's kill) ended a bench without its ``with
+    Children()`` exit, leaving the nodes, the bare loop and any ROS view running."""
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import time\nfrom bench.procs import Children\nwith Children() as kids:\n"
+        "    p = kids.start('sleeper', '-n', '1', 'import time; time.sleep(60)', module='timeit')\n"
+        "    print(p.pid, flush=True)\n    time.sleep(60)\n"
+    )
+    bench = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(bench.stdout.readline())
+    try:
+        assert _alive(child)
+        bench.terminate()
+        bench.wait(30)
+        deadline = time.monotonic() + 10  # Children.stop: SIGTERM, then SIGKILL after 10 s
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(child), "the bench's child outlived it"
+    finally:
+        bench.kill()
+        if _alive(child):
+            os.kill(child, signal.SIGKILL)
