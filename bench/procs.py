@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import zenoh
 
 from bridge.session import free_port  # noqa: F401  (the benches' and tests' loopback ports)
+from common.signals import sigterm_exits
 
 
 def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
@@ -65,18 +64,12 @@ class Children:
 
     def __enter__(self) -> Children:
         # SIGTERM (a timeout, a kill) ends the bench through __exit__, which stops the children
-        self._previous = None
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        self._sigterm = sigterm_exits()
+        self._sigterm.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
         try:
             self.stop()
         finally:
-            if self._previous is not None:
-                signal.signal(signal.SIGTERM, self._previous)
-
-
-def _exit_on_sigterm(signum, frame) -> None:
-    raise SystemExit(128 + signum)
+            self._sigterm.__exit__(None, None, None)

@@ -31,6 +31,7 @@ from common.errors import SherTeleopError
 from common.keys import Keys
 from common.messages import FollowerMeasured
 from common.phantom import eye_and_vessels
+from common.signals import sigterm_exits
 from sher_teleop.monitor import make_logger, open_recording
 from sim.emulators.lab import SHARED_PC_BOUNDS as EMULATED_STALE_BOUNDS
 from study.metrics import DISPLAY, METRICS, SAFETY_N, trial_metrics
@@ -121,6 +122,11 @@ def start_emulated_lab(overrides: list[str], logs: Path, children: list, timeout
 
 
 def run_demo(args, overrides: list[str]) -> int:
+    with sigterm_exits():  # a SIGTERM stops the children too (they run in sessions of their own)
+        return _run_demo(args, overrides)
+
+
+def _run_demo(args, overrides: list[str]) -> int:
     keys = Keys(args.robot_id)
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
