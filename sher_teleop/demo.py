@@ -50,7 +50,10 @@ class Watch:
         self.lock = threading.Lock()
         self.t_stop_ns: int | None = None  # samples taken after this (follower clock, ns) are not counted
         self.newest_t_ns = 0
-        self.fs: list[float] = []
+        self.fs_count = 0  # |Fs| of the samples since the first engage: count, sum, max, count above 120 mN
+        self.fs_sum = 0.0
+        self.fs_max = -math.inf
+        self.fs_above = 0
         self.states: dict[str, int] = {}
         self.last = None
         self.count = 0
@@ -67,8 +70,11 @@ class Watch:
             self.last = m
             self.states[m.state] = self.states.get(m.state, 0) + 1
             self.engaged_once = self.engaged_once or m.state == "following"
-            if self.engaged_once and m.fs_norm is not None:
-                self.fs.append(m.fs_norm)
+            if self.engaged_once and m.fs_norm is not None:  # running figures: a demo of hours keeps no list
+                self.fs_count += 1
+                self.fs_sum += m.fs_norm
+                self.fs_max = max(self.fs_max, m.fs_norm)
+                self.fs_above += m.fs_norm > SAFETY_N
             if len(self.metric_states) < METRIC_SAMPLES:
                 fs = m.fs_norm if m.fs_norm is not None else math.nan
                 self.metric_values.extend((m.t / 1e9, fs, *(m.wrench or _NAN6), *(m.tip or _NAN3)))
@@ -235,7 +241,7 @@ def _progress(watch: Watch, elapsed: float, total: float) -> None:
 
 
 def _summary(watch: Watch, status: dict, wall_s: float) -> dict:
-    fs = np.array(watch.fs) if watch.fs else np.array([math.nan])
+    n = watch.fs_count
     follower = status.get("follower") or {}
     leaders = status.get("leaders") or []
     leader = leaders[0] if leaders else {}
@@ -254,9 +260,9 @@ def _summary(watch: Watch, status: dict, wall_s: float) -> dict:
         "servo_received": flat.get("received"),
         "measured_lost": lat.get("lost"),
         "measured_received": lat.get("received"),
-        "max_fs_mN": 1e3 * float(np.nanmax(fs)),
-        "mean_fs_mN": 1e3 * float(np.nanmean(fs)),
-        "pct_time_above_120mN": 100.0 * float(np.mean(fs > SAFETY_N)) if watch.fs else math.nan,
+        "max_fs_mN": 1e3 * watch.fs_max if n else math.nan,
+        "mean_fs_mN": 1e3 * watch.fs_sum / n if n else math.nan,
+        "pct_time_above_120mN": 100.0 * watch.fs_above / n if n else math.nan,
         "follower_mode": follower.get("mode"),
         "follower_deadline_misses": (follower.get("loop") or {}).get("deadline_misses"),
         "wall_s": wall_s,

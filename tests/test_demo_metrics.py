@@ -10,7 +10,7 @@ import pytest
 
 from bridge.recording import RowWriter, load, row
 from common.phantom import eye_and_vessels
-from sher_teleop.demo import _METRIC_FIELDS, METRIC_SAMPLES, Watch
+from sher_teleop.demo import _METRIC_FIELDS, METRIC_SAMPLES, Watch, _summary
 from study.metrics import METRICS, trial_metrics
 from study.modes import DEFAULT_SEED
 from study.runner import TrialSpec, prepare, teleoperation_rig, trial_seed
@@ -22,7 +22,7 @@ def test_the_demo_metrics_are_the_study_metrics_of_the_same_samples(tmp_path):
     config, order, params, seed = prepare(TrialSpec(mode, 1, trial_seed(DEFAULT_SEED, 1), (), ""))
     rig = teleoperation_rig(config, mode, order, params, seed)
     watch = Watch()
-    refused = 0
+    refused, engaged, fs = 0, False, []
     with RowWriter(tmp_path / "r.csv") as writer:
         while rig.t < 1.8:
             rig.step()
@@ -31,6 +31,9 @@ def test_the_demo_metrics_are_the_study_metrics_of_the_same_samples(tmp_path):
                 m, refused = dataclasses.replace(m, wrench=None, fs_norm=None, fs=None), refused + 1
             watch(m)
             writer.write(row(m, None, None))
+            engaged = engaged or m.state == "following"
+            if engaged and m.fs_norm is not None:
+                fs.append(m.fs_norm)
     assert refused > 0 and watch.states.get("following", 0) > 100
     eye, vessels = eye_and_vessels(config.sim.eye, config.sim.start)
     expected = trial_metrics(load(tmp_path / "r.csv"), eye, vessels)
@@ -39,6 +42,10 @@ def test_the_demo_metrics_are_the_study_metrics_of_the_same_samples(tmp_path):
     for key in METRICS:
         assert got[key] == expected[key] or (math.isnan(got[key]) and math.isnan(expected[key])), key
     assert not math.isnan(got["tracking_error_rms_m"]) and got["completion_time_s"] > 0.5
+    # the summary's force figures, kept as running figures (a demo of hours keeps no list of samples)
+    summary = _summary(watch, {}, 0.0)
+    assert summary["max_fs_mN"] == 1e3 * max(fs) and summary["mean_fs_mN"] == pytest.approx(1e3 * sum(fs) / len(fs))
+    assert summary["pct_time_above_120mN"] == 100.0 * sum(f > 0.120 for f in fs) / len(fs)
 
 
 def test_the_demo_keeps_at_most_its_bound_of_samples(monkeypatch):
