@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.monitor import attach
+from bridge.recording import AXES3, WRENCH
 from bridge.session import build_config, free_port, open_session, query_status
 from common.config import Config, load_config
 from common.errors import SherTeleopError
@@ -38,8 +39,7 @@ from study.metrics import DISPLAY, METRICS, SAFETY_N, trial_metrics
 
 METRIC_SAMPLES = 600_000  # the study metrics are over at most the first 10 minutes at 1 kHz (about 60 MB)
 # per sample, for the study metrics: t, |Fs|, the handle wrench, the tip (NaN where the reading was refused)
-_METRIC_FIELDS = ("t_s", "fs_norm_N", *(f"handle_{c}_{u}" for c, u in (("fx", "N"), ("fy", "N"), ("fz", "N"),
-                  ("tx", "Nm"), ("ty", "Nm"), ("tz", "Nm"))), "tip_x_m", "tip_y_m", "tip_z_m")  # fmt: skip
+_METRIC_FIELDS = ("t_s", "fs_norm_N", *(f"handle_{c}_{u}" for c, u in WRENCH), *(f"tip_{a}_m" for a in AXES3))
 _NAN6, _NAN3 = (math.nan,) * 6, (math.nan,) * 3
 
 
@@ -153,6 +153,7 @@ def _run_demo(args, overrides: list[str]) -> int:
     if args.scale is not None:
         leader_cmd += ["--scale", str(args.scale)]
     watch = Watch()
+    settings = load_config(overrides)  # the nodes' configuration: the monitor's layout, the phantom for the metrics
     lab = children[:]
     try:
         children.append(child(follower_cmd, logs / "follower.log"))
@@ -163,7 +164,7 @@ def _run_demo(args, overrides: list[str]) -> int:
             rec, told = open_recording(args.rrd, spawn=args.viewer, application="sher-teleop-demo")
             for line in told:
                 print(f"demo: {line}", file=sys.stderr)
-        logger = make_logger(rec, load_config(overrides), 100.0, 20.0) if rec is not None else None
+        logger = make_logger(rec, settings, 100.0, 20.0) if rec is not None else None
         # status is asked on a session of its own: with both nodes on SCHED_FIFO on a 2-core
         # machine the demo's 1 kHz measured subscription can fall behind by a second or more,
         # and a reply on the same session waits behind that backlog (seen as a missing status)
@@ -199,7 +200,7 @@ def _run_demo(args, overrides: list[str]) -> int:
                 rec.flush()
                 rec.disconnect()
         summary = _summary(watch, status, time.monotonic() - t_start)
-        summary["study_metrics"] = watch.study_metrics(load_config(overrides))
+        summary["study_metrics"] = watch.study_metrics(settings)
         summary["study_metrics_samples"] = len(watch.metric_states)
         summary["backend"] = (status.get("follower") or {}).get("backend")
         summary["widened_bounds"] = list(EMULATED_STALE_BOUNDS) if hardware else []

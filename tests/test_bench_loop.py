@@ -8,6 +8,7 @@ import signal
 import pytest
 
 from bench.loop import ros_view_stats
+from tests.helpers import alive
 
 
 def window(misses, cycles=10_000, bare_misses=0, bare_cycles=10_000):
@@ -167,14 +168,6 @@ def test_a_window_the_bare_loop_did_not_cover_is_refused_not_counted_quiet(monke
         loop.compare_ros_view(5.0, False, (), 10.0, 2)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.network  # starts processes
 def test_a_bench_stopped_with_sigterm_stops_its_children():
     """Found by review: SIGTERM (a timeout, the lead's kill) ended a bench without its ``with
@@ -191,14 +184,14 @@ def test_a_bench_stopped_with_sigterm_stops_its_children():
     bench = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     child = int(bench.stdout.readline())
     try:
-        assert _alive(child)
+        assert alive(child)
         bench.terminate()
         bench.wait(30)
         deadline = time.monotonic() + 10  # Children.stop: SIGTERM, then SIGKILL after 10 s
-        while _alive(child) and time.monotonic() < deadline:
+        while alive(child) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not _alive(child), "the bench's child outlived it"
+        assert not alive(child), "the bench's child outlived it"
     finally:
         bench.kill()
-        if _alive(child):
+        if alive(child):
             os.kill(child, signal.SIGKILL)

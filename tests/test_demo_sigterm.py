@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.test_bench_loop import _alive
+from tests.helpers import alive
 
 pytestmark = pytest.mark.network  # starts the demo's processes
 
@@ -43,11 +43,11 @@ def test_a_demo_stopped_with_sigterm_stops_its_nodes():
         demo.send_signal(signal.SIGTERM)
         assert demo.wait(30) != 0
         deadline = time.monotonic() + 15  # stop_children: SIGTERM, then SIGKILL after 5 s
-        while any(_alive(c) for c in children) and time.monotonic() < deadline:
+        while any(alive(c) for c in children) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not any(_alive(c) for c in children), "a node outlived the demo"
+        assert not any(alive(c) for c in children), "a node outlived the demo"
     finally:
         demo.kill()
         for c in children:
-            if _alive(c):
+            if alive(c):
                 os.kill(c, signal.SIGKILL)
