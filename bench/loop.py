@@ -6,21 +6,26 @@ way and resynchronise after a stall). The three processes (follower, leader, bar
 share this machine's cores for the same ``--duration``, under the same scheduling policy
 (the nodes' default: all three SCHED_FIFO at priority 20; ``--no-realtime``: all three on
 the normal scheduler); last line JSON with ``ratio`` = our
-miss rate / the bare loop's miss rate. ``--ros-view HZ`` starts the nodes and the bare loop once, then
-runs ``--rounds`` pairs of windows of ``--duration`` without and with ``sher-teleop ros``
-publishing at HZ beside them (the order counterbalanced, off-on then on-off; each window begins
-``SETTLE_S`` after the view said it runs, or was stopped, so its start-up is in no window). It reports
-the follower's miss rate with the view on over off, pooled over the pairs, with a 95 % bootstrap
-interval over the pairs, and the same over the quiet pairs only: those in which the bare loop,
-which runs through every window and sees only the machine's load, missed at most
-``QUIET_BARE_PCT`` in both windows (another process's burst is then in neither).
+miss rate / the bare loop's miss rate.
+
+``--ros-view HZ`` starts the nodes, the bare loop and a ROS view process once, then runs
+``--rounds`` pairs of windows of ``--duration`` with the view switched off and on (``ViewSwitch``:
+on, it runs ``sher-teleop ros``'s ``RosView`` at HZ in a Zenoh session of its own; off, it has
+no session at all), the order counterbalanced (off-on, then on-off); each window begins
+``SETTLE_S`` after the view was up, or closed. It reports the follower's miss rate with the view
+on over off, pooled over the pairs, with a 95 % bootstrap interval over the pairs, and the same
+over the quiet pairs only: those in which the bare loop, which runs through every window and sees
+only the machine's load, missed at most ``QUIET_BARE_PCT`` in both windows (another process's
+burst is then in neither).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,11 +34,11 @@ import numpy as np
 from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session, query_status
 from common.clock import PeriodicLoop
+from common.config import load_config
 from common.keys import Keys
 
-SETTLE_S = 4.0  # after the ROS view is started (its imports take a core for a second or two) or stopped
-READY_S = 90.0  # the ROS view's start-up (imports, session, publishers) on a loaded machine, at most
-VIEW_READY = "ROS 2 view of"  # what ``sher-teleop ros`` logs once its session and publishers are up
+SETTLE_S = 1.0  # after the ROS view is up (its session and declarations) or closed, before a window
+READY_S = 90.0  # the view process's imports, or its session and publishers, on a loaded machine, at most
 QUIET_BARE_PCT = 0.2  # a window whose bare loop missed more than this was disturbed by something else
 
 
@@ -64,6 +69,106 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] in ("bare", "ba
     else:  # one line per half second: the windows are cut out of it afterwards (CLOCK_MONOTONIC is the host's)
         bare_loop(float(sys.argv[2]), timeline=lambda t, c, m: print(f"{t:.6f} {c} {m}", flush=True))
     sys.exit(0)
+
+
+def serve_view(endpoint: str, rate_hz: float, commands=None, out=None) -> None:
+    """The child of ``ViewSwitch``: a ROS view switched by the lines of ``commands`` (stdin).
+    ``on``: a Zenoh session to ``endpoint`` and a ``RosView`` in it at ``rate_hz``, built and niced
+    as ``sher-teleop ros`` does, publishing on a thread of its own; answered ``on`` once they are up.
+    ``off``: the view and its session closed (the nodes then see nothing of it); answered ``off
+    <rows published>``. Anything else is answered ``error ...``; the end of ``commands`` ends it."""
+    from bridge.ros_messages import default_namespace
+    from bridge.ros_view import RosView
+
+    commands = sys.stdin if commands is None else commands
+    out = sys.stdout if out is None else out
+    config = load_config()
+    if config.ros.view_nice:
+        os.nice(config.ros.view_nice)  # as ``sher-teleop ros``: before any session, whose threads inherit it
+    keys = Keys("sher21")
+    running = None
+    print("ready", file=out, flush=True)
+    try:
+        for line in commands:
+            command = line.strip()
+            if command == "on" and running is None:
+                session = open_session(build_config(None, ["tcp/127.0.0.1:0"], [endpoint], multicast=False))
+                offset_ns = time.time_ns() - time.monotonic_ns()
+                view = RosView(session, keys, default_namespace(keys.robot), config.ros.domain_id, rate_hz, offset_ns)
+                stop = threading.Event()
+                thread = threading.Thread(target=view.run, args=(stop,), name="ros-view", daemon=True)
+                thread.start()
+                running = (session, view, stop, thread)
+                print("on", file=out, flush=True)
+            elif command == "off" and running is not None:
+                print(f"off {_close_view(*running)}", file=out, flush=True)
+                running = None
+            else:
+                print(f"error {command!r} with the view {'on' if running else 'off'}", file=out, flush=True)
+    finally:
+        if running is not None:
+            _close_view(*running)
+
+
+def _close_view(session, view, stop: threading.Event, thread: threading.Thread) -> int:
+    """Stop and close a view and its session; the rows it published."""
+    stop.set()
+    thread.join(30)
+    view.close()
+    session.close()
+    return view.rows
+
+
+if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "view":
+    serve_view(sys.argv[2], float(sys.argv[3]))
+    sys.exit(0)
+
+
+class ViewSwitch:
+    """A ROS view beside the nodes, switched on and off (``serve_view`` in a child process).
+
+    Off, the view has no Zenoh session: the nodes send it nothing and it takes no CPU. Its
+    process's imports (a core for a second or two) are paid once, before any window, so windows
+    can be short and many: the follower's own miss rate drifts over minutes with the machine
+    (the host's other load), and short windows side by side see the same drift."""
+
+    def __init__(self, kids: Children, endpoint: str, rate_hz: float) -> None:
+        self.rate_hz = rate_hz
+        self.proc = kids.start("view", "view", endpoint, f"{rate_hz:g}", module="bench.loop", pipes=True)
+        self._lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._read, name="view-switch", daemon=True).start()
+        self._answer("ready")
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line)
+        self._lines.put("")  # the view process ended
+
+    def _answer(self, word: str) -> list[str]:
+        try:
+            line = self._lines.get(timeout=READY_S)
+        except queue.Empty:
+            raise RuntimeError(f"the ROS view did not answer {word!r} within {READY_S:g} s") from None
+        fields = line.split()
+        if not fields or fields[0] != word:
+            raise RuntimeError(f"the ROS view answered {line.strip()!r} to {word!r} (exit code {self.proc.poll()})")
+        return fields[1:]
+
+    def _command(self, word: str) -> list[str]:
+        try:
+            self.proc.stdin.write(word + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError):
+            raise RuntimeError(f"the ROS view exited (code {self.proc.poll()})") from None
+        return self._answer(word)
+
+    def on(self) -> None:
+        """Once the view's session is open and its subscriptions, publishers and tokens declared."""
+        self._command("on")
+
+    def off(self) -> int:
+        """Once the view and its session are closed; the rows it published while on."""
+        return int(self._command("off")[0])
 
 
 def _wait_following(session, keys: Keys, kids: Children) -> dict:
@@ -191,8 +296,7 @@ def _timeline(text: str) -> list[tuple[float, ...]]:
 
 
 def _wait_logged(proc, log: Path, ready, name: str) -> None:
-    """Until ``ready`` (of the text) holds for what ``proc`` logged (the ROS view that it runs, the bare
-    loop its first line): a start-up longer than ``SETTLE_S`` on a loaded machine ends before a window."""
+    """Until ``ready`` (of the text) holds for what ``proc`` logged (the bare loop its first line)."""
     deadline = time.monotonic() + READY_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -204,8 +308,8 @@ def _wait_logged(proc, log: Path, ready, name: str) -> None:
 
 
 def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: float, rounds: int) -> dict:
-    """The nodes and the bare loop started once; ``rounds`` pairs of windows without and with the
-    ROS view (off-on, then on-off, ...); ``ros_view_stats`` of them, with every window listed."""
+    """The nodes, the bare loop and a ``ViewSwitch`` started once; ``rounds`` pairs of windows with the
+    view off and on (off-on, then on-off, ...); ``ros_view_stats`` of them, with every window listed."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
     windows: list[dict] = []
@@ -213,29 +317,29 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             _wait_following(session, keys, kids)
-            total = 2 * rounds * (seconds + SETTLE_S + READY_S + 40.0) + 30.0  # stopped below, after the windows
+            total = READY_S + 2 * rounds * (seconds + SETTLE_S + READY_S) + 30.0  # stopped below, after the windows
             bare = kids.start("bare", "bare-timeline", str(total), *(("20",) if realtime else ()), module="bench.loop")
             _wait_logged(bare, kids.dir / "bare.log", _timeline, "the bare loop")  # its timeline begins (imports first)
+            switch = ViewSwitch(kids, endpoint, ros_view_hz)  # its imports, before any window
             time.sleep(2.0)
             for i in range(rounds):
                 for which in ("off", "on") if i % 2 == 0 else ("on", "off"):
-                    view = None
                     if which == "on":
-                        view = kids.start(f"ros{i}", "ros", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
-                                          "--no-multicast", "--rate", str(ros_view_hz))  # fmt: skip
-                        _wait_logged(view, kids.dir / f"ros{i}.log", lambda text: VIEW_READY in text, "sher-teleop ros")
+                        switch.on()
+                        up = time.monotonic()
                     time.sleep(SETTLE_S)
-                    if view is not None and view.poll() is not None:
-                        raise RuntimeError(f"sher-teleop ros exited; its log: {kids.dir}/ros{i}.log")
                     t0, start = _loop_counters(session, keys)
                     time.sleep(seconds)
                     t1, end = _loop_counters(session, keys)
-                    if view is not None:
-                        view.terminate()
-                        view.wait(10)
-                    windows.append({"round": i + 1, "view": which, "t0": t0, "t1": t1,
-                                    "cycles": end["cycles"] - start["cycles"],
-                                    "misses": end["deadline_misses"] - start["deadline_misses"]})  # fmt: skip
+                    window = {"round": i + 1, "view": which, "t0": t0, "t1": t1,
+                              "cycles": end["cycles"] - start["cycles"],
+                              "misses": end["deadline_misses"] - start["deadline_misses"]}  # fmt: skip
+                    if which == "on":
+                        window["view_rows"] = switch.off()
+                        window["view_hz"] = window["view_rows"] / (time.monotonic() - up)
+                        if window["view_rows"] == 0:  # it never got a follower sample: "on" would be a second "off"
+                            raise RuntimeError(f"the ROS view published nothing in round {i + 1}; see {kids.dir}")
+                    windows.append(window)
             time.sleep(1.0)  # the bare loop's timeline (a line every 0.5 s) past the last window's end
             bare.terminate()
             bare.wait(10)
@@ -249,10 +353,13 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
         (c0, m0), (c1, m1) = _bare_at(timeline, w["t0"]), _bare_at(timeline, w["t1"])
         w["bare_cycles"], w["bare_misses"] = round(c1 - c0), round(m1 - m0)
         pairs.setdefault(w["round"], {})[w["view"]] = w
+        rate = f", the view at {w['view_hz']:.0f} Hz" if "view_hz" in w else ""
         print(f"round {w['round']} ROS view {w['view']:3} follower {w['misses']:4} misses in {w['cycles']} cycles "
               f"({100 * w['misses'] / max(w['cycles'], 1):.3f} %), bare loop {w['bare_misses']} in "
-              f"{w['bare_cycles']}")  # fmt: skip
+              f"{w['bare_cycles']}{rate}")  # fmt: skip
     stats = ros_view_stats(list(pairs.values()))
+    on = [w for w in windows if w["view"] == "on"]
+    stats["view_published_hz"] = float(np.mean([w["view_hz"] for w in on])) if on else None
     return {"bench": "loop", "realtime": realtime, "seconds": seconds, "rounds": rounds, "ros_view_hz": ros_view_hz,
             **stats, "windows": [{k: v for k, v in w.items() if k not in ("t0", "t1")} for w in windows]}  # fmt: skip
 
@@ -272,6 +379,7 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz
         f"follower misses, ROS view off {result['off_miss_pct']:.3f} % (bare loop {result['off_bare_miss_pct']:.3f} "
         f"%), on at {ros_view_hz:g} Hz {result['on_miss_pct']:.3f} % (bare loop {result['on_bare_miss_pct']:.3f} %)"
     )
+    print(f"the view published {result['view_published_hz']:.0f} rows a second while on (asked {ros_view_hz:g})")
     print(f"ratio on / off  {result['ratio']:.2f}  (target <= 1.2)"
           + (f", 95 % interval over the pairs {ci[0]:.2f}-{ci[1]:.2f}" if ci else ""))  # fmt: skip
     if result["quiet_pairs"]:

@@ -42,10 +42,19 @@ class Children:
     def __init__(self) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="sher-bench-"))
         self.procs: list[subprocess.Popen] = []
+        self._logs: list = []  # closed by stop(), once the children are gone
 
-    def start(self, name: str, *args: str, module: str = "sher_teleop") -> subprocess.Popen:
+    def start(self, name: str, *args: str, module: str = "sher_teleop", pipes: bool = False) -> subprocess.Popen:
+        """``python -m module args`` logging to ``<dir>/<name>.log``; with ``pipes``, its stdin and
+        stdout are text pipes to this process (its stderr still goes to the log)."""
         log = open(self.dir / f"{name}.log", "w")
-        p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT)
+        self._logs.append(log)
+        command = [sys.executable, "-m", module, *args]
+        if pipes:
+            pipe = subprocess.PIPE
+            p = subprocess.Popen(command, stdin=pipe, stdout=pipe, stderr=log, text=True, bufsize=1)
+        else:
+            p = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         self.procs.append(p)
         return p
 
@@ -60,7 +69,14 @@ class Children:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        for p in self.procs:
+            for pipe in (p.stdin, p.stdout):
+                if pipe is not None:
+                    pipe.close()
         self.procs.clear()
+        for log in self._logs:
+            log.close()
+        self._logs.clear()
 
     def __enter__(self) -> Children:
         # SIGTERM (a timeout, a kill) ends the bench through __exit__, which stops the children

@@ -514,8 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--no-realtime", dest="realtime", action="store_false", help="nodes and baseline on the normal scheduler"
     )
-    b.add_argument("--ros-view", type=_positive, default=None, metavar="HZ", help="alternate runs without and with "
-                   "`sher-teleop ros --rate HZ` beside the nodes; report the miss rate on / off")  # fmt: skip
+    b.add_argument("--ros-view", type=_positive, default=None, metavar="HZ", help="alternate windows of --duration "
+                   "with a ROS view at HZ (`sher-teleop ros --rate HZ`'s) switched off and on beside the nodes; "
+                   "report the miss rate on / off")  # fmt: skip
     b.add_argument("--rounds", type=int, default=6,
                    help="--ros-view: pairs of windows of --duration, off and on (default: %(default)s)")
     _common(b)

@@ -58,9 +58,6 @@ def test_an_interval_over_resamples_without_an_off_miss_reaches_infinity_not_nan
     assert lo <= 1.0 and hi == math.inf
 
 
-READY_LINE = "ROS 2 view of sher/sher21: node /sher_teleop_view, domain 0, 9 topics"  # as sher-teleop ros logs it
-
-
 class _Clock:
     """Virtual time for ``compare_ros_view``: ``sleep`` advances it and writes what fell due."""
 
@@ -95,13 +92,14 @@ class _Proc:
         return 0
 
 
-def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None = None):
+def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None = None, rows_per_s: float = 100.0):
     """``compare_ros_view`` against fakes: a follower missing nothing, a bare loop whose timeline
-    ends after ``bare_s`` (its duration argument by default), a view up ``view_start_s`` after it started."""
+    ends after ``bare_s`` (its duration argument by default), a view switch up ``view_start_s``
+    after it was switched on, publishing ``rows_per_s`` while on."""
     import bench.loop as loop
 
     clock = _Clock()
-    views: list[dict] = []  # per view: when it was started and said it runs
+    views: list[dict] = []  # per switching on: when it was asked and was up, and when it was switched off
     queries: list[float] = []
 
     class Kids:
@@ -113,24 +111,33 @@ def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None
         def __exit__(self, *exc):
             return None
 
-        def start(self, name, *args, module="sher_teleop"):
+        def start(self, name, *args, module="sher_teleop", pipes=False):
+            assert name == "bare"
             log = tmp_path / f"{name}.log"
-            log.write_text("")
-            if name == "bare":
-                t0, until = clock.t, clock.t + (float(args[1]) if bare_s is None else bare_s)
-                log.write_text(f"{t0:.6f} 0 0\n")
+            t0, until = clock.t, clock.t + (float(args[1]) if bare_s is None else bare_s)
+            log.write_text(f"{t0:.6f} 0 0\n")
 
-                def stop():
-                    t, lines = t0, []
-                    while t <= min(clock.t, until):
-                        lines.append(f"{t:.6f} {round(1000 * (t - t0))} 0\n")
-                        t += 0.5
-                    log.write_text("".join(lines))
+            def stop():
+                t, lines = t0, []
+                while t <= min(clock.t, until):
+                    lines.append(f"{t:.6f} {round(1000 * (t - t0))} 0\n")
+                    t += 0.5
+                log.write_text("".join(lines))
 
-                return _Proc(clock, stop)
-            views.append({"started": clock.t, "ready": clock.t + view_start_s})
-            clock.due.append((clock.t + view_start_s, log, f"INFO sher: {READY_LINE}\n"))
-            return _Proc(clock)
+            return _Proc(clock, stop)
+
+    class Switch:
+        def __init__(self, kids, endpoint, rate_hz):
+            pass
+
+        def on(self):
+            views.append({"asked": clock.t})
+            clock.sleep(view_start_s)
+            views[-1]["up"] = clock.t
+
+        def off(self):
+            views[-1]["off"] = clock.t
+            return round(rows_per_s * (clock.t - views[-1]["up"]))
 
     def status(session, keys, timeout):
         queries.append(clock.t)
@@ -138,6 +145,7 @@ def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None
 
     monkeypatch.setattr(loop, "time", clock)
     monkeypatch.setattr(loop, "Children", Kids)
+    monkeypatch.setattr(loop, "ViewSwitch", Switch)
     monkeypatch.setattr(loop, "start_nodes", lambda *a, **k: None)
     monkeypatch.setattr(loop, "open_session", lambda config: contextlib.nullcontext())
     monkeypatch.setattr(loop, "build_config", lambda *a, **k: None)
@@ -146,18 +154,36 @@ def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None
     return loop, views, queries
 
 
-def test_a_ros_view_slower_to_start_than_the_settling_time_is_in_no_window(monkeypatch, tmp_path):
-    """Found by review: the window began SETTLE_S after the view was started, whether or not it
-    was up (on a loaded machine its imports take longer): its start-up was counted as the view's cost."""
+def test_each_window_is_settled_after_the_view_was_up_or_closed_and_none_spans_a_switch(monkeypatch, tmp_path):
+    """Found by review (of the bench's first form): a window began SETTLE_S after the view was
+    started, whether or not it was up (on a loaded machine its start takes longer)."""
     import bench.loop as loop
 
     slow = loop.SETTLE_S + 3.0
     loop, views, queries = _fake_bench(monkeypatch, tmp_path, view_start_s=slow)
-    result = loop.compare_ros_view(5.0, False, (), 10.0, 2)
-    assert result["pairs"] == 2 and len(views) == 2
-    for v in views:  # the first status query after each view started opens its window
-        t0 = min(t for t in queries if t > v["started"])
-        assert t0 >= v["ready"] + loop.SETTLE_S, (t0, v)
+    result = loop.compare_ros_view(5.0, False, (), 10.0, 3)
+    assert result["pairs"] == 3 and len(views) == 3
+    assert [w["view"] for w in result["windows"]] == ["off", "on", "on", "off", "off", "on"]  # counterbalanced
+    for v in views:
+        t0 = min(t for t in queries if t > v["asked"])  # the first status query after switching on opens its window
+        assert t0 >= v["up"] + loop.SETTLE_S, (t0, v)
+        t1 = max(t for t in queries if t <= v["off"])  # ... and the window closes before switching off
+        assert t1 - t0 >= 5.0
+    for v in views[:-1]:  # an off window after an on one starts SETTLE_S after the view was closed
+        later = [t for t in queries if t > v["off"]]
+        if later:
+            assert min(later) >= v["off"] + loop.SETTLE_S
+
+
+def test_a_view_that_did_not_publish_is_refused_not_counted_as_on(monkeypatch, tmp_path):
+    """A view that never received the follower's samples would make "on" a second "off"; one that
+    published fewer than asked (a busy machine: it runs at nice 10) is counted, at the rate it had."""
+    loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=0.1, rows_per_s=0.0)
+    with pytest.raises(RuntimeError, match="published nothing"):
+        loop.compare_ros_view(5.0, False, (), 100.0, 2)
+    loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=0.1, rows_per_s=40.0)
+    result = loop.compare_ros_view(5.0, False, (), 100.0, 2)
+    assert 30.0 < result["view_published_hz"] <= 40.0
 
 
 def test_a_window_the_bare_loop_did_not_cover_is_refused_not_counted_quiet(monkeypatch, tmp_path):
@@ -166,6 +192,86 @@ def test_a_window_the_bare_loop_did_not_cover_is_refused_not_counted_quiet(monke
     loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=1.0, bare_s=12.0)
     with pytest.raises(RuntimeError, match="does not cover"):
         loop.compare_ros_view(5.0, False, (), 10.0, 2)
+
+
+@pytest.mark.network  # a Zenoh session
+def test_the_view_switch_opens_a_view_and_closes_it_with_its_session(tmp_path):
+    """``serve_view`` as the bench drives it: on, the view's node is on the bus (its liveliness
+    token) and publishes the follower's samples; off, its session is gone; a wrong command is refused."""
+    import io
+    import threading
+    import time
+    from dataclasses import replace
+
+    import zenoh
+
+    from bench.loop import serve_view
+    from bench.procs import bare_zenoh_config
+    from bridge.session import free_port
+    from common.codec import encode_measured
+    from common.keys import Keys
+    from tests.test_codec import MEASURED
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    follower = zenoh.open(bare_zenoh_config(listen=[endpoint]))
+    tokens = follower.liveliness().declare_subscriber("@ros2_lv/**", history=True)
+    commands = _Commands()
+    out = io.StringIO()
+    server = threading.Thread(target=serve_view, args=(endpoint, 200.0, commands, out), daemon=True)
+    try:
+        server.start()
+        commands.send("on")
+        assert _wait(lambda: "on\n" in out.getvalue())
+        seen = _wait(lambda: tokens.try_recv())
+        assert seen is not None and "/NN/" in str(seen.key_expr)  # the node's own token
+        for seq in range(300):
+            follower.put(Keys().measured, encode_measured(replace(MEASURED, seq=seq + 1)))
+            time.sleep(0.002)
+        commands.send("off")
+        assert _wait(lambda: "off " in out.getvalue())
+        rows = int(out.getvalue().split("off ")[1].split()[0])
+        assert rows > 0
+        assert _wait(lambda: not list(follower.info.peers_zid()))  # the view's session closed
+        commands.send("off")  # already off
+        assert _wait(lambda: "error 'off'" in out.getvalue())
+    finally:
+        commands.close()
+        server.join(10)
+        tokens.undeclare()
+        follower.close()
+    assert out.getvalue().startswith("ready\n")
+
+
+class _Commands:
+    """Lines for ``serve_view``, as its stdin gives them."""
+
+    def __init__(self) -> None:
+        import queue
+
+        self._q = queue.Queue()
+
+    def send(self, line: str) -> None:
+        self._q.put(line + "\n")
+
+    def close(self) -> None:
+        self._q.put(None)
+
+    def __iter__(self):
+        while (line := self._q.get()) is not None:
+            yield line
+
+
+def _wait(predicate, timeout_s: float = 20.0):
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    return None
 
 
 @pytest.mark.network  # starts processes
