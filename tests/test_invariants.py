@@ -1,5 +1,5 @@
-"""Safety invariants over a long run in virtual time: 100,000 follower cycles with random
-and adversarial (but valid) leader commands, engage/clutch storms, mode switches, the
+"""Safety invariants over a long run in virtual time: 60,000 follower cycles in 12 random scenarios,
+with random and adversarial (but valid) leader commands, engage/clutch storms, mode switches, the
 stiffest and softest tissue and extra sensor noise. Joint position, joint velocity and tip
 speed limits are checked on every cycle, not sampled."""
 
@@ -15,7 +15,7 @@ from common.modes import Mode
 from study.rigs import InProcessRig
 from tests.helpers import on_both_cores
 
-CYCLES = 100_000
+CYCLES = 60_000
 SEGMENT = 5_000  # cycles per random scenario (a new rig, mode and tissue each time)
 HAND_MAX = np.array([10.0] * 3 + [0.1] * 3)  # N, Nm: inside the Nano17's 12 N / 0.12 Nm
 

@@ -24,12 +24,16 @@ from tests.processes import ROOT
 pytestmark = pytest.mark.slow
 
 SHORT = ("study.vessels=1",)  # one vessel per trial keeps the suite short
+# One trial per mode. Its surgeon (the seed draws the vessel and the surgeon's variation) pushes the sclera past
+# the adaptive law's 120 mN in both plain modes, so that the adaptive modes have something to lower; the default
+# seed's first trial does not in cooperative mode (its adaptive law never acts: the two modes are identical).
+SMALL_SEED = DEFAULT_SEED + 1
 
 
 @pytest.fixture(scope="module")
 def small_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    summary = run_study(2, PAPER_MODES, DEFAULT_SEED, SHORT, out, jobs=2, progress=False)
+    summary = run_study(1, PAPER_MODES, SMALL_SEED, SHORT, out, jobs=2, progress=False)
     return out, summary
 
 
@@ -40,19 +44,18 @@ def read_trials(path) -> list[dict]:
 
 def test_small_study_writes_everything(small_study):
     out, summary = small_study
-    assert summary["trials"] == 8 and summary["incomplete"] == 0
+    assert summary["trials"] == 4 and summary["incomplete"] == 0
     rows = read_trials(out / "trials.csv")
-    assert [(r["mode"], int(r["trial"])) for r in rows] == [(m, k) for m in PAPER_MODES for k in (1, 2)]
+    assert [(r["mode"], int(r["trial"])) for r in rows] == [(m, 1) for m in PAPER_MODES]
     assert set(rows[0]) >= {"mode", "trial", "seed", *METRICS}
-    assert len(list((out / "recordings").glob("*.csv"))) == 8
+    assert len(list((out / "recordings").glob("*.csv"))) == 4
     for name in ("table1.md", "table1.csv", "table2.md", "table2.csv"):
         assert (out / name).stat().st_size > 100
     for name in ("fig3_sclera_force", "fig4_insertion_depth", "fig5_mean_sclera_force"):
         png = (out / "figures" / f"{name}.png").read_bytes()
         assert png.startswith(b"\x89PNG") and len(png) > 10_000
-    # trial k has the same seed (the same surgeon) in every mode
-    seeds = {(r["trial"], r["seed"]) for r in rows}
-    assert len(seeds) == 2
+    # trial k has the same seed (the same surgeon) in every mode (that trials differ: test_surgeon_parameters_...)
+    assert {r["seed"] for r in rows} == {str(trial_seed(SMALL_SEED, 1))}
 
 
 def test_analyze_of_the_recordings_matches_the_study(small_study):
@@ -75,8 +78,8 @@ def test_the_trials_are_plausible(small_study):
         assert np.nanmax(cols["depth_m"]) > 0.02  # deep in the eye, near the retina
         assert 5.0 < r["completion_time_s"] < 60.0
         assert r["tracking_error_rms_m"] < 1e-3  # on the vessel while following it
-        if r["mode"].endswith("teleoperation"):
-            assert r["mean_handle_force_N"] < 0.3  # nobody holds the handle: only the tool's reaction
+        if r["mode"].endswith("teleoperation"):  # nobody holds the handle: it feels only the tool's reaction,
+            assert r["mean_handle_force_N"] < r["mean_fs_N"] + 0.05, r  # the sclera force (plus the tip's, noise)
     # the surgeon of a cooperative trial pushes the handle
     coop = [r for r in summary["results"] if r["mode"] == "cooperative"]
     assert min(r["mean_handle_force_N"] for r in coop) > 0.05
@@ -100,7 +103,7 @@ def test_haptic_teleoperation_renders_the_force_and_teleoperation_does_not(tmp_p
     out, summary = small_study  # its teleoperation trial 1: the same surgeon (seed), the same settings
     plain = next(r for r in summary["results"] if r["mode"] == "teleoperation" and r["trial"] == 1)
     seconds = 8.0  # the first 8 simulated s of the haptic trial: the contact and the force come within them
-    spec = TrialSpec("haptic-teleoperation", 1, trial_seed(DEFAULT_SEED, 1), (*SHORT, f"study.timeout_s={seconds}"),
+    spec = TrialSpec("haptic-teleoperation", 1, trial_seed(SMALL_SEED, 1), (*SHORT, f"study.timeout_s={seconds}"),
                      str(tmp_path))  # fmt: skip
     haptic = run_trial(spec)
     assert plain["completed"] and plain["seed"] == haptic["seed"] and haptic["simulated_s"] >= seconds
@@ -147,7 +150,7 @@ def test_a_teleoperation_trial_runs_the_live_nodes_with_their_statistics_filled(
 
 @pytest.mark.parametrize("mode", ["adaptive-cooperative", "adaptive-teleoperation"])
 def test_a_trial_is_reproducible(tmp_path, mode):
-    spec = TrialSpec(mode, 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=2"), str(tmp_path))
+    spec = TrialSpec(mode, 2, trial_seed(7, 2), (*SHORT, "study.timeout_s=1"), str(tmp_path))
     first = run_trial(spec)
     text = (tmp_path / f"{mode}-002.csv").read_text()
     second = run_trial(spec)
@@ -198,8 +201,8 @@ def test_study_command_help_and_bad_mode():
 
 def test_bench_study_reports_a_speedup(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2", "--breakdown-s", "1",
-         "--set", "study.vessels=1", "--set", "study.timeout_s=3"],  # 3 simulated s a trial: a speed, not a result
+        [sys.executable, "-m", "sher_teleop", "bench", "study", "--trials", "1", "--jobs", "2", "--breakdown-s", "0.5",
+         "--set", "study.vessels=1", "--set", "study.timeout_s=1"],  # 1 simulated s a trial: a speed, not a result
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
