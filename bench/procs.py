@@ -16,9 +16,11 @@ from common.signals import sigterm_exits
 
 
 def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
-    """A plain Zenoh configuration (not the project's file): these endpoints, multicast scouting off."""
+    """A plain Zenoh configuration (not the project's file): these endpoints, multicast scouting off,
+    and a node started at the same time as this session reached within 0.1-0.5 s of its listening."""
     c = zenoh.Config()
     c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return c

@@ -45,6 +45,7 @@ RESERVED_NAMES = ("follower", "monitor", "ca")
 DEFAULT_LEADER = "leader"
 MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
 BATCH_BYTES = 8192  # a larger message is fragmented, and only fragmented ones are held to MAX_MESSAGE_BYTES
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # as zenoh.json5's
 ALL_MESSAGES = [
     "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
@@ -138,6 +139,7 @@ def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "s
         "mode": "peer",
         "scouting": {"multicast": {"enabled": False}},  # give --connect: TLS peers are configured, not discovered
         "listen": {"endpoints": []},  # give --listen tls/HOST:PORT (the default would be a plain TCP port)
+        "connect": {"retry": CONNECT_RETRY},  # a peer not up yet is tried again within a second
         "transport": {
             "link": {
                 "protocols": ["tls"],  # no plain TCP or UDP link can be opened

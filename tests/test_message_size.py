@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from bridge.certs import BATCH_BYTES, MAX_MESSAGE_BYTES
+from bridge.certs import BATCH_BYTES, CONNECT_RETRY, MAX_MESSAGE_BYTES
 from bridge.receivers import REASON_CHARS, Rejections, fitted
 from common.codec import MAX_PAYLOAD_BYTES
 from common.config import load_config
@@ -122,6 +122,7 @@ def test_every_shipped_configuration_bounds_messages_to_the_payload_bound_plus_h
                    ("link/rx/max_message_size", "link/tx/batch_size", "shared_memory/enabled")}  # fmt: skip
         assert setting == {"link/rx/max_message_size": MAX_MESSAGE_BYTES, "link/tx/batch_size": BATCH_BYTES,
                            "shared_memory/enabled": False}, (path, setting)  # fmt: skip
+        assert json.loads(config.get_json("connect/retry")) == CONNECT_RETRY, path  # a peer not up yet: retried soon
     assert MAX_PAYLOAD_BYTES < MAX_MESSAGE_BYTES <= MAX_PAYLOAD_BYTES + 1024
 
 
