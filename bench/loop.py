@@ -22,6 +22,7 @@ burst is then in neither).
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import sys
@@ -249,6 +250,8 @@ def ros_view_stats(pairs: list[dict], quiet_bare_pct: float = QUIET_BARE_PCT, re
             return None
         rng = np.random.default_rng(seed)
         draws = [pooled([ps[j] for j in rng.integers(len(ps), size=len(ps))])["ratio"] for _ in range(resamples)]
+        if np.isnan(draws).all():  # no miss at all in any resample: no ratio, and no interval
+            return [math.nan, math.nan]
         # not interpolated: between two infinite draws (no off miss in the resample) linear gives nan, not inf
         return [float(x) for x in np.nanpercentile(draws, [2.5, 97.5], method="inverted_cdf")]
 

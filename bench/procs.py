@@ -20,7 +20,8 @@ def bare_zenoh_config(connect=(), listen=()) -> zenoh.Config:
     and a node started at the same time as this session reached within 0.1-0.5 s of its listening."""
     c = zenoh.Config()
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
+    retry = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+    c.insert_json5("connect/retry", json.dumps(retry))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return c

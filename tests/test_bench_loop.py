@@ -45,6 +45,7 @@ def test_quiet_pairs_leave_out_a_window_disturbed_by_another_process():
 
 def test_no_miss_at_all_is_no_ratio_and_off_without_misses_is_infinite():
     assert math.isnan(ros_view_stats([{"off": window(0), "on": window(0)}])["ratio"])
+    assert all(math.isnan(x) for x in ros_view_stats([{"off": window(0), "on": window(0)}] * 4)["ci95"])
     assert math.isinf(ros_view_stats([{"off": window(0), "on": window(3)}])["ratio"])
     s = ros_view_stats([{"off": window(5, bare_misses=500), "on": window(5, bare_misses=500)}])
     assert s["quiet_pairs"] == 0 and "quiet_ratio" not in s
