@@ -77,8 +77,9 @@ def serve_view(endpoint: str, rate_hz: float, commands=None, out=None) -> None:
     ``on``: a Zenoh session to ``endpoint`` and a ``RosView`` in it at ``rate_hz``, built and niced
     as ``sher-teleop ros`` does, publishing on a thread of its own; answered ``on`` once they are up.
     ``off``: the view and its session closed (the nodes then see nothing of it); answered ``off
-    <rows published>``. Anything else is answered ``error ...``; the end of ``commands`` ends it."""
-    from bridge.ros_messages import default_namespace
+    <rows published>``; ``rows``, while on: answered ``rows <published so far>``. Anything else is
+    answered ``error ...``; the end of ``commands`` ends it."""
+    from bridge.ros_messages import default_namespace, typestore
     from bridge.ros_view import RosView
 
     commands = sys.stdin if commands is None else commands
@@ -87,6 +88,7 @@ def serve_view(endpoint: str, rate_hz: float, commands=None, out=None) -> None:
     if config.ros.view_nice:
         os.nice(config.ros.view_nice)  # as ``sher-teleop ros``: before any session, whose threads inherit it
     keys = Keys("sher21")
+    typestore()  # ROS 2's message types (tens of seconds of a loaded core): before "ready", not in the first "on"
     running = None
     print("ready", file=out, flush=True)
     try:
@@ -101,6 +103,8 @@ def serve_view(endpoint: str, rate_hz: float, commands=None, out=None) -> None:
                 thread.start()
                 running = (session, view, stop, thread)
                 print("on", file=out, flush=True)
+            elif command == "rows" and running is not None:
+                print(f"rows {running[1].rows}", file=out, flush=True)
             elif command == "off" and running is not None:
                 print(f"off {_close_view(*running)}", file=out, flush=True)
                 running = None
@@ -166,6 +170,10 @@ class ViewSwitch:
     def on(self) -> None:
         """Once the view's session is open and its subscriptions, publishers and tokens declared."""
         self._command("on")
+
+    def rows(self) -> int:
+        """The rows the view has published since it was switched on."""
+        return int(self._command("rows")[0])
 
     def off(self) -> int:
         """Once the view and its session are closed; the rows it published while on."""
@@ -329,8 +337,8 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
                 for which in ("off", "on") if i % 2 == 0 else ("on", "off"):
                     if which == "on":
                         switch.on()
-                        up = time.monotonic()
                     time.sleep(SETTLE_S)
+                    rows0 = switch.rows() if which == "on" else 0
                     t0, start = _loop_counters(session, keys)
                     time.sleep(seconds)
                     t1, end = _loop_counters(session, keys)
@@ -338,10 +346,13 @@ def compare_ros_view(seconds: float, realtime: bool, overrides, ros_view_hz: flo
                               "cycles": end["cycles"] - start["cycles"],
                               "misses": end["deadline_misses"] - start["deadline_misses"]}  # fmt: skip
                     if which == "on":
-                        window["view_rows"] = switch.off()
-                        window["view_hz"] = window["view_rows"] / (time.monotonic() - up)
-                        if window["view_rows"] == 0:  # it never got a follower sample: "on" would be a second "off"
-                            raise RuntimeError(f"the ROS view published nothing in round {i + 1}; see {kids.dir}")
+                        window["view_rows"] = switch.rows() - rows0  # published inside the window itself
+                        window["view_hz"] = window["view_rows"] / (t1 - t0)
+                        switch.off()
+                        if window["view_rows"] == 0:  # no follower sample in the window: "on" would be a second "off"
+                            raise RuntimeError(
+                                f"the ROS view published nothing in round {i + 1}'s window; see {kids.dir}"
+                            )
                     windows.append(window)
             time.sleep(1.0)  # the bare loop's timeline (a line every 0.5 s) past the last window's end
             bare.terminate()
@@ -376,6 +387,8 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz
         _print(result)
         print(json.dumps(result))
         return result
+    if rounds < 1:
+        raise ValueError(f"--rounds {rounds}: at least one pair of windows")
     result = compare_ros_view(seconds, realtime, overrides, ros_view_hz, rounds)
     ci = result["ci95"]
     print(

@@ -93,10 +93,11 @@ class _Proc:
         return 0
 
 
-def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None = None, rows_per_s: float = 100.0):
+def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None = None, rows_per_s: float = 100.0,
+                rows_for_s: float = math.inf):
     """``compare_ros_view`` against fakes: a follower missing nothing, a bare loop whose timeline
     ends after ``bare_s`` (its duration argument by default), a view switch up ``view_start_s``
-    after it was switched on, publishing ``rows_per_s`` while on."""
+    after it was switched on, publishing ``rows_per_s`` for ``rows_for_s`` after it was up."""
     import bench.loop as loop
 
     clock = _Clock()
@@ -136,9 +137,12 @@ def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None
             clock.sleep(view_start_s)
             views[-1]["up"] = clock.t
 
+        def rows(self):
+            return round(rows_per_s * min(clock.t - views[-1]["up"], rows_for_s))
+
         def off(self):
             views[-1]["off"] = clock.t
-            return round(rows_per_s * (clock.t - views[-1]["up"]))
+            return self.rows()
 
     def status(session, keys, timeout):
         queries.append(clock.t)
@@ -182,9 +186,12 @@ def test_a_view_that_did_not_publish_is_refused_not_counted_as_on(monkeypatch, t
     loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=0.1, rows_per_s=0.0)
     with pytest.raises(RuntimeError, match="published nothing"):
         loop.compare_ros_view(5.0, False, (), 100.0, 2)
+    loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=0.1, rows_per_s=100.0, rows_for_s=0.5)
+    with pytest.raises(RuntimeError, match="published nothing"):  # only while settling, none in the window
+        loop.compare_ros_view(5.0, False, (), 100.0, 2)
     loop, _, _ = _fake_bench(monkeypatch, tmp_path, view_start_s=0.1, rows_per_s=40.0)
     result = loop.compare_ros_view(5.0, False, (), 100.0, 2)
-    assert 30.0 < result["view_published_hz"] <= 40.0
+    assert 35.0 < result["view_published_hz"] <= 40.0  # inside the windows, not their settling
 
 
 def test_a_window_the_bare_loop_did_not_cover_is_refused_not_counted_quiet(monkeypatch, tmp_path):
@@ -229,6 +236,8 @@ def test_the_view_switch_opens_a_view_and_closes_it_with_its_session(tmp_path):
         for seq in range(300):
             follower.put(Keys().measured, encode_measured(replace(MEASURED, seq=seq + 1)))
             time.sleep(0.002)
+        commands.send("rows")
+        assert _wait(lambda: "rows " in out.getvalue())
         commands.send("off")
         assert _wait(lambda: "off " in out.getvalue())
         rows = int(out.getvalue().split("off ")[1].split()[0])

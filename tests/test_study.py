@@ -25,8 +25,9 @@ pytestmark = pytest.mark.slow
 
 SHORT = ("study.vessels=1",)  # one vessel per trial keeps the suite short
 # One trial per mode. Its surgeon (the seed draws the vessel and the surgeon's variation) pushes the sclera past
-# the adaptive law's 120 mN in both plain modes, so that the adaptive modes have something to lower; the default
-# seed's first trial does not in cooperative mode (its adaptive law never acts: the two modes are identical).
+# the 120 mN safety threshold (so past the adaptive law's 100 mN activation) in both plain modes, so that the
+# adaptive modes have something to lower; the default seed's first trial does not in cooperative mode (its adaptive
+# law never acts: the two modes are identical).
 SMALL_SEED = DEFAULT_SEED + 1
 
 
