@@ -82,16 +82,18 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
                 senders = [threading.Thread(target=large, args=(k,), daemon=True) for k in range(BIG_SESSIONS)]
                 for sender in senders:
                     sender.start()
-                while time.monotonic() - t_start < SLICE_S or sent < ids:
-                    assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
-                    if sent < ids:  # sender ids with valid samples
-                        s.put(f"{root}/servo_cr/x{first + sent}", small[0](first + sent))
-                        sent += 1
-                    else:
-                        time.sleep(0.001)
-                done.set()
-                for sender in senders:
-                    sender.join(5)
+                try:
+                    while time.monotonic() - t_start < SLICE_S or sent < ids:
+                        assert time.monotonic() - t_start < 120, f"only {sent} ids sent in 120 s"
+                        if sent < ids:  # sender ids with valid samples
+                            s.put(f"{root}/servo_cr/x{first + sent}", small[0](first + sent))
+                            sent += 1
+                        else:
+                            time.sleep(0.001)
+                finally:  # also when the slice fails: senders left spinning slowed every later test of the run
+                    done.set()
+                    for sender in senders:
+                        sender.join(5)
                 elapsed = time.monotonic() - t_start
                 m1, c1 = misses_and_cycles(s)
                 states = {m["state"] for m in watch.since(t_start)}
