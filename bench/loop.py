@@ -72,20 +72,21 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] in ("bare", "ba
     sys.exit(0)
 
 
-def serve_view(endpoint: str, rate_hz: float, commands=None, out=None) -> None:
+def serve_view(endpoint: str, rate_hz: float, commands=None, out=None, niced: bool = True) -> None:
     """The child of ``ViewSwitch``: a ROS view switched by the lines of ``commands`` (stdin).
     ``on``: a Zenoh session to ``endpoint`` and a ``RosView`` in it at ``rate_hz``, built and niced
     as ``sher-teleop ros`` does, publishing on a thread of its own; answered ``on`` once they are up.
     ``off``: the view and its session closed (the nodes then see nothing of it); answered ``off
     <rows published>``; ``rows``, while on: answered ``rows <published so far>``. Anything else is
-    answered ``error ...``; the end of ``commands`` ends it."""
+    answered ``error ...``; the end of ``commands`` ends it. ``niced`` False: not niced (in a test's
+    own process, whose later threads would inherit it)."""
     from bridge.ros_messages import default_namespace, typestore
     from bridge.ros_view import RosView
 
     commands = sys.stdin if commands is None else commands
     out = sys.stdout if out is None else out
     config = load_config()
-    if config.ros.view_nice:
+    if niced and config.ros.view_nice:
         os.nice(config.ros.view_nice)  # as ``sher-teleop ros``: before any session, whose threads inherit it
     keys = Keys("sher21")
     typestore()  # ROS 2's message types (tens of seconds of a loaded core): before "ready", not in the first "on"

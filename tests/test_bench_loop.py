@@ -226,7 +226,7 @@ def test_the_view_switch_opens_a_view_and_closes_it_with_its_session(tmp_path):
     tokens = follower.liveliness().declare_subscriber("@ros2_lv/**", history=True)
     commands = _Commands()
     out = io.StringIO()
-    server = threading.Thread(target=serve_view, args=(endpoint, 200.0, commands, out), daemon=True)
+    server = threading.Thread(target=serve_view, args=(endpoint, 200.0, commands, out, False), daemon=True)
     try:
         server.start()
         commands.send("on")
