@@ -139,7 +139,6 @@ class ViewSwitch:
     (the host's other load), and short windows side by side see the same drift."""
 
     def __init__(self, kids: Children, endpoint: str, rate_hz: float) -> None:
-        self.rate_hz = rate_hz
         self.proc = kids.start("view", "view", endpoint, f"{rate_hz:g}", module="bench.loop", pipes=True)
         self._lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=self._read, name="view-switch", daemon=True).start()

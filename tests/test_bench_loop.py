@@ -93,8 +93,14 @@ class _Proc:
         return 0
 
 
-def _fake_bench(monkeypatch, tmp_path, view_start_s: float, bare_s: float | None = None, rows_per_s: float = 100.0,
-                rows_for_s: float = math.inf):
+def _fake_bench(
+    monkeypatch,
+    tmp_path,
+    view_start_s: float,
+    bare_s: float | None = None,
+    rows_per_s: float = 100.0,
+    rows_for_s: float = math.inf,
+):
     """``compare_ros_view`` against fakes: a follower missing nothing, a bare loop whose timeline
     ends after ``bare_s`` (its duration argument by default), a view switch up ``view_start_s``
     after it was switched on, publishing ``rows_per_s`` for ``rows_for_s`` after it was up."""
@@ -218,6 +224,7 @@ def test_the_view_switch_opens_a_view_and_closes_it_with_its_session(tmp_path):
     from bridge.session import free_port
     from common.codec import encode_measured
     from common.keys import Keys
+    from tests.processes import wait_until
     from tests.test_codec import MEASURED
 
     port = free_port()
@@ -230,21 +237,21 @@ def test_the_view_switch_opens_a_view_and_closes_it_with_its_session(tmp_path):
     try:
         server.start()
         commands.send("on")
-        assert _wait(lambda: "on\n" in out.getvalue())
-        seen = _wait(lambda: tokens.try_recv())
-        assert seen is not None and "/NN/" in str(seen.key_expr)  # the node's own token
+        wait_until(lambda: "on\n" in out.getvalue(), 20, "the view on")
+        seen = wait_until(tokens.try_recv, 20, "a liveliness token of the view")
+        assert "/NN/" in str(seen.key_expr)  # the node's own token
         for seq in range(300):
             follower.put(Keys().measured, encode_measured(replace(MEASURED, seq=seq + 1)))
             time.sleep(0.002)
         commands.send("rows")
-        assert _wait(lambda: "rows " in out.getvalue())
+        wait_until(lambda: "rows " in out.getvalue(), 20, "the rows answer")
         commands.send("off")
-        assert _wait(lambda: "off " in out.getvalue())
+        wait_until(lambda: "off " in out.getvalue(), 20, "the view off")
         rows = int(out.getvalue().split("off ")[1].split()[0])
         assert rows > 0
-        assert _wait(lambda: not list(follower.info.peers_zid()))  # the view's session closed
+        wait_until(lambda: not list(follower.info.peers_zid()), 20, "the view's session closed")
         commands.send("off")  # already off
-        assert _wait(lambda: "error 'off'" in out.getvalue())
+        wait_until(lambda: "error 'off'" in out.getvalue(), 20, "the refusal of a second off")
     finally:
         commands.close()
         server.join(10)
@@ -270,18 +277,6 @@ class _Commands:
     def __iter__(self):
         while (line := self._q.get()) is not None:
             yield line
-
-
-def _wait(predicate, timeout_s: float = 20.0):
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    return None
 
 
 @pytest.mark.network  # starts processes
