@@ -13,12 +13,13 @@ import math
 import numpy as np
 
 from common.config import AdmittanceConfig
+from common.vec import norm
 
 
 def soft_deadband(x: np.ndarray, width: float) -> np.ndarray:
     """x max(|x| - width, 0) / |x| on the Euclidean norm: zero inside the band, continuous
     outside, and along x's own direction."""
-    size = float(np.linalg.norm(x))
+    size = norm(x)
     return x * ((size - width) / size) if size > width else np.zeros_like(x)
 
 

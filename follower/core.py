@@ -26,6 +26,7 @@ from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
 from common.messages import OutOfOrder, ServoCr
 from common.modes import Mode
+from common.vec import any_nonzero
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
 from follower.drive_model import DriveModel
@@ -117,6 +118,7 @@ class FollowerCore:
         self._health = ReadingHealth(config.control.readings, model.limits, timeout)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
         self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
+        self._moving_l = self._moving.tolist()
         self._reported: set[str] = set()  # rejection kinds reported as events until that sensor is good again
         self._bad_reason: str | None = None  # the newest rejection of a reading the cycle needed
         self._v_max_tol = (model.limits.velocity * (1 + 1e-9)).tolist()
@@ -289,8 +291,10 @@ class FollowerCore:
         # Nothing asked while the joints still move (a release, a hold, the deadband): the stop goes
         # through the QP's shaping too, which commands zero unless the drive, braking each joint at its
         # own limit, would bend the motion into the eye (then it brakes along the motion's line).
-        braking = not v_des.any() and self.state != State.FAULT and bool((np.abs(joints.q_dot) > self._moving).any())
-        if v_des.any() or braking:
+        asked = any_nonzero(v_des)
+        braking = not asked and self.state != State.FAULT and any(
+            abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l))  # fmt: skip
+        if asked or braking:
             problem = self._qp_builder.build(kin, v_des, joints.q_dot)
             qp = self._qp.solve(problem)
             if qp.ok:

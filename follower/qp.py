@@ -49,7 +49,7 @@ from scipy.linalg.lapack import dposv
 
 from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
-from common.vec import norm
+from common.vec import all_finite, norm
 from follower.clarabel_box import ClarabelData, new_clarabel_solver, polish
 from follower.drive_model import DriveModel
 
@@ -82,7 +82,7 @@ class QpProblem(NamedTuple):
     @property
     def insertion_allowed(self) -> float:
         """The largest speed into the eye an answer may have: the asked motion's, or 0 if it retracts."""
-        return max(0.0, float(self.insertion @ self.free)) if np.isfinite(self.free).all() else 0.0
+        return max(0.0, float(self.insertion @ self.free)) if all_finite(self.free) else 0.0
 
     @property
     def lower(self) -> np.ndarray:
@@ -161,7 +161,7 @@ class QpBuilder:
         g = WJ.T @ v_des_body
         free = _cholesky_solve(H, g)
         J_tip = kin.J_tip_linear_spatial
-        prescale = speed_scale(free, self._v_max, J_tip, self._tip_speed_max) if np.isfinite(free).all() else 1.0
+        prescale = speed_scale(free, self._v_max, J_tip, self._tip_speed_max) if all_finite(free) else 1.0
         return QpProblem(
             H=H,
             g=g * prescale,
@@ -238,12 +238,13 @@ class ClarabelQp:
         self._v_max_list = self._v_max.tolist()
         self._data: ClarabelData | None = None
         self._at_bound = AT_BOUND * self._v_max
+        self._at_bound_l = self._at_bound.tolist()
         self.use_shortcut = True  # False: Clarabel on every cycle (the tests' reference)
 
     def solve(self, problem: QpProblem) -> QpResult:
         t0 = self._timer()
         free = problem.free
-        if not np.isfinite(free).all():
+        if not all_finite(free):
             return self._result(np.zeros(N), False, "NonFinite (the asked twist or the Jacobian)", problem, 0, t0)
         if self.use_shortcut and self._clear_of_box(problem.box, free):
             # convex problem, minimiser strictly inside the box: it is the optimum, exactly
@@ -316,7 +317,8 @@ class ClarabelQp:
 
     def _clear_of_box(self, box: np.ndarray, x: np.ndarray) -> bool:
         """Strictly inside the box, clear of each bound by the at-bound tolerance."""
-        return bool((x - box[0] > self._at_bound).all() and (box[1] - x > self._at_bound).all())
+        lower, upper = box[0].tolist(), box[1].tolist()
+        return all(xj - lj > aj and uj - xj > aj for xj, lj, uj, aj in zip(x.tolist(), lower, upper, self._at_bound_l))
 
     def _result(self, x, ok, status, problem, iterations, t0, at_bound=None, held_back=False) -> QpResult:
         s1 = speed_scale(x, problem.v_max, problem.J_tip, problem.tip_speed_max) if ok else 0.0

@@ -95,6 +95,17 @@ class _Unchanged:
             )
 
 
+def _worst_ratio(values: list[float], bounds: list[float]) -> float:
+    """max |value_j| / bound_j, 0 for none; a NaN ratio is not counted (as the peaks and checks above
+    never counted one). Plain floats: a numpy reduction on 5 values costs several us, every cycle."""
+    worst = 0.0
+    for v, b in zip(values, bounds):
+        r = abs(v) / b
+        if r > worst:
+            worst = r
+    return worst
+
+
 class ReadingHealth:
     """State of the over-time checks; ``reset`` forgets it (after a fault reset or a long gap)."""
 
@@ -107,6 +118,7 @@ class ReadingHealth:
         self._mismatch_bound = np.where(p, cfg.velocity_mismatch_m, cfg.velocity_mismatch_rad)
         self._tracking_bound = np.where(p, cfg.tracking_error_m, cfg.tracking_error_rad)
         self._velocity_bound = np.where(p, cfg.velocity_error_m_s, cfg.velocity_error_rad_s)
+        self._velocity_bound_l = self._velocity_bound.tolist()
         self._drive = DriveModel.from_config(cfg, limits)
         self._units = ["m" if x else "rad" for x in p.tolist()]
         self._joint_stale_s = cfg.joint_stale_ms * 1e-3
@@ -233,7 +245,9 @@ class ReadingHealth:
         # moving when the rest starts (the stop reached the drive late) may run on, in its direction of motion,
         # as far as it brakes from its measured speed within the acceleration limit and a few lags (that speed
         # at most velocity_error's bound: a reading claiming more is that fault within a few cycles)
-        at_rest = not q_dot_cmd.any() and float(np.max(np.abs(v1) / self._velocity_bound)) < 1e-3
+        # (plain floats: a numpy reduction on 5 values costs several us, and this runs every cycle)
+        at_rest = not any(q_dot_cmd.tolist()) and all(
+            abs(v) / b < 1e-3 for v, b in zip(v1.tolist(), self._velocity_bound_l))  # fmt: skip
         if not at_rest:
             self._q_rest = None
         elif self._q_rest is None:
@@ -241,10 +255,9 @@ class ReadingHealth:
             speed = np.minimum(np.abs(r.q_dot), self._velocity_bound)
             braking = speed / (2.0 * self._drive.accel) + SETTLE_LAGS * self._drive.lag_s
             self._rest_allow = np.sign(r.q_dot) * speed * braking
-        ratio = np.abs(r.q_dot - v1) / self._velocity_bound
-        self.peaks["velocity_error"] = max(self.peaks["velocity_error"], float(ratio.max()))
-        off = ratio > 1.0
-        self._velocity_off = self._velocity_off + 1 if off.any() else 0
+        worst = _worst_ratio((r.q_dot - v1).tolist(), self._velocity_bound_l)
+        self.peaks["velocity_error"] = max(self.peaks["velocity_error"], worst)
+        self._velocity_off = self._velocity_off + 1 if worst > 1.0 else 0
         if self._velocity_off >= cfg.velocity_error_cycles:
             j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
             unit = "mm/s" if self._units[j] == "m" else "mrad/s"
@@ -270,11 +283,10 @@ class ReadingHealth:
 
     def _check(self, name: str, value: np.ndarray, bound: np.ndarray, what: str) -> None:
         """The peak of ``|value| / bound`` kept; ``SensorFault(name)`` for the first joint beyond its bound."""
-        ratio = np.abs(value) / bound
-        self.peaks[name] = max(self.peaks[name], float(ratio.max()))
-        over = ratio > 1.0
-        if over.any():
-            j = int(np.argmax(over))
+        worst = _worst_ratio(value.tolist(), bound.tolist())
+        self.peaks[name] = max(self.peaks[name], worst)
+        if worst > 1.0:
+            j = int(np.argmax(np.abs(value) / bound > 1.0))
             scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
             raise SensorFault(
                 name,

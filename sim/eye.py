@@ -13,7 +13,7 @@ re-orients it); the trocar and the retina's vessels move with it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -94,7 +94,8 @@ class EyeMotion:
         """rad, in {S}; each component within +-amplitude."""
         if self.amplitude == 0.0 or not math.isfinite(t):
             return np.zeros(3)
-        return self.amplitude * (np.sin(self.freq * t + self.phase) - self._sin0).sum(axis=1) / 4.0
+        s = np.sin(self.freq * t + self.phase) - self._sin0
+        return self.amplitude * (s[:, 0] + s[:, 1]) / 4.0  # the sum over each row's two terms, without a reduction
 
     def rotation(self, t: float) -> np.ndarray:
         return pin.exp3(self.rotation_vector(t))
@@ -104,7 +105,9 @@ class EyeMotion:
         if self.amplitude == 0.0:
             return eye
         R = self.rotation(t)
-        return replace(eye, trocar_spatial=eye.center_spatial + R @ (eye.trocar_spatial - eye.center_spatial))
+        c = eye.center_spatial  # (built directly: dataclasses.replace costs tens of us, every cycle)
+        return EyeGeometry(center_spatial=c, radius=eye.radius, retina_radius=eye.retina_radius,
+                           trocar_spatial=c + R @ (eye.trocar_spatial - c))  # fmt: skip
 
     def points(self, eye: EyeGeometry, points: np.ndarray, t: float) -> np.ndarray:
         """Points fixed to the eye (e.g. on the retina), where they are at time t."""

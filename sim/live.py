@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
@@ -94,16 +93,16 @@ class LiveSimBackend:
         faults = self.world.faults
         if faults.kind == "cycle-exception" and faults.once(self.world.t):
             raise SimulatedFault(f"simulated fault: cycle-exception at t = {self.world.t:.3f} s")
-        r = self.world.read_joints()
-        return replace(r, t=r.t + self._offset) if self._offset else r
+        r = self.world.read_joints()  # (readings built directly: dataclasses.replace costs ~10 us each, every cycle)
+        return JointReading(t=r.t + self._offset, q=r.q, q_dot=r.q_dot) if self._offset else r
 
     def read_fbg(self) -> FbgReading:
         r = self.world.read_fbg()
-        return replace(r, t=r.t + self._offset) if self._offset else r
+        return FbgReading(t=r.t + self._offset, fs_body=r.fs_body, ftip=r.ftip, depth=r.depth) if self._offset else r
 
     def read_wrench(self) -> WrenchReading:
         r = self.world.read_wrench()
-        return replace(r, t=r.t + self._offset) if self._offset else r
+        return WrenchReading(t=r.t + self._offset, wrench_body=r.wrench_body) if self._offset else r
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
         return self.world.command_joint_velocity(q_dot)

@@ -24,7 +24,7 @@ import pinocchio as pin
 from common.config import Config
 from common.messages import FollowerMeasured
 from common.readings import DeviceSample
-from common.vec import norm, rpy_matrix
+from common.vec import any_nonzero, norm, rpy_matrix
 from sim.surgeon import Surgeon, Tremor, Vision
 
 __all__ = ["OmniOperator", "SimOmni", "Tremor"]
@@ -97,7 +97,7 @@ class OmniOperator(Surgeon):
         if cfg.task == "line":
             self._line(dt)
             return
-        if (np.abs(self.p_hand) > self.workspace / 2 - cfg.clutch_margin_m).any():
+        if any_nonzero(np.abs(self.p_hand) > self.workspace / 2 - cfg.clutch_margin_m):
             self.clutch = True
             return
         self._move(view, dt, t)
@@ -127,7 +127,7 @@ class OmniOperator(Surgeon):
         if speed > self.cfg.hand_speed_max_m_s:
             v_hand *= self.cfg.hand_speed_max_m_s / speed
         self.p_hand += v_hand * dt
-        if w.any():
+        if any_nonzero(w):
             w_hand = self.R_reg.T @ w / self.rotation_scale
             self.R_hand = pin.exp3(w_hand * dt) @ self.R_hand
         phase = 2 * math.pi * t / self.cfg.roll_period_s + self._roll_phase
@@ -167,7 +167,7 @@ class SimOmni:
         self._t = t
         self.operator.update(t)
         p, R = self.operator.hand_pose(t)
-        p = np.clip(p, -self.half, self.half)
+        p = np.minimum(np.maximum(p, -self.half), self.half)
         p = np.round(p / self.resolution) * self.resolution
         return DeviceSample(
             t=t, p_device=p, R_device=R.copy(), engage=self.operator.engage, clutch=self.operator.clutch
@@ -175,7 +175,7 @@ class SimOmni:
 
     def render_force(self, force_device: np.ndarray) -> None:
         f = np.asarray(force_device, dtype=float)
-        size = float(np.linalg.norm(f))
+        size = norm(f)
         if size > self.max_force_N:
             f = f * (self.max_force_N / size)
             size = self.max_force_N

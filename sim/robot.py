@@ -15,6 +15,7 @@ import numpy as np
 from common.config import SimRobotConfig
 from common.kinematics import JointLimits
 from common.readings import JointReading
+from common.vec import all_finite, any_nonzero
 
 
 class SimRobot:
@@ -37,7 +38,7 @@ class SimRobot:
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
         """Take a velocity command; the loop clips it to the velocity limits and returns that."""
         applied = np.minimum(np.maximum(np.asarray(q_dot, dtype=float), -self.limits.velocity), self.limits.velocity)
-        if not np.isfinite(applied).all():
+        if not all_finite(applied):
             applied = np.zeros(5)
         self.command = applied
         self._t_command = self.t
@@ -51,7 +52,7 @@ class SimRobot:
         v_new = self.v + dv
         q_new = self.q + 0.5 * (self.v + v_new) * dt
         hit = (q_new < self.stop_lower) | (q_new > self.stop_upper)
-        if hit.any():
+        if any_nonzero(hit):
             self.hard_stop_hits += int(hit.sum())
             q_new = np.minimum(np.maximum(q_new, self.stop_lower), self.stop_upper)
             v_new = np.where(hit, 0.0, v_new)
