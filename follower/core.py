@@ -293,7 +293,7 @@ class FollowerCore:
         # own limit, would bend the motion into the eye (then it brakes along the motion's line).
         asked = any_nonzero(v_des)
         braking = not asked and self.state != State.FAULT and any(
-            abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l))  # fmt: skip
+            abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l, strict=True))  # fmt: skip
         if asked or braking:
             problem = self._qp_builder.build(kin, v_des, joints.q_dot)
             qp = self._qp.solve(problem)
@@ -589,8 +589,9 @@ class FollowerCore:
                 self._apply(Event.TIMEOUT, events, "no valid handle wrench within the watchdog timeout", ev.WATCHDOG)
 
     def _command_is_safe(self, q_dot: np.ndarray) -> bool:
-        """Last line of defence: finite and within the velocity limits (NaN fails the test)."""
-        return all(abs(x) <= v for x, v in zip(q_dot.tolist(), self._v_max_tol))
+        """Last line of defence: one finite rate per joint, each within its velocity limit (NaN fails
+        the test, and so does a command of another length)."""
+        return len(q_dot) == len(self._v_max_tol) and all(abs(x) <= v for x, v in zip(q_dot.tolist(), self._v_max_tol))
 
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
         zero6 = np.zeros(6)

@@ -318,7 +318,8 @@ class ClarabelQp:
     def _clear_of_box(self, box: np.ndarray, x: np.ndarray) -> bool:
         """Strictly inside the box, clear of each bound by the at-bound tolerance."""
         lower, upper = box[0].tolist(), box[1].tolist()
-        return all(xj - lj > aj and uj - xj > aj for xj, lj, uj, aj in zip(x.tolist(), lower, upper, self._at_bound_l))
+        return all(xj - lj > aj and uj - xj > aj
+                   for xj, lj, uj, aj in zip(x.tolist(), lower, upper, self._at_bound_l, strict=True))  # fmt: skip
 
     def _result(self, x, ok, status, problem, iterations, t0, at_bound=None, held_back=False) -> QpResult:
         s1 = speed_scale(x, problem.v_max, problem.J_tip, problem.tip_speed_max) if ok else 0.0

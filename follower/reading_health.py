@@ -33,6 +33,7 @@ from common.config import ReadingsConfig
 from common.errors import InvalidInput, SensorFault
 from common.kinematics import JOINT_NAMES, JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
+from common.vec import any_nonzero
 from follower.drive_model import DriveModel
 
 FUTURE_TOLERANCE_S = 1e-3  # readings are stamped on the follower's clock; more than this ahead is a bad stamp
@@ -96,14 +97,16 @@ class _Unchanged:
 
 
 def _worst_ratio(values: list[float], bounds: list[float]) -> float:
-    """max |value_j| / bound_j, 0 for none; a NaN ratio is not counted (as the peaks and checks above
-    never counted one). Plain floats: a numpy reduction on 5 values costs several us, every cycle."""
+    """max |value_j| / bound_j (0 for none), a Python float. A NaN ratio is not counted: it never was
+    by the over-bound checks; the peaks now keep the other joints' ratios beside one (numpy's max
+    dropped the whole sample). Lengths must agree (strict ``zip``: a short array fails loudly, as
+    numpy's broadcast did). Plain floats: a numpy reduction on 5 values costs several us, every cycle."""
     worst = 0.0
-    for v, b in zip(values, bounds):
+    for v, b in zip(values, bounds, strict=True):
         r = abs(v) / b
         if r > worst:
             worst = r
-    return worst
+    return float(worst)
 
 
 class ReadingHealth:
@@ -246,8 +249,8 @@ class ReadingHealth:
         # as far as it brakes from its measured speed within the acceleration limit and a few lags (that speed
         # at most velocity_error's bound: a reading claiming more is that fault within a few cycles)
         # (plain floats: a numpy reduction on 5 values costs several us, and this runs every cycle)
-        at_rest = not any(q_dot_cmd.tolist()) and all(
-            abs(v) / b < 1e-3 for v, b in zip(v1.tolist(), self._velocity_bound_l))  # fmt: skip
+        at_rest = not any_nonzero(q_dot_cmd) and all(
+            abs(v) / b < 1e-3 for v, b in zip(v1.tolist(), self._velocity_bound_l, strict=True))  # fmt: skip
         if not at_rest:
             self._q_rest = None
         elif self._q_rest is None:

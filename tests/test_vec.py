@@ -10,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from common.modes import Mode
 from common.vec import all_finite, any_nonzero, cross3, norm
 from follower.reading_health import _worst_ratio
 
@@ -50,3 +51,39 @@ def test_worst_ratio_never_hides_a_bound_broken_beside_a_nan():
 def test_cross_and_norm_are_numpys(a, b):
     assert np.array_equal(cross3(a, b), np.cross(a, b))
     assert norm(a) == float(np.linalg.norm(a))
+
+
+def test_a_vector_of_the_wrong_length_fails_loudly_not_on_a_prefix():
+    # found by review: numpy's broadcast raised on a short or long array, a plain zip would have
+    # checked only the joints the two lists share (and an empty command would have passed)
+    import pytest
+
+    from tests.helpers import rig
+
+    with pytest.raises(ValueError):
+        _worst_ratio([0.0] * 6, [1.0] * 5)
+    with pytest.raises(ValueError):
+        _worst_ratio([], [1.0] * 5)
+    core = rig(Mode.TELEOPERATION).core
+    assert core._command_is_safe(np.zeros(5))
+    for bad in (np.zeros(0), np.zeros(4), np.zeros(6), np.zeros((1, 5)), np.array([0.0, 0.0, 0.0, 0.0, math.nan])):
+        assert not core._command_is_safe(bad), bad
+
+
+def test_the_peaks_stay_python_floats_whatever_float_type_a_backend_delivers():
+    # found by review: a longdouble reading made the peaks numpy longdoubles, which the status
+    # (JSON, msgpack) cannot encode
+    from common.config import load_config
+    from common.kinematics import SherModel
+    from common.readings import JointReading
+    from follower.reading_health import ReadingHealth
+
+    config = load_config()
+    limits = SherModel().limits
+    health = ReadingHealth(config.control.readings, limits, config.sim.robot.command_timeout_s)
+    q = ((limits.lower + limits.upper) / 2).astype(np.longdouble)
+    v = np.full(5, 1e-5, np.longdouble)  # a slow creep: small nonzero ratios in every check, none over its bound
+    for k in range(4):
+        health.joints(k * 1e-3 + 1e-4, JointReading(t=k * 1e-3, q=q + v * (k * 1e-3), q_dot=v), np.zeros(5))
+    assert any(health.peaks.values()), health.peaks
+    assert all(type(p) is float for p in health.peaks.values()), health.peaks
