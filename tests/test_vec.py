@@ -6,13 +6,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from common.config import load_config
+from common.kinematics import SherModel
 from common.modes import Mode
+from common.readings import JointReading
 from common.vec import all_finite, any_nonzero, cross3, norm
-from follower.reading_health import _worst_ratio
+from follower.reading_health import ReadingHealth, _worst_ratio
+from tests.helpers import rig
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
 VECTORS = arrays(np.float64, st.integers(0, 7), elements=ANY_FLOAT)
@@ -56,10 +61,6 @@ def test_cross_and_norm_are_numpys(a, b):
 def test_a_vector_of_the_wrong_length_fails_loudly_not_on_a_prefix():
     # found by review: numpy's broadcast raised on a short or long array, a plain zip would have
     # checked only the joints the two lists share (and an empty command would have passed)
-    import pytest
-
-    from tests.helpers import rig
-
     with pytest.raises(ValueError):
         _worst_ratio([0.0] * 6, [1.0] * 5)
     with pytest.raises(ValueError):
@@ -73,11 +74,6 @@ def test_a_vector_of_the_wrong_length_fails_loudly_not_on_a_prefix():
 def test_the_peaks_stay_python_floats_whatever_float_type_a_backend_delivers():
     # found by review: a longdouble reading made the peaks numpy longdoubles, which the status
     # (JSON, msgpack) cannot encode
-    from common.config import load_config
-    from common.kinematics import SherModel
-    from common.readings import JointReading
-    from follower.reading_health import ReadingHealth
-
     config = load_config()
     limits = SherModel().limits
     health = ReadingHealth(config.control.readings, limits, config.sim.robot.command_timeout_s)
