@@ -413,8 +413,12 @@ class FollowerCore:
             if age > self._watchdog_s:
                 self.watchdog_trips += 1
                 self.last_trip_age_s = age
-                self.last_trip_gap_s = inp.t - self._t_prev_cycle
-                self._apply(Event.TIMEOUT, events, f"no valid leader sample for {age * 1e3:.1f} ms", ev.WATCHDOG)
+                self.last_trip_gap_s = gap = inp.t - self._t_prev_cycle
+                note = f"no valid leader sample for {age * 1e3:.1f} ms"
+                if gap > 0.5 * self._watchdog_s:  # the samples may have waited for this loop, not the network
+                    note += (f"; this loop itself had not run for {gap * 1e3:.1f} ms (its computer overloaded, "
+                             "or the process stopped: docs/performance.md, 'A full machine')")  # fmt: skip
+                self._apply(Event.TIMEOUT, events, note, ev.WATCHDOG)
 
     def _leader_sample(self, s: ServoCr, t_rx: float, kin: Kinematics, events: list[CoreEvent]) -> None:
         """One leader's newest sample. Its id is the one its key carries (the link drops a

@@ -190,6 +190,23 @@ def test_watchdog_stops_user_motion_within_one_cycle_and_resume_needs_a_new_epoc
     assert moved[0] > 0.5e-3
 
 
+def test_a_watchdog_trip_names_a_stall_of_the_follower_itself():
+    """The kernel can stop a real-time loop for 50 ms (a full machine): the trip says so, where
+    a silent leader's does not, and the robot stops all the same."""
+    r, _ = engaged_rig()
+    outs = [r.cycle(None) for _ in range(60)]  # the leader goes silent, the loop runs on
+    quiet = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
+    assert len(quiet) == 1 and "had not run" not in quiet[0].text
+    r, _ = engaged_rig()
+    r.world.advance(0.06)  # no cycle for 60 ms
+    out = r.cycle(None)
+    assert out.state.value == "hold" and not out.q_dot.any()
+    stalled = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
+    assert len(stalled) == 1 and "this loop itself had not run for 61.0 ms" in stalled[0].text
+    assert r.core.last_trip_gap_s == pytest.approx(0.06 + r.dt)  # the stall and one period
+    assert outs[-1].state.value == "hold"
+
+
 def test_an_epoch_already_running_when_first_seen_is_not_engaged():
     r = rig(Mode.TELEOPERATION)
     leader = ScriptedLeader(MOVING, engage_at=0.0)
