@@ -180,11 +180,16 @@ def test_mode_change_is_refused_while_engaged_and_taken_when_not(net):
 
 
 def test_a_second_leader_is_refused_while_the_first_is_engaged(net):
+    # Three nodes on one 2-core host, so the leaders run at 250 Hz: at 1 kHz the three real-time
+    # loops take about 1.9 of the 2 cores, and Linux then stops a core's real-time threads for up
+    # to 50 ms a second whenever another task waits, which the watchdog rightly answers with hold
+    # (docs/performance.md, "A full machine"). The follower keeps its 1 kHz.
+    rate = ("--set", "leader.rate_hz=250")
     net["follower"]("--mode", "teleoperation")
-    net["leader"]("first", *LINE)
+    net["leader"]("first", *LINE, *rate)
     watch = net["watch"]
     wait_until(lambda: following(watch) and watch.last()["leader"] == "first", 30, "the first leader engaged")
-    net["leader"]("second", *LINE, "--set", "sim.operator.line_m=[0, 0.01, 0]")
+    net["leader"]("second", *LINE, *rate, "--set", "sim.operator.line_m=[0, 0.01, 0]")
 
     def refused():
         s = status(net["session"])
@@ -192,11 +197,19 @@ def test_a_second_leader_is_refused_while_the_first_is_engaged(net):
         return s if second and second[0]["refused"] else None
 
     s = wait_until(refused, 30, "the second leader to be refused")
+    watchdog = s["follower"]["watchdog"]
+    # a trip would free the follower for whichever leader engages next: then nothing here is tested
+    assert watchdog["trips"] == 0, f"the host stopped the nodes ({watchdog}): see the comment above"
     second = next(d for d in s["leaders"] if d["leader"] == "second")
     assert "'first' holds the engagement" in second["refused"]
     assert s["follower"]["leader"] == "first"
     assert s["follower"]["rejected"].get("foreign_leader", 0) > 0
-    assert abs(watch.last()["tip"][1] - watch.since(0)[0]["tip"][1]) < 1e-4  # no y motion from "second"
+    time.sleep(2.0)  # "second" goes on pushing its engaged stream: it must not take over later either
+    later = status(net["session"])["follower"]
+    assert later["leader"] == "first" and later["watchdog"]["trips"] == 0, later["watchdog"]
+    history = watch.since(0)
+    assert {m["leader"] for m in history if m["state"] == "following"} == {"first"}  # at no time "second"
+    assert abs(watch.last()["tip"][1] - history[0]["tip"][1]) < 1e-4  # no y motion from "second"
 
 
 def test_sigterm_stops_both_nodes_cleanly_and_withdraws_their_tokens(net, procs):
