@@ -595,7 +595,7 @@ def _cmd_bench(args: argparse.Namespace, config: Config) -> int:
 
 def _cmd_emulate(args: argparse.Namespace, config: Config) -> int:
     from sher_teleop.emulate import run_emulate
-    from sher_teleop.nodes import setup_logging
+    from sher_teleop.process import setup_logging
 
     setup_logging(getattr(args, "verbose", False))
     return run_emulate(args, config)
@@ -618,12 +618,13 @@ def _cmd_demo(args: argparse.Namespace, config: Config) -> int:
 
 
 def _cmd_network(args: argparse.Namespace, config: Config) -> int:
-    from sher_teleop import nodes, tools
+    from sher_teleop import tools
+    from sher_teleop.process import setup_logging
 
-    nodes.setup_logging(args.verbose)
+    setup_logging(args.verbose)
     handlers = {
-        "follower": lambda: nodes.run_follower(args, config),
-        "leader": lambda: nodes.run_leader(args, config),
+        "follower": lambda: _nodes().run_follower(args, config),
+        "leader": lambda: _nodes().run_leader(args, config),
         "scale": lambda: tools.run_scale(args),
         "mode": lambda: tools.run_mode(args),
         "reset": lambda: tools.run_reset(args),
@@ -638,6 +639,13 @@ def _cmd_network(args: argparse.Namespace, config: Config) -> int:
     except tools.CommandFailed as exc:
         print(f"sher-teleop {args.command}: {exc}", file=sys.stderr)
         return 1
+
+
+def _nodes():
+    """The nodes' wiring, imported by the two node commands only (the control code's imports)."""
+    from sher_teleop import nodes
+
+    return nodes
 
 
 def _monitor(args: argparse.Namespace, config: Config) -> int:

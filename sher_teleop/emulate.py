@@ -11,7 +11,7 @@ import sys
 import time
 
 from common.config import Config
-from sher_teleop.nodes import stop_on_signals
+from sher_teleop.process import stop_on_signals
 from sim.emulators.lab import EmulatedLab, LabPorts
 
 

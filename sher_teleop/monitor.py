@@ -83,7 +83,7 @@ def make_logger(rec: rr.RecordingStream, config: Config, series_hz: float, scene
 
 
 def run_monitor(args, config: Config) -> int:
-    from sher_teleop.nodes import session_for, stop_on_signals
+    from sher_teleop.process import session_for, stop_on_signals
 
     keys = Keys(args.robot_id)
     rec, told = open_recording(args.save, args.spawn, args.connect_viewer, args.web)

@@ -5,17 +5,12 @@ from __future__ import annotations
 import logging
 import os
 import re
-import signal
 import socket
 import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 from bridge.follower_link import ZenohFollowerLink
 from bridge.leader_link import ZenohLeaderLink
-from bridge.session import build_config, guard, open_session
 from common.config import Config
 from common.errors import SherTeleopError
 from common.keys import Keys, check_id
@@ -25,6 +20,7 @@ from follower.core import FollowerCore
 from follower.node import FollowerNode
 from leader.core import LeaderCore
 from leader.node import LeaderNode
+from sher_teleop.process import session_for, stop_on_signals
 
 log = logging.getLogger("sher")
 
@@ -59,48 +55,6 @@ def raise_loop_priority(priority: int | None) -> None:
     if priority is None or os.sched_getscheduler(0) != os.SCHED_FIFO:
         return
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-
-
-def setup_logging(verbose: bool = False) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGINT or SIGTERM (the previous handlers come back afterwards)."""
-    stop = threading.Event()
-    previous = {}
-
-    def handler(signum, frame):
-        log.info("%s received: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
-    try:
-        yield stop
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
-def session_for(args, mode: str | None = None, protected: bool = False):
-    """The node's Zenoh session; ``protected`` (follower, leader): refuse endpoints reachable
-    from the network without certificates unless ``--insecure`` (bridge.session.guard)."""
-    if mode is None and getattr(args, "client", False):
-        if not args.connect:
-            raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
-        mode = "client"
-    config = build_config(
-        args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
-    )
-    if protected:
-        guard(config, getattr(args, "insecure", False), log)
-    return open_session(config)
 
 
 def default_leader_id() -> str:

@@ -16,7 +16,7 @@ from common.errors import InvalidInput, SherTeleopError
 from common.keys import Keys
 from common.messages import SCALE_MAX, SCALE_MIN
 from common.modes import Mode
-from sher_teleop.nodes import session_for, stop_on_signals
+from sher_teleop.process import session_for, stop_on_signals
 
 log = logging.getLogger("sher")
 

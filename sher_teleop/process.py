@@ -1,0 +1,60 @@
+"""What every sher-teleop process needs, and nothing heavier: its log, its stop signal and its
+Zenoh session. The small clients (``scale``, ``mode``, ``status``, ...) import only this, not the
+nodes' control code (numpy, scipy, Pinocchio): on a robot PC whose cores the real-time nodes
+fill, a client's start-up time is mostly its imports."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from bridge.session import build_config, guard, open_session
+from common.errors import SherTeleopError
+
+log = logging.getLogger("sher")
+
+
+def setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT or SIGTERM (the previous handlers come back afterwards)."""
+    stop = threading.Event()
+    previous = {}
+
+    def handler(signum, frame):
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def session_for(args, mode: str | None = None, protected: bool = False):
+    """The node's Zenoh session; ``protected`` (follower, leader): refuse endpoints reachable
+    from the network without certificates unless ``--insecure`` (bridge.session.guard)."""
+    if mode is None and getattr(args, "client", False):
+        if not args.connect:
+            raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
+        mode = "client"
+    config = build_config(
+        args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
+    )
+    if protected:
+        guard(config, getattr(args, "insecure", False), log)
+    return open_session(config)
