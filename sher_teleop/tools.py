@@ -125,41 +125,60 @@ def run_status(args) -> int:
     with session_for(args) as session:
         time.sleep(min(0.3, args.timeout / 2))  # let the scouting find the nodes
         found = query_status(session, keys, args.timeout)
-    if args.json:
-        print(json.dumps(found, indent=2))
-    else:
-        f = found["follower"]
-        if f is None:
-            print(f"follower {keys.robot}: not answering")
-        else:
-            lat = f.get("latency", {})
-            print(
-                f"follower {keys.robot}: mode {f['mode']}, state {f['state']}, leader {f.get('leader') or '-'}, "
-                f"scale {_fmt(f.get('scale'))}, sclera force {_fmt(f.get('sclera_force_mN'), ' mN', 1)}"
-            )
-            if f.get("fault"):
-                print(f"  FAULT: {f['fault']} (clear it with `sher-teleop reset`)")
-            for name, device in (f.get("devices") or {}).items():
-                if device.get("fault"):
-                    now = device.get("now", device["fault"])
-                    print(f"  {name}: " + (f"still in fault: {now}" if now else "good again; a reset is taken now"))
-            rtt = f"RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}, p99 {_fmt(lat.get('rtt_p99_ms'), ' ms', 3)}"
-            print(
-                f"  latency {rtt}, "
-                f"loss {_fmt(lat.get('loss_pct'), ' %')}; rejected {sum(f.get('rejected', {}).values())}; "
-                f"loop misses {f.get('loop', {}).get('deadline_misses')}"
-            )
-        for leader in found["leaders"]:
-            lat = leader.get("latency", {})
-            print(
-                f"leader {leader['leader']}: device {leader['device']}, engaged {leader['engaged']}, "
-                f"scale {_fmt(leader['scale'], '', 3)}, RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}"
-                + (f", REFUSED: {leader['refused']}" if leader.get("refused") else "")
-                + (f", follower FAULT: {leader['follower_fault']}" if leader.get("follower_fault") else "")
-            )
-        if not found["leaders"]:
-            print("no leader answering")
+    print(json.dumps(found, indent=2) if args.json else "\n".join(status_lines(found, keys.robot)))
     return 0 if found["follower"] or found["leaders"] else 1
+
+
+def status_lines(found: dict, robot: str) -> list[str]:
+    """``sher-teleop status`` for a person: the follower's and each leader's status documents
+    (``bridge.session.query_status``) in a few lines."""
+    lines = []
+    f = found["follower"]
+    if f is None:
+        lines.append(f"follower {robot}: not answering")
+    else:
+        lat = f.get("latency", {})
+        lines.append(
+            f"follower {robot}: mode {f['mode']}, state {f['state']}, leader {f.get('leader') or '-'}, "
+            f"scale {_fmt(f.get('scale'))}, sclera force {_fmt(f.get('sclera_force_mN'), ' mN', 1)}"
+        )
+        if f.get("fault"):
+            lines.append(f"  FAULT: {f['fault']} (clear it with `sher-teleop reset`)")
+        for name, device in (f.get("devices") or {}).items():
+            if device.get("fault"):
+                now = device.get("now", device["fault"])
+                lines.append(f"  {name}: " + (f"still in fault: {now}" if now else "good again; a reset is taken now"))
+        rtt = f"RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}, p99 {_fmt(lat.get('rtt_p99_ms'), ' ms', 3)}"
+        lines.append(
+            f"  latency {rtt}, "
+            f"loss {_fmt(lat.get('loss_pct'), ' %')}; rejected {sum(f.get('rejected', {}).values())}; "
+            f"loop misses {f.get('loop', {}).get('deadline_misses')}"
+        )
+        lines.extend(_watchdog_lines(f.get("watchdog") or {}))
+    for leader in found["leaders"]:
+        lat = leader.get("latency", {})
+        lines.append(
+            f"leader {leader['leader']}: device {leader['device']}, engaged {leader['engaged']}, "
+            f"scale {_fmt(leader['scale'], '', 3)}, RTT p50 {_fmt(lat.get('rtt_p50_ms'), ' ms', 3)}"
+            + (f", REFUSED: {leader['refused']}" if leader.get("refused") else "")
+            + (f", follower FAULT: {leader['follower_fault']}" if leader.get("follower_fault") else "")
+        )
+    if not found["leaders"]:
+        lines.append("no leader answering")
+    return lines
+
+
+def _watchdog_lines(w: dict) -> list[str]:
+    """The watchdog's trips, if any, and whether the last one was the follower's own stall."""
+    trips = w.get("trips") or 0
+    if not trips:
+        return []
+    age, gap, timeout = w.get("last_trip_age_ms"), w.get("last_trip_cycle_gap_ms"), w.get("timeout_ms")
+    line = (f"  watchdog trips {trips}; the last: newest leader sample {_fmt(age, ' ms', 1)} old, "
+            f"{_fmt(gap, ' ms', 1)} since the cycle before")  # fmt: skip
+    if isinstance(gap, (int, float)) and isinstance(timeout, (int, float)) and gap > 0.5 * timeout:
+        line += " (the follower's own loop had stopped: its computer overloaded? docs/performance.md)"
+    return [line]
 
 
 def run_router(args) -> int:

@@ -83,3 +83,23 @@ def test_the_small_clients_do_not_load_the_control_code(argv):
     )
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.stdout.split("\n")[-2] == "1 []", (result.stdout, result.stderr)  # nothing answered: exit 1
+
+
+def test_status_names_the_watchdog_trips_and_a_stall_of_the_follower_itself():
+    from sher_teleop.tools import status_lines
+
+    def follower(**watchdog):
+        return {"mode": "teleoperation", "state": "hold", "leader": None, "scale": 0.2, "sclera_force_mN": 12.0,
+                "latency": {}, "rejected": {}, "loop": {"deadline_misses": 3},
+                "watchdog": {"timeout_ms": 50.0, "trips": 0, "last_trip_age_ms": None,
+                             "last_trip_cycle_gap_ms": None, **watchdog}}  # fmt: skip
+
+    quiet = status_lines({"follower": follower(), "leaders": []}, "sher21")
+    assert not any("watchdog" in line for line in quiet)
+    silent_leader = status_lines({"follower": follower(trips=2, last_trip_age_ms=50.9, last_trip_cycle_gap_ms=1.0),
+                                  "leaders": []}, "sher21")  # fmt: skip
+    expected = "  watchdog trips 2; the last: newest leader sample 50.9 ms old, 1.0 ms since the cycle before"
+    assert expected in silent_leader
+    stalled = status_lines({"follower": follower(trips=4, last_trip_age_ms=51.0, last_trip_cycle_gap_ms=52.0),
+                            "leaders": []}, "sher21")  # fmt: skip
+    assert any("trips 4" in line and "own loop had stopped" in line for line in stalled)
