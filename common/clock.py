@@ -17,11 +17,14 @@ keep the loop in step with a stream that arrives at the same rate.
 from __future__ import annotations
 
 import heapq
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from typing import Protocol
+
+log = logging.getLogger("sher.loop")
 
 REALTIME_PRIORITY = 20  # default SCHED_FIFO priority of the nodes (below the kernel's IRQ threads at 50)
 
@@ -92,14 +95,43 @@ class VirtualClock:
         return self.now()
 
 
+class MissWatch:
+    """Whether a loop missed more than ``threshold`` of its deadlines over a window of
+    ``window_s``; said at most once every ``repeat_s``."""
+
+    def __init__(self, window_s: float = 10.0, threshold: float = 0.05, repeat_s: float = 60.0) -> None:
+        self.window_s, self.threshold, self.repeat_s = window_s, threshold, repeat_s
+        self._start: tuple[float, int, int] | None = None  # (time, cycles, misses) when the window began
+        self._said = -math.inf
+
+    def update(self, now: float, cycles: int, misses: int) -> float | None:
+        """The window's fraction of missed cycles, when a window ends above the threshold and it
+        was not said within ``repeat_s``; else None."""
+        start = self._start
+        if start is None or now - start[0] >= self.window_s:
+            self._start = (now, cycles, misses)
+            if start is not None:
+                fraction = (misses - start[2]) / max(cycles - start[1], 1)
+                if fraction > self.threshold and now - self._said >= self.repeat_s:
+                    self._said = now
+                    return fraction
+        return None
+
+
 class PeriodicLoop:
-    def __init__(self, rate_hz: float, max_shift_fraction: float = 0.02) -> None:
+    def __init__(
+        self, rate_hz: float, max_shift_fraction: float = 0.02, name: str | None = None, rate_key: str = ""
+    ) -> None:
+        """With ``name`` (a node's loop), a window of 10 s in which more than 5 % of the cycles
+        missed their deadline is logged as a warning, which names ``rate_key``."""
         self.period = 1.0 / rate_hz
         self.max_shift = max_shift_fraction * self.period
         self.cycles = 0
         self.misses = 0
         self.due: float | None = None  # the deadline of the next cycle, once one has run
         self._shift = 0.0
+        self.name, self.rate_key = name, rate_key
+        self._misses_watch = MissWatch() if name is not None else None
 
     def shift_next(self, seconds: float) -> float:
         """Move the next deadline by ``seconds`` (negative: earlier), clamped to
@@ -139,8 +171,22 @@ class PeriodicLoop:
             t_next = now
         cycle(now)
         self.cycles += 1
+        if self._misses_watch is not None:
+            fraction = self._misses_watch.update(now, self.cycles, self.misses)
+            if fraction is not None:
+                self._overloaded(fraction)
         self.due = self.next_deadline(t_next)
         return self.due
+
+    def _overloaded(self, fraction: float) -> None:
+        w = self._misses_watch
+        log.warning(
+            "the %s's %g Hz loop missed %.0f %% of its deadlines over the last %g s: this computer cannot keep "
+            "the rate beside what else runs on it. Linux stops a real-time loop that fills its core for up to 50 ms "
+            "at a time (the follower's watchdog then holds): leave it a core, or lower the rate (--set %s=...); "
+            "docs/performance.md, 'A full machine'.",
+            self.name, 1.0 / self.period, 100 * fraction, w.window_s, self.rate_key,
+        )  # fmt: skip
 
 
 class LoopScheduler:

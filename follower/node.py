@@ -230,7 +230,7 @@ class FollowerNode:
         self.link: Link | None = None
         self.rejections = None  # the link's wire rejections, once attached
         self.latency = LatencyWindow(core.config.leader.latency_window)
-        self.loop = PeriodicLoop(rate_hz)
+        self.loop = PeriodicLoop(rate_hz, name="follower", rate_key="control.rate_hz")
         lead_ms = core.config.control.phase_lock_lead_ms
         self.phase_lock = PhaseLock(self.loop.period, lead_ms * 1e-3) if lead_ms > 0 else None
         self._sample_age_us = RingBuffer(2000)  # engaged leader's sample, at the cycle using it

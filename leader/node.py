@@ -65,7 +65,7 @@ class LeaderNode:
         self.rate_hz = rate_hz
         self.robot_id = robot_id
         self.link: Link | None = None
-        self.loop = PeriodicLoop(rate_hz)
+        self.loop = PeriodicLoop(rate_hz, name="leader", rate_key="leader.rate_hz")
         self.started = clock.now()
         self.last_output: LeaderOutput | None = None
         self.last_measured = None  # the newest leader/measured sample published

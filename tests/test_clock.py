@@ -7,7 +7,9 @@ arithmetic (``next_deadline``), so no test here depends on this machine's timing
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 
 import numpy as np
 import pytest
@@ -220,3 +222,36 @@ def test_a_loop_on_a_virtual_clock_runs_its_duration_at_once():
     seen = []
     loop.run(seen.append, duration_s=2.0, clock=clock)
     assert 1999 <= loop.cycles <= 2001 and loop.misses == 0 and seen[1] - seen[0] == pytest.approx(1e-3)
+
+
+def test_a_node_loop_that_misses_over_5_percent_says_so_at_most_once_a_minute(caplog):
+    """Every 8th cycle takes 2.5 periods (12.5 % of the cycles miss): one warning after the first
+    10 s window, none in the next 50 s, one again at 70 s; a loop that keeps up says nothing."""
+    from common.clock import PeriodicLoop, VirtualClock
+
+    def run(slow_every: int, seconds: float) -> PeriodicLoop:
+        clock = VirtualClock()
+        loop = PeriodicLoop(100.0, name="follower", rate_key="control.rate_hz")
+
+        def cycle(now):
+            if slow_every and loop.cycles % slow_every == 0:
+                clock.sleep_until(now + 2.5 * loop.period)  # a long computation
+
+        loop.run(cycle, duration_s=seconds, clock=clock)
+        return loop
+
+    with caplog.at_level(logging.WARNING, logger="sher.loop"):
+        loop = run(8, 65.0)
+    warnings = [r.getMessage() for r in caplog.records if r.name == "sher.loop"]
+    assert 0.1 < loop.misses / loop.cycles < 0.15
+    assert len(warnings) == 1
+    assert re.search(r"the follower's 100 Hz loop missed 1[23] % of its deadlines over the last 10 s", warnings[0])
+    assert "--set control.rate_hz=" in warnings[0]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sher.loop"):
+        run(8, 75.0)
+    assert len([r for r in caplog.records if r.name == "sher.loop"]) == 2
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sher.loop"):
+        quiet = run(0, 30.0)
+    assert quiet.misses == 0 and not [r for r in caplog.records if r.name == "sher.loop"]
