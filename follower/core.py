@@ -105,6 +105,7 @@ class FollowerCore:
         self.last_trip_age_s: float | None = None  # age of the newest sample when the watchdog tripped
         self.last_trip_gap_s: float | None = None  # time since the previous cycle at that trip
         self._t_prev_cycle = -math.inf
+        self._cycle_gap_s = math.inf  # time since the previous cycle (its readings taken or not)
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
@@ -228,6 +229,7 @@ class FollowerCore:
         mode = self.mode
         tele = mode.is_teleoperation
         t = inp.t
+        self._cycle_gap_s, self._t_prev_cycle = t - self._t_prev_cycle, t
 
         if inp.backend_fault is not None:
             self._fault(inp.backend_fault, events, ev.BACKEND)
@@ -249,7 +251,6 @@ class FollowerCore:
             self._pedal = inp.pedal  # a pedal held into a cooperative mode is no press: release it first
         else:
             self._pedal_events(inp, handle, events)
-        self._t_prev_cycle = t
 
         v_user = np.zeros(6)
         if self.state == State.FOLLOWING:
@@ -413,9 +414,10 @@ class FollowerCore:
             if age > self._watchdog_s:
                 self.watchdog_trips += 1
                 self.last_trip_age_s = age
-                self.last_trip_gap_s = gap = inp.t - self._t_prev_cycle
+                gap = self._cycle_gap_s
+                self.last_trip_gap_s = gap if gap < math.inf else None  # None: on the first cycle
                 note = f"no valid leader sample for {age * 1e3:.1f} ms"
-                if gap > 0.5 * self._watchdog_s:  # the samples may have waited for this loop, not the network
+                if 0.5 * self._watchdog_s < gap < math.inf:  # the samples may have waited for this loop
                     note += (f"; this loop itself had not run for {gap * 1e3:.1f} ms (its computer overloaded, "
                              "or the process stopped: docs/performance.md, 'A full machine')")  # fmt: skip
                 self._apply(Event.TIMEOUT, events, note, ev.WATCHDOG)

@@ -191,20 +191,62 @@ def test_watchdog_stops_user_motion_within_one_cycle_and_resume_needs_a_new_epoc
 
 
 def test_a_watchdog_trip_names_a_stall_of_the_follower_itself():
-    """The kernel can stop a real-time loop for 50 ms (a full machine): the trip says so, where
-    a silent leader's does not, and the robot stops all the same."""
-    r, _ = engaged_rig()
-    outs = [r.cycle(None) for _ in range(60)]  # the leader goes silent, the loop runs on
-    quiet = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
-    assert len(quiet) == 1 and "had not run" not in quiet[0].text
-    r, _ = engaged_rig()
-    r.world.advance(0.06)  # no cycle for 60 ms
+    """The kernel can stop a real-time loop for 50 ms (a full machine): a trip after a gap of more
+    than half the timeout says so, where a silent leader's does not, and the robot stops all the same."""
+
+    def trip_after(silent_s: float, stall_s: float):
+        r, _ = engaged_rig()
+        for _ in range(round(silent_s / r.dt)):  # the leader silent, the loop running
+            r.cycle(None)
+        r.world.advance(stall_s)  # then no cycle at all for stall_s
+        out = r.cycle(None)
+        trips = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
+        assert out.state.value == "hold" and not out.q_dot.any()
+        assert len(trips) == 1 and r.core.watchdog_trips == 1
+        return r, trips[0].text
+
+    r, text = trip_after(0.0, 0.06)
+    assert "this loop itself had not run for 61.0 ms" in text  # the stall and one period
+    assert r.core.last_trip_gap_s == pytest.approx(0.06 + r.dt)
+    assert r.core.last_trip_age_s == pytest.approx(0.06 + r.dt)
+    assert "this loop itself had not run for 31.0 ms" in trip_after(0.025, 0.03)[1]
+    r, text = trip_after(0.035, 0.02)  # 21 ms: below half the timeout
+    assert "had not run" not in text and r.core.last_trip_gap_s == pytest.approx(0.021)
+    r, text = trip_after(0.06, 0.0)  # the loop never stopped
+    assert "had not run" not in text and r.core.last_trip_gap_s == pytest.approx(r.dt)
+
+
+def test_cycles_whose_readings_were_refused_are_no_stall():
+    """The loop ran every period, but 30 cycles refused a NaN reading (a fault only after 40 here):
+    the trip that follows is the silent leader's, not a stall of the loop."""
+    r, _ = engaged_rig(Mode.TELEOPERATION, "control.sensor_fault_cycles=40")
+    for _ in range(25):
+        r.cycle(None)
+    for _ in range(30):
+        j, f, h = readings(r)
+        j = replace(j, q=np.array([np.nan, 0, 0, 0, 0.0]))
+        r.core.step(CycleInput(t=r.world.t, joints=j, fbg=f, handle=h, servo=r.held(), pedal=False))
+        r.world.advance(r.dt)
+    out = r.cycle(None)
+    trips = [e for e in out.events if e.kind == Kind.TIMEOUT]
+    assert out.state.value == "hold" and len(trips) == 1 and "had not run" not in trips[0].text
+    assert r.core.last_trip_gap_s == pytest.approx(r.dt)
+
+
+def test_a_trip_on_the_first_cycle_blames_no_stall():
+    """A sample that waited 60 ms for the follower's first cycle: engaged and tripped at once,
+    nothing moves, and there was no previous cycle to have stalled."""
+    r = rig(Mode.TELEOPERATION)
+    r.receive(ScriptedLeader(MOVING, engage_at=0.0).sample(r.world.t))
+    r.world.advance(0.06)
+    start = tip(r)
     out = r.cycle(None)
     assert out.state.value == "hold" and not out.q_dot.any()
-    stalled = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
-    assert len(stalled) == 1 and "this loop itself had not run for 61.0 ms" in stalled[0].text
-    assert r.core.last_trip_gap_s == pytest.approx(0.06 + r.dt)  # the stall and one period
-    assert outs[-1].state.value == "hold"
+    trips = [e for _, e in r.trace.events if e.kind == Kind.TIMEOUT]
+    assert len(trips) == 1 and "had not run" not in trips[0].text
+    assert r.core.last_trip_gap_s is None
+    r.world.advance(r.dt)
+    assert np.linalg.norm(tip(r) - start) < 1e-9
 
 
 def test_an_epoch_already_running_when_first_seen_is_not_engaged():
