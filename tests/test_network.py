@@ -205,10 +205,16 @@ def test_a_second_leader_is_refused_while_the_first_is_engaged(net):
     assert s["follower"]["leader"] == "first"
     assert s["follower"]["rejected"].get("foreign_leader", 0) > 0
     time.sleep(2.0)  # "second" goes on pushing its engaged stream: it must not take over later either
-    later = status(net["session"])["follower"]
-    assert later["leader"] == "first" and later["watchdog"]["trips"] == 0, later["watchdog"]
+    later = status(net["session"])
+    f = later["follower"]
+    assert f is not None and f["leader"] == "first" and f["watchdog"]["trips"] == 0, f
+    assert f["rejected"]["foreign_leader"] > s["follower"]["rejected"]["foreign_leader"]  # still trying
+    second = next(d for d in later["leaders"] if d["leader"] == "second")
+    assert second["engaged"] and "'first' holds the engagement" in second["refused"]
     history = watch.since(0)
-    assert {m["leader"] for m in history if m["state"] == "following"} == {"first"}  # at no time "second"
+    engaged_at = next(i for i, m in enumerate(history) if m["state"] == "following")
+    # from the first engage on, following "first" on every sample: no hold that "first" then won back
+    assert all(m["state"] == "following" and m["leader"] == "first" for m in history[engaged_at:])
     assert abs(watch.last()["tip"][1] - history[0]["tip"][1]) < 1e-4  # no y motion from "second"
 
 
