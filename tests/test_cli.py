@@ -76,10 +76,11 @@ def test_console_script_runs_as_a_module():
 def test_the_small_clients_do_not_load_the_control_code(argv):
     """On a robot PC whose cores the real-time nodes fill, a client's start-up is mostly its imports
     (numpy, scipy and Pinocchio were most of a second of CPU), so they stay out of it."""
+    HEAVY = ("numpy", "scipy", "pinocchio", "clarabel", "follower", "leader", "sim")
     code = (
         "import sys\nfrom sher_teleop.cli import main\n"
         f"rc = main({argv.split()!r} + ['--connect', 'tcp/127.0.0.1:9', '--no-multicast'])\n"
-        "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'scipy', 'pinocchio', 'follower')))"
+        f"print(rc, sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r} or m == 'sher_teleop.nodes'))"
     )
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.stdout.split("\n")[-2] == "1 []", (result.stdout, result.stderr)  # nothing answered: exit 1
