@@ -376,7 +376,11 @@ def test_record_layout_matches_the_emulator_packer(lab):
     assert struct.unpack_from("<H", lab.galil.record(7), 2)[0] == 82 + 36 * 6
 
 
-def test_after_a_stall_the_emulator_sends_only_the_newest_record(lab):
+# where the stall ends: ``behind`` samples after a record's, at ``frac`` of a sample period. At 1 and 0.96,
+# two 1 ms ticks (2.048 samples) reach the next record but one: two ticks before one stream read as late
+@pytest.mark.parametrize("frac", [0.02, 0.5, 0.96])
+@pytest.mark.parametrize("behind", [0, 1])
+def test_after_a_stall_the_emulator_sends_only_the_newest_record(lab, frac, behind):
     """A record carries the state of its own sample: after its loop was late the emulated
     controller does not send past sample numbers with the present state (which looked like a
     position-velocity mismatch through the receiver's sample-time stamps)."""
@@ -393,13 +397,17 @@ def test_after_a_stall_the_emulator_sends_only_the_newest_record(lab):
     em.udp = Capture()
     try:
         n = em._dr[0]
+        end = em._next_record + n * math.ceil(60 / n) + behind  # the sample the stall ends in
+        em.t = (end + frac) * em.sample_s - 0.05
         em.tick(em.t, 0.05)  # one 50 ms step of a late loop: 25 records were due
+        assert em.samples == end
         em.stream(em.t, 0.05)
         assert len(sent) == 1 and em.samples - n < sent[0] <= em.samples, (sent, em.samples)
-        em.tick(em.t, 0.001)
-        em.tick(em.t, 0.001)
-        em.stream(em.t, 0.001)  # on time again: the next record in turn
-        assert sent[1:] == [sent[0] + n]
+        for _ in range(6):  # on time again, as the loop runs it (a stream after each tick): each record in turn
+            em.tick(em.t, 0.001)
+            em.stream(em.t, 0.001)
+        # (a 1 ms tick is 1.024 samples: two ticks before one stream can hold two records, which read as late)
+        assert len(sent) >= 3 and sent[1:] == list(range(sent[0] + n, sent[0] + n * len(sent), n)), (sent, n)
     finally:
         em.udp = real_udp
 
