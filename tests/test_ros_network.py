@@ -241,12 +241,17 @@ class FakeMtm:
 STALE_MS = 2000
 
 
-def device_status(session: zenoh.Session, leader_id: str) -> dict:
-    """The leader's view of its CRTK device (its status document), or {} without an answer."""
+def leader_status(session: zenoh.Session, leader_id: str) -> dict:
+    """The leader's status document, or {} without an answer."""
     for reply in session.get(f"sher/sher21/status/leader/{leader_id}", timeout=2.0):
         if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_string()).get("device_status", {})
+            return json.loads(reply.ok.payload.to_string())
     return {}
+
+
+def device_status(session: zenoh.Session, leader_id: str) -> dict:
+    """The leader's view of its CRTK device (its status document), or {} without an answer."""
+    return leader_status(session, leader_id).get("device_status", {})
 
 
 def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
@@ -302,9 +307,16 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
                         raise AssertionError(f"timed out after 10 s waiting for {what}")
                 raise AssertionError(f"{what}: the follower refused three epochs as stale")
 
+            def toggle(topic: str, key: str, first: bool) -> None:
+                """``first``, then back: the second message only once the leader's loop has read the first
+                (it takes the newest button state each cycle, and a loaded leader can get both in one
+                cycle, a press faster than a foot can make it)."""
+                mtm.button(topic, first)
+                wait_until(lambda: leader_status(session, "mtm").get(key) is first, 10, f"the leader to read {topic}")
+                mtm.button(topic, not first)
+
             def press() -> None:
-                mtm.button("/footpedals/operatorpresent", False)
-                mtm.button("/footpedals/operatorpresent", True)
+                toggle("/footpedals/operatorpresent", "operator_present", False)
 
             engaged_after(press, press, "the follower to follow the CRTK leader")
             mtm.move((0.004, 0.0, 0.0), 1.0)
@@ -317,8 +329,7 @@ def test_a_crtk_device_on_ros2_drives_the_follower_through_the_leader(procs):
             assert abs(watch.last()["tip"][0] - tip0[0] - 0.002) < 5e-5
 
             def clutch_again() -> None:
-                mtm.button("/footpedals/clutch", True)
-                mtm.button("/footpedals/clutch", False)
+                toggle("/footpedals/clutch", "clutch", True)
 
             # releasing the clutch starts a new epoch from where the tip is
             engaged_after(lambda: mtm.button("/footpedals/clutch", False), clutch_again, "following after the clutch")
