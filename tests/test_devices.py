@@ -95,8 +95,9 @@ def test_demo_runs_two_processes_and_prints_a_summary(tmp_path):
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout)
-    # 4 s at 1 kHz; with both cores oversubscribed the watcher took 923 (a stream, not a rate test)
-    assert summary["engaged"] and summary["samples"] > 500
+    # 4 s at 1 kHz: a stream, not a rate test. The demo's watcher runs at the normal priority, after the
+    # real-time nodes: with both cores oversubscribed it took 923, beside two CPU hogs 75-305
+    assert summary["engaged"] and summary["samples"] > 50
     assert 0 < summary["rtt_p50_ms"] < 50 and summary["rtt_p99_ms"] >= summary["rtt_p50_ms"]
     assert summary["one_way_ms"] == pytest.approx(summary["rtt_p50_ms"] / 2)
     # express samples are dropped rather than queued under congestion: a few may be lost
