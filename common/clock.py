@@ -95,6 +95,13 @@ class VirtualClock:
         return self.now()
 
 
+def stalled_for_the_watchdog(gap: float, timeout: float) -> bool:
+    """Whether a gap between two of a loop's cycles is long enough to be what tripped a watchdog
+    of ``timeout`` (over half of it; any unit, the same for both): the samples may have waited
+    for the loop, not the network. An infinite gap (no cycle before) is none."""
+    return 0.5 * timeout < gap < math.inf
+
+
 class MissWatch:
     """Whether a loop missed more than ``threshold`` of its deadlines over a window of
     ``window_s``; said at most once every ``repeat_s``."""

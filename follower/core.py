@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common import events as ev
+from common.clock import stalled_for_the_watchdog
 from common.config import Config
 from common.errors import InvalidInput, SensorFault
 from common.events import CoreEvent, Kind
@@ -417,7 +418,7 @@ class FollowerCore:
                 gap = self._cycle_gap_s
                 self.last_trip_gap_s = gap if gap < math.inf else None  # None: on the first cycle
                 note = f"no valid leader sample for {age * 1e3:.1f} ms"
-                if 0.5 * self._watchdog_s < gap < math.inf:  # the samples may have waited for this loop
+                if stalled_for_the_watchdog(gap, self._watchdog_s):
                     note += (f"; this loop itself had not run for {gap * 1e3:.1f} ms (its computer overloaded, "
                              "or the process stopped: docs/performance.md, 'A full machine')")  # fmt: skip
                 self._apply(Event.TIMEOUT, events, note, ev.WATCHDOG)

@@ -11,6 +11,7 @@ import time
 import zenoh
 
 from bridge.session import query_status
+from common.clock import stalled_for_the_watchdog
 from common.codec import decode_leader_measured, encode_mode, encode_reset, encode_scale
 from common.errors import InvalidInput, SherTeleopError
 from common.keys import Keys
@@ -176,7 +177,7 @@ def _watchdog_lines(w: dict) -> list[str]:
     age, gap, timeout = w.get("last_trip_age_ms"), w.get("last_trip_cycle_gap_ms"), w.get("timeout_ms")
     line = (f"  watchdog trips {trips}; the last: newest leader sample {_fmt(age, ' ms', 1)} old, "
             f"{_fmt(gap, ' ms', 1)} since the cycle before")  # fmt: skip
-    if isinstance(gap, (int, float)) and isinstance(timeout, (int, float)) and gap > 0.5 * timeout:
+    if isinstance(gap, (int, float)) and isinstance(timeout, (int, float)) and stalled_for_the_watchdog(gap, timeout):
         line += " (the follower's own loop had stopped: its computer overloaded? docs/performance.md)"
     return [line]
 
