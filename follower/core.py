@@ -32,7 +32,9 @@ from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
 from follower.drive_model import DriveModel
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
-from follower.qp import ClarabelQp, QpBuilder, QpResult
+from follower.qp import QpResult
+from follower.qp.compiled import CompiledQp
+from follower.qp.reference import ReferenceQp
 from follower.reading_health import ReadingHealth
 from follower.state_machine import Event, State, accepts_mode_change, transition
 from follower.teleoperation import TeleopTracker
@@ -90,10 +92,12 @@ class FollowerCore:
 
     def __init__(
         self, model: SherModel, config: Config, mode: Mode = Mode.TELEOPERATION, drive_timeout_s: float | None = None,
-        timer=None,
+        timer=None, reference: bool = False,
     ) -> None:  # fmt: skip
         """``timer``: what the QP's solve time is measured with (default the host's perf_counter; a
-        virtual clock's holds still, so a run's outputs depend on its inputs alone)."""
+        virtual clock's holds still, so a run's outputs depend on its inputs alone). ``reference``:
+        the numpy and Clarabel implementations instead of the compiled kernels (the tests compare
+        the two)."""
         self.model = model
         self.config = config
         self.dt = config.control.dt
@@ -110,10 +114,11 @@ class FollowerCore:
         self._tracker = TeleopTracker(config.control.teleoperation)
         self._admittance = Admittance(config.control.admittance, self.dt)
         self._adaptive = AdaptiveScleraForce(config.control.adaptive)
-        self._qp = ClarabelQp(JOINT_NAMES, model.limits.velocity, timer)
-        self._qp_builder = QpBuilder(
-            model.limits, config.qp, self.dt, DriveModel.from_config(config.control.readings, model.limits)
-        )
+        drive = DriveModel.from_config(config.control.readings, model.limits)
+        if reference:
+            self._qp = ReferenceQp(JOINT_NAMES, model.limits, config.qp, self.dt, drive, timer)
+        else:
+            self._qp = CompiledQp(JOINT_NAMES, model.limits, config.qp, self.dt, drive, timer)
         self._checks = ReadingChecks(model.limits)
         # the drive's own command timeout (the backend's ``command_timeout_s``): the simulated drive's by default
         timeout = config.sim.robot.command_timeout_s if drive_timeout_s is None else drive_timeout_s
@@ -141,6 +146,12 @@ class FollowerCore:
         self._pedal = False
         self._bad_cycles = 0
         self._qp_failures = 0
+        self.qp_failures_total = 0  # cycles whose QP gave no (certified) answer, since start
+
+    @property
+    def qp_fallbacks(self) -> int:
+        """Cycles whose active-set answer was not certified, so that Clarabel solved them."""
+        return self._qp.fallbacks
 
     @property
     def followed(self) -> tuple[str, int] | None:
@@ -297,13 +308,13 @@ class FollowerCore:
         braking = not asked and self.state != State.FAULT and any(
             abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l, strict=True))  # fmt: skip
         if asked or braking:
-            problem = self._qp_builder.build(kin, v_des, joints.q_dot)
-            qp = self._qp.solve(problem)
+            qp = self._qp.step(kin, v_des, joints.q_dot)
             if qp.ok:
                 self._qp_failures = 0
                 q_dot = qp.q_dot
             else:
                 self._qp_failures += 1
+                self.qp_failures_total += 1
                 events.append(
                     CoreEvent(Kind.QP_FAILED, qp.status, f"QP failed ({qp.status}); commanding zero joint velocity")
                 )

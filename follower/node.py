@@ -605,6 +605,7 @@ class FollowerNode:
                 "longest_gap_ms": 1e3 * self.guard.longest_s,
             },  # fmt: skip
             "drives_powered": self._powered,
+            "qp": {"fallbacks": core.qp_fallbacks, "failures": core.qp_failures_total},
             "reading_checks_peak": dict(core._health.peaks),  # largest value / bound of the joint checks so far
             "watchdog": {
                 "timeout_ms": core.config.control.watchdog_ms,

@@ -107,11 +107,12 @@ def make_follower_backend(args, config: Config, model: SherModel):
 
 def run_follower(args, config: Config) -> int:
     """``sher-teleop follower``: the SHER side, on the simulated robot or the real devices."""
-    setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     model = SherModel()
     backend = make_follower_backend(args, config, model)  # not connected yet
+    # the core's kernels are compiled (or loaded from numba's disk cache) here, before real-time priority
     core = FollowerCore(model, config, Mode(args.mode), drive_timeout_s=backend.command_timeout_s)
+    setup_realtime(args.realtime)  # before any thread exists (the session's, the devices')
     node = FollowerNode(core, backend, config.control.rate_hz, keys.robot)
     session = None
     link = None

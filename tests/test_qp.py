@@ -11,13 +11,18 @@ from hypothesis import strategies as st
 from common.kinematics import JOINT_NAMES
 from follower.drive_model import DriveModel
 from follower.qp import ClarabelQp, QpBuilder, twist_weights
+from follower.qp.compiled import CompiledQp
 
 DT = 1e-3
 
 
-@pytest.fixture(scope="module")
-def qp(model):
-    return ClarabelQp(JOINT_NAMES, model.limits.velocity)
+@pytest.fixture(scope="module", params=["reference", "compiled"])
+def qp(request, model, config):
+    """Every test of the optimizer runs on the reference (numpy and Clarabel) and on the kernels."""
+    if request.param == "reference":
+        return ClarabelQp(JOINT_NAMES, model.limits.velocity)
+    drive = DriveModel.from_config(config.control.readings, model.limits)
+    return CompiledQp(JOINT_NAMES, model.limits, config.qp, DT, drive)
 
 
 @pytest.fixture(scope="module")

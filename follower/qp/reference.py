@@ -50,8 +50,8 @@ from scipy.linalg.lapack import dposv
 from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
 from common.vec import all_finite, norm
-from follower.clarabel_box import ClarabelData, new_clarabel_solver, polish
 from follower.drive_model import DriveModel
+from follower.qp.clarabel_box import ClarabelData, new_clarabel_solver, polish
 
 N = 5
 BOX_CAP = 100.0  # position-limit rates beyond 100 v_max are clipped there (they never bind after the prescale)
@@ -59,7 +59,7 @@ AT_BOUND = 1e-4  # a joint rate within this fraction of v_max of a bound is at t
 AT_LIMIT = 1e-5  # a speed within this fraction of its limit is at that limit
 BLEND_STEPS = 12  # bisection steps for the share of the straight line a bending command needs (1/4096)
 INSERTION_SLACK = 1e-9  # m/s: a predicted speed into the eye within this of the allowed one is not a bend
-CLOSED_FORM = ("Unconstrained",)  # statuses of answers found without Clarabel
+CLOSED_FORM = ("Unconstrained", "ActiveSet")  # statuses of answers found without Clarabel
 
 
 class QpProblem(NamedTuple):
@@ -418,3 +418,18 @@ def _shaped(q_dot: np.ndarray, problem: QpProblem) -> tuple[np.ndarray, bool]:
         else:
             high = mid
     return command + high * (line - command), True
+
+
+class ReferenceQp:
+    """``QpBuilder`` and ``ClarabelQp`` behind the cycle's one call (what ``CompiledQp`` computes)."""
+
+    def __init__(
+        self, joint_names: tuple[str, ...], limits: JointLimits, cfg: QpConfig, dt: float,
+        drive: DriveModel | None = None, timer=None,
+    ) -> None:  # fmt: skip
+        self.builder = QpBuilder(limits, cfg, dt, drive)
+        self.solver = ClarabelQp(joint_names, limits.velocity, timer)
+        self.fallbacks = 0  # (never: the reference is Clarabel)
+
+    def step(self, kin: Kinematics, v_des_body: np.ndarray, previous: np.ndarray | None = None) -> QpResult:
+        return self.solver.solve(self.builder.build(kin, v_des_body, previous))
