@@ -36,6 +36,7 @@ from follower.qp import QpResult
 from follower.qp.compiled import CompiledQp
 from follower.qp.reference import ReferenceQp
 from follower.reading_health import ReadingHealth
+from follower.reading_health_compiled import CompiledReadingHealth
 from follower.state_machine import Event, State, accepts_mode_change, transition
 from follower.teleoperation import TeleopTracker
 
@@ -122,7 +123,8 @@ class FollowerCore:
         self._checks = ReadingChecks(model.limits)
         # the drive's own command timeout (the backend's ``command_timeout_s``): the simulated drive's by default
         timeout = config.sim.robot.command_timeout_s if drive_timeout_s is None else drive_timeout_s
-        self._health = ReadingHealth(config.control.readings, model.limits, timeout)
+        health = ReadingHealth if reference else CompiledReadingHealth
+        self._health = health(config.control.readings, model.limits, timeout)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
         self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
         self._moving_l = self._moving.tolist()

@@ -247,7 +247,8 @@ def test_the_compiled_core_matches_the_numpy_core_in_every_scenario_mode_fault_a
         rig = FollowerNodeRig(config, mode, hand=lambda t: np.array([0.3, -0.2, 0.1, 0.0, 0.0, 0.0]))
         while rig.t < 1.0:
             rig.step()
-    for fault in ("encoder-freeze", "fbg-freeze", "drive-runaway", "fbg-nan"):
+    faults = ("encoder-freeze", "encoder-jump", "drive-stall", "drive-runaway", "fbg-freeze", "fbg-nan", "loop-stall")
+    for fault in faults:
         rig = NodeRig(load_config([f"sim.fault.kind={fault}", "sim.fault.at_s=0.8"]), Mode.ADAPTIVE_TELEOPERATION)
         while rig.t < 1.5:
             rig.step()

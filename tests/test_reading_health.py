@@ -14,6 +14,8 @@ import pytest
 
 from common.modes import Mode
 from follower.core import CycleInput
+from follower.reading_health import ReadingHealth
+from follower.reading_health_compiled import CompiledReadingHealth
 from sim.scripted import ScriptedLeader, constant_push
 from tests.helpers import line, rig, tip
 
@@ -40,11 +42,21 @@ def _run(mode: Mode, kind: str, *extra: str, seconds: float = 1.0, push=(0.0, 1.
     return r, outs, p_fault
 
 
+IMPLEMENTATIONS = {"reference": ReadingHealth, "compiled": CompiledReadingHealth}
+
+
+@pytest.fixture(params=sorted(IMPLEMENTATIONS))
+def health_class(request, monkeypatch):
+    """The tests that build the checks themselves run on the reference and on the compiled checks
+    (the core's, which every rig here runs)."""
+    monkeypatch.setitem(globals(), "ReadingHealth", IMPLEMENTATIONS[request.param])
+    return IMPLEMENTATIONS[request.param]
+
+
 def _health():
     """The reading checks alone, with the default configuration and the simulated drive's timeout."""
     from common.config import load_config
     from common.kinematics import SherModel
-    from follower.reading_health import ReadingHealth
 
     config = load_config()
     return ReadingHealth(config.control.readings, SherModel().limits, config.sim.robot.command_timeout_s)
@@ -189,7 +201,7 @@ def test_a_reset_clears_the_checks_and_the_follower_runs_again():
     assert r.core.state.value == "following", r.core.fault_reason
 
 
-def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
+def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen(health_class):
     """Found by bench faults: a jump that came with a 5+ ms stall of the loop was taken as the new position."""
     from common.errors import SensorFault
     from common.readings import JointReading
@@ -206,7 +218,7 @@ def test_an_encoder_jump_across_a_long_gap_between_readings_is_still_seen():
 
 
 @pytest.mark.parametrize("late_ms", [10, 19, 40, 90])
-def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(late_ms):
+def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(late_ms, health_class):
     """Found by the emulated demo on a loaded machine (0.103 mm of ``velocity_mismatch``): the
     follower stalled in a reversal, and across the long step between two readings the
     trapezoid of the end velocities is not the motion; nor is one drive-model step the motion
@@ -217,7 +229,6 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
     from common.config import load_config
     from common.errors import InvalidInput, SensorFault
     from common.kinematics import SherModel
-    from follower.reading_health import ReadingHealth
     from sim.robot import SimRobot
 
     config, model = load_config(), SherModel()
@@ -255,7 +266,9 @@ def test_a_late_cycle_in_a_reversal_is_not_a_jump_but_a_jump_in_a_late_cycle_is(
 
 @pytest.mark.parametrize("sensor", ["fbg", "handle"])
 @pytest.mark.parametrize("spacing_ms", [1.0, 2.5, 4.0])
-def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_loop_reads_them(sensor, spacing_ms):
+def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_loop_reads_them(
+    sensor, spacing_ms, health_class
+):
     """Found by ``bench faults``: counted in new samples, a frozen FBG was found after 28-29 cycles
     (bound 27) on a loaded machine, where late cycles see fewer new samples. The bound is on the
     samples' own time: with new samples every 1, 2.5 or 4 ms, the fault comes once their stamps span
@@ -294,7 +307,7 @@ def test_a_frozen_sensor_is_found_after_20_ms_of_its_samples_however_late_the_lo
     assert 0.02 - 1e-9 <= t - t_frozen <= 0.02 + spacing, str(found.value)
 
 
-def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_repeats_five_times():
+def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_repeats_five_times(health_class):
     """By stamps alone, two equal samples 25 ms apart (a slow interrogator, or a quantised reading
     that happens to repeat) would be a freeze; five new samples with the first one's value are."""
     from common.errors import SensorFault
@@ -310,7 +323,7 @@ def test_a_value_repeated_by_a_slow_or_coarse_sensor_is_not_a_freeze_until_it_re
 
 
 @pytest.mark.parametrize("stamp", [0.022, float("nan")])  # 3 ms back: within the stale bounds
-def test_an_fbg_or_handle_stamp_that_goes_back_or_is_not_a_number_faults(stamp):
+def test_an_fbg_or_handle_stamp_that_goes_back_or_is_not_a_number_faults(stamp, health_class):
     """Found by review: an FBG stamp 15 ms back delayed the frozen check by 15 ms, and a NaN stamp
     (past the per-reading checks) turned it off; the joints already fault on such stamps."""
     from common.errors import SensorFault
@@ -334,7 +347,6 @@ def _late_stop(jump_m: float = 0.0) -> dict | str:
     from common.config import load_config
     from common.errors import SensorFault
     from common.kinematics import SherModel
-    from follower.reading_health import ReadingHealth
     from sim.emulators.lab import SHARED_PC_BOUNDS
     from sim.robot import SimRobot
 
@@ -364,7 +376,7 @@ def _late_stop(jump_m: float = 0.0) -> dict | str:
     return health.peaks
 
 
-def test_a_stop_that_reached_the_drive_only_after_a_stall_is_not_a_jump():
+def test_a_stop_that_reached_the_drive_only_after_a_stall_is_not_a_jump(health_class):
     """Found by CI on the emulated demo (0.110 mm of ``velocity_mismatch`` against 0.100 mm):
     across a 52 ms step the drive model's curve (-97 um against the trapezoid) was taken from
     a stage that did not follow the model. The model's curve is used only where the model
@@ -376,7 +388,7 @@ def test_a_stop_that_reached_the_drive_only_after_a_stall_is_not_a_jump():
     assert peaks["velocity_mismatch"] < 0.2 and peaks["drift_at_rest"] < 0.2, peaks
 
 
-def test_a_jump_across_a_stall_the_drive_model_did_not_foresee_is_still_seen():
+def test_a_jump_across_a_stall_the_drive_model_did_not_foresee_is_still_seen(health_class):
     """The acceleration limit bounds a 52 ms step to within 0.35 mm of its trapezoid: a 1 mm
     jump there is seen."""
     assert _late_stop(jump_m=1e-3) == "velocity_mismatch"
@@ -390,7 +402,6 @@ def test_a_jump_across_a_stall_the_drive_model_did_not_foresee_is_still_seen():
 def _default_health_and_robot():
     from common.config import load_config
     from common.kinematics import SherModel
-    from follower.reading_health import ReadingHealth
     from sim.robot import SimRobot
 
     config, model = load_config(), SherModel()
@@ -398,7 +409,7 @@ def _default_health_and_robot():
     return health, SimRobot(model.limits, config.sim.robot, np.zeros(5))
 
 
-def test_a_jump_in_a_late_step_under_velocities_a_little_off_the_model_is_still_seen():
+def test_a_jump_in_a_late_step_under_velocities_a_little_off_the_model_is_still_seen(health_class):
     """A 45 um jump across a 19 ms late step of a stage at 2 mm/s, the two readings around it
     reporting 0.95 mm/s too much (under velocity_error's 1 mm/s): faults (38 um passes, as before)."""
     from common.errors import SensorFault
@@ -427,7 +438,7 @@ def test_a_jump_in_a_late_step_under_velocities_a_little_off_the_model_is_still_
     assert run(45e-6) == "velocity_mismatch"
 
 
-def test_motion_hidden_as_a_stop_at_rest_start_is_bounded_by_the_braking_distance():
+def test_motion_hidden_as_a_stop_at_rest_start_is_bounded_by_the_braking_distance(health_class):
     """The drive model stops; the readings then claim a 4 ms burst at 8.75 mm/s (one cycle short of
     velocity_error) carrying 35 um of motion: drift_at_rest (its bound 20 um, plus at most the
     braking distance from 1 mm/s, 10 um)."""
@@ -461,7 +472,7 @@ def test_motion_hidden_as_a_stop_at_rest_start_is_bounded_by_the_braking_distanc
     assert run(35e-6) == "drift_at_rest"
 
 
-def test_a_creep_at_rest_across_repeated_stalls_of_the_loop_faults():
+def test_a_creep_at_rest_across_repeated_stalls_of_the_loop_faults(health_class):
     """Idle, the drive creeping at 0.9 mm/s with an honest encoder, the loop stalling 25 ms every
     40 cycles (each stall past the resync gap): the checks used to restart at each gap and the
     stage crept 5.5 mm in 4 s unnoticed; at rest the gap now keeps where the joints came to rest."""
