@@ -25,6 +25,7 @@ from common.errors import InvalidInput, SensorFault
 from common.events import CoreEvent, Kind
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
+from common.poe_kernel import PoeKinematics
 from common.messages import OutOfOrder, ServoCr
 from common.modes import Mode
 from common.vec import any_nonzero
@@ -123,6 +124,7 @@ class FollowerCore:
         self._checks = ReadingChecks(model.limits)
         # the drive's own command timeout (the backend's ``command_timeout_s``): the simulated drive's by default
         timeout = config.sim.robot.command_timeout_s if drive_timeout_s is None else drive_timeout_s
+        self._kinematics = model.kinematics if reference else PoeKinematics(model)
         health = ReadingHealth if reference else CompiledReadingHealth
         self._health = health(config.control.readings, model.limits, timeout)
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
@@ -257,7 +259,7 @@ class FollowerCore:
             return self._idle_output(inp, joints, fbg, handle, events)
         self._bad_cycles = 0
 
-        kin = self.model.kinematics(joints.q)
+        kin = self._kinematics(joints.q)
         if handle is not None and not tele:
             self._admittance.update(handle.wrench_body)
         if tele:

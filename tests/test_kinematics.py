@@ -95,3 +95,24 @@ def test_missing_or_wrong_model_is_a_clear_error(tmp_path):
     )
     with pytest.raises(ModelError, match="expects"):
         SherModel(bad)
+
+
+def test_the_compiled_kinematics_match_pinocchio_and_the_oracle_to_1e_12(model):
+    """The cycle's kinematics (the paper's product of exponentials, compiled) against Pinocchio and the
+    numpy oracle, within the limits and a fifth beyond each side."""
+    from common.poe_kernel import PoeKinematics
+
+    compiled, poe = PoeKinematics(model), load_poe(model.urdf_path)
+    rng = np.random.default_rng(3)
+    span = model.limits.upper - model.limits.lower
+    for q in model.limits.lower + span * rng.uniform(-0.2, 1.2, size=(2000, 5)):
+        ours, pin_ = compiled(q), model.kinematics(q)
+        for field in ("R_spatial_body", "p_spatial_body", "p_spatial_tip", "J_body", "J_tip_linear_spatial"):
+            assert np.abs(getattr(ours, field) - getattr(pin_, field)).max() <= 1e-12, field
+        g = poe.forward(q, HANDLE_FRAME)
+        assert np.abs(ours.R_spatial_body - g[:3, :3]).max() <= 1e-12
+        assert np.abs(ours.p_spatial_body - g[:3, 3]).max() <= 1e-12
+        assert np.abs(ours.p_spatial_tip - poe.forward(q, TIP_FRAME)[:3, 3]).max() <= 1e-12
+        assert np.abs(ours.J_body - poe.body_jacobian(q, HANDLE_FRAME)).max() <= 1e-12
+    first, second = compiled(np.zeros(5)), compiled(np.ones(5) * 0.01)
+    assert not np.shares_memory(first.J_body, second.J_body)  # each call's arrays are its own
