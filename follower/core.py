@@ -25,9 +25,9 @@ from common.errors import InvalidInput, SensorFault
 from common.events import CoreEvent, Kind
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
-from common.poe_kernel import PoeKinematics
 from common.messages import OutOfOrder, ServoCr
 from common.modes import Mode
+from common.poe_kernel import PoeKinematics
 from common.vec import any_nonzero
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.admittance import Admittance
