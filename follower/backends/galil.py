@@ -52,6 +52,7 @@ from follower.backends.galil_protocol import (
     amplifier_faults,
     parse_record,
 )
+from follower.backends.stamps import ClockPair
 
 log = logging.getLogger("sher.galil")
 
@@ -109,14 +110,19 @@ class GalilRobot:
 
     name = "galil"
 
-    def __init__(self, cfg: GalilConfig, limits: JointLimits, clock=time.monotonic) -> None:
+    def __init__(self, cfg: GalilConfig, limits: JointLimits, clock=time.monotonic, raw_clock=None) -> None:
+        """``raw_clock``: what records are timed on (default CLOCK_MONOTONIC_RAW with the default
+        ``clock``, else ``clock`` itself)."""
         self.cfg = cfg
         self.limits = limits
         self.clock = clock
         self.command_timeout_s = cfg.watchdog_ms * 1e-3  # the controller-side watchdog aborts the jog then
         # records are timed on a clock NTP does not slew (the monotonic clock may run 500 ppm off
         # while the controller's crystal does not), then placed on ``clock`` by their age
-        self._raw_clock = _monotonic_raw if clock is time.monotonic else clock
+        if raw_clock is None:
+            raw_clock = _monotonic_raw if clock is time.monotonic else clock
+        self._raw_clock = raw_clock
+        self._clocks = ClockPair(clock, self._raw_clock)
         self.axes = cfg.axes
         per_si = np.where(limits.prismatic, 1e3, 180.0 / math.pi)  # mm per m, deg per rad
         self.counts_per_si = np.array(cfg.counts_per_mm_or_deg) * per_si  # counts per m or rad
@@ -346,7 +352,7 @@ class GalilRobot:
                 continue
             except OSError:
                 return
-            t, t_raw = self.clock(), self._raw_clock()
+            t, t_raw = self._clocks.read()  # one instant on both clocks, whatever preempts this thread
             try:
                 record = parse_record(data)
             except GalilError as exc:

@@ -49,3 +49,34 @@ class MinDelayOffset:
                     offset = min(offset, candidate)
         self.offset, self._t_arrival = offset, arrival
         return offset
+
+
+class ClockPair:
+    """One instant read on two clocks (the node's, and one NTP does not slew) as a bracketed
+    triple raw, node, raw: a thread preempted between its reads (a loaded PC: milliseconds) would
+    otherwise put the two at different instants, and a record's node stamp, its raw stamp plus
+    ``node - raw``, would move by the preemption (a Galil record stamped 0.39 ms before the one
+    taken a millisecond earlier faulted the follower on ``joint_stamp``). A triple whose raw reads
+    are more than ``tight_s`` apart is read again, up to ``tries`` times; then the raw clock is
+    read once and the last tight triple's difference places it (the two clocks part by at most
+    NTP's 500 ppm slew, microseconds per second)."""
+
+    def __init__(self, node, raw, tight_s: float = 5e-5, tries: int = 3) -> None:
+        self.node, self.raw, self.tight_s, self.tries = node, raw, tight_s, tries
+        self.difference: float | None = None  # node - raw at the last tight triple
+        self.loose = 0  # reads that found no tight triple (the machine was busy)
+
+    def read(self) -> tuple[float, float]:
+        """(node time, raw time) of one instant."""
+        node, raw = self.node, self.raw
+        for _ in range(self.tries):
+            before = raw()
+            t = node()
+            after = raw()
+            if after - before <= self.tight_s:
+                middle = 0.5 * (before + after)
+                self.difference = t - middle
+                return t, middle
+        self.loose += 1
+        t_raw = raw()
+        return (t if self.difference is None else t_raw + self.difference), t_raw
