@@ -96,7 +96,8 @@ class PoeKinematics:
 
     def __call__(self, q: np.ndarray) -> Kinematics:
         """A new ``Kinematics`` (its arrays its own: a caller may keep it)."""
-        R, p, p_tip, J, J_tip = np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((6, N_JOINTS)), np.empty((3, N_JOINTS))
+        R, p, p_tip = np.empty((3, 3)), np.empty(3), np.empty(3)
+        J, J_tip = np.empty((6, N_JOINTS)), np.empty((3, N_JOINTS))
         poe_kinematics(self._twists, self._home_R, self._home_p, self._tip, q, R, p, p_tip, J, J_tip, self._work)
         return Kinematics(q=q, R_spatial_body=R, p_spatial_body=p, p_spatial_tip=p_tip, J_body=J,
                           J_tip_linear_spatial=J_tip)  # fmt: skip
