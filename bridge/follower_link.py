@@ -18,12 +18,16 @@ which the core sees (and refuses, ``foreign_leader``); every sample of the strea
 follows is ordered (``bridge.intake.StreamOrder``: a second sender under its id shows there).
 
 Two subscribers share that handling, so that a flood cannot starve the engaged leader or the
-loop: one on the exact key of the engaged (or last engaged) leader, with a callback, and the
-``servo_cr/*`` one, into a ring of ``RING_CAPACITY`` samples that Zenoh fills without Python
-(the oldest are overwritten) and a thread of this link drains, at most ``DRAIN_PER_PERIOD``
-every ``DRAIN_PERIOD_S`` (every 10 ms while a leader is engaged). Whatever rate of samples
-other senders put, the interpreter lock they cost is bounded; the ring's copies of the exact
-subscriber's leader are skipped.
+loop: one on the exact key of the engaged (or last engaged) leader, and the ``servo_cr/*``
+one, into a ring of ``RING_CAPACITY`` samples that Zenoh fills without Python (the oldest are
+overwritten) and a thread of this link drains, at most ``DRAIN_PER_PERIOD`` every
+``DRAIN_PERIOD_S`` (every 10 ms while a leader is engaged). Whatever rate of samples other
+senders put, the interpreter lock they cost is bounded; the ring's copies of the exact
+subscriber's leader are skipped. The exact subscriber's callback only notes the sample and
+its arrival time (the phase lock and the echo need it) in an inbox of ``INBOX_CAPACITY``; the
+control loop decodes and checks them when it takes the samples (``servo``), at its own
+priority: a Zenoh thread holds the interpreter lock a microsecond or two per sample, not the
+tens a decode takes, while the real-time loop may be waiting for it.
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ RING_CAPACITY = 64  # samples of servo_cr/* waiting for the drain thread (Zenoh 
 DRAIN_PERIOD_S = 0.002
 DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
 DRAIN_ERROR_BACKOFF_S = 0.1
+INBOX_CAPACITY = 64  # the engaged leader's samples not yet taken by the loop (64 ms at 1 kHz; the oldest dropped)
 
 
 class ZenohFollowerLink(ServoIntake):
@@ -69,6 +74,7 @@ class ZenohFollowerLink(ServoIntake):
         self._ring = session.declare_subscriber(keys.servo_cr_all, zenoh.handlers.RingChannel(RING_CAPACITY))
         self._exact: zenoh.Subscriber | None = None  # on servo_cr/<self._exact_leader>, declared by the drain thread
         self._exact_leader: str | None = None
+        self._inbox: deque[tuple[str, zenoh.ZBytes, int]] = deque(maxlen=INBOX_CAPACITY)  # (key, payload, t_rx ns)
         self._subscribers = [
             session.declare_subscriber(keys.follower_mode, self._on_mode),
             session.declare_subscriber(keys.follower_reset, self._on_reset),
@@ -108,7 +114,13 @@ class ZenohFollowerLink(ServoIntake):
         leader = self.engaged
         if leader is None or leader == self._exact_leader or self._closed.is_set():
             return
-        new = self.session.declare_subscriber(f"{self._servo_prefix}/{leader}", self._on_servo)
+        key = f"{self._servo_prefix}/{leader}"
+        inbox, now_ns = self._inbox, time.monotonic_ns
+
+        def note(sample: zenoh.Sample) -> None:  # a Zenoh thread: no decoding here (deque.append is atomic)
+            inbox.append((key, sample.payload, now_ns()))
+
+        new = self.session.declare_subscriber(key, note)
         # only this thread takes from the ring: the copies there are skipped from now on, so no sample is
         # handled twice (those that came before the declaration are lost: a sample or two)
         old, self._exact, self._exact_leader = self._exact, new, leader
@@ -145,6 +157,15 @@ class ZenohFollowerLink(ServoIntake):
         query.reply(self.keys.status_follower, self._status.get("follower"), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # control loop --------------------------------------------------------------
+    def servo(self):
+        """The engaged leader's samples noted since the last cycle, decoded and checked now, then
+        the newest sample of each leader heard."""
+        inbox, take = self._inbox, self.take_servo
+        while inbox:
+            key, payload, t_rx = inbox.popleft()
+            take(key, payload, t_rx)
+        return ServoIntake.servo(self)
+
     def mode_requests(self) -> list[Mode]:
         """The oldest few queued mode requests (a flood of them is taken a few per cycle)."""
         with self._lock:

@@ -110,6 +110,37 @@ def test_another_leaders_unread_samples_are_not_counted_as_lost(clock, fake_link
     assert link.rejections.counts["foreign_unread"] > 250
 
 
+def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_thread(clock):
+    """Zenoh's thread only notes a sample of the exact subscriber (and when it came); the loop's call
+    of ``servo`` decodes and checks it, a bad one included, with the arrival time kept."""
+    handlers = {}
+
+    class Capturing(FakeSession):
+        def declare_subscriber(self, key, handler=None, *a, **k):
+            handlers[key] = handler
+            return super().declare_subscriber(key, handler, *a, **k)
+
+    link = ZenohFollowerLink(Capturing(), KEYS, status=dict)
+    try:
+        link.engaged = "A"
+        wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
+        note = handlers[KEYS.servo_cr_of("A")]
+        decoded = []
+        take = link.take_servo
+        link.take_servo = lambda *args: decoded.append(threading.current_thread()) or take(*args)
+        arrival = clock[0]
+        note(servo("A", 1))
+        note(Sample(KEYS.servo_cr_of("A"), b"\x93garbage"))
+        assert decoded == [] and not link.rejections.counts  # nothing decoded on Zenoh's thread
+        clock[0] += 700_000  # the loop takes them 0.7 ms later
+        received = link.servo()
+        assert decoded == [threading.current_thread()] * 2
+        assert [((s.leader, s.seq), t_rx) for (s, _), t_rx in received] == [(("A", 1), arrival)]
+        assert sum(link.rejections.counts.values()) == 1  # the garbage: counted by the loop
+    finally:
+        link.close()
+
+
 def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A\n", KEYS.root + "/servo_cr") is None
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A", KEYS.root + "/servo_cr") == "A"
@@ -166,14 +197,22 @@ def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader
         zenoh.open(zenoh_config(connect=[endpoint])) as attacker,
     ):
         link = ZenohFollowerLink(own, KEYS, status=dict)
-        handle = link._on_servo
+        handle = link.take_servo
 
-        def counting(sample) -> None:  # every sample that reaches Python, by sender
-            who = "A" if str(sample.key_expr).endswith("/A") else "other"
+        def counting(key, payload, t_rx) -> None:  # every sample decoded, by sender
+            who = "A" if key.endswith("/A") else "other"
             calls[who] = calls.get(who, 0) + 1
-            handle(sample)
+            handle(key, payload, t_rx)
 
-        link._on_servo = counting
+        link.take_servo = counting
+        loop_done = threading.Event()
+
+        def control_loop() -> None:  # takes the samples every millisecond, as the node's cycle does
+            while not loop_done.wait(0.001):
+                link.servo()
+
+        loop = threading.Thread(target=control_loop, daemon=True)
+        loop.start()
         try:
             link.engaged = "A"  # as the node sets it once A engaged
             wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
@@ -200,6 +239,8 @@ def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader
             wait_until(lambda: seen(link, "A") == [sent], 5, "the leader's last sample")
             loss = link.loss["A"]
         finally:
+            loop_done.set()
+            loop.join(5)
             link.close()
     limit = elapsed / follower_link.DRAIN_PERIOD_S * follower_link.DRAIN_PER_PERIOD + follower_link.RING_CAPACITY
     print(f"flood {flood[0]} in {elapsed:.2f} s, reached Python {calls.get('other', 0)} (limit {limit:.0f}); A {sent}")
