@@ -191,16 +191,27 @@ def _wait_following(session, keys: Keys, kids: Children) -> dict:
     raise RuntimeError(f"the nodes did not start; logs in {kids.dir}")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User plus system CPU time (s) of process ``pid`` so far, all its threads (proc(5): stat
+    fields 14 and 15, in clock ticks)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def measure(seconds: float, realtime: bool, overrides=()) -> dict:
-    """One run: the nodes and the bare loop."""
+    """One run: the nodes and the bare loop; the nodes' CPU share read from /proc over the window."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("sher21")
     with Children() as kids:
         start_nodes(kids, endpoint, realtime, follower_overrides=overrides)
+        follower, leader = kids.procs[0].pid, kids.procs[1].pid
         with open_session(build_config(None, [], [endpoint], multicast=False)) as session:
             start = _wait_following(session, keys, kids)["loop"]
             bare = kids.start("bare", "bare", str(seconds), *(("20",) if realtime else ()), module="bench.loop")
+            t0, cpu0 = time.monotonic(), (cpu_seconds(follower), cpu_seconds(leader))
             time.sleep(seconds)
+            t1, cpu1 = time.monotonic(), (cpu_seconds(follower), cpu_seconds(leader))
             end = query_status(session, keys, 2.0)["follower"]["loop"]
             bare.wait(30)
         bare_result = json.loads((kids.dir / "bare.log").read_text().strip().splitlines()[-1])
@@ -216,10 +227,13 @@ def measure(seconds: float, realtime: bool, overrides=()) -> dict:
         "baseline_cycles": bare_result["cycles"],
         "baseline_misses": bare_result["misses"],
         "baseline_miss_pct": 100.0 * bare_result["misses"] / max(bare_result["cycles"], 1),
+        "follower_cpu_cores": (cpu1[0] - cpu0[0]) / (t1 - t0),  # target <= 0.30
+        "leader_cpu_cores": (cpu1[1] - cpu0[1]) / (t1 - t0),  # target <= 0.20
+        "cycle_us_p50": end["cycle_us_p50"],  # the follower's own window (its last 2000 cycles)
+        "cycle_us_p99": end["cycle_us_p99"],  # target <= 400
     }
-    result["ratio"] = (
-        result["ours_miss_pct"] / result["baseline_miss_pct"] if result["baseline_misses"] else float("inf")
-    )
+    # null (not Infinity, which is not JSON) when the bare loop missed nothing: no ratio to give
+    result["ratio"] = result["ours_miss_pct"] / result["baseline_miss_pct"] if result["baseline_misses"] else None
     return result
 
 
@@ -228,7 +242,13 @@ def _print(result: dict, label: str = "") -> None:
           f"({result['ours_miss_pct']:.3f} %)")  # fmt: skip
     print(f"{label}bare sleep loop {result['baseline_misses']} misses in {result['baseline_cycles']} cycles "
           f"({result['baseline_miss_pct']:.3f} %)")  # fmt: skip
-    print(f"{label}ratio           {result['ratio']:.2f}  (target <= 2)")
+    ratio = result["ratio"]
+    print(f"{label}ratio           " + (f"{ratio:.2f}" if ratio is not None else "none: the bare loop missed nothing")
+          + "  (target <= 2)")  # fmt: skip
+    if "follower_cpu_cores" in result:
+        print(f"{label}CPU, from /proc: follower {result['follower_cpu_cores']:.2f} of a core (target <= 0.30), "
+              f"leader {result['leader_cpu_cores']:.2f} (target <= 0.20); the follower's cycle p50 "
+              f"{result['cycle_us_p50']:.0f} us, p99 {result['cycle_us_p99']:.0f} us (target <= 400)")  # fmt: skip
 
 
 def ros_view_stats(pairs: list[dict], quiet_bare_pct: float = QUIET_BARE_PCT, resamples: int = 2000,

@@ -92,12 +92,14 @@ class PoeKinematics:
         self._home_R, self._home_p = np.ascontiguousarray(home[:3, :3]), np.ascontiguousarray(home[:3, 3])
         self._tip = np.array([0.0, 0.0, -model.tool_length])
         self._work = np.empty((2, 3, 4))
+        self._q = np.zeros(N_JOINTS)  # q copied in: the kernel always sees one type (a backend's may be read-only)
         self(np.zeros(N_JOINTS))  # compiled (or loaded from numba's cache) here
 
     def __call__(self, q: np.ndarray) -> Kinematics:
         """A new ``Kinematics`` (its arrays its own: a caller may keep it)."""
         R, p, p_tip = np.empty((3, 3)), np.empty(3), np.empty(3)
         J, J_tip = np.empty((6, N_JOINTS)), np.empty((3, N_JOINTS))
-        poe_kinematics(self._twists, self._home_R, self._home_p, self._tip, q, R, p, p_tip, J, J_tip, self._work)
+        self._q[:] = q
+        poe_kinematics(self._twists, self._home_R, self._home_p, self._tip, self._q, R, p, p_tip, J, J_tip, self._work)
         return Kinematics(q=q, R_spatial_body=R, p_spatial_body=p, p_spatial_tip=p_tip, J_body=J,
                           J_tip_linear_spatial=J_tip)  # fmt: skip

@@ -277,6 +277,7 @@ class CompiledReadingHealth(ReadingHealth):
     def __init__(self, cfg: ReadingsConfig, limits: JointLimits, drive_timeout_s: float) -> None:
         self._state = np.zeros((ROWS, N))
         self._scalars = np.zeros(SCALARS)
+        self._inputs = np.zeros((3, N))  # q, q_dot, the command: copied in, so that no new signature is ever compiled
         self._peaks = _Peaks(self._scalars)
         super().__init__(cfg, limits, drive_timeout_s)
         state, scalars = self._state, self._scalars
@@ -293,7 +294,8 @@ class CompiledReadingHealth(ReadingHealth):
         """Compile (or load from numba's cache) the kernel, on a copy of the state."""
         state, scalars = self._state.copy(), self._scalars.copy()
         scalars[T_CALL] = scalars[T_CALL_PREV] = 0.0
-        joints_step(state, scalars, 1e-3, 1e-3, np.zeros(N), np.zeros(N), np.zeros(N))
+        inputs = self._inputs
+        joints_step(state, scalars, 1e-3, 1e-3, inputs[0], inputs[1], inputs[2])
 
     # the reference's other attributes, in the packed state too
     @property
@@ -337,7 +339,9 @@ class CompiledReadingHealth(ReadingHealth):
             # reading's age, as the reference writes them (none of them reaches the reference's ordinary path, whose
             # locals would alias the packed state's rows)
             return super().joints(t, r, q_dot_cmd)
-        code, j = joints_step(self._state, scalars, t, r.t, r.q, r.q_dot, q_dot_cmd)
+        inputs = self._inputs  # the kernel always sees the same types: a backend's arrays may be read-only or float32
+        inputs[0], inputs[1], inputs[2] = r.q, r.q_dot, q_dot_cmd
+        code, j = joints_step(self._state, scalars, float(t), float(r.t), inputs[0], inputs[1], inputs[2])
         if code != OK:
             self._raise(code, j, r)
 

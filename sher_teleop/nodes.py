@@ -111,7 +111,10 @@ def run_follower(args, config: Config) -> int:
     model = SherModel()
     backend = make_follower_backend(args, config, model)  # not connected yet
     # the core's kernels are compiled (or loaded from numba's disk cache) here, before real-time priority
+    t0 = time.monotonic()
     core = FollowerCore(model, config, Mode(args.mode), drive_timeout_s=backend.command_timeout_s)
+    log.info("control kernels ready in %.1f s (compiled on the first start after an install, then loaded from "
+             "numba's cache)", time.monotonic() - t0)  # fmt: skip
     setup_realtime(args.realtime)  # before any thread exists (the session's, the devices')
     node = FollowerNode(core, backend, config.control.rate_hz, keys.robot)
     session = None

@@ -47,3 +47,15 @@ def _network_tests_are_marked(request, monkeypatch):
         )
 
     monkeypatch.setattr(zenoh, "open", refuse)
+
+
+def pytest_sessionstart(session):
+    """Compile the control kernels once, before any test or node process needs them: numba caches
+    them on disk beside their modules, so the nodes the tests start load them (a fraction of a
+    second) instead of each compiling them on a fresh clone (tens of seconds on a busy machine,
+    past the tests' start-up waits)."""
+    from common.config import load_config
+    from common.kinematics import SherModel
+    from follower.core import FollowerCore
+
+    FollowerCore(SherModel(), load_config())

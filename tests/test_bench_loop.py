@@ -306,3 +306,17 @@ def test_a_bench_stopped_with_sigterm_stops_its_children():
         bench.kill()
         if alive(child):
             os.kill(child, signal.SIGKILL)
+
+
+def test_cpu_seconds_counts_a_process_s_own_work():
+    """``bench loop``'s CPU share: user plus system time of a process from /proc, growing with work."""
+    import os
+    import time
+
+    from bench.loop import cpu_seconds
+
+    before, t0 = cpu_seconds(os.getpid()), time.process_time()
+    while time.process_time() - t0 < 0.2:  # 0.2 s of this process's CPU
+        pass
+    spent = cpu_seconds(os.getpid()) - before
+    assert 0.15 <= spent <= 1.0, spent

@@ -383,7 +383,10 @@ class CompiledQp:
         self._work = np.zeros((3, N))
         self._L = np.zeros((N, N))
         self._index = np.zeros(N, dtype=np.int64)
-        self._no_previous = np.zeros(N)
+        # every input copied into these first, so that the kernels always see one type each (a caller's
+        # arrays may be read-only, strided or of another float type: a new signature would compile in the loop)
+        self._in_J, self._in_J_tip, self._in_R = np.zeros((6, N)), np.zeros((3, N)), np.zeros((3, 3))
+        self._in_q, self._in_v, self._in_previous = np.zeros(N), np.zeros(6), np.zeros(N)
         self._names: dict[int, tuple[str, ...]] = {}
         self.warm_up()
 
@@ -422,7 +425,10 @@ class CompiledQp:
 
     def _build(self, J_body, J_tip, R, q, v_des, previous) -> None:
         has_previous = previous is not None
-        qp_build(J_body, J_tip, R, q, v_des, previous if has_previous else self._no_previous, has_previous,
+        self._in_J[:], self._in_J_tip[:], self._in_R[:], self._in_q[:], self._in_v[:] = J_body, J_tip, R, q, v_des
+        if has_previous:
+            self._in_previous[:] = previous
+        qp_build(self._in_J, self._in_J_tip, self._in_R, self._in_q, self._in_v, self._in_previous, has_previous,
                  self.P, self.S, self._L, self._work[0])  # fmt: skip
 
     def _solve(self, t0: float | None = None) -> QpResult:

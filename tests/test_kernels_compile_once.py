@@ -1,0 +1,48 @@
+"""No kernel is compiled once a node runs: each compiled call sees the types it was compiled for at
+start-up, whatever a backend hands in (a first cycle that compiled a new signature took 1.3 s and
+faulted the follower on its loop guard: its command of zero was a read-only array)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.processes import ROOT
+
+PROBE = """
+import json
+import numpy as np
+from common.config import load_config
+from common.modes import Mode
+from study.rigs import FollowerNodeRig, NodeRig
+import common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled
+
+modules = (common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled)
+def signatures():
+    return {f"{m.__name__}.{name}": len(obj.signatures) for m in modules for name, obj in vars(m).items()
+            if hasattr(obj, "signatures") and hasattr(obj, "py_func")}
+
+config = load_config()
+rigs = [NodeRig(config, Mode.ADAPTIVE_TELEOPERATION)]
+rigs.append(FollowerNodeRig(config, Mode.ADAPTIVE_COOPERATIVE, hand=lambda t: np.array([0.3, 0.2, 0, 0, 0, 0])))
+rigs.append(NodeRig(load_config(["sim.fault.kind=loop-stall", "sim.fault.at_s=0.5"]), Mode.TELEOPERATION))
+started = signatures()
+for rig in rigs:
+    while rig.t < 1.5:
+        rig.step()
+print(json.dumps([started, signatures()]))
+"""
+
+
+@pytest.mark.slow
+def test_no_kernel_is_compiled_after_the_cores_are_built():
+    out = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                         check=True)  # fmt: skip
+    started, after = json.loads(out.stdout.strip().splitlines()[-1])
+    entry_points = ("common.poe_kernel.poe_kinematics", "follower.qp.compiled.qp_build",
+                    "follower.qp.compiled.qp_solve", "follower.reading_health_compiled.joints_step")  # fmt: skip
+    assert all(started[name] == 1 for name in entry_points), started  # compiled (or loaded) once, at start-up
+    assert after == started  # and nothing since
