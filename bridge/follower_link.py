@@ -55,6 +55,7 @@ DRAIN_PERIOD_S = 0.002
 DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
 DRAIN_ERROR_BACKOFF_S = 0.1
 INBOX_CAPACITY = 64  # the engaged leader's samples not yet taken by the loop (64 ms at 1 kHz; the oldest dropped)
+INBOX_PER_CYCLE = 8  # at most this many of them decoded a cycle, the newest: what a flood on that key costs the loop
 
 
 class ZenohFollowerLink(ServoIntake):
@@ -161,7 +162,15 @@ class ZenohFollowerLink(ServoIntake):
         """The engaged leader's samples noted since the last cycle, decoded and checked now, then
         the newest sample of each leader heard."""
         inbox, take = self._inbox, self.take_servo
-        while inbox:
+        backlog = len(inbox) - INBOX_PER_CYCLE
+        if backlog > 0:  # a flood on the exact key, or a stalled loop: the oldest dropped unread, counted
+            for _ in range(backlog):
+                inbox.popleft()
+            for _ in range(backlog):
+                self.rejections.tally("servo_backlog", lambda: (
+                    f"{backlog + INBOX_PER_CYCLE} samples on the engaged leader's key waited for one cycle: the oldest "
+                    f"dropped unread (at most {INBOX_PER_CYCLE} a cycle are read, the newest)"))  # fmt: skip
+        for _ in range(min(len(inbox), INBOX_PER_CYCLE)):
             key, payload, t_rx = inbox.popleft()
             take(key, payload, t_rx)
         return ServoIntake.servo(self)

@@ -32,8 +32,8 @@ import zenoh
 from common.codec import decode_leader_measured, decode_measured, decode_mode, decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
-from common.lru import LruDict
 from common.kinematics import JOINT_NAMES, SherModel
+from common.lru import LruDict
 from common.messages import FollowerMeasured, LeaderMeasured, ServoCr
 from common.phantom import EyeGeometry
 

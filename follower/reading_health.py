@@ -343,28 +343,36 @@ class ReadingHealth:
         self._fbg_handle += a * (fbg.fs_body + handle.wrench_body[:2] - self._fbg_handle)
         gap = float(np.hypot(*self._fbg_handle)) - abs(fbg.ftip)
         if gap > cfg.fbg_mismatch_N:
-            raise SensorFault(
-                "fbg_mismatch",
-                f"FBG sclera force and handle sensor disagree by {1e3 * gap:.1f} mN "
-                f"(bound {1e3 * cfg.fbg_mismatch_N:g} mN): a drifting or miscalibrated sensor",
-            )
+            self._fbg_mismatch(gap)
+
+    def _fbg_mismatch(self, gap: float) -> None:
+        raise SensorFault(
+            "fbg_mismatch",
+            f"FBG sclera force and handle sensor disagree by {1e3 * gap:.1f} mN "
+            f"(bound {1e3 * self.cfg.fbg_mismatch_N:g} mN): a drifting or miscalibrated sensor",
+        )
 
     # ----------------------------------------------------------------- handle
     def handle(self, t: float, r: WrenchReading) -> None:
         """Age, saturation and frozen value of the handle wrench."""
+        self._handle_age(t, r)
+        w = r.wrench_body
+        over = np.abs(w) >= self._saturation
+        if over.any():
+            self._saturated(int(np.argmax(over)), w)
+        self._handle_frozen.check(r.t, tuple(w.tolist()))
+
+    def _handle_age(self, t: float, r: WrenchReading) -> None:
         age = t - r.t
         if age > self._handle_stale_s:
             raise InvalidInput(
                 "handle_stale", f"handle wrench is {1e3 * age:.1f} ms old (bound {self.cfg.handle_stale_ms:g} ms)."
             )
         _check_not_future("handle", age)
-        w = r.wrench_body
-        over = np.abs(w) >= self._saturation
-        if over.any():
-            i = int(np.argmax(over))
-            axis = ("fx", "fy", "fz", "tx", "ty", "tz")[i]
-            raise InvalidInput(
-                "handle_saturated",
-                f"handle sensor saturated on {axis} ({w[i]:.4g}, rated {self._saturation[i]:g}): the force is unknown.",
-            )
-        self._handle_frozen.check(r.t, tuple(w.tolist()))
+
+    def _saturated(self, i: int, w: np.ndarray) -> None:
+        axis = ("fx", "fy", "fz", "tx", "ty", "tz")[i]
+        raise InvalidInput(
+            "handle_saturated",
+            f"handle sensor saturated on {axis} ({w[i]:.4g}, rated {self._saturation[i]:g}): the force is unknown.",
+        )

@@ -20,7 +20,7 @@ from numba import njit
 from common.config import ReadingsConfig
 from common.errors import SensorFault
 from common.kinematics import JOINT_NAMES, JointLimits
-from common.readings import JointReading
+from common.readings import FbgReading, JointReading, WrenchReading
 from follower.reading_health import FUTURE_TOLERANCE_S, LATE_STEP_S, SETTLE_LAGS, ReadingHealth
 
 N = 5
@@ -288,6 +288,7 @@ class CompiledReadingHealth(ReadingHealth):
         scalars[LATE_ENVELOPE] = float(cfg.late_step_envelope)
         scalars[VELOCITY_CYCLES] = cfg.velocity_error_cycles
         self._gap_s = cfg.resync_gap_ms * 1e-3
+        self._saturation_l = self._saturation.tolist()
         self.warm_up()
 
     def warm_up(self) -> None:
@@ -344,6 +345,32 @@ class CompiledReadingHealth(ReadingHealth):
         code, j = joints_step(self._state, scalars, float(t), float(r.t), inputs[0], inputs[1], inputs[2])
         if code != OK:
             self._raise(code, j, r)
+
+    # the FBG and handle checks: the reference's arithmetic on plain floats (two numpy expressions on 2 and 6
+    # values cost more than the rest of these checks together)
+    def fbg_against_handle(self, t: float, fbg: FbgReading, handle: WrenchReading) -> None:
+        cfg = self.cfg
+        dt = 0.0 if self._fbg_handle_t is None else max(t - self._fbg_handle_t, 0.0)
+        self._fbg_handle_t = t
+        a = 1.0 - math.exp(-dt / cfg.fbg_mismatch_filter_s) if dt > 0 else 1.0
+        fx, fy = fbg.fs_body.tolist()
+        hx, hy = handle.wrench_body.tolist()[:2]
+        filtered = self._fbg_handle
+        x, y = filtered.tolist()
+        x, y = x + a * (fx + hx - x), y + a * (fy + hy - y)
+        filtered[0], filtered[1] = x, y
+        gap = math.hypot(x, y) - abs(fbg.ftip)
+        if gap > cfg.fbg_mismatch_N:
+            self._fbg_mismatch(gap)
+
+    def handle(self, t: float, r: WrenchReading) -> None:
+        self._handle_age(t, r)
+        w = r.wrench_body
+        values = w.tolist()
+        for i, (x, rated) in enumerate(zip(values, self._saturation_l, strict=True)):
+            if abs(x) >= rated:
+                self._saturated(i, w)
+        self._handle_frozen.check(r.t, tuple(values))
 
     def _raise(self, code: int, j: int, r: JointReading) -> None:
         """The reference's fault, in its words."""

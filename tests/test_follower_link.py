@@ -141,6 +141,37 @@ def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_threa
         link.close()
 
 
+def test_a_flood_on_the_engaged_leaders_key_costs_the_loop_a_bounded_decode_per_cycle(clock):
+    """Noted faster than the loop takes them (a flood under the engaged leader's id on an insecure
+    network, or a loop stalled for 200 ms): a cycle decodes at most ``INBOX_PER_CYCLE``, the newest,
+    and counts the rest as dropped unread."""
+    handlers = {}
+
+    class Capturing(FakeSession):
+        def declare_subscriber(self, key, handler=None, *a, **k):
+            handlers[key] = handler
+            return super().declare_subscriber(key, handler, *a, **k)
+
+    link = ZenohFollowerLink(Capturing(), KEYS, status=dict)
+    try:
+        link.engaged = "A"
+        wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
+        note = handlers[KEYS.servo_cr_of("A")]
+        decoded = []
+        take = link.take_servo
+        link.take_servo = lambda *args: decoded.append(args) or take(*args)
+        for seq in range(1, 201):
+            note(servo("A", seq))
+        assert seen(link, "A") == [200]  # the newest is taken
+        assert len(decoded) == follower_link.INBOX_PER_CYCLE
+        skipped = follower_link.INBOX_CAPACITY - follower_link.INBOX_PER_CYCLE  # (the inbox itself kept 64)
+        assert link.rejections.counts["servo_backlog"] == skipped
+        note(servo("A", 201))
+        assert seen(link, "A") == [201] and len(decoded) == follower_link.INBOX_PER_CYCLE + 1
+    finally:
+        link.close()
+
+
 def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A\n", KEYS.root + "/servo_cr") is None
     assert KEYS.leader_of(KEYS.servo_cr_all[:-1] + "A", KEYS.root + "/servo_cr") == "A"

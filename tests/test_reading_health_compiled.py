@@ -79,3 +79,39 @@ def test_the_compiled_joint_checks_say_what_the_reference_says(config, model, se
                 offset[:] = 0.0
                 kinds += 1
     assert faults > 5 and len(seen) >= 3, seen
+
+
+def test_the_fbg_and_handle_checks_say_what_the_reference_says(config, model):
+    """Random FBG and handle readings, now and then saturated, frozen, stale, from the future or
+    disagreeing with each other: the same refusals and faults in the same words, the same filter."""
+    from common.readings import FbgReading, WrenchReading
+
+    rng = np.random.default_rng(11)
+    cfg, timeout = config.control.readings, config.sim.robot.command_timeout_s
+    reference, compiled = ReadingHealth(cfg, model.limits, timeout), CompiledReadingHealth(cfg, model.limits, timeout)
+    outcomes = set()
+    t = 0.0
+    wrench = rng.normal(0, 0.05, 6)
+    for k in range(4000):
+        t += 1e-3
+        roll = rng.random()
+        if roll > 0.995:
+            wrench = wrench.copy()  # a frozen sensor repeats it
+        else:
+            wrench = rng.normal(0, 0.05, 6) + (np.array([0, 0, 13.0, 0, 0, 0]) if roll < 0.003 else 0.0)
+        fs = -wrench[:2] + (0.3 if 1000 < k < 1100 else 0.0) + rng.normal(0, 1e-3, 2)  # a drifting FBG for a while
+        stamp = t - (0.05 if roll < 0.006 else 0.0) + (0.01 if 0.006 < roll < 0.008 else 0.0)
+        handle = WrenchReading(t=stamp, wrench_body=wrench)
+        fbg = FbgReading(t=t, fs_body=fs, ftip=float(rng.uniform(0, 0.01)), depth=0.01)
+        for method, args in (("handle", (t, handle)), ("fbg_against_handle", (t, fbg, handle))):
+            results = []
+            for health in (reference, compiled):
+                try:
+                    getattr(health, method)(*args)
+                    results.append(None)
+                except InvalidInput as exc:
+                    results.append((type(exc).__name__, exc.kind, str(exc)))
+            assert results[0] == results[1], (k, method, results)
+            outcomes.add(results[0] and results[0][1])
+        assert np.array_equal(reference._fbg_handle, compiled._fbg_handle)
+    assert {None, "handle_saturated", "handle_stale", "handle_future_stamp", "fbg_mismatch"} <= outcomes, outcomes
