@@ -41,7 +41,11 @@ def run_until(node, predicate, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     try:
         while not predicate():
-            assert time.monotonic() < deadline, "timed out"
+            assert time.monotonic() < deadline, (
+                f"timed out: {node.cycles} cycles ({node.misses} misses), the loop thread "
+                f"{'alive' if thread.is_alive() else 'ended'}, world t {node.backend.world.t:.3f} s, guard trips "
+                f"{node.guard.trips} (longest gap {node.guard.longest_s * 1e3:.1f} ms), state {node.core.state}"
+            )
             time.sleep(0.01)
     finally:
         stop.set()
