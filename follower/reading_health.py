@@ -52,6 +52,14 @@ LATE_STEP_S = 0.005  # readings further apart than this (2.5 Galil records, 5 cy
 SETTLE_LAGS = 3.0  # a joint still moving when the drive model stops may run on its braking distance plus this many lags
 
 MIN_REPEATS = 5  # a frozen value needs this many new samples besides the first, whatever their spacing
+# the joint checks against their bounds, in the order they are tried, and what their sentences call the value
+# (last: a jump at rest is named by the checks before it, velocity_mismatch, a creep by this one)
+JOINT_CHECKS = (
+    ("encoder_frozen", "of motion commanded while its reading did not change"),
+    ("velocity_mismatch", "between its positions and its velocities"),
+    ("tracking_error", "between measured and commanded motion"),
+    ("drift_at_rest", "of motion while nothing was commanded"),
+)
 
 
 class _Unchanged:
@@ -262,40 +270,38 @@ class ReadingHealth:
         self.peaks["velocity_error"] = max(self.peaks["velocity_error"], worst)
         self._velocity_off = self._velocity_off + 1 if worst > 1.0 else 0
         if self._velocity_off >= cfg.velocity_error_cycles:
-            j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
-            unit = "mm/s" if self._units[j] == "m" else "mrad/s"
-            raise SensorFault(
-                "tracking_error",
-                f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
-                f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
-            )
+            self._velocity_fault(r, v1)
         drift = np.zeros(5) if self._q_rest is None else self._rest_drift(r.q)
-        for name, value, bound, what in (
-            (
-                "encoder_frozen",
-                self._unchanged,
-                self._frozen_bound,
-                "of motion commanded while its reading did not change",
-            ),
-            ("velocity_mismatch", self._mismatch, self._mismatch_bound, "between its positions and its velocities"),
-            ("tracking_error", self._tracking, self._tracking_bound, "between measured and commanded motion"),
-            # last: a jump at rest is named by the checks above (velocity_mismatch), a creep by this one
-            ("drift_at_rest", drift, self._rest_bound, "of motion while nothing was commanded"),
-        ):
-            self._check(name, value, bound, what)
+        values = {"encoder_frozen": self._unchanged, "velocity_mismatch": self._mismatch,
+                  "tracking_error": self._tracking, "drift_at_rest": drift}  # fmt: skip
+        bounds = {"encoder_frozen": self._frozen_bound, "velocity_mismatch": self._mismatch_bound,
+                  "tracking_error": self._tracking_bound, "drift_at_rest": self._rest_bound}  # fmt: skip
+        for name, what in JOINT_CHECKS:
+            self._check(name, values[name], bounds[name], what)
+
+    def _velocity_fault(self, r: JointReading, v1: np.ndarray) -> None:
+        """``tracking_error``: the reading's velocities off the modelled drive's for too many cycles."""
+        j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
+        unit = "mm/s" if self._units[j] == "m" else "mrad/s"
+        raise SensorFault(
+            "tracking_error",
+            f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
+            f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
+        )
 
     def _check(self, name: str, value: np.ndarray, bound: np.ndarray, what: str) -> None:
         """The peak of ``|value| / bound`` kept; ``SensorFault(name)`` for the first joint beyond its bound."""
         worst = _worst_ratio(value.tolist(), bound.tolist())
         self.peaks[name] = max(self.peaks[name], worst)
         if worst > 1.0:
-            j = int(np.argmax(np.abs(value) / bound > 1.0))
-            scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
-            raise SensorFault(
-                name,
-                f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} "
-                f"(bound {scale * bound[j]:.3f} {unit})",
-            )
+            self._bound_fault(name, int(np.argmax(np.abs(value) / bound > 1.0)), value, bound, what)
+
+    def _bound_fault(self, name: str, j: int, value: np.ndarray, bound: np.ndarray, what: str) -> None:
+        scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
+        raise SensorFault(
+            name,
+            f"joint {JOINT_NAMES[j]}: {scale * abs(value[j]):.3f} {unit} {what} (bound {scale * bound[j]:.3f} {unit})",
+        )
 
     def _travel(
         self, v0: np.ndarray, command: np.ndarray, t_sent: float | None, t0: float, dt: float

@@ -18,10 +18,9 @@ import numpy as np
 from numba import njit
 
 from common.config import ReadingsConfig
-from common.errors import SensorFault
-from common.kinematics import JOINT_NAMES, JointLimits
+from common.kinematics import JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
-from follower.reading_health import FUTURE_TOLERANCE_S, LATE_STEP_S, SETTLE_LAGS, ReadingHealth
+from follower.reading_health import FUTURE_TOLERANCE_S, JOINT_CHECKS, LATE_STEP_S, SETTLE_LAGS, ReadingHealth
 
 N = 5
 # rows of ``state`` (5 each): what the reference keeps between cycles ...
@@ -40,12 +39,9 @@ NONE = math.nan  # a time that is None in the reference
 
 # joints_step's codes (0: the reading passed)
 OK, VELOCITY_ERROR, ENCODER_FROZEN, VELOCITY_MISMATCH, TRACKING_ERROR, DRIFT_AT_REST = range(6)
-_CHECKS = {  # code: (fault kind, row of the value, row of the bound, what the reference's sentence says it is)
-    ENCODER_FROZEN: ("encoder_frozen", UNCHANGED, FROZEN_BOUND, "of motion commanded while its reading did not change"),
-    VELOCITY_MISMATCH: ("velocity_mismatch", MISMATCH, MISMATCH_BOUND, "between its positions and its velocities"),
-    TRACKING_ERROR: ("tracking_error", TRACKING, TRACKING_BOUND, "between measured and commanded motion"),
-    DRIFT_AT_REST: ("drift_at_rest", DRIFT, REST_BOUND, "of motion while nothing was commanded"),
-}
+# the rows of each of the reference's JOINT_CHECKS (value, bound); their codes follow its order
+_ROWS = {"encoder_frozen": (UNCHANGED, FROZEN_BOUND), "velocity_mismatch": (MISMATCH, MISMATCH_BOUND),
+         "tracking_error": (TRACKING, TRACKING_BOUND), "drift_at_rest": (DRIFT, REST_BOUND)}  # fmt: skip
 PEAK_INDEX = {"encoder_frozen": PEAK_FROZEN, "velocity_mismatch": PEAK_MISMATCH, "tracking_error": PEAK_TRACKING,
               "velocity_error": PEAK_VELOCITY, "drift_at_rest": PEAK_DRIFT}  # fmt: skip
 
@@ -376,16 +372,7 @@ class CompiledReadingHealth(ReadingHealth):
         """The reference's fault, in its words."""
         state = self._state
         if code == VELOCITY_ERROR:
-            v1 = state[V_PRED]
-            j = int(np.argmax(np.abs(r.q_dot - v1) / self._velocity_bound))
-            unit = "mm/s" if self._units[j] == "m" else "mrad/s"
-            raise SensorFault(
-                "tracking_error",
-                f"joint {JOINT_NAMES[j]}: velocity {1e3 * r.q_dot[j]:.2f} {unit} against {1e3 * v1[j]:.2f} {unit} "
-                f"commanded for {self._velocity_off} cycles (bound {1e3 * self._velocity_bound[j]:g} {unit})",
-            )
-        name, row, bound, what = _CHECKS[code]
-        value, limit = state[row], state[bound]
-        scale, unit = (1e3, "mm") if self._units[j] == "m" else (1e3, "mrad")
-        size, bound_text = f"{scale * abs(value[j]):.3f} {unit}", f"{scale * limit[j]:.3f} {unit}"
-        raise SensorFault(name, f"joint {JOINT_NAMES[j]}: {size} {what} (bound {bound_text})")
+            self._velocity_fault(r, state[V_PRED])
+        name, what = JOINT_CHECKS[code - ENCODER_FROZEN]
+        row, bound = _ROWS[name]
+        self._bound_fault(name, j, state[row], state[bound], what)

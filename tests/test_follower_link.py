@@ -110,9 +110,9 @@ def test_another_leaders_unread_samples_are_not_counted_as_lost(clock, fake_link
     assert link.rejections.counts["foreign_unread"] > 250
 
 
-def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_thread(clock):
-    """Zenoh's thread only notes a sample of the exact subscriber (and when it came); the loop's call
-    of ``servo`` decodes and checks it, a bad one included, with the arrival time kept."""
+@pytest.fixture
+def engaged_link():
+    """A link with leader A engaged, and the callback of its exact subscriber (what Zenoh's thread calls)."""
     handlers = {}
 
     class Capturing(FakeSession):
@@ -121,55 +121,46 @@ def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_threa
             return super().declare_subscriber(key, handler, *a, **k)
 
     link = ZenohFollowerLink(Capturing(), KEYS, status=dict)
-    try:
-        link.engaged = "A"
-        wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
-        note = handlers[KEYS.servo_cr_of("A")]
-        decoded = []
-        take = link.take_servo
-        link.take_servo = lambda *args: decoded.append(threading.current_thread()) or take(*args)
-        arrival = clock[0]
-        note(servo("A", 1))
-        note(Sample(KEYS.servo_cr_of("A"), b"\x93garbage"))
-        assert decoded == [] and not link.rejections.counts  # nothing decoded on Zenoh's thread
-        clock[0] += 700_000  # the loop takes them 0.7 ms later
-        received = link.servo()
-        assert decoded == [threading.current_thread()] * 2
-        assert [((s.leader, s.seq), t_rx) for (s, _), t_rx in received] == [(("A", 1), arrival)]
-        assert sum(link.rejections.counts.values()) == 1  # the garbage: counted by the loop
-    finally:
-        link.close()
+    link.engaged = "A"
+    wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
+    yield link, handlers[KEYS.servo_cr_of("A")]
+    link.close()
 
 
-def test_a_flood_on_the_engaged_leaders_key_costs_the_loop_a_bounded_decode_per_cycle(clock):
+def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_thread(clock, engaged_link):
+    """Zenoh's thread only notes a sample of the exact subscriber (and when it came); the loop's call
+    of ``servo`` decodes and checks it, a bad one included, with the arrival time kept."""
+    link, note = engaged_link
+    decoded = []
+    take = link.take_servo
+    link.take_servo = lambda *args: decoded.append(threading.current_thread()) or take(*args)
+    arrival = clock[0]
+    note(servo("A", 1))
+    note(Sample(KEYS.servo_cr_of("A"), b"\x93garbage"))
+    assert decoded == [] and not link.rejections.counts  # nothing decoded on Zenoh's thread
+    clock[0] += 700_000  # the loop takes them 0.7 ms later
+    received = link.servo()
+    assert decoded == [threading.current_thread()] * 2
+    assert [((s.leader, s.seq), t_rx) for (s, _), t_rx in received] == [(("A", 1), arrival)]
+    assert sum(link.rejections.counts.values()) == 1  # the garbage: counted by the loop
+
+
+def test_a_flood_on_the_engaged_leaders_key_costs_the_loop_a_bounded_decode_per_cycle(clock, engaged_link):
     """Noted faster than the loop takes them (a flood under the engaged leader's id on an insecure
     network, or a loop stalled for 200 ms): a cycle decodes at most ``INBOX_PER_CYCLE``, the newest,
     and counts the rest as dropped unread."""
-    handlers = {}
-
-    class Capturing(FakeSession):
-        def declare_subscriber(self, key, handler=None, *a, **k):
-            handlers[key] = handler
-            return super().declare_subscriber(key, handler, *a, **k)
-
-    link = ZenohFollowerLink(Capturing(), KEYS, status=dict)
-    try:
-        link.engaged = "A"
-        wait_until(lambda: link._exact_leader == "A", 5, "the exact subscriber")
-        note = handlers[KEYS.servo_cr_of("A")]
-        decoded = []
-        take = link.take_servo
-        link.take_servo = lambda *args: decoded.append(args) or take(*args)
-        for seq in range(1, 201):
-            note(servo("A", seq))
-        assert seen(link, "A") == [200]  # the newest is taken
-        assert len(decoded) == follower_link.INBOX_PER_CYCLE
-        skipped = follower_link.INBOX_CAPACITY - follower_link.INBOX_PER_CYCLE  # (the inbox itself kept 64)
-        assert link.rejections.counts["servo_backlog"] == skipped
-        note(servo("A", 201))
-        assert seen(link, "A") == [201] and len(decoded) == follower_link.INBOX_PER_CYCLE + 1
-    finally:
-        link.close()
+    link, note = engaged_link
+    decoded = []
+    take = link.take_servo
+    link.take_servo = lambda *args: decoded.append(args) or take(*args)
+    for seq in range(1, 201):
+        note(servo("A", seq))
+    assert seen(link, "A") == [200]  # the newest is taken
+    assert len(decoded) == follower_link.INBOX_PER_CYCLE
+    skipped = follower_link.INBOX_CAPACITY - follower_link.INBOX_PER_CYCLE  # (the inbox itself kept 64)
+    assert link.rejections.counts["servo_backlog"] == skipped
+    note(servo("A", 201))
+    assert seen(link, "A") == [201] and len(decoded) == follower_link.INBOX_PER_CYCLE + 1
 
 
 def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():

@@ -36,9 +36,9 @@ FREE = 0
 
 
 @njit(cache=True, nogil=True)
-def _solve_free_block(H, rhs, index, n_free, L, y, x):
-    """x[index[:n_free]] = H[F, F]^-1 rhs[F] by Cholesky (L, y: work). False if H[F, F] is not
-    positive definite."""
+def solve_block(H, rhs, index, n_free, L, y, x):
+    """x[index[:n_free]] = H[F, F]^-1 rhs[F] by Cholesky (L, y: work), F = index[:n_free]. False if
+    H[F, F] is not positive definite."""
     for a in range(n_free):
         i = index[a]
         for b in range(a + 1):
@@ -146,7 +146,7 @@ def box_least_squares(H, g, lower, upper, start, x, state, work, L, index):
                     if state[j] != FREE:
                         s -= H[i, j] * x[j]
                 rhs[i] = s
-            if n_free > 0 and not _solve_free_block(H, rhs, index, n_free, L, y, x_new):
+            if n_free > 0 and not solve_block(H, rhs, index, n_free, L, y, x_new):
                 return NOT_POSITIVE_DEFINITE, iteration
             # step towards the minimiser of this active set, as far as the box allows
             alpha = 1.0

@@ -100,6 +100,9 @@ def _speed_scale(P, S, x):
     return s
 
 
+ALL_JOINTS = np.arange(N)
+
+
 @njit(cache=True, nogil=True)
 def _cholesky_solve(H, g, L, y, out):
     """out = H^-1 g (H 5x5 positive definite); NaN if H or g is not finite or H not positive definite."""
@@ -108,37 +111,9 @@ def _cholesky_solve(H, g, L, y, out):
         finite = finite and np.isfinite(g[i])
         for j in range(N):
             finite = finite and np.isfinite(H[i, j])
-    if finite:
-        for i in range(N):
-            for j in range(i + 1):
-                s = H[i, j]
-                for k in range(j):
-                    s -= L[i, k] * L[j, k]
-                if i == j:
-                    if not s > 0.0:
-                        finite = False
-                        break
-                    L[i, i] = math.sqrt(s)
-                else:
-                    L[i, j] = s / L[j, j]
-            if not finite:
-                break
-    if not finite:
+    if not (finite and active_set.solve_block(H, g, ALL_JOINTS, N, L, y, out)):
         for i in range(N):
             out[i] = np.nan
-        return
-    for i in range(N):
-        s = g[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(N - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, N):
-            s -= L[k, i] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(N):
-        out[i] = y[i]
 
 
 @njit(cache=True, nogil=True)
