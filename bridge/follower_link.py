@@ -54,8 +54,8 @@ RING_CAPACITY = 64  # samples of servo_cr/* waiting for the drain thread (Zenoh 
 DRAIN_PERIOD_S = 0.002
 DRAIN_PER_PERIOD = 8  # at most about 4000 samples/s of servo_cr/* reach Python, however many are put
 DRAIN_ERROR_BACKOFF_S = 0.1
-INBOX_CAPACITY = 128  # the engaged leader's samples not yet taken by the loop (128 ms at 1 kHz; the oldest dropped)
-INBOX_PER_CYCLE = 32  # at most this many decoded a cycle, the newest (32 ms of a stall): what a flood costs the loop
+INBOX_CAPACITY = 256  # the engaged leader's samples not yet taken by the loop (the oldest dropped)
+INBOX_PER_CYCLE = 64  # at most this many decoded a cycle, the newest (64 ms of a stall): what a flood costs the loop
 
 
 class ZenohFollowerLink(ServoIntake):

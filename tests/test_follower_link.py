@@ -147,20 +147,21 @@ def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_threa
 
 def test_a_flood_on_the_engaged_leaders_key_costs_the_loop_a_bounded_decode_per_cycle(clock, engaged_link):
     """Noted faster than the loop takes them (a flood under the engaged leader's id on an insecure
-    network, or a loop stalled for 200 ms): a cycle decodes at most ``INBOX_PER_CYCLE``, the newest,
+    network, or a loop stalled for long): a cycle decodes at most ``INBOX_PER_CYCLE``, the newest,
     and counts the rest as dropped unread."""
     link, note = engaged_link
     decoded = []
     take = link.take_servo
     link.take_servo = lambda *args: decoded.append(args) or take(*args)
-    for seq in range(1, 201):
+    flood = follower_link.INBOX_CAPACITY + 50
+    for seq in range(1, flood + 1):
         note(servo("A", seq))
-    assert seen(link, "A") == [200]  # the newest is taken
+    assert seen(link, "A") == [flood]  # the newest is taken
     assert len(decoded) == follower_link.INBOX_PER_CYCLE
-    skipped = follower_link.INBOX_CAPACITY - follower_link.INBOX_PER_CYCLE  # (the inbox itself kept 64)
+    skipped = follower_link.INBOX_CAPACITY - follower_link.INBOX_PER_CYCLE  # (the inbox itself kept its capacity)
     assert link.rejections.counts["servo_backlog"] == skipped
-    note(servo("A", 201))
-    assert seen(link, "A") == [201] and len(decoded) == follower_link.INBOX_PER_CYCLE + 1
+    note(servo("A", flood + 1))
+    assert seen(link, "A") == [flood + 1] and len(decoded) == follower_link.INBOX_PER_CYCLE + 1
 
 
 def test_a_key_with_a_trailing_newline_is_not_a_leader_stream():
