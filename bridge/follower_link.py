@@ -61,8 +61,11 @@ INBOX_PER_CYCLE = 64  # at most this many decoded a cycle, the newest (64 ms of 
 class ZenohFollowerLink(ServoIntake):
     def __init__(
         self, session: zenoh.Session, keys: Keys, status: Callable[[], dict], max_senders: int = 16,
-        mode_requests_per_cycle: int = 2, status_refresh_s: float = 0.1,
+        mode_requests_per_cycle: int = 2, status_refresh_s: float = 0.1, max_sample_rate_hz: float = 10000.0,
     ) -> None:  # fmt: skip
+        """``max_sample_rate_hz``: the fastest one leader may put (``security.max_sample_rate_hz``): more
+        samples than that on the engaged leader's key between two cycles, some dropped unread, count as
+        a second sender's (``StreamOrder.unread``)."""
         self.session = session
         self.keys = keys
         ServoIntake.__init__(self, keys, Rejections(log), max_senders)
@@ -76,6 +79,8 @@ class ZenohFollowerLink(ServoIntake):
         self._exact: zenoh.Subscriber | None = None  # on servo_cr/<self._exact_leader>, declared by the drain thread
         self._exact_leader: str | None = None
         self._inbox: deque[tuple[str, zenoh.ZBytes, int]] = deque(maxlen=INBOX_CAPACITY)  # (key, payload, t_rx ns)
+        self._max_sample_rate_hz = max_sample_rate_hz
+        self._t_taken_ns: int | None = None  # when the loop last took the inbox
         self._subscribers = [
             session.declare_subscriber(keys.follower_mode, self._on_mode),
             session.declare_subscriber(keys.follower_reset, self._on_reset),
@@ -162,17 +167,24 @@ class ZenohFollowerLink(ServoIntake):
         """The engaged leader's samples noted since the last cycle, decoded and checked now, then
         the newest sample of each leader heard."""
         inbox, take = self._inbox, self.take_servo
-        backlog = len(inbox) - INBOX_PER_CYCLE
+        now_ns, last_ns = time.monotonic_ns(), self._t_taken_ns
+        self._t_taken_ns = now_ns
+        waiting = len(inbox)
+        backlog = waiting - INBOX_PER_CYCLE
         if backlog > 0:  # a flood on the exact key, or a stalled loop: the oldest dropped unread, counted
             for _ in range(backlog):
                 inbox.popleft()
             for _ in range(backlog):
                 self.rejections.tally("servo_backlog", lambda: (
-                    f"{backlog + INBOX_PER_CYCLE} samples on the engaged leader's key waited for one cycle: the oldest "
-                    f"dropped unread (at most {INBOX_PER_CYCLE} a cycle are read, the newest)"))  # fmt: skip
+                    f"{waiting} samples on the engaged leader's key waited for one cycle: the oldest dropped "
+                    f"unread (at most {INBOX_PER_CYCLE} a cycle are read, the newest)"))  # fmt: skip
         for _ in range(min(len(inbox), INBOX_PER_CYCLE)):
             key, payload, t_rx = inbox.popleft()
             take(key, payload, t_rx)
+        if backlog > 0 and last_ns is not None:
+            gap_s = (now_ns - last_ns) * 1e-9
+            if waiting > 2 + gap_s * self._max_sample_rate_hz:  # more than one sender puts: the unread samples
+                self.order.unread(waiting, gap_s)  # may hide a second sender's stream (after a stall, they cannot)
         return ServoIntake.servo(self)
 
     def mode_requests(self) -> list[Mode]:

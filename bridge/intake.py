@@ -49,6 +49,7 @@ class StreamOrder:
         self._count = 0
         self._newest: ServoCr | None = None  # the newest sample counted
         self._why = ""  # and why
+        self._unread = False  # the newest count is of samples dropped unread (``unread``)
         self._report: OutOfOrder | None = None
         self._max_seq = -1
         self._arrivals = 0  # samples of the followed stream taken since it began to be followed
@@ -60,7 +61,7 @@ class StreamOrder:
             return
         with self._lock:
             self._stream, self._count, self._newest, self._max_seq = stream, 0, None, -1
-            self._arrivals = 0
+            self._arrivals, self._unread = 0, False
             self._recent.clear()
             self._report = None
 
@@ -98,6 +99,19 @@ class StreamOrder:
                         break
                     del recent[first]
 
+    def unread(self, waiting: int, gap_s: float) -> None:
+        """More samples came on the followed id's key since the last cycle than one sender may put in
+        that time, and the oldest of them were dropped unread (``bridge.follower_link``): they cannot
+        be checked, so they count as another sender's (found by review: a mimic that buried each real
+        sample under copies of its own was never seen here, and the core followed it)."""
+        with self._lock:
+            if self._stream is None:
+                return
+            self._count += 1
+            self._why = (f"{waiting} samples came on its key within {1e3 * gap_s:.1f} ms, more than one sender may "
+                         "put (security.max_sample_rate_hz), and the oldest were dropped unread")  # fmt: skip
+            self._unread = True
+
     def report(self) -> OutOfOrder | None:
         """The followed stream's count so far (None while nothing is followed); the same
         object while nothing changed (the node asks every cycle)."""
@@ -108,7 +122,10 @@ class StreamOrder:
                 return None
             if cached is not None and cached.count == count:
                 return cached
-            if newest is None:
+            if self._unread:  # the other sender's samples were not read: no seq or time of theirs to name
+                self._unread = False
+                self._report = OutOfOrder(stream[0], stream[1], count, -1, 0, self._why)
+            elif newest is None:
                 self._report = OutOfOrder(stream[0], stream[1], 0, -1, 0, "")
             else:
                 self._report = OutOfOrder(stream[0], stream[1], count, newest.seq, newest.t, self._why)

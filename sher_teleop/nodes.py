@@ -123,8 +123,9 @@ def run_follower(args, config: Config) -> int:
         session = session_for(args, protected=True)
         sec = config.security
         link = ZenohFollowerLink(
-            session, keys, node.status, sec.max_senders, sec.mode_requests_per_cycle, sec.status_refresh_ms * 1e-3
-        )
+            session, keys, node.status, sec.max_senders, sec.mode_requests_per_cycle, sec.status_refresh_ms * 1e-3,
+            sec.max_sample_rate_hz,
+        )  # fmt: skip
         node.attach(link)
         log.info(
             "follower %s up: backend %s, mode %s, %.0f Hz, watchdog %.0f ms, zenoh id %s; Ctrl-C to stop",

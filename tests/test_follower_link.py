@@ -270,3 +270,49 @@ def test_a_flood_of_other_ids_costs_python_a_bounded_rate_and_the_engaged_leader
     assert flood[0] > 2 * limit  # a flood well above the drain's rate
     assert calls.get("other", 0) <= limit
     assert calls["A"] == sent and loss.lost == 0  # every sample of the engaged leader, once
+
+
+def _burst(note, leader_seq: int, copies: int, cp_z: float = 0.0):
+    """A mimic's burst on A's key: one sample of its own stream (3 seq ahead, steering along z),
+    byte for byte ``copies`` times."""
+    s = ServoCr("A", 1, leader_seq + 3, 10**9 + (leader_seq + 3) * 10**6, 10**9, True, 1.0, (0.0,) * 3, (0.0,) * 3,
+                (0.0, 0.0, cp_z), (0.0,) * 3)  # fmt: skip
+    sample = Sample(KEYS.servo_cr_of("A"), encode_servo(s))
+    for _ in range(copies):
+        note(sample)
+
+
+def test_samples_dropped_unread_faster_than_one_sender_puts_count_as_another_stream(clock, engaged_link):
+    """Found by review: a mimic that put a burst of copies of its own sample right after each real one
+    pushed the real samples out of the cycle's reading unseen, and the core followed the mimic (0.6 mm
+    towards the retina). More samples since the last cycle than one sender may put, some of them
+    dropped unread, now count as another sender's: the core holds on it (conflicting_stream)."""
+    link, note = engaged_link
+    link.follow(("A", 1))
+    link.servo()
+    for seq in range(1, 4):  # the real leader, one sample a millisecond
+        clock[0] += 1_000_000
+        note(servo("A", seq))
+        link.servo()
+    assert link.out_of_order().count == 0
+    clock[0] += 1_000_000
+    note(servo("A", 4))
+    _burst(note, 4, follower_link.INBOX_PER_CYCLE, cp_z=-1e-4)
+    link.servo()
+    report = link.out_of_order()
+    assert report.count == 1 and "dropped unread" in report.why and report.leader == "A" and report.epoch == 1
+
+
+def test_a_stalled_loop_drops_old_samples_without_calling_it_another_stream(clock, engaged_link):
+    """The same backlog after the loop itself stalled (200 samples in 200 ms: one sender's rate) is only
+    counted as servo_backlog; the stream is not taken for a second one."""
+    link, note = engaged_link
+    link.follow(("A", 1))
+    link.servo()
+    for seq in range(1, 201):
+        clock[0] += 1_000_000
+        note(servo("A", seq))
+    link.servo()
+    assert link.out_of_order().count == 0
+    assert link.rejections.counts["servo_backlog"] == 200 - follower_link.INBOX_PER_CYCLE
+    assert seen(link, "A") == [200]

@@ -1,6 +1,7 @@
 """No kernel is compiled once a node runs: each compiled call sees the types it was compiled for at
 start-up, whatever a backend hands in (a first cycle that compiled a new signature took 1.3 s and
-faulted the follower on its loop guard: its command of zero was a read-only array)."""
+faulted the follower on its loop guard: its command of zero was a read-only array), the QP's rare
+fallback to Clarabel included (found by review: its first call compiled two kernels, 0.5 s)."""
 
 from __future__ import annotations
 
@@ -33,6 +34,9 @@ started = signatures()
 for rig in rigs:
     while rig.t < 1.5:
         rig.step()
+qp = rigs[0].follower.core._qp
+qp._fallback(0.0, 0)  # the rare cycle whose active set was not certified: Clarabel, certified, then shaped
+assert qp.fallbacks == 1
 print(json.dumps([started, signatures()]))
 """
 

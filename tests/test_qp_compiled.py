@@ -254,3 +254,53 @@ def test_the_compiled_core_matches_the_numpy_core_in_every_scenario_mode_fault_a
             rig.step()
     assert twin.cycles > 10_000 and twin.moved > 5_000
     assert len(twin.explained) <= twin.cycles // 1000, twin.explained
+
+
+@pytest.fixture
+def both_qps(model, config):
+    from follower.qp.reference import ReferenceQp
+
+    drive = DriveModel.from_config(config.control.readings, model.limits)
+    args = (JOINT_NAMES, model.limits, config.qp, DT, drive)
+    return CompiledQp(*args), ReferenceQp(*args)
+
+
+def test_a_pure_rotation_near_two_joint_limits_does_not_divide_by_zero(model, both_qps):
+    """Found by review: the insertion bound's share of the way, (allowed - base) / (inserting - base),
+    divided by zero when rounding made both ends insert alike (rotation near its upper limit, tilt near
+    its lower one, a pure rotation asked): the cycle raised and the follower faulted, in both
+    implementations (20 of 40,000 cycles near that configuration)."""
+    from common.poe_kernel import PoeKinematics
+
+    q = np.array([0.04999006290486476, -0.04997548804175186, 0.04998548595626638, 0.8724993033434822,
+                  -0.6980246538513549])  # fmt: skip
+    v = np.array([0.0, 0.0, 0.0, -0.04813721254841005, 0.0, 0.0])
+    poe, rng = PoeKinematics(model), np.random.default_rng(0)
+    for k in range(4000):
+        qq = q if k == 0 else np.clip(q + rng.normal(0, 1e-4, 5), model.limits.lower, model.limits.upper)
+        vv = v if k == 0 else np.concatenate([np.zeros(3), rng.normal(size=2) * 0.05, [0.0]])
+        for qp in both_qps:
+            result = qp.step(poe(qq), vv, None if k % 2 else np.zeros(5))
+            assert result.ok and np.isfinite(result.q_dot).all()
+
+
+def test_a_lateral_motion_at_a_joint_limit_neither_stops_dead_nor_depends_on_rounding(model, both_qps):
+    """Found by review: with rotation or tilt exactly at a limit and a few mm/s across the shaft (no
+    insertion asked), the insertion bound was decided on speeds of 1e-19 m/s: the command flipped
+    between the whole motion and a dead stop (the compiled stopped on 5 % of such cycles, the reference
+    on 9 %, and they disagreed on 16 %, by up to 0.3 v_max)."""
+    from common.poe_kernel import PoeKinematics
+
+    compiled, reference = both_qps
+    poe, rng, lim = PoeKinematics(model), np.random.default_rng(5), model.limits
+    for _ in range(3000):
+        q = rng.uniform(-0.9, 0.9, 5) * lim.upper
+        j = rng.choice([3, 4])
+        q[j] = rng.choice([-1, 1]) * lim.upper[j]
+        kin = poe(q)
+        v = np.zeros(6)
+        v[:2] = rng.normal(size=2) * 3e-3
+        previous = rng.uniform(-0.3, 0.3, 5) * lim.velocity if rng.random() < 0.5 else np.zeros(5)
+        ours, theirs = compiled.step(kin, v, previous), reference.step(kin, v, previous)
+        assert ours.q_dot.any() and theirs.q_dot.any()
+        assert np.abs(ours.q_dot - theirs.q_dot).max() <= 1e-9 * lim.velocity.max()

@@ -65,18 +65,31 @@ class ClockPair:
         self.node, self.raw, self.tight_s, self.tries = node, raw, tight_s, tries
         self.difference: float | None = None  # node - raw at the last tight triple
         self.loose = 0  # reads that found no tight triple (the machine was busy)
+        self._last: float | None = None  # the node time last returned
 
     def read(self) -> tuple[float, float]:
-        """(node time, raw time) of one instant."""
+        """(node time, raw time) of one instant; the node time never goes back between calls."""
         node, raw = self.node, self.raw
+        best = None  # the tightest triple of the tries: (width, node, raw)
         for _ in range(self.tries):
             before = raw()
             t = node()
             after = raw()
-            if after - before <= self.tight_s:
-                middle = 0.5 * (before + after)
-                self.difference = t - middle
-                return t, middle
-        self.loose += 1
-        t_raw = raw()
-        return (t if self.difference is None else t_raw + self.difference), t_raw
+            width = after - before
+            if best is None or width < best[0]:
+                best = (width, t, 0.5 * (before + after))
+            if width <= self.tight_s:
+                break
+        width, t, t_raw = best
+        if width <= self.tight_s:
+            self.difference = t - t_raw
+        else:
+            self.loose += 1
+            t_raw = raw()
+            if self.difference is not None:
+                t = t_raw + self.difference
+        # a tight triple is exact to half its width: consecutive reads may differ by that much the wrong way
+        if self._last is not None and t < self._last:
+            t = self._last
+        self._last = t
+        return t, t_raw

@@ -32,6 +32,7 @@ from follower.qp.reference import (
     AT_LIMIT,
     BLEND_STEPS,
     BOX_CAP,
+    INSERTION_ROUNDING,
     INSERTION_SLACK,
     ClarabelQp,
     N,
@@ -154,6 +155,14 @@ def qp_build(J_body, J_tip, R_spatial_body, q, v_des_body, previous, has_previou
     S[HAS_PREVIOUS] = 1.0 if has_previous else 0.0
     free = P[FREE]
     _cholesky_solve(P[H0:H0 + N], P[G], L, y, free)
+    # the tip's Jacobian, the tool axis and the measured velocities must be finite too, or no limit can be
+    # checked (ReadingChecks keeps them so in the core; found by review, for the kernel on its own)
+    finite = _all_finite(P[INSERTION]) and _all_finite(P[PREVIOUS])
+    for r in range(3):
+        finite = finite and _all_finite(P[JTIP + r])
+    if not finite:
+        for i in range(N):
+            free[i] = np.nan
     prescale = _speed_scale(P, S, free) if _all_finite(free) else 1.0
     S[PRESCALE] = prescale
     for i in range(N):
@@ -254,7 +263,7 @@ def qp_finish(P, S, x, ok, boxed, q_dot, result, work):
                 mask |= 1 << (LOWER_BIT + j)
         allowed = _insertion_allowed(P)
         inserting = _dot(P[INSERTION], x)
-        if inserting > allowed:
+        if inserting > allowed + INSERTION_ROUNDING:
             free = P[FREE]
             s = 1.0
             for j in range(N):
@@ -266,7 +275,8 @@ def qp_finish(P, S, x, ok, boxed, q_dot, result, work):
             for j in range(N):
                 x_dir[j] = s * free[j]
             base = _dot(P[INSERTION], x_dir)
-            lam = min(1.0, max(0.0, (allowed - base) / (inserting - base)))
+            span = inserting - base  # > 0 but for rounding (then x_dir: numba raises on a division by zero)
+            lam = min(1.0, max(0.0, (allowed - base) / span)) if span > 0.0 else 0.0
             for j in range(N):
                 x[j] = x_dir[j] + lam * (x[j] - x_dir[j])
             mask |= 1 << INSERTION_BIT
@@ -373,6 +383,13 @@ class CompiledQp:
         box_guess = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
         self.P[FREE] = 1e3 * box_guess  # out of the box: through the active set
         self._solve()
+        # and the fallback's kernels, which Python calls with types of their own (found by review: the first
+        # fallback compiled them in the loop, 0.5 s), with the types the fallback gives them
+        problem = self.problem()
+        x, state = problem.free.copy(), np.zeros(N, dtype=np.int8)
+        kkt_certified(problem.H, problem.g, problem.lower, problem.upper, x, state, 1e-6)
+        self.x[:] = 0.0
+        qp_finish(self.P, self.S, self.x, True, True, self.q_dot, self.result, self._work)
 
     # ----------------------------------------------------------------- the cycle
     def step(self, kin: Kinematics, v_des_body: np.ndarray, previous: np.ndarray | None = None) -> QpResult:
@@ -382,7 +399,15 @@ class CompiledQp:
         return self._solve(t0)
 
     def solve(self, problem: QpProblem) -> QpResult:
-        """A reference problem solved by the kernels (what the tests compare)."""
+        """A reference problem solved by the kernels (what the tests compare); the constants of
+        ``step`` are kept (found by review: a problem of another tip limit changed them for good)."""
+        kept = self.P.copy(), self.S.copy()
+        try:
+            return self._solve_problem(problem)
+        finally:
+            self.P[:], self.S[:] = kept
+
+    def _solve_problem(self, problem: QpProblem) -> QpResult:
         t0 = self._timer()
         P, S = self.P, self.S
         P[H0:H0 + N], P[G], P[FREE] = problem.H, problem.g, problem.free

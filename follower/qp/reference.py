@@ -59,6 +59,7 @@ AT_BOUND = 1e-4  # a joint rate within this fraction of v_max of a bound is at t
 AT_LIMIT = 1e-5  # a speed within this fraction of its limit is at that limit
 BLEND_STEPS = 12  # bisection steps for the share of the straight line a bending command needs (1/4096)
 INSERTION_SLACK = 1e-9  # m/s: a predicted speed into the eye within this of the allowed one is not a bend
+INSERTION_ROUNDING = 1e-15  # m/s: an answer's speed into the eye this little above the allowed one is rounding
 CLOSED_FORM = ("Unconstrained", "ActiveSet")  # statuses of answers found without Clarabel
 
 
@@ -264,8 +265,8 @@ class ClarabelQp:
         keep more of the lateral motion, at the price of a second active-set polish.)"""
         allowed = problem.insertion_allowed
         inserting = float(problem.insertion @ x)
-        if inserting <= allowed:
-            return x, False
+        if inserting <= allowed + INSERTION_ROUNDING:  # (a rounding-level excess is no insertion: it flipped
+            return x, False  # a lateral motion at a joint limit between the whole motion and a stop)
         free, (lower, upper) = problem.free, problem.box
         s = 1.0
         for fj, lj, uj in zip(free.tolist(), lower.tolist(), upper.tolist()):
@@ -275,7 +276,9 @@ class ClarabelQp:
                 s = min(s, lj / fj)
         x_dir = s * free  # insertion s * allowed-or-less: within the allowance
         base = float(problem.insertion @ x_dir)
-        lam = (allowed - base) / (inserting - base)  # inserting > allowed >= base: lam in [0, 1)
+        # inserting > allowed >= base: lam in [0, 1), but for rounding (base may reach inserting: then x_dir)
+        span = inserting - base
+        lam = (allowed - base) / span if span > 0.0 else 0.0
         return x_dir + max(0.0, min(1.0, lam)) * (x - x_dir), True
 
     def _box_least_squares(self, problem: QpProblem):
