@@ -75,8 +75,9 @@ def test_console_script_runs_as_a_module():
                                   "status"])  # fmt: skip
 def test_the_small_clients_do_not_load_the_control_code(argv):
     """On a robot PC whose cores the real-time nodes fill, a client's start-up is mostly its imports
-    (numpy, scipy and Pinocchio were most of a second of CPU), so they stay out of it."""
-    HEAVY = ("numpy", "scipy", "pinocchio", "clarabel", "follower", "leader", "sim")
+    (numpy, scipy and Pinocchio were most of a second of CPU), so they stay out of it, and so does the
+    compiler of the control kernels (numba)."""
+    HEAVY = ("numpy", "scipy", "pinocchio", "clarabel", "numba", "llvmlite", "follower", "leader", "sim")
     code = (
         "import sys\nfrom sher_teleop.cli import main\n"
         f"rc = main({argv.split()!r} + ['--connect', 'tcp/127.0.0.1:9', '--no-multicast'])\n"
