@@ -20,6 +20,7 @@ from numba import njit
 from common.config import ReadingsConfig
 from common.kinematics import JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
+from follower.drive_model import travel_into
 from follower.reading_health import FUTURE_TOLERANCE_S, JOINT_CHECKS, LATE_STEP_S, SETTLE_LAGS, ReadingHealth
 
 N = 5
@@ -47,37 +48,6 @@ PEAK_INDEX = {"encoder_frozen": PEAK_FROZEN, "velocity_mismatch": PEAK_MISMATCH,
 
 
 @njit(cache=True, nogil=True)
-def _drive_step(v, command, dt, accel, lag, out):
-    a = 1.0 - math.exp(-dt / lag)
-    for j in range(N):
-        reach = accel[j] * dt
-        d = a * (command[j] - v[j])
-        if d < -reach:
-            d = -reach
-        if d > reach:
-            d = reach
-        out[j] = v[j] + d
-
-
-@njit(cache=True, nogil=True)
-def _drive_travel(v0, command, dt, accel, lag, v_out, travelled):
-    """``DriveModel.travel`` (substeps of at most 1 ms) adding the displacement to ``travelled``."""
-    n = max(1, math.ceil(dt / 1e-3 - 1e-9))
-    if n == 1:
-        _drive_step(v0, command, dt, accel, lag, v_out)
-        for j in range(N):
-            travelled[j] += 0.5 * (v0[j] + v_out[j]) * dt
-        return
-    h = dt / n
-    v = v0.copy()
-    for _ in range(n):
-        _drive_step(v, command, h, accel, lag, v_out)
-        for j in range(N):
-            travelled[j] += 0.5 * (v[j] + v_out[j]) * h
-            v[j] = v_out[j]
-
-
-@njit(cache=True, nogil=True)
 def _travel(state, scalars, v0, command, t_sent, t0, dt, v_out, travelled):
     """``ReadingHealth._travel``: the command holds until the drive's own timeout after it was sent."""
     accel, lag = state[ACCEL], scalars[LAG]
@@ -87,13 +57,13 @@ def _travel(state, scalars, v0, command, t_sent, t0, dt, v_out, travelled):
     single = np.zeros(N)
     if held < dt:
         part = np.zeros(N)
-        _drive_travel(v0, command, held, accel, lag, single, part)
+        travel_into(v0, command, held, accel, lag, single, part)
         coast = np.zeros(N)
-        _drive_travel(single, np.zeros(N), dt - held, accel, lag, v_out, coast)
+        travel_into(single, np.zeros(N), dt - held, accel, lag, v_out, coast)
         for j in range(N):
             travelled[j] = part[j] + coast[j]
     else:
-        _drive_travel(v0, command, held, accel, lag, v_out, travelled)
+        travel_into(v0, command, held, accel, lag, v_out, travelled)
 
 
 @njit(cache=True, nogil=True)
@@ -283,7 +253,6 @@ class CompiledReadingHealth(ReadingHealth):
         scalars[LAG], scalars[DRIVE_TIMEOUT], scalars[LEAK_S] = self._drive.lag_s, drive_timeout_s, cfg.error_leak_s
         scalars[LATE_ENVELOPE] = float(cfg.late_step_envelope)
         scalars[VELOCITY_CYCLES] = cfg.velocity_error_cycles
-        self._gap_s = cfg.resync_gap_ms * 1e-3
         self._saturation_l = self._saturation.tolist()
         self.warm_up()
 

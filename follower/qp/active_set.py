@@ -68,6 +68,12 @@ def solve_block(H, rhs, index, n_free, L, y, x):
 
 @njit(cache=True, nogil=True)
 def _tolerance(H, g, x):
+    return KKT_TOLERANCE * kkt_scale(H, g, x)
+
+
+@njit(cache=True, nogil=True)
+def kkt_scale(H, g, x):
+    """What the KKT residuals at ``x`` are measured against: max(|g|, |H| |x|) (max norms)."""
     n = x.shape[0]
     g_max = 0.0
     x_max = 0.0
@@ -77,7 +83,7 @@ def _tolerance(H, g, x):
         x_max = max(x_max, abs(x[i]))
         for j in range(n):
             h_max = max(h_max, abs(H[i, j]))
-    return KKT_TOLERANCE * max(g_max, h_max * x_max)
+    return max(g_max, h_max * x_max)
 
 
 @njit(cache=True, nogil=True)

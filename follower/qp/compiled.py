@@ -24,9 +24,9 @@ from numba import njit
 
 from common.config import QpConfig
 from common.kinematics import JointLimits, Kinematics
-from follower.drive_model import DriveModel
+from follower.drive_model import DriveModel, step_into
 from follower.qp import active_set
-from follower.qp.active_set import CERTIFIED, kkt_certified
+from follower.qp.active_set import CERTIFIED, kkt_certified, kkt_scale
 from follower.qp.reference import (
     AT_BOUND,
     AT_LIMIT,
@@ -46,7 +46,8 @@ H0 = 0  # rows 0-4: H
 G, LOWER, UPPER, FREE, VMAX = 5, 6, 7, 8, 9
 JTIP = 10  # rows 10-12: J_tip
 INSERTION, PREVIOUS, STEP_MAX, ACCEL, AT_BOUND_ROW, LIM_LOWER, LIM_UPPER, CAP = 13, 14, 15, 16, 17, 18, 19, 20
-ROWS = 21
+DRIVEN = 21  # scratch: the joint velocities the drive model predicts for a command
+ROWS = 22
 # the scalars S
 TIP_MAX, PRESCALE, DT, LAG, HAS_PREVIOUS, HAS_DRIVE, DAMPING, INV_HORIZON, W0 = 0, 1, 2, 3, 4, 5, 6, 7, 8
 SCALARS = W0 + 6
@@ -173,19 +174,9 @@ def qp_build(J_body, J_tip, R_spatial_body, q, v_des_body, previous, has_previou
 @njit(cache=True, nogil=True)
 def _drive_into_eye(P, S, c):
     """The speed into the eye one cycle after commanding ``c``, through the drive model."""
-    dt = S[DT]
-    a = 1.0 - math.exp(-dt / S[LAG])
-    s = 0.0
-    for j in range(N):
-        v = P[PREVIOUS, j]
-        reach = P[ACCEL, j] * dt
-        d = a * (c[j] - v)
-        if d < -reach:
-            d = -reach
-        if d > reach:
-            d = reach
-        s += P[INSERTION, j] * (v + d)
-    return s
+    driven = P[DRIVEN]
+    step_into(P[PREVIOUS], c, S[DT], P[ACCEL], S[LAG], driven)
+    return _dot(P[INSERTION], driven)
 
 
 @njit(cache=True, nogil=True)
@@ -359,8 +350,6 @@ class CompiledQp:
         S[W0:W0 + 6] = twist_weights(cfg)
         if drive is not None:
             P[ACCEL], S[LAG], S[HAS_DRIVE] = drive.accel, drive.lag_s, 1.0
-        self._drive = drive
-        self._dt = dt
         self.x = np.zeros(N)
         self.q_dot = np.zeros(N)
         self.result = np.zeros(2)
@@ -387,7 +376,8 @@ class CompiledQp:
         # fallback compiled them in the loop, 0.5 s), with the types the fallback gives them
         problem = self.problem()
         x, state = problem.free.copy(), np.zeros(N, dtype=np.int8)
-        kkt_certified(problem.H, problem.g, problem.lower, problem.upper, x, state, 1e-6)
+        tolerance = FALLBACK_KKT_TOLERANCE * kkt_scale(problem.H, problem.g, x)
+        kkt_certified(problem.H, problem.g, problem.lower, problem.upper, x, state, tolerance)
         self.x[:] = 0.0
         qp_finish(self.P, self.S, self.x, True, True, self.q_dot, self.result, self._work)
 
@@ -449,8 +439,7 @@ class CompiledQp:
         if x is None:
             return self._failed(f"active set not certified, then Clarabel: {status}", t0, clarabel_iterations)
         state = np.where(x >= problem.upper, 1, np.where(x <= problem.lower, -1, 0)).astype(np.int8)
-        scale = max(float(np.abs(problem.g).max()), float(np.abs(problem.H).max()) * float(np.abs(x).max()))
-        tolerance = FALLBACK_KKT_TOLERANCE * scale
+        tolerance = FALLBACK_KKT_TOLERANCE * kkt_scale(problem.H, problem.g, x)
         if not kkt_certified(problem.H, problem.g, problem.lower, problem.upper, x, state, tolerance):
             return self._failed(f"active set not certified, and Clarabel's answer ({status}) fails the KKT conditions",
                                 t0, clarabel_iterations)  # fmt: skip
