@@ -174,10 +174,9 @@ class ZenohFollowerLink(ServoIntake):
         if backlog > 0:  # a flood on the exact key, or a stalled loop: the oldest dropped unread, counted
             for _ in range(backlog):
                 inbox.popleft()
-            for _ in range(backlog):
-                self.rejections.tally("servo_backlog", lambda: (
-                    f"{waiting} samples on the engaged leader's key waited for one cycle: the oldest dropped "
-                    f"unread (at most {INBOX_PER_CYCLE} a cycle are read, the newest)"))  # fmt: skip
+            self.rejections.tally("servo_backlog", lambda: (
+                f"{waiting} samples on the engaged leader's key waited for one cycle: the oldest dropped "
+                f"unread (at most {INBOX_PER_CYCLE} a cycle are read, the newest)"), backlog)  # fmt: skip
         for _ in range(min(len(inbox), INBOX_PER_CYCLE)):
             key, payload, t_rx = inbox.popleft()
             take(key, payload, t_rx)

@@ -140,15 +140,16 @@ class Rejections:
         if first:
             self.logger.warning("%s (further rejections of this kind are only counted)", reason)
 
-    def tally(self, kind: str, reason) -> None:
-        """``add`` for a flood: the first of a kind is logged (``reason()`` builds its message only
-        then), later ones only counted (under the lock: Zenoh may run a subscriber's callback on
-        several transports' threads at once)."""
-        if kind in self.last_reason:
-            with self._lock:
-                self.counts[kind] += 1
-        else:
+    def tally(self, kind: str, reason, n: int = 1) -> None:
+        """``add`` for a flood, of ``n`` at once: the first of a kind is logged (``reason()`` builds its
+        message only then), later ones only counted (under the lock: Zenoh may run a subscriber's
+        callback on several transports' threads at once)."""
+        if kind not in self.last_reason:
             self.add(kind, reason())
+            n -= 1
+        if n > 0:
+            with self._lock:
+                self.counts[kind] += n
 
     def snapshot(self) -> dict[str, int]:
         """The counts now (a copy under the lock: another thread may add a kind meanwhile)."""

@@ -272,12 +272,10 @@ class ReadingHealth:
         if self._velocity_off >= cfg.velocity_error_cycles:
             self._velocity_fault(r, v1)
         drift = np.zeros(5) if self._q_rest is None else self._rest_drift(r.q)
-        values = {"encoder_frozen": self._unchanged, "velocity_mismatch": self._mismatch,
-                  "tracking_error": self._tracking, "drift_at_rest": drift}  # fmt: skip
-        bounds = {"encoder_frozen": self._frozen_bound, "velocity_mismatch": self._mismatch_bound,
-                  "tracking_error": self._tracking_bound, "drift_at_rest": self._rest_bound}  # fmt: skip
-        for name, what in JOINT_CHECKS:
-            self._check(name, values[name], bounds[name], what)
+        values = (self._unchanged, self._mismatch, self._tracking, drift)  # in JOINT_CHECKS' order
+        bounds = (self._frozen_bound, self._mismatch_bound, self._tracking_bound, self._rest_bound)
+        for (name, what), value, bound in zip(JOINT_CHECKS, values, bounds, strict=True):
+            self._check(name, value, bound, what)
 
     def _velocity_fault(self, r: JointReading, v1: np.ndarray) -> None:
         """``tracking_error``: the reading's velocities off the modelled drive's for too many cycles."""
