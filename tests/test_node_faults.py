@@ -3,6 +3,7 @@ visibly, and only a reset clears it (real time, in one process, with a recording
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -90,18 +91,30 @@ def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
     bound_ms = max(10.0, 4e3 * quiet.guard.longest_s)
     stall_ms = 5 * bound_ms
     node, link, commands = node_for(
-        f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=0.3",
+        f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=1e9",
         f"sim.fault.magnitude={stall_ms}",
     )  # fmt: skip
+    # the stall placed 0.3 s after the guard is armed (by the loop's first completed cycle): at a fixed world time
+    # it fell, on a loaded machine whose start of the loop took over 0.3 s, in the very first cycle, before the
+    # guard watches (27,393 cycles, no trip, the longest gap 5.8 ms)
+    stall_at = []
+
+    def tripped() -> bool:
+        faults, world = node.backend.world.faults, node.backend.world
+        if not stall_at and node.cycles > 10:
+            faults.cfg = dataclasses.replace(faults.cfg, at_s=world.t + 0.3)
+            stall_at.append(faults.cfg.at_s)
+        return node.guard.trips > 0 and node.core.state.value == "fault"
+
     # (time for the stall itself too: on a loaded machine the bound, and so the stall, is long)
-    run_until(node, lambda: node.guard.trips > 0 and node.core.state.value == "fault", 30.0 + 2 * stall_ms / 1e3)
+    run_until(node, tripped, 30.0 + 2 * stall_ms / 1e3)
     faults = [m for m in link.published if m.state == "fault"]
     assert faults[0].fault.startswith("loop_stalled: no control cycle completed for")
     # the guard published it while the loop was stalled; the loop took the fault when it came back
     assert node.core.fault_reason.startswith("loop_stalled")
     assert not node.backend.world.powered
     assert node.status()["loop_guard"]["trips"] == 1
-    assert node.backend.world.t >= 0.3  # it was the injected stall that tripped it
+    assert stall_at and node.backend.world.t >= stall_at[0]  # it was the injected stall that tripped it
 
 
 def test_a_stall_found_by_the_guard_stays_the_fault_when_the_next_cycle_raises():
