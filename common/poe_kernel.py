@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-from common.kinematics import HANDLE_FRAME, N_JOINTS, Kinematics, SherModel
+from common.kinematics import HANDLE_FRAME, N_JOINTS, TIP_FRAME, Kinematics, SherModel
 from common.poe import load_poe
 
 
@@ -78,6 +78,31 @@ def poe_kinematics(twists, home_R, home_p, tip_offset_body, q, R, p, p_tip, J, J
         a2 = J[2, i] + (J[3, i] * t1 - J[4, i] * t0)
         for r in range(3):
             J_tip[r, i] = R[r, 0] * a0 + R[r, 1] * a1 + R[r, 2] * a2
+
+
+def poe_constants(model: SherModel) -> np.ndarray:
+    """The kernel's constants of whatever chain Pinocchio holds in ``model`` (its URDF, or a copy with
+    calibration errors, as the simulated robot's): packed (45,) as twists (5x6), home R (3x3), home p,
+    the tip's offset in {B}. The twists are the columns of the handle's spatial (WORLD) Jacobian at
+    q = 0, which are the joints' unit twists (v, w) in {S} for any serial chain of one-axis joints."""
+    import pinocchio as pin
+
+    m, data = model.model, model.model.createData()
+    q0 = np.zeros(N_JOINTS)
+    pin.computeJointJacobians(m, data, q0)
+    pin.updateFramePlacements(m, data)
+    handle, tip = m.getFrameId(HANDLE_FRAME), m.getFrameId(TIP_FRAME)
+    twists = np.array(pin.getFrameJacobian(m, data, handle, pin.WORLD)).T
+    home = data.oMf[handle]
+    tip_body = home.rotation.T @ (data.oMf[tip].translation - home.translation)
+    return np.concatenate([twists.ravel(), home.rotation.ravel(), home.translation, tip_body])
+
+
+@njit(cache=True, nogil=True)
+def packed_kinematics(constants, q, R, p, p_tip, J, J_tip, work):
+    """``poe_kinematics`` with the constants of ``poe_constants``."""
+    poe_kinematics(constants[:30].reshape((5, 6)), constants[30:39].reshape((3, 3)), constants[39:42],
+                   constants[42:45], q, R, p, p_tip, J, J_tip, work)  # fmt: skip
 
 
 class PoeKinematics:

@@ -109,9 +109,10 @@ def run_follower(args, config: Config) -> int:
     """``sher-teleop follower``: the SHER side, on the simulated robot or the real devices."""
     keys = Keys(args.robot_id)
     model = SherModel()
-    backend = make_follower_backend(args, config, model)  # not connected yet
-    # the core's kernels are compiled (or loaded from numba's disk cache) here, before real-time priority
+    # the kernels (the core's, and the simulated world's) are compiled or loaded from numba's disk cache
+    # here, before real-time priority
     t0 = time.monotonic()
+    backend = make_follower_backend(args, config, model)  # not connected yet
     core = FollowerCore(model, config, Mode(args.mode), drive_timeout_s=backend.command_timeout_s)
     log.info("control kernels ready in %.1f s (compiled on the first start after an install, then loaded from "
              "numba's cache)", time.monotonic() - t0)  # fmt: skip

@@ -11,14 +11,14 @@ from __future__ import annotations
 from common.config import SimConfig
 from common.kinematics import SherModel
 from common.readings import FbgReading, JointReading, WrenchReading
-from sim.world import SimWorld
+from sim.world import make_world
 
 
 class KinematicSensors:
     name = "sim"
 
     def __init__(self, cfg: SimConfig, model: SherModel) -> None:
-        self.world = SimWorld(cfg, model)
+        self.world = make_world(cfg, model)
         self._ready = False
 
     def follow(self, joints: JointReading) -> None:

@@ -18,7 +18,7 @@ from common.config import SimConfig
 from common.kinematics import SherModel
 from common.readings import FbgReading, JointReading, WrenchReading
 from sim.faults import SimulatedFault
-from sim.world import HandInput, SimWorld
+from sim.world import HandInput, make_world
 
 MAX_STEP_S = 0.002  # integrate the physics in steps no longer than this
 
@@ -39,7 +39,7 @@ class LiveSimBackend:
         """``surgeon``: a simulated hand on the cooperative handle (its ``update(t)`` runs after each
         ``sync``, before the cycle reads the sensors; its ``pedal`` is the pedal); else a foot stays on it."""
         self.surgeon = surgeon
-        self.world = SimWorld(cfg, model, hand)
+        self.world = make_world(cfg, model, hand)
         self.command_timeout_s = cfg.robot.command_timeout_s
         self._offset = t_start  # node time at world time 0
         self._injections: list[dict] = []  # per injection of sim.fault: when, and the true tip motion since

@@ -167,3 +167,13 @@ def _on_true_tool(nominal: EyeGeometry, kin: Kinematics, depth: float) -> EyeGeo
         retina_radius=nominal.retina_radius,
         trocar_spatial=trocar,
     )
+
+
+def make_world(cfg: SimConfig, model: SherModel | None = None, hand: HandInput | None = None,
+               reference: bool = False) -> SimWorld:  # fmt: skip
+    """The simulated world: compiled (``sim.world_compiled``), or this module's numpy reference."""
+    if reference:
+        return SimWorld(cfg, model, hand)
+    from sim.world_compiled import CompiledWorld  # the compiler loads only where a world runs
+
+    return CompiledWorld(cfg, model, hand)

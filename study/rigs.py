@@ -27,7 +27,7 @@ from common.kinematics import SherModel
 from common.messages import FollowerMeasured, ServoCr
 from common.modes import Mode
 from follower.core import CycleInput, CycleOutput, FollowerCore
-from sim.world import HandInput, SimWorld
+from sim.world import HandInput, SimWorld, make_world
 
 
 @dataclass
@@ -73,12 +73,14 @@ class InProcessRig:
         hand: HandInput | None = None,
         model: SherModel | None = None,
         trace: bool = True,
+        reference: bool = False,
     ) -> None:
-        """``trace=False`` keeps no ``Trace`` (the study, which records the bus samples instead)."""
+        """``trace=False`` keeps no ``Trace`` (the study, which records the bus samples instead);
+        ``reference``: the numpy core and world the compiled ones are checked against."""
         self.config = config
         self.model = model if model is not None else SherModel()
-        self.world = SimWorld(config.sim, self.model, hand)
-        self.core = FollowerCore(self.model, config, mode)
+        self.world = make_world(config.sim, self.model, hand, reference)
+        self.core = FollowerCore(self.model, config, mode, reference=reference)
         self.dt = config.control.dt
         self.trace = Trace()
         self._tracing = trace

@@ -57,5 +57,8 @@ def pytest_sessionstart(session):
     from common.config import load_config
     from common.kinematics import SherModel
     from follower.core import FollowerCore
+    from sim.world import make_world
 
-    FollowerCore(SherModel(), load_config())
+    config = load_config()
+    FollowerCore(SherModel(), config)
+    make_world(config.sim)

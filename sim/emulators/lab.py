@@ -17,7 +17,7 @@ from common.config import Config
 from common.kinematics import SherModel
 from sim.emulators.galil import EmulatedGalil
 from sim.emulators.loop import EmulatorLoop
-from sim.world import SimWorld
+from sim.world import make_world
 
 SHARED_PC_BOUNDS = (
     # The emulated devices share the PC's cores with the nodes (and, on a shared machine, with other real-time
@@ -84,7 +84,7 @@ class EmulatedLab:
     ) -> None:
         self.config = config
         self.model = model if model is not None else SherModel()
-        self.world = SimWorld(config.sim, self.model)
+        self.world = make_world(config.sim, self.model)
         self.loop = EmulatorLoop(period_s, manage_gc=manage_gc)
         self.galil = self.hyperion = self.netft = None
         self._gauges = None
