@@ -215,12 +215,12 @@ class ServoIntake:
 
 
 class MeasuredIntake:
-    """The leader link's ``measured`` rules: ``measured`` holds the newest sample taken,
+    """The leader link's ``measured`` rules: ``newest`` holds the newest sample taken,
     ``loss`` counts the follower's stream on every sample."""
 
     def __init__(self, rejections: Rejections) -> None:
         self.rejections = rejections
-        self.measured: Newest[FollowerMeasured] = Newest()
+        self.newest: Newest[FollowerMeasured] = Newest()
         self.loss = SequenceLoss(2000)
 
     def take_measured(self, payload: PayloadLike, t_rx: int) -> None:
@@ -233,4 +233,4 @@ class MeasuredIntake:
             self.rejections.add("measured", f"rejected measured: {exc!r}")
             return
         self.loss.add(measured.seq)
-        self.measured.put(measured, t_rx)
+        self.newest.put(measured, t_rx)

@@ -6,12 +6,19 @@ exactly that key (a wildcard put that reaches the subscriber is dropped and coun
 the follower's liveliness token; answers ``status/leader/<id>`` from a document rebuilt at
 most every ``status_refresh_s``; holds ``alive/leader/<id>``. Which ``measured`` samples reach
 the haptic rendering is the core's decision (ordering by seq, force plausibility).
+
+``measured`` samples are decoded by the control loop when it reads ``measured``, not on a Zenoh
+thread: the subscriber's callback only checks the key and size and notes the payload and its
+arrival time (a 1 kHz decode on a Python callback thread took the interpreter lock from the
+real-time loop). The loop decodes at most ``INBOX_PER_CYCLE`` a cycle, the newest; older ones
+are counted as ``measured_backlog``.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 
 import zenoh
@@ -24,6 +31,8 @@ from common.errors import InvalidInput
 from common.keys import Keys
 
 log = logging.getLogger("sher.leader")
+INBOX_CAPACITY = 256  # measured samples not yet taken by the loop (the oldest dropped)
+INBOX_PER_CYCLE = 8  # at most this many decoded a cycle, the newest (a stall of the loop costs it nothing more)
 
 
 class ZenohLeaderLink(MeasuredIntake):
@@ -34,6 +43,7 @@ class ZenohLeaderLink(MeasuredIntake):
         self.session = session
         self.keys = keys
         MeasuredIntake.__init__(self, Rejections(log))
+        self._inbox: deque[tuple[zenoh.ZBytes, int]] = deque(maxlen=INBOX_CAPACITY)  # (payload, t_rx ns)
         self.scale_request: Newest[float] = Newest()
         self.follower_alive = False
         self._status = CachedDocument(status, status_refresh_s)
@@ -48,10 +58,27 @@ class ZenohLeaderLink(MeasuredIntake):
         self._queryable = session.declare_queryable(self._status_key, self._on_status)
         self._token = session.liveliness().declare_token(keys.alive_leader(leader_id))
 
-    def _on_measured(self, sample: zenoh.Sample) -> None:
+    def _on_measured(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: no decoding here
         t_rx = time.monotonic_ns()
         if exact_sample(self.rejections, sample, self.keys.measured, "measured"):
-            self.take_measured(sample.payload, t_rx)
+            self._inbox.append((sample.payload, t_rx))  # (deque.append is atomic)
+
+    @property
+    def measured(self) -> Newest:
+        """The newest follower sample taken, after decoding those noted since the last read (the loop's)."""
+        inbox = self._inbox
+        waiting = len(inbox)
+        backlog = waiting - INBOX_PER_CYCLE
+        if backlog > 0:
+            for _ in range(backlog):
+                inbox.popleft()
+            self.rejections.tally("measured_backlog", lambda: (
+                f"{waiting} measured samples waited for one cycle: the oldest dropped unread (at most "
+                f"{INBOX_PER_CYCLE} a cycle are read, the newest)"), backlog)  # fmt: skip
+        for _ in range(min(len(inbox), INBOX_PER_CYCLE)):
+            payload, t_rx = inbox.popleft()
+            self.take_measured(payload, t_rx)
+        return self.newest
 
     def _on_scale(self, sample: zenoh.Sample) -> None:
         if not exact_sample(self.rejections, sample, self.keys.leader_scale, "leader/scale"):

@@ -129,12 +129,14 @@ class Rejections:
         self.logger = logger
         self.counts: Counter[str] = Counter()
         self.last_reason: dict[str, str] = {}
+        self.total = 0  # the sum of the counts (they only grow: a change of the table changes it)
         self._lock = threading.Lock()
 
     def add(self, kind: str, reason: str) -> None:
         reason = reason[:REASON_CHARS]  # a reason may quote what a sender sent: bounded in status
         with self._lock:
             self.counts[kind] += 1
+            self.total += 1
             first = kind not in self.last_reason
             self.last_reason[kind] = reason
         if first:
@@ -150,6 +152,7 @@ class Rejections:
         if n > 0:
             with self._lock:
                 self.counts[kind] += n
+                self.total += n
 
     def snapshot(self) -> dict[str, int]:
         """The counts now (a copy under the lock: another thread may add a kind meanwhile)."""

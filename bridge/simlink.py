@@ -137,7 +137,7 @@ class SimLeaderLink:
     def measured(self):
         for arrival, payload in self.down.deliver(self.wire.clock.now()):
             self.intake.take_measured(Payload(payload), round(arrival * 1e9))
-        return self.intake.measured
+        return self.intake.newest
 
     def request_scale(self, scale: float) -> None:
         self.scale_request.put(scale, self.wire.clock.now_ns())

@@ -29,6 +29,8 @@ from common.messages import (
     check_id,
     check_int,
     check_vector,
+    floats_ok,
+    id_ok,
 )
 from common.modes import MODE_NAMES, Mode
 
@@ -82,6 +84,15 @@ def _echo_from_wire(value: Any, kind: str, origin_name: str) -> Echo | None:
         return None
     if not isinstance(value, dict):
         raise InvalidInput(kind, "'echo' must be a map or nil.")
+    try:
+        seq, t_origin, t_rx, t_tx = value["seq"], value[origin_name], value["t_rx"], value["t_tx"]
+    except KeyError:
+        pass
+    else:  # every valid echo: one test, no message
+        if (seq.__class__ is int and t_origin.__class__ is int and t_rx.__class__ is int and t_tx.__class__ is int
+                and 0 <= seq <= MAX_INT and 0 <= t_origin <= MAX_TIME_NS and 0 <= t_rx <= MAX_TIME_NS
+                and 0 <= t_tx <= MAX_TIME_NS):  # fmt: skip
+            return Echo(seq, t_origin, t_rx, t_tx)
     return Echo(  # its times are at most 2^62, as every time on the wire
         seq=check_int(kind, "echo.seq", _field(value, kind, "seq")),
         t_origin=check_int(kind, f"echo.{origin_name}", _field(value, kind, origin_name), high=MAX_TIME_NS),
@@ -115,6 +126,13 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
     """A validated ``ServoCr`` and the echo it carries (None if absent)."""
     k = "servo_cr"
     d = _map(payload, k)
+    try:  # every field there (ServoCr checks them): no per-field lookup with its message
+        s = ServoCr(d["leader"], d["epoch"], d["seq"], d["t"], d["t0"], d["engaged"], d["scale"], d["dp"], d["dr"],
+                    d["cp"], d["cr"])  # fmt: skip
+    except KeyError:
+        pass
+    else:
+        return s, _echo_from_wire(d.get("echo"), k, "t_follower")
     names = ("leader", "epoch", "seq", "t", "t0", "engaged", "scale", "dp", "dr", "cp", "cr")
     values = {n: _field(d, k, n) for n in names}
     return ServoCr(**values), _echo_from_wire(d.get("echo"), k, "t_follower")
@@ -124,17 +142,18 @@ def decode_servo(payload: bytes) -> tuple[ServoCr, Echo | None]:
 def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
     """``measured``; ``t_send`` (ns, just before sending) replaces the echo's ``t_tx``."""
     echo = m.echo if t_send is None or m.echo is None else Echo(m.echo.seq, m.echo.t_origin, m.echo.t_rx, t_send)
-    return _pack(
-        {
+    data = {
             "v": SCHEMA_VERSION, "seq": m.seq, "t": m.t, "mode": m.mode, "state": m.state,
             "q": _list(m.q), "q_dot": list(m.q_dot), "tip": _list(m.tip), "rot": _list(m.rot),
             "fs": _list(m.fs), "fs_norm": m.fs_norm, "ftip": m.ftip, "depth": m.depth,
             "wrench": _list(m.wrench), "adaptive": list(m.adaptive), "f_des": list(m.f_des),
             "alpha": list(m.alpha), "echo": _echo_to_wire(echo, "t_leader"), "leader": m.leader,
-            "rejected": m.rejected, "rejects": m.rejects, "lost": m.lost, "cycle_us": m.cycle_us,
+            "rejected": m.rejected, "lost": m.lost, "cycle_us": m.cycle_us,
             "misses": m.misses, "active": list(m.active), "fault": m.fault, "q_dot_applied": _list(m.q_dot_applied),
-        }
-    )  # fmt: skip
+        }  # fmt: skip
+    if m.rejects is not None:  # carried when it changed, and at 10 Hz (docs/protocol.md)
+        data["rejects"] = m.rejects
+    return _pack(data)
 
 
 def _list(value: tuple | None) -> list | None:
@@ -158,17 +177,80 @@ def _optional_str(kind: str, name: str, value: Any) -> str | None:
     return value
 
 
+_ABSENT = object()
+
+
+def _vector_or_none(value: Any, n: int, bound: float) -> bool:
+    return value is None or floats_ok(value, n, bound)
+
+
+def _number_or_none(value: Any, low: float, high: float) -> bool:
+    return value is None or (value.__class__ is float and low <= value <= high)
+
+
+def _count(value: Any) -> bool:
+    return value.__class__ is int and 0 <= value <= MAX_INT
+
+
+def _measured_fast(d: dict) -> FollowerMeasured | None:
+    """Every valid ``measured`` whose fields need no conversion, checked in one pass without messages;
+    None for anything else (``decode_measured``'s checks then convert or say what is wrong)."""
+    try:
+        seq, t, mode, state = d["seq"], d["t"], d["mode"], d["state"]
+        q, tip, rot, fs = d["q"], d["tip"], d["rot"], d["fs"]
+        fs_norm, ftip, depth, wrench, adaptive = d["fs_norm"], d["ftip"], d["depth"], d["wrench"], d["adaptive"]
+        echo, rejected, rejects = d["echo"], d["rejected"], d.get("rejects", _ABSENT)
+        q_dot, f_des, alpha, lost, cycle_us, misses, active, fault, leader, applied = (
+            d["q_dot"], d["f_des"], d["alpha"], d["lost"], d["cycle_us"], d["misses"], d["active"], d["fault"],
+            d["leader"], d["q_dot_applied"])  # fmt: skip
+    except KeyError:
+        return None
+    ok = (
+        _count(seq) and _count(t) and _count(rejected) and _count(lost) and _count(misses)
+        and mode.__class__ is str and mode in MODE_NAMES and state.__class__ is str and state in STATES
+        and _vector_or_none(q, 5, BIG) and floats_ok(q_dot, 5, BIG) and _vector_or_none(applied, 5, BIG)
+        and _vector_or_none(tip, 3, BIG) and _vector_or_none(rot, 3, 4.0) and _vector_or_none(fs, 2, BIG)
+        and _number_or_none(fs_norm, 0.0, BIG) and _number_or_none(ftip, -BIG, BIG)
+        and _number_or_none(depth, -BIG, BIG) and _vector_or_none(wrench, 6, BIG)
+        and adaptive.__class__ is tuple and len(adaptive) == 2 and adaptive[0].__class__ is bool
+        and adaptive[1].__class__ is bool and floats_ok(f_des, 2, BIG) and floats_ok(alpha, 2, BIG)
+        and cycle_us.__class__ is float and 0.0 <= cycle_us <= BIG
+        and active.__class__ is tuple and all(a.__class__ is str for a in active)
+        and (fault is None or (fault.__class__ is str and len(fault) <= 512))
+        and (leader is None or id_ok(leader))
+        and (rejects is _ABSENT or (rejects.__class__ is dict and all(
+            k.__class__ is str and v.__class__ is int and 0 <= v <= MAX_INT for k, v in rejects.items())))
+    )  # fmt: skip
+    if not ok:
+        return None
+    try:
+        echo = _echo_from_wire(echo, "measured", "t_leader")
+    except InvalidInput:
+        return None
+    return FollowerMeasured(seq, t, mode, state, q, q_dot, tip, rot, fs, fs_norm, ftip, depth, wrench, adaptive,
+                            f_des, alpha, echo, leader, rejected,
+                            None if rejects is _ABSENT else dict(rejects), lost, cycle_us, misses, active, fault,
+                            applied)  # fmt: skip
+
+
 def decode_measured(payload: bytes) -> FollowerMeasured:
+    d = _map(payload, "measured")
+    fast = _measured_fast(d)
+    return fast if fast is not None else measured_checked(d)
+
+
+def measured_checked(d: dict) -> FollowerMeasured:
+    """``measured`` from its map, every field checked with the reason of a refusal (converting ints and
+    defaults where the protocol allows them)."""
     k = "measured"
-    d = _map(payload, k)
     f = lambda name: _field(d, k, name)  # noqa: E731
     mode, state = f("mode"), f("state")
     if mode not in MODE_NAMES:
         raise InvalidInput(k, f"'mode' {mode!r} is not one of {', '.join(MODE_NAMES)}.")
     if state not in STATES:
         raise InvalidInput(k, f"'state' {state!r} is not one of {', '.join(STATES)}.")
-    rejects = d.get("rejects", {})
-    counts_ok = isinstance(rejects, dict) and all(
+    rejects = d.get("rejects", _ABSENT)  # absent: not carried by this sample (unchanged, docs/protocol.md)
+    counts_ok = rejects is _ABSENT or isinstance(rejects, dict) and all(
         type(k) is str and type(v) is int and 0 <= v <= MAX_INT for k, v in rejects.items()
     )  # string keys: msgpack's bin keys pass strict_map_key
     if not counts_ok:
@@ -200,7 +282,7 @@ def decode_measured(payload: bytes) -> FollowerMeasured:
         echo=_echo_from_wire(f("echo"), k, "t_leader"),
         leader=leader,
         rejected=check_int(k, "rejected", f("rejected")),
-        rejects=dict(rejects),
+        rejects=None if rejects is _ABSENT else dict(rejects),
         lost=check_int(k, "lost", d.get("lost", 0)),
         cycle_us=check_float(k, "cycle_us", d.get("cycle_us", 0.0), 0.0, BIG),
         misses=check_int(k, "misses", d.get("misses", 0)),

@@ -50,6 +50,32 @@ def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> t
     return tuple(out)
 
 
+def floats_ok(value: object, n: int, bound: float) -> bool:
+    """``check_vector``'s test for a value that needs no conversion (a tuple of ``n`` floats), without
+    its messages: True when ``check_vector`` would return it unchanged. The fast paths of the
+    decoders and of the messages' own checks use it; anything else takes the checks that explain."""
+    if value.__class__ is not tuple or len(value) != n or list(map(type, value)).count(float) != n:
+        return False
+    norm = math.hypot(*value)
+    return norm <= bound and norm < math.inf
+
+
+_VALID_IDS: set[str] = set()  # ids that passed check_id (bounded: a flood of new ids is checked each time)
+
+
+def id_ok(value: object) -> bool:
+    """``check_id``'s test, remembered for the first 1024 valid ids."""
+    if value.__class__ is not str:
+        return False
+    if value in _VALID_IDS:
+        return True
+    if ID_PATTERN.fullmatch(value) is None:
+        return False
+    if len(_VALID_IDS) < 1024:
+        _VALID_IDS.add(value)
+    return True
+
+
 def check_int(kind: str, name: str, value: object, low: int = 0, high: int = MAX_INT) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise InvalidInput(kind, f"'{name}' must be an integer, got {value!r:.40}.")
@@ -105,6 +131,26 @@ class ServoCr:
     v: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
+        if not self.plainly_valid():
+            self.check()
+
+    def plainly_valid(self) -> bool:
+        """Every valid sample, decoded or built by the leader, in one test without conversion or message:
+        True only where ``check`` would pass and change nothing (tests/test_messages.py tries it)."""
+        t = self.t
+        return (
+            self.v == SCHEMA_VERSION and id_ok(self.leader)
+            and self.epoch.__class__ is int and 0 <= self.epoch <= MAX_EPOCH
+            and self.seq.__class__ is int and 0 <= self.seq <= MAX_INT
+            and t.__class__ is int and 0 <= t <= MAX_TIME_NS and self.t0.__class__ is int and 0 <= self.t0 <= t
+            and self.engaged.__class__ is bool
+            and self.scale.__class__ is float and SCALE_MIN <= self.scale <= SCALE_MAX
+            and floats_ok(self.dp, 3, MAX_INCREMENT_M) and floats_ok(self.dr, 3, MAX_ROTATION_RAD)
+            and floats_ok(self.cp, 3, MAX_CUMULATIVE_M) and floats_ok(self.cr, 3, MAX_ROTATION_RAD)
+        )  # fmt: skip
+
+    def check(self) -> None:
+        """Every field's check, with the reason of a refusal; numbers given as ints or lists are converted."""
         k = "servo_cr"
         if self.v != SCHEMA_VERSION:
             raise InvalidInput(k, f"schema version {self.v!r} is not the supported {SCHEMA_VERSION}.")
@@ -180,7 +226,7 @@ class FollowerMeasured:
     echo: Echo | None  # of the newest leader sample taken
     leader: str | None  # leader holding the engagement
     rejected: int  # all rejected inputs since start
-    rejects: dict[str, int]  # by kind
+    rejects: dict[str, int] | None  # by kind; None: not carried by this sample (unchanged since the last that was)
     lost: int  # servo_cr samples lost on the way (sequence gaps)
     cycle_us: float  # compute time of the last cycle
     misses: int  # deadline misses of the loop since start

@@ -36,6 +36,7 @@ from follower.interfaces import FbgBackend, HandleSensorBackend, RobotBackend
 from follower.state_machine import State
 
 log = logging.getLogger("sher.follower")
+REJECTS_PERIOD_S = 0.1  # measured carries the rejections table when it changes, and at least this often
 
 
 @contextmanager
@@ -171,13 +172,13 @@ class Link(Protocol):
 def measured_sample(
     out: CycleOutput, core: FollowerCore, seq: int, t_ns: int, echo: Echo | None = None,
     rejects: dict | None = None, lost: int = 0, cycle_us: float = 0.0, misses: int = 0, fault: str | None = None,
-    applied: np.ndarray | None = None,
+    applied: np.ndarray | None = None, rejected: int | None = None,
 ) -> FollowerMeasured:  # fmt: skip
     """The ``measured`` sample of one cycle (None, null on the wire, where a reading was
-    refused this cycle)."""
+    refused this cycle). ``rejects``: the table this sample carries (None: not carried);
+    ``rejected``: the total (default: the core's)."""
     kin, fbg, handle, adaptive = out.kin, out.fbg, out.handle, out.adaptive
     fs = tuple(fbg.fs_body.tolist()) if fbg is not None else None
-    rejects = dict(core.rejected) if rejects is None else rejects
     return FollowerMeasured(
         seq=seq,
         t=t_ns,
@@ -197,7 +198,7 @@ def measured_sample(
         alpha=core.compliance,
         echo=echo,
         leader=core.leader,
-        rejected=sum(rejects.values()),
+        rejected=sum(core.rejected.values()) if rejected is None else rejected,
         rejects=rejects,
         lost=lost,
         cycle_us=cycle_us,
@@ -229,6 +230,7 @@ class FollowerNode:
         self.robot_id = robot_id
         self.link: Link | None = None
         self.rejections = None  # the link's wire rejections, once attached
+        self._rejects_sent = (-1, -math.inf)  # (total, cycle time) of the last sample that carried the table
         self.latency = LatencyWindow(core.config.leader.latency_window)
         self.loop = PeriodicLoop(rate_hz, name="follower", rate_key="control.rate_hz")
         lead_ms = core.config.control.phase_lock_lead_ms
@@ -536,20 +538,28 @@ class FollowerNode:
     def _link_loss(self, leader: str) -> SequenceLoss | None:
         return self.link.loss.get(leader)
 
-    def measured(self, out: CycleOutput, fault: str | None = None) -> FollowerMeasured:
+    def measured(self, out: CycleOutput, fault: str | None = None, table: bool = False) -> FollowerMeasured:
+        """The cycle's ``measured`` sample; it carries the rejections table when it changed, at most
+        ``REJECTS_PERIOD_S`` after the last that did, and with ``table`` (docs/protocol.md)."""
         self._seq += 1
         echo = None
         holder = self.core.leader or next(iter(self._echo_of), None)
         if holder is not None and holder in self._echo_of:
             seq, t_leader, t_rx = self._echo_of.peek(holder)
             echo = Echo(seq=seq, t_origin=t_leader, t_rx=t_rx, t_tx=self.clock.now_ns())
-        rejects = dict(self.core.rejected)
-        if self.rejections is not None:
-            rejects.update({f"wire:{k}": v for k, v in self.rejections.snapshot().items()})
+        wire = self.rejections
+        rejected = sum(self.core.rejected.values()) + (wire.total if wire is not None else 0)
+        rejects = None
+        if table or rejected != self._rejects_sent[0] or not 0.0 <= out.t - self._rejects_sent[1] < REJECTS_PERIOD_S:
+            rejects = dict(self.core.rejected)
+            if wire is not None:
+                rejects.update({f"wire:{k}": v for k, v in wire.snapshot().items()})
+            rejected = sum(rejects.values())  # (the table and its total of one moment)
+            self._rejects_sent = (rejected, out.t)
         return measured_sample(
             out, self.core, self._seq, int(out.t * 1e9),  # when the readings were taken (the node's clock, ns)
-            echo=echo, rejects=rejects, lost=self.latency.loss.lost,
-            cycle_us=self._cycle_us.newest(), misses=self.misses, fault=fault, applied=self._applied,
+            echo=echo, rejects=rejects, lost=self.latency.loss.lost, cycle_us=self._cycle_us.newest(),
+            misses=self.misses, fault=fault, applied=self._applied, rejected=rejected,
         )  # fmt: skip
 
     def shutdown(self) -> None:
@@ -561,7 +571,7 @@ class FollowerNode:
         if self.link is not None and self.last_output is not None:
             try:
                 final = self.last_output._replace(state=self.core.state, q_dot=np.zeros(5))
-                self.link.publish_measured(encode_measured(self.measured(final)))
+                self.link.publish_measured(encode_measured(self.measured(final, table=True)))
             except Exception:  # the session may already be closing
                 pass
 

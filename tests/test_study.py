@@ -144,7 +144,7 @@ def test_a_teleoperation_trial_runs_the_live_nodes_with_their_statistics_filled(
     loop = status["loop"]
     assert loop["leader_sample_age_us_p50"] == pytest.approx(loop["phase_lock_lead_us"], abs=100), loop
     assert status["wire_rejected"]["counts"] == {"servo_cr": 1}
-    assert rig.measured.rejects.get("wire:servo_cr") == 1 and rig.measured is rig.follower.last_measured
+    assert rig.measured.rejected == 1 and rig.measured is rig.follower.last_measured
     assert rig.leader.status()["latency"]["rtt_p50_ms"] >= 2 * one_way
     assert rig.measured.cycle_us == 0.0  # compute time on a virtual clock: none, so trials stay reproducible
 

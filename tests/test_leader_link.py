@@ -1,0 +1,89 @@
+"""The leader link's receive path on fake Zenoh samples (no network): ``measured`` is decoded by the
+loop that reads it, not on the Zenoh thread, at most a few a cycle, the newest, and a flood or a
+stall is counted, never decoded in full."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import bridge.leader_link as leader_link
+from bridge.leader_link import INBOX_PER_CYCLE, ZenohLeaderLink
+from common.codec import encode_measured
+from common.keys import Keys
+from tests.test_codec import MEASURED
+from tests.test_follower_link import Sample, _Declared
+
+KEYS = Keys("sher21")
+
+
+class CapturingSession:
+    """Declares nothing; keeps each subscriber's callback by key."""
+
+    def __init__(self) -> None:
+        self.callbacks: dict[str, object] = {}
+
+    def declare_publisher(self, *a, **k):
+        return _Declared(put=lambda payload: None)
+
+    def declare_subscriber(self, key, callback, **k):
+        self.callbacks[str(key)] = callback
+        return _Declared()
+
+    def declare_queryable(self, *a, **k):
+        return _Declared()
+
+    def liveliness(self):
+        return _Declared(declare_token=lambda key: _Declared(), declare_subscriber=lambda *a, **k: _Declared())
+
+
+def _link():
+    session = CapturingSession()
+    link = ZenohLeaderLink(session, KEYS, "omni-1", status=dict)
+    return link, session.callbacks[KEYS.measured]
+
+
+def _with_seq(seq: int):
+    return replace(MEASURED, seq=seq)
+
+
+def _counting(monkeypatch) -> list:
+    decoded = []
+    real = leader_link.MeasuredIntake.take_measured
+
+    def take(self, payload, t_rx):
+        decoded.append(t_rx)
+        real(self, payload, t_rx)
+
+    monkeypatch.setattr(leader_link.MeasuredIntake, "take_measured", take)
+    return decoded
+
+
+def test_the_zenoh_thread_only_notes_a_sample_and_the_reading_loop_decodes_it(monkeypatch):
+    link, on_measured = _link()
+    decoded = _counting(monkeypatch)
+    on_measured(Sample(KEYS.measured, encode_measured(_with_seq(7))))
+    on_measured(Sample(KEYS.measured, b"\xc1"))  # garbage: not even looked at on this thread
+    assert decoded == [] and link.rejections.total == 0
+    newest = link.measured.get()
+    assert len(decoded) == 2 and newest[0].seq == 7
+    assert link.rejections.counts["measured"] == 1  # the garbage, refused by the loop's decode
+
+
+def test_a_wildcard_or_an_oversized_sample_is_refused_on_the_thread_without_a_decode():
+    link, on_measured = _link()
+    on_measured(Sample("sher/*/measured", encode_measured(_with_seq(1))))
+    on_measured(Sample(KEYS.measured, b"\x00" * 20000))
+    assert link.measured.get() is None
+    assert link.rejections.counts["measured_key"] == 1 and link.rejections.counts["measured"] == 1
+
+
+def test_a_flood_or_a_stall_costs_the_loop_a_few_decodes_and_is_counted(monkeypatch):
+    link, on_measured = _link()
+    decoded = _counting(monkeypatch)
+    for seq in range(1, 301):  # more than the inbox holds: the oldest went
+        on_measured(Sample(KEYS.measured, encode_measured(_with_seq(seq))))
+    newest = link.measured.get()
+    assert len(decoded) == INBOX_PER_CYCLE and newest[0].seq == 300  # the newest, and no more than a cycle's
+    assert link.rejections.counts["measured_backlog"] == leader_link.INBOX_CAPACITY - INBOX_PER_CYCLE
+    decoded.clear()
+    assert link.measured.get()[0].seq == 300 and decoded == []  # nothing left: the next read decodes nothing
