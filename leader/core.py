@@ -138,15 +138,8 @@ class LeaderCore:
                 self._rebase(device)
             events.append(CoreEvent(Kind.SCALE, ev.REQUEST, f"scale {self.scale:g} -> {self._pending_scale:g}"))
             self.scale, self._pending_scale = self._pending_scale, None
-        if self.transmitting:
-            self._cp = self._cp_base + self.scale * (self.R_reg @ (device.p_device - self._p_anchor))
-            relative = self.R_reg @ device.R_device @ self._R_anchor.T @ self.R_reg.T
-            self._R_cum = pin.exp3(self.cfg.rotation_scale * pin.log3(relative)) @ self._R_base
-            self._cr = pin.log3(self._R_cum)
+        dp, dr = self._pose(device)
         self.seq += 1
-        dp = self._cp - self._last_sent_p
-        dr = pin.log3(self._R_cum @ self._last_sent_R.T)
-        self._last_sent_p, self._last_sent_R = self._cp.copy(), self._R_cum.copy()
         servo = ServoCr(
             leader=self.leader_id,
             epoch=max(self.epoch, 0),
@@ -155,8 +148,8 @@ class LeaderCore:
             t0=min(self._t0_ns, t_ns),
             engaged=self.transmitting,
             scale=self.scale,
-            dp=tuple(dp.tolist()),
-            dr=tuple(dr.tolist()),
+            dp=dp,
+            dr=dr,
             cp=tuple(self._cp.tolist()),
             cr=tuple(self._cr.tolist()),
         )
@@ -201,6 +194,29 @@ class LeaderCore:
         )
 
     # ----------------------------------------------------------------- helpers
+    def _pose(self, device: DeviceSample) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The pose mapping of the module docstring (cp, R_cum, cr, while transmitting), and the
+        increments (dp, dr) since the last sample sent, which they become."""
+        if self.transmitting:
+            self._cp = self._cp_base + self.scale * (self.R_reg @ (device.p_device - self._p_anchor))
+            relative = self.R_reg @ device.R_device @ self._R_anchor.T @ self.R_reg.T
+            self._R_cum = pin.exp3(self.cfg.rotation_scale * pin.log3(relative)) @ self._R_base
+            self._cr = pin.log3(self._R_cum)
+        dp = self._cp - self._last_sent_p
+        dr = pin.log3(self._R_cum @ self._last_sent_R.T)
+        self._last_sent_p, self._last_sent_R = self._cp.copy(), self._R_cum.copy()
+        return tuple(dp.tolist()), tuple(dr.tolist())
+
+    def _rendered(self, fs, rot, gain: float, limit: float, fade: float) -> np.ndarray:
+        """-gain R_reg^T R_tip (fs x, fs y, 0), clamped to ``limit``, then times ``fade``."""
+        R_tip = pin.exp3(np.array(rot))
+        reaction_spatial = -(R_tip @ np.array([fs[0], fs[1], 0.0]))
+        force = gain * (self.R_reg.T @ reaction_spatial)
+        size = norm(force)
+        if size > limit:
+            force *= limit / size
+        return fade * force  # clamp, then fade: a stale link always lowers what is rendered
+
     def _latency_summary(self, t_ns: int) -> LeaderLatency:
         """The latency summary for ``leader/measured``, computed at most every
         ``LATENCY_REFRESH_NS``: percentiles over the whole window 100 times a second would
@@ -242,13 +258,7 @@ class LeaderCore:
         fade = min(max(fade, 0.0), 1.0)
         if fade == 0.0:
             return np.zeros(3)
-        R_tip = pin.exp3(np.array(rot))
-        reaction_spatial = -(R_tip @ np.array([fs[0], fs[1], 0.0]))
-        force = cfg.haptic_gain * (self.R_reg.T @ reaction_spatial)
-        size = norm(force)
-        if size > cfg.haptic_max_N:
-            force *= cfg.haptic_max_N / size
-        return fade * force  # clamp, then fade: a stale link always lowers what is rendered
+        return self._rendered(fs, rot, cfg.haptic_gain, cfg.haptic_max_N, fade)
 
     def _check_refusal(self) -> None:
         m = self.follower
@@ -256,3 +266,14 @@ class LeaderCore:
             self.refused = f"leader {m.leader!r} holds the engagement of the follower"
         elif m is not None and m.leader == self.leader_id:
             self.refused = None
+
+
+def make_leader_core(
+    cfg: LeaderConfig, leader_id: str, epoch_base: int, security: SecurityConfig | None = None, reference: bool = False
+) -> LeaderCore:
+    """The leader core: compiled (``leader.core_compiled``), or this module's numpy reference."""
+    if reference:
+        return LeaderCore(cfg, leader_id, epoch_base, security)
+    from leader.core_compiled import CompiledLeaderCore  # the compiler loads only where a leader runs
+
+    return CompiledLeaderCore(cfg, leader_id, epoch_base, security)

@@ -18,7 +18,7 @@ from common.kinematics import SherModel
 from common.modes import Mode
 from follower.core import FollowerCore
 from follower.node import FollowerNode
-from leader.core import LeaderCore
+from leader.core import make_leader_core
 from leader.node import LeaderNode
 from sher_teleop.process import session_for, stop_on_signals
 
@@ -190,10 +190,12 @@ def make_crtk_device(args, config: Config, session, leader_id: str):
 
 def run_leader(args, config: Config) -> int:
     """``sher-teleop leader``: the Omni side."""
-    setup_realtime(args.realtime)
     keys = Keys(args.robot_id)
     leader_id = check_id("leader id", args.leader_id or default_leader_id())
-    core = LeaderCore(config.leader, leader_id, epoch_base=int(time.time() * 1000), security=config.security)
+    t0 = time.monotonic()  # the kernels compiled, or loaded from numba's cache, before real-time priority
+    core = make_leader_core(config.leader, leader_id, epoch_base=int(time.time() * 1000), security=config.security)
+    log.info("leader kernels ready in %.1f s", time.monotonic() - t0)
+    setup_realtime(args.realtime)
     holder: dict = {}
     crtk = args.device == "crtk"
     device = None if crtk else make_device(args.device, config, holder)  # crtk: on the session, below

@@ -29,6 +29,7 @@ from common.config import SimConfig
 from common.kinematics import N_JOINTS, Kinematics, SherModel
 from common.poe_kernel import packed_kinematics, poe_constants
 from common.readings import FbgReading, JointReading, WrenchReading
+from common.so3_kernel import exp3
 from sim.eye import Contact
 from sim.robot import SimRobot
 from sim.world import HandInput, SimWorld
@@ -89,29 +90,6 @@ def clip_command(q_dot, limit, out):
 
 
 @njit(cache=True, nogil=True)
-def _rotation_exp(rv, R):
-    """exp(hat(rv)) (Rodrigues), with the series near zero."""
-    theta2 = rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]
-    theta = math.sqrt(theta2)
-    if theta < 1e-4:
-        a = 1.0 - theta2 / 6.0
-        b = 0.5 - theta2 / 24.0
-    else:
-        a = math.sin(theta) / theta
-        b = (1.0 - math.cos(theta)) / theta2
-    x, y, z = rv[0], rv[1], rv[2]
-    R[0, 0] = 1.0 - b * (y * y + z * z)
-    R[1, 1] = 1.0 - b * (x * x + z * z)
-    R[2, 2] = 1.0 - b * (x * x + y * y)
-    R[0, 1] = -a * z + b * x * y
-    R[1, 0] = a * z + b * x * y
-    R[0, 2] = a * y + b * x * z
-    R[2, 0] = -a * y + b * x * z
-    R[1, 2] = -a * x + b * y * z
-    R[2, 1] = a * x + b * y * z
-
-
-@njit(cache=True, nogil=True)
 def world_truth(constants, eye, rates, q, t, out, work):
     """The true state now into ``out`` (layout above); updates the offset ``rates``."""
     R = out[R_].reshape((3, 3))
@@ -129,7 +107,7 @@ def world_truth(constants, eye, rates, q, t, out, work):
                 s1 = math.sin(freq[2 * k + 1] * t + phase[2 * k + 1]) - sin0[2 * k + 1]
                 rv[k] = amplitude * (s0 + s1) / 4.0
         Re = np.empty((3, 3))
-        _rotation_exp(rv, Re)
+        exp3(rv, Re)
         d = eye[TROCAR_REST] - center
         for k in range(3):
             trocar[k] = center[k] + (Re[k, 0] * d[0] + Re[k, 1] * d[1] + Re[k, 2] * d[2])

@@ -180,12 +180,12 @@ class NodeRig(FollowerNodeRig):
         leader_id: str = "sim-leader", operator: dict | None = None, robot_id: str = "sher21",
     ) -> None:  # fmt: skip
         from common.clock import LoopScheduler
-        from leader.core import LeaderCore
+        from leader.core import make_leader_core
         from leader.node import LeaderNode
         from sim.omni import OmniOperator, SimOmni
 
         super().__init__(config, mode, None, robot_id, delay_s, jitter_s, loss)
-        lcore = LeaderCore(config.leader, leader_id, epoch_base=0, security=config.security)
+        lcore = make_leader_core(config.leader, leader_id, epoch_base=0, security=config.security)
         self.operator = OmniOperator(
             config, vision=lambda: self.leader.follower(), scale=lambda: self.leader.core.scale, **(operator or {})
         )

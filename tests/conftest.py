@@ -57,8 +57,10 @@ def pytest_sessionstart(session):
     from common.config import load_config
     from common.kinematics import SherModel
     from follower.core import FollowerCore
+    from leader.core import make_leader_core
     from sim.world import make_world
 
     config = load_config()
     FollowerCore(SherModel(), config)
     make_world(config.sim)
+    make_leader_core(config.leader, "warm-up", 0, config.security)

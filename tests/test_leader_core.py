@@ -18,6 +18,16 @@ from leader.core import LeaderCore
 MS = 1_000_000
 
 
+@pytest.fixture(autouse=True, params=["reference", "compiled"])
+def implementation(request, monkeypatch):
+    """Every test here runs on the numpy core and on the compiled one (``leader.core_compiled``)."""
+    if request.param == "compiled":
+        from leader.core_compiled import CompiledLeaderCore
+
+        monkeypatch.setitem(globals(), "LeaderCore", CompiledLeaderCore)
+    return request.param
+
+
 def core(*overrides):
     cfg = load_config(list(overrides)).leader
     return LeaderCore(cfg, "L", epoch_base=1000)
