@@ -150,15 +150,10 @@ def run_follower(args, config: Config) -> int:
 
 def make_device(kind: str, config: Config, node_holder: dict):
     if kind == "sim":
-        from sim.omni import OmniOperator, SimOmni
+        from sim.omni import make_sim_omni
 
-        operator = OmniOperator(
-            config,
-            vision=lambda: node_holder["node"].follower(),
-            scale=lambda: node_holder["node"].core.scale,
-            seed=config.sim.seed,
-        )
-        return SimOmni(config, operator)
+        return make_sim_omni(config, vision=lambda: node_holder["node"].follower(),
+                             scale=lambda: node_holder["node"].core.scale, seed=config.sim.seed)  # fmt: skip
     if kind == "keyboard":
         from leader.keyboard import KeyboardDevice
 

@@ -186,3 +186,14 @@ class SimOmni:
 
     def close(self) -> None:
         self.rendered.append((self._t, np.zeros(3)))
+
+
+def make_sim_omni(config: Config, vision: Callable[[], FollowerMeasured | None], scale: Callable[[], float],
+                  reference: bool = False, **surgeon) -> SimOmni:  # fmt: skip
+    """The simulated Omni in the hand of an ``OmniOperator`` (``surgeon``: its ``Surgeon`` options):
+    compiled (``sim.omni_compiled``), or this module's numpy reference."""
+    if reference:
+        return SimOmni(config, OmniOperator(config, vision, scale, **surgeon))
+    from sim.omni_compiled import CompiledOmniOperator, CompiledSimOmni  # the compiler loads only here
+
+    return CompiledSimOmni(config, CompiledOmniOperator(config, vision, scale, **surgeon))

@@ -182,15 +182,14 @@ class NodeRig(FollowerNodeRig):
         from common.clock import LoopScheduler
         from leader.core import make_leader_core
         from leader.node import LeaderNode
-        from sim.omni import OmniOperator, SimOmni
+        from sim.omni import make_sim_omni
 
         super().__init__(config, mode, None, robot_id, delay_s, jitter_s, loss)
         lcore = make_leader_core(config.leader, leader_id, epoch_base=0, security=config.security)
-        self.operator = OmniOperator(
-            config, vision=lambda: self.leader.follower(), scale=lambda: self.leader.core.scale, **(operator or {})
-        )
-        self.leader = LeaderNode(lcore, SimOmni(config, self.operator), config.leader.rate_hz, self.keys.robot,
-                                 self.clock)  # fmt: skip
+        omni = make_sim_omni(config, vision=lambda: self.leader.follower(), scale=lambda: self.leader.core.scale,
+                             **(operator or {}))  # fmt: skip
+        self.operator = omni.operator
+        self.leader = LeaderNode(lcore, omni, config.leader.rate_hz, self.keys.robot, self.clock)
         self.leader.attach(self.wire.leader(leader_id))
         loops = [(self.follower.loop, self.follower.cycle), (self.leader.loop, self.leader.cycle)]
         self.loops = LoopScheduler(loops, self.clock)

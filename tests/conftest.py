@@ -58,9 +58,11 @@ def pytest_sessionstart(session):
     from common.kinematics import SherModel
     from follower.core import FollowerCore
     from leader.core import make_leader_core
+    from sim.omni import make_sim_omni
     from sim.world import make_world
 
     config = load_config()
     FollowerCore(SherModel(), config)
     make_world(config.sim)
     make_leader_core(config.leader, "warm-up", 0, config.security)
+    make_sim_omni(config, vision=lambda: None, scale=lambda: 1.0)

@@ -20,10 +20,10 @@ from common.config import load_config
 from common.modes import Mode
 from study.rigs import FollowerNodeRig, NodeRig
 import common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled
-import sim.world_compiled, leader.core_compiled, common.so3_kernel
+import sim.world_compiled, leader.core_compiled, common.so3_kernel, sim.omni_compiled
 
 modules = (common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled,
-           sim.world_compiled, leader.core_compiled, common.so3_kernel)
+           sim.world_compiled, leader.core_compiled, common.so3_kernel, sim.omni_compiled)
 def signatures():
     return {f"{m.__name__}.{name}": len(obj.signatures) for m in modules for name, obj in vars(m).items()
             if hasattr(obj, "signatures") and hasattr(obj, "py_func")}
@@ -52,6 +52,8 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
                     "follower.qp.compiled.qp_solve", "follower.reading_health_compiled.joints_step",
                     "sim.world_compiled.robot_step", "sim.world_compiled.world_truth",
                     "sim.world_compiled.fbg_measure", "sim.world_compiled.handle_measure",
-                    "leader.core_compiled.leader_pose", "leader.core_compiled.haptic_force")  # fmt: skip
+                    "leader.core_compiled.leader_pose", "leader.core_compiled.haptic_force",
+                    "sim.omni_compiled.hand_move", "sim.omni_compiled.stylus",
+                    "sim.omni_compiled.tremor_at")  # fmt: skip
     assert all(started[name] == 1 for name in entry_points), started  # compiled (or loaded) once, at start-up
     assert after == started  # and nothing since
