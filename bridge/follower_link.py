@@ -124,7 +124,8 @@ class ZenohFollowerLink(ServoIntake):
         inbox, now_ns = self._inbox, time.monotonic_ns
 
         def note(sample: zenoh.Sample) -> None:  # a Zenoh thread: no decoding here (deque.append is atomic)
-            inbox.append((key, sample.payload, now_ns()))
+            if str(sample.key_expr) == key:  # a wildcard put that covers the key is not on it (the ring counts it)
+                inbox.append((key, sample.payload, now_ns()))
 
         new = self.session.declare_subscriber(key, note)
         # only this thread takes from the ring: the copies there are skipped from now on, so no sample is

@@ -145,6 +145,22 @@ def test_the_engaged_leaders_samples_are_decoded_by_the_loop_not_on_zenohs_threa
     assert sum(link.rejections.counts.values()) == 1  # the garbage: counted by the loop
 
 
+@pytest.mark.parametrize("wildcard", ["sher/sher21/servo_cr/*", "sher/**", "sher/sher21/servo_cr/$*", "**"])
+def test_a_wildcard_put_that_reaches_the_exact_subscriber_is_not_taken_as_the_engaged_leader(clock, engaged_link,
+                                                                                               wildcard):  # fmt: skip
+    """A put on a key expression covering the engaged leader's key reaches its exact subscriber too: it is
+    not on that key, so it is not taken there (the ring's copy is counted as ``servo_cr_key``)."""
+    link, note = engaged_link
+    note(servo("A", 1))
+    assert [s.seq for (s, _), _ in link.servo() if s.leader == "A"] == [1]
+    spoof = servo("A", 2)
+    spoof.key_expr = wildcard
+    note(spoof)
+    assert [s.seq for (s, _), _ in link.servo() if s.leader == "A"] == [1]  # still the first: nothing new taken
+    link._on_servo(spoof)  # the ring's copy, as the drain thread hands it over
+    assert link.rejections.counts["servo_cr_key"] == 1
+
+
 def test_a_flood_on_the_engaged_leaders_key_costs_the_loop_a_bounded_decode_per_cycle(clock, engaged_link):
     """Noted faster than the loop takes them (a flood under the engaged leader's id on an insecure
     network, or a loop stalled for long): a cycle decodes at most ``INBOX_PER_CYCLE``, the newest,
