@@ -223,14 +223,20 @@ class MeasuredIntake:
         self.newest: Newest[FollowerMeasured] = Newest()
         self.loss = SequenceLoss(2000)
 
-    def take_measured(self, payload: PayloadLike, t_rx: int) -> None:
+    def take_measured(self, payload: PayloadLike, t_rx: int, resync: bool = False) -> bool:
+        """Decode and keep a sample (whether it was valid); ``resync``: others were dropped unread
+        around it, so no gap in the sequence counts as lost."""
         try:
             measured = decode_measured(payload.to_bytes())
         except InvalidInput as exc:
             self.rejections.add(exc.kind, str(exc))
-            return
+            return False
         except Exception as exc:
             self.rejections.add("measured", f"rejected measured: {exc!r}")
-            return
-        self.loss.add(measured.seq)
+            return False
+        if resync:
+            self.loss.resync(measured.seq)
+        else:
+            self.loss.add(measured.seq)
         self.newest.put(measured, t_rx)
+        return True

@@ -10,8 +10,11 @@ the haptic rendering is the core's decision (ordering by seq, force plausibility
 ``measured`` samples are decoded by the control loop when it reads ``measured``, not on a Zenoh
 thread: the subscriber's callback only checks the key and size and notes the payload and its
 arrival time (a 1 kHz decode on a Python callback thread took the interpreter lock from the
-real-time loop). The loop decodes at most ``INBOX_PER_CYCLE`` a cycle, the newest; older ones
-are counted as ``measured_backlog``.
+real-time loop). Up to ``INBOX_PER_CYCLE`` waiting are all decoded, in order. More (a stall of
+the loop, or a flood on the key) are read newest first until one is valid, at most
+``BACKLOG_DECODES``: the newest state is what the operator needs; the rest are dropped unread and
+counted as ``measured_backlog`` (as are those the inbox, ``INBOX_CAPACITY``, had no room for),
+and the sequence count starts anew there instead of calling them lost.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ from common.errors import InvalidInput
 from common.keys import Keys
 
 log = logging.getLogger("sher.leader")
-INBOX_CAPACITY = 256  # measured samples not yet taken by the loop (the oldest dropped)
-INBOX_PER_CYCLE = 8  # at most this many decoded a cycle, the newest (a stall of the loop costs it nothing more)
+INBOX_CAPACITY = 256  # measured samples not yet taken by the loop (the oldest dropped, counted)
+INBOX_PER_CYCLE = 8  # up to this many waiting are all decoded, in order
+BACKLOG_DECODES = 32  # more waiting: decoded newest first until a valid one, at most this many
 
 
 class ZenohLeaderLink(MeasuredIntake):
@@ -44,6 +48,8 @@ class ZenohLeaderLink(MeasuredIntake):
         self.keys = keys
         MeasuredIntake.__init__(self, Rejections(log))
         self._inbox: deque[tuple[zenoh.ZBytes, int]] = deque(maxlen=INBOX_CAPACITY)  # (payload, t_rx ns)
+        self._overflowed = 0  # samples the full inbox dropped (counted by Zenoh's thread)
+        self._overflow_seen = 0  # of those, the ones the loop has counted
         self.scale_request: Newest[float] = Newest()
         self.follower_alive = False
         self._status = CachedDocument(status, status_refresh_s)
@@ -61,23 +67,33 @@ class ZenohLeaderLink(MeasuredIntake):
     def _on_measured(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: no decoding here
         t_rx = time.monotonic_ns()
         if exact_sample(self.rejections, sample, self.keys.measured, "measured"):
-            self._inbox.append((sample.payload, t_rx))  # (deque.append is atomic)
+            inbox = self._inbox
+            if len(inbox) == INBOX_CAPACITY:
+                self._overflowed += 1
+            inbox.append((sample.payload, t_rx))  # (deque.append is atomic)
 
     @property
     def measured(self) -> Newest:
         """The newest follower sample taken, after decoding those noted since the last read (the loop's)."""
         inbox = self._inbox
         waiting = len(inbox)
-        backlog = waiting - INBOX_PER_CYCLE
-        if backlog > 0:
-            for _ in range(backlog):
-                inbox.popleft()
-            self.rejections.tally("measured_backlog", lambda: (
-                f"{waiting} measured samples waited for one cycle: the oldest dropped unread (at most "
-                f"{INBOX_PER_CYCLE} a cycle are read, the newest)"), backlog)  # fmt: skip
-        for _ in range(min(len(inbox), INBOX_PER_CYCLE)):
-            payload, t_rx = inbox.popleft()
-            self.take_measured(payload, t_rx)
+        overflow = self._overflowed - self._overflow_seen
+        if waiting <= INBOX_PER_CYCLE and not overflow:
+            for _ in range(waiting):
+                payload, t_rx = inbox.popleft()
+                self.take_measured(payload, t_rx)
+            return self.newest
+        self._overflow_seen += overflow
+        pending = [inbox.popleft() for _ in range(waiting)]
+        read = 0
+        for payload, t_rx in reversed(pending):  # newest first, until one is valid
+            read += 1
+            if self.take_measured(payload, t_rx, resync=True) or read == BACKLOG_DECODES:
+                break
+        unread = waiting - read + overflow
+        self.rejections.tally("measured_backlog", lambda: (
+            f"{waiting + overflow} measured samples waited for one cycle: read newest first until one was "
+            f"valid (at most {BACKLOG_DECODES}), the others dropped unread"), unread)  # fmt: skip
         return self.newest
 
     def _on_scale(self, sample: zenoh.Sample) -> None:

@@ -49,6 +49,7 @@ READINGS_REFUSED = "readings_refused"  # fault: a needed reading refused for too
 QP_FAILURES = "qp_failures"  # fault: the QP failed for too many cycles
 LIMITS = "limits"  # fault: a computed command was not within the limits
 BUTTON = "button"  # the leader's engage button / clutch
+DEVICE = "device"  # release: the input device's sample is not a pose (non-finite, or not a rotation)
 REQUEST = "request"  # an operator's request: the follower's reset or mode, the leader's scale
 
 

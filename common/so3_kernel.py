@@ -42,7 +42,14 @@ def exp3(v, R):
 
 @njit(cache=True, nogil=True)
 def log3(R, out):
-    """The rotation vector (rad, norm in [0, pi]) of the rotation matrix R."""
+    """The rotation vector (rad, norm in [0, pi]) of the rotation matrix R; NaN where R is not finite or
+    its determinant is not 1 to 1e-6. Callers check that a device's orientation is a rotation (the
+    leader core's ``device_problem``); this is the kernel's own guard: it never divides by zero."""
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))  # fmt: skip
+    if not abs(det - 1.0) <= 1e-6:  # (NaN fails too)
+        out[0] = out[1] = out[2] = math.nan
+        return
     s0 = 0.5 * (R[2, 1] - R[1, 2])  # sin(theta) times the axis
     s1 = 0.5 * (R[0, 2] - R[2, 0])
     s2 = 0.5 * (R[1, 0] - R[0, 1])
@@ -62,6 +69,9 @@ def log3(R, out):
     if R[2, 2] > R[i, i]:
         i = 2
     ai = math.sqrt(max((R[i, i] - c) / d, 0.0))
+    if not ai > 0.0:  # (a rotation has a diagonal element of (R + R^T) / 2 - cos(theta) I above zero here)
+        out[0] = out[1] = out[2] = math.nan
+        return
     a0 = a1 = a2 = 0.0
     if i == 0:
         a0, a1, a2 = ai, 0.5 * (R[0, 1] + R[1, 0]) / (d * ai), 0.5 * (R[0, 2] + R[2, 0]) / (d * ai)
@@ -70,5 +80,8 @@ def log3(R, out):
     else:
         a0, a1, a2 = 0.5 * (R[0, 2] + R[2, 0]) / (d * ai), 0.5 * (R[1, 2] + R[2, 1]) / (d * ai), ai
     n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if not n > 0.0:
+        out[0] = out[1] = out[2] = math.nan
+        return
     sign = -1.0 if a0 * s0 + a1 * s1 + a2 * s2 < 0.0 else 1.0  # the axis along sin(theta) a
     out[0], out[1], out[2] = sign * theta * a0 / n, sign * theta * a1 / n, sign * theta * a2 / n

@@ -46,6 +46,33 @@ class LeaderOutput(NamedTuple):
     events: tuple[CoreEvent, ...]
 
 
+ROTATION_TOLERANCE = 1e-6  # a device orientation further than this from orthonormal is not a rotation
+
+
+def device_problem(device: DeviceSample) -> str | None:
+    """Why a device sample is not a pose (p: 3 finite numbers, R: a rotation matrix), or None.
+
+    A driver's glitch (a zeroed transform, NaN, a reflection) would otherwise become a rotation
+    of up to half a turn in the increments sent: the logarithm of a matrix that is not a rotation
+    is whatever its formula makes of it."""
+    p, R = device.p_device, device.R_device
+    if not (isinstance(p, np.ndarray) and p.shape == (3,) and isinstance(R, np.ndarray) and R.shape == (3, 3)):
+        return "the pose must be a 3-vector and a 3x3 matrix"
+    (x, y, z), (a, b, c) = p.tolist(), R.tolist()
+    values = (x, y, z, *a, *b, *c)
+    if not all(math.isfinite(v) for v in values):
+        return "it holds a value that is not a finite number"
+    tol = ROTATION_TOLERANCE
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
+    if not (abs(dot(a, a) - 1) <= tol and abs(dot(b, b) - 1) <= tol and abs(dot(c, c) - 1) <= tol
+            and abs(dot(a, b)) <= tol and abs(dot(a, c)) <= tol and abs(dot(b, c)) <= tol):  # fmt: skip
+        return "its orientation is not orthonormal"
+    cross = (b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0])
+    if dot(a, cross) <= 0.0:
+        return "its orientation is a reflection, not a rotation"
+    return None
+
+
 class LeaderCore:
     def __init__(
         self, cfg: LeaderConfig, leader_id: str, epoch_base: int, security: SecurityConfig | None = None
@@ -71,6 +98,7 @@ class LeaderCore:
         self._t0_ns = 0
         self._zero_motion(np.zeros(3), np.eye(3))
         self._device: DeviceSample | None = None
+        self._device_problem: str | None = None  # why the last device sample was refused (None: it was a pose)
         self._haptic = np.zeros(3)
         self._pending_scale: float | None = None
 
@@ -125,7 +153,15 @@ class LeaderCore:
         if scale_request is not None:
             self.request_scale(scale_request)
         events: list[CoreEvent] = []
-        want = device.engage and not device.clutch
+        problem = device_problem(device)
+        if problem is not None:  # nothing is transmitted from it; the last good sample stays the device's state
+            self.rejected["device"] += 1
+            if self.transmitting or problem != self._device_problem:
+                text = f"device sample refused: {problem}; no motion until it is a pose again (a new epoch)"
+                events.append(CoreEvent(Kind.RELEASE, ev.DEVICE, text))
+            self.transmitting = False
+        self._device_problem = problem
+        want = problem is None and device.engage and not device.clutch
         if want and not self.transmitting:
             self._begin_epoch(t_ns, device)
             events.append(CoreEvent(Kind.ENGAGE, ev.BUTTON, f"engage: epoch {self.epoch}"))
@@ -153,7 +189,8 @@ class LeaderCore:
             cp=tuple(self._cp.tolist()),
             cr=tuple(self._cr.tolist()),
         )
-        self._device = device
+        if problem is None:
+            self._device = device
         self._haptic = self._haptic_force(t_ns)
         self._check_refusal()
         echo = None

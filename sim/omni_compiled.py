@@ -131,7 +131,8 @@ class CompiledOmniOperator(OmniOperator):
             hand_roll(self._R_reg, self._rot, roll - self._roll, float(self.rotation_scale), self.R_hand)
         self._roll = roll
 
-    def tremor_now(self, t: float) -> np.ndarray:
+    def _tremor_now(self, t: float) -> np.ndarray:
+        """The tremor now (its own buffer: read at once)."""
         tremor_at(self._freq, self._phase, float(self.tremor.amplitude), float(t), self._tremor)
         return self._tremor
 
@@ -149,7 +150,7 @@ class CompiledSimOmni(SimOmni):
         self._t = t
         operator = self.operator
         operator.update(t)
-        tremor = operator.tremor_now(t)
+        tremor = operator._tremor_now(t)
         give = operator.cfg.task != "line"  # the scripted "line" hand holds the stylus rigidly
         p = np.empty(3)
         stylus(operator.p_hand, tremor, operator._felt, float(operator.cfg.hand_stiffness_N_m), give, self._half,

@@ -237,7 +237,7 @@ class CompiledRobot(SimRobot):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._state = np.zeros((3, N_JOINTS))
-        self._in = np.zeros(N_JOINTS)
+        self._q_in = np.zeros(N_JOINTS)  # (the loop's thread only: read_joints)
         self._velocity = np.ascontiguousarray(self.limits.velocity, dtype=float)
         self._tau = float(self.cfg.velocity_time_constant_s)
         self._accel = np.ascontiguousarray(self.accel_limit, dtype=float)
@@ -246,9 +246,11 @@ class CompiledRobot(SimRobot):
                        np.ascontiguousarray(self.stop_upper, dtype=float))  # fmt: skip
 
     def command_joint_velocity(self, q_dot: np.ndarray) -> np.ndarray:
-        self._in[:] = q_dot
+        command = np.array(q_dot, dtype=float)  # its own: the loop guard's thread commands zero too
+        if command.shape != (N_JOINTS,):
+            return super().command_joint_velocity(q_dot)  # (the reference's broadcasting, or its error)
         applied = np.empty(N_JOINTS)
-        clip_command(self._in, self._velocity, applied)
+        clip_command(command, self._velocity, applied)
         self.command = applied
         self._t_command = self.t
         return applied
@@ -266,9 +268,9 @@ class CompiledRobot(SimRobot):
         self.t += dt
 
     def read_joints(self) -> JointReading:
-        self._in[:] = self.q
+        self._q_in[:] = self.q
         q = np.empty(N_JOINTS)
-        quantize(self._in, self._resolution, q)
+        quantize(self._q_in, self._resolution, q)
         return JointReading(t=self.t, q=q, q_dot=self.v.copy())
 
 
@@ -325,12 +327,39 @@ class CompiledWorld(SimWorld):
         self._normals[rest.size :] = self._rng.standard_normal(NORMALS - rest.size)
         self._taken[0] = 0
 
+    @property
+    def geometry(self):
+        return self._geometry
+
+    @geometry.setter
+    def geometry(self, geometry) -> None:
+        """The eye at rest; set anew (a scenario's or a test's), the kernel's copy and the truth follow."""
+        self._geometry = geometry
+        if "_eye" in self.__dict__:
+            self._pack_eye()
+            self._invalidate()
+
+    @property
+    def _cache(self):
+        return None
+
+    @_cache.setter
+    def _cache(self, value) -> None:  # the reference's way to say "recompute the truth" (tests use it)
+        if value is None and "_truth" in self.__dict__:
+            self._invalidate()
+
+    def _invalidate(self) -> None:
+        self._t_truth = math.nan
+        self._objects = None
+
     def _true_now(self) -> np.ndarray:
         t = self.robot.t
-        if self._t_truth != t:
-            self._q[:] = self.robot.q
-            world_truth(self._constants, self._eye, self._rates, self._q, t, self._truth, self._work)
+        q = self.robot.q
+        if self._t_truth != t or q.tolist() != self._q.tolist():  # (a joint moved by hand: the truth too)
+            self._q[:] = q
+            world_truth(self._constants, self._eye, self._rates, self._q, float(t), self._truth, self._work)
             self._t_truth = t
+            self._objects = None
         return self._truth
 
     def truth(self) -> tuple[Kinematics, Contact]:
@@ -359,8 +388,7 @@ class CompiledWorld(SimWorld):
             previous[4] += float(delta @ axis)
             self._rates[T_PREVIOUS : DEPTH_PREVIOUS + 1] = previous
         self._pack_eye()
-        self._t_truth = math.nan
-        self._objects = None
+        self._invalidate()
 
     def tissue_wrench(self) -> np.ndarray:
         return self._true_now()[WRENCH].copy()
@@ -368,7 +396,7 @@ class CompiledWorld(SimWorld):
     def read_fbg(self) -> FbgReading:
         out = self._true_now()
         self._normals_for(6)
-        while not fbg_measure(out, self._fbg, self._queue, self._ends, self._normals, self._taken, self.t,
+        while not fbg_measure(out, self._fbg, self._queue, self._ends, self._normals, self._taken, float(self.t),
                               self._fbg_out):  # fmt: skip
             self._queue = np.concatenate([self._queue, np.zeros_like(self._queue)])  # full: never with 1 kHz reads
         r = self._fbg_out

@@ -98,3 +98,50 @@ def test_exp3_and_log3_are_pinocchio_s(angle):
             # near pi Pinocchio's own formula keeps fewer digits (the rotation check above holds to 1e-12)
             tolerance = 1e-13 if angle <= 3.0 else 1e-11
             np.testing.assert_allclose(w, pin.log3(pin.exp3(v)), rtol=0, atol=tolerance)
+
+
+BAD_ORIENTATIONS = {
+    "zero": np.zeros((3, 3)), "scaled": 1e-3 * np.eye(3), "reflection": np.diag([1.0, 1.0, -1.0]),
+    "minus identity": -np.eye(3), "sheared": np.array([[1.0, 0.01, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+    "nan": np.array([[1.0, np.nan, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), "inf": np.diag([np.inf, 1.0, 1.0]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("cls", [LeaderCore, CompiledLeaderCore])
+@pytest.mark.parametrize("bad", sorted(BAD_ORIENTATIONS))
+def test_a_device_sample_that_is_not_a_pose_sends_no_motion_and_releases(cls, bad):
+    """A driver's glitch (a zeroed transform, NaN, a reflection): the logarithm of a matrix that is not a
+    rotation is whatever its formula makes of it, up to half a turn. Nothing moves: the core stops
+    transmitting, says why, and a good sample with the button still held begins a new epoch at zero."""
+    core = cls(load_config().leader, "L", epoch_base=1000)
+    R = pin.exp3(np.array([0.1, -0.2, 0.3]))
+    core.step(0, DeviceSample(0.0, np.zeros(3), R, True, False))
+    out = core.step(MS, DeviceSample(0.001, np.array([1e-3, 0.0, 0.0]), R, True, False))
+    assert out.transmitting and out.servo.cp[0] > 0
+    epoch, cp = out.servo.epoch, out.servo.cp
+    out = core.step(2 * MS, DeviceSample(0.002, np.array([2e-3, 0.0, 0.0]), BAD_ORIENTATIONS[bad], True, False))
+    assert not out.transmitting and not out.servo.engaged
+    assert out.servo.dp == (0.0, 0.0, 0.0) and np.abs(out.servo.dr).max() < 1e-15 and out.servo.cp == cp
+    assert [(e.kind.value, e.cause) for e in out.events] == [("release", "device")]
+    assert core.rejected["device"] == 1 and core.measured(2 * MS, 1).p_device == (1e-3, 0.0, 0.0)
+    out = core.step(3 * MS, DeviceSample(0.003, np.array([5e-3, 0.0, 0.0]), BAD_ORIENTATIONS[bad], True, False))
+    assert not out.transmitting and out.events == ()  # said once
+    out = core.step(4 * MS, DeviceSample(0.004, np.array([9e-3, 0.0, 0.0]), R, True, False))
+    assert out.transmitting and out.servo.epoch == epoch + 1 and out.servo.cp == (0.0, 0.0, 0.0)  # no jump
+
+
+@pytest.mark.parametrize("cls", [LeaderCore, CompiledLeaderCore])
+def test_a_non_finite_stylus_position_sends_no_motion_either(cls):
+    core = cls(load_config().leader, "L", epoch_base=1000)
+    core.step(0, DeviceSample(0.0, np.zeros(3), np.eye(3), True, False))
+    out = core.step(MS, DeviceSample(0.001, np.array([np.nan, 0.0, 0.0]), np.eye(3), True, False))
+    assert not out.transmitting and out.servo.dp == (0.0, 0.0, 0.0) and out.events[0].cause == "device"
+
+
+def test_log3_of_what_is_not_a_rotation_is_nan_and_never_raises():
+    out = np.empty(3)
+    for name, R in BAD_ORIENTATIONS.items():
+        if name == "sheared":  # (its determinant is 1: the core's own check refuses it, above)
+            continue
+        log3(np.ascontiguousarray(R, dtype=float), out)
+        assert np.isnan(out).all(), name

@@ -6,8 +6,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
+import pytest
+
 import bridge.leader_link as leader_link
-from bridge.leader_link import INBOX_PER_CYCLE, ZenohLeaderLink
+from bridge.leader_link import ZenohLeaderLink
 from common.codec import encode_measured
 from common.keys import Keys
 from tests.test_codec import MEASURED
@@ -50,9 +53,9 @@ def _counting(monkeypatch) -> list:
     decoded = []
     real = leader_link.MeasuredIntake.take_measured
 
-    def take(self, payload, t_rx):
+    def take(self, payload, t_rx, **kw):
         decoded.append(t_rx)
-        real(self, payload, t_rx)
+        return real(self, payload, t_rx, **kw)
 
     monkeypatch.setattr(leader_link.MeasuredIntake, "take_measured", take)
     return decoded
@@ -77,13 +80,37 @@ def test_a_wildcard_or_an_oversized_sample_is_refused_on_the_thread_without_a_de
     assert link.rejections.counts["measured_key"] == 1 and link.rejections.counts["measured"] == 1
 
 
-def test_a_flood_or_a_stall_costs_the_loop_a_few_decodes_and_is_counted(monkeypatch):
+def test_a_stall_costs_the_loop_one_decode_takes_the_newest_and_counts_no_loss(monkeypatch):
     link, on_measured = _link()
     decoded = _counting(monkeypatch)
-    for seq in range(1, 301):  # more than the inbox holds: the oldest went
+    on_measured(Sample(KEYS.measured, encode_measured(_with_seq(1))))
+    assert link.measured.get()[0].seq == 1
+    for seq in range(2, 302):  # a stalled loop: 300 samples wait, more than the inbox holds (the oldest went)
         on_measured(Sample(KEYS.measured, encode_measured(_with_seq(seq))))
-    newest = link.measured.get()
-    assert len(decoded) == INBOX_PER_CYCLE and newest[0].seq == 300  # the newest, and no more than a cycle's
-    assert link.rejections.counts["measured_backlog"] == leader_link.INBOX_CAPACITY - INBOX_PER_CYCLE
     decoded.clear()
-    assert link.measured.get()[0].seq == 300 and decoded == []  # nothing left: the next read decodes nothing
+    newest = link.measured.get()
+    assert len(decoded) == 1 and newest[0].seq == 301  # the newest, read first and valid: nothing more decoded
+    assert link.rejections.counts["measured_backlog"] == 299  # every other one, the inbox's overflow included
+    assert link.loss.lost == 0  # dropped on purpose, not lost on the way
+    on_measured(Sample(KEYS.measured, encode_measured(_with_seq(302))))
+    assert link.measured.get()[0].seq == 302 and link.loss.lost == 0
+    decoded.clear()
+    assert link.measured.get()[0].seq == 302 and decoded == []  # nothing left: the next read decodes nothing
+
+
+@pytest.mark.parametrize("junk", [20, 31])
+def test_a_junk_flood_on_the_key_does_not_hide_the_followers_sample_within_the_budget(junk):
+    """Junk around each real sample (the open configuration: with certificates only the follower may put
+    there): read newest first, the real sample is found within ``BACKLOG_DECODES``."""
+    link, on_measured = _link()
+    rng = np.random.default_rng(junk)
+    taken = 0
+    for seq in range(1, 101):
+        batch = [Sample(KEYS.measured, b"\xc1")] * junk + [Sample(KEYS.measured, encode_measured(_with_seq(seq)))]
+        rng.shuffle(batch)
+        for sample in batch:
+            on_measured(sample)
+        newest = link.measured.get()
+        taken += newest is not None and newest[0].seq == seq
+    assert taken == 100
+    assert link.loss.lost == 0

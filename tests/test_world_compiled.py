@@ -198,3 +198,30 @@ def test_a_world_with_the_defaults_changed_compiles_nothing_new():
         world.command_joint_velocity(np.zeros(5, dtype=np.float32))
         world.advance(1e-3)
     assert {name: len(getattr(wc, name).signatures) for name in before} == before
+
+
+def test_a_world_changed_by_hand_is_seen_at_once_as_by_the_reference():
+    """Scenarios and tests move the eye by assigning ``geometry`` and push the shaft by editing
+    ``robot.q`` in place (found by review: the compiled world kept its packed copies, so a safety test
+    of the hold ran with an eye that never moved)."""
+    from dataclasses import replace
+
+    cfg = load_config().sim
+    model = SherModel()
+    worlds = SimWorld(cfg, model), CompiledWorld(cfg, model)
+    forces = []
+    for w in worlds:
+        seen = [float(np.linalg.norm(w.truth()[1].fs_spatial))]
+        w.robot.q[0] += 8e-4  # pushed sideways, in place
+        w._cache = None  # (the reference's way to say it)
+        seen.append(float(np.linalg.norm(w.truth()[1].fs_spatial)))
+        seen.append(float(np.linalg.norm(w.read_fbg().fs_body)))
+        g = w.geometry
+        w.geometry = replace(g, trocar_spatial=g.trocar_spatial + np.array([0.0, 4e-5, 0.0]))
+        w._cache = None
+        seen.append(float(np.linalg.norm(w.truth()[1].fs_spatial)))
+        seen.append(float(np.linalg.norm(w.tissue_wrench())))
+        forces.append(seen)
+    reference, compiled = forces
+    assert reference[1] > 0.1 and reference[3] != reference[1]  # the push and the moved eye both change it
+    np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-9)
