@@ -84,11 +84,13 @@ def test_an_exception_in_the_cycle_faults_the_follower_publishes_why_and_the_loo
 
 def test_the_loop_guard_faults_a_stalled_loop_from_its_own_thread():
     # the bound and the stall from this run's own scheduling noise: the longest time without a
-    # completed cycle over half a second of a healthy loop (a spurious trip would be a test error)
+    # completed cycle over half a second of a healthy loop (a spurious trip would be a test error), at
+    # least 50 ms: with two CPU hogs beside the suite, a healthy loop on the normal scheduler once went
+    # 12.4 ms without a cycle after half a second that had seen under 2.5 ms (a 10 ms floor then)
     quiet, _, _ = node_for("control.loop_guard_ms=10000")
     t_end = time.monotonic() + 0.5
     run_until(quiet, lambda: time.monotonic() > t_end)
-    bound_ms = max(10.0, 4e3 * quiet.guard.longest_s)
+    bound_ms = max(50.0, 4e3 * quiet.guard.longest_s)
     stall_ms = 5 * bound_ms
     node, link, commands = node_for(
         f"control.loop_guard_ms={bound_ms}", "sim.fault.kind=loop-stall", "sim.fault.at_s=1e9",
