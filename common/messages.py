@@ -54,8 +54,11 @@ def floats_ok(value: object, n: int, bound: float) -> bool:
     """``check_vector``'s test for a value that needs no conversion (a tuple of ``n`` floats), without
     its messages: True when ``check_vector`` would return it unchanged. The fast paths of the
     decoders and of the messages' own checks use it; anything else takes the checks that explain."""
-    if value.__class__ is not tuple or len(value) != n or list(map(type, value)).count(float) != n:
+    if value.__class__ is not tuple or len(value) != n:
         return False
+    for x in value:  # (a loop: twice as fast as counting the types for these 2-6 elements)
+        if x.__class__ is not float:
+            return False
     norm = math.hypot(*value)
     return norm <= bound and norm < math.inf
 
