@@ -91,9 +91,10 @@ class ZenohLeaderLink(MeasuredIntake):
             if self.take_measured(payload, t_rx, resync=True) or read == BACKLOG_DECODES:
                 break
         unread = waiting - read + overflow
-        self.rejections.tally("measured_backlog", lambda: (
-            f"{waiting + overflow} measured samples waited for one cycle: read newest first until one was "
-            f"valid (at most {BACKLOG_DECODES}), the others dropped unread"), unread)  # fmt: skip
+        if unread:
+            self.rejections.tally("measured_backlog", lambda: (
+                f"{waiting + overflow} measured samples waited for one cycle: read newest first until one was "
+                f"valid (at most {BACKLOG_DECODES}), the others dropped unread"), unread)  # fmt: skip
         return self.newest
 
     def _on_scale(self, sample: zenoh.Sample) -> None:

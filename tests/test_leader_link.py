@@ -114,3 +114,11 @@ def test_a_junk_flood_on_the_key_does_not_hide_the_followers_sample_within_the_b
         taken += newest is not None and newest[0].seq == seq
     assert taken == 100
     assert link.loss.lost == 0
+
+
+def test_a_backlog_of_junk_read_in_full_counts_no_backlog():
+    link, on_measured = _link()
+    for _ in range(9):  # more than are read in order, fewer than the budget: every one is read
+        on_measured(Sample(KEYS.measured, b"\xc1"))
+    assert link.measured.get() is None
+    assert link.rejections.counts["measured"] == 9 and link.rejections.counts["measured_backlog"] == 0
