@@ -32,6 +32,7 @@ def _follower(seq, fs, rot, leader="L"):
     )  # fmt: skip
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 @pytest.mark.parametrize("seed,overrides", [
     (0, []), (1, ["leader.registration_rpy_deg=[10, -20, 90]", "leader.rotation_scale=0.5"]),
     (2, ["leader.rotation_scale=1.0", "leader.scale=1.0"]), (3, ["leader.haptic_gain=3.0", "leader.haptic_max_N=0.2"]),

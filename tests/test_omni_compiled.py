@@ -37,6 +37,7 @@ def _references(monkeypatch) -> None:
     monkeypatch.setattr(sim.omni, "make_sim_omni", lambda *a, **k: omni(*a, **k, reference=True))
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 @pytest.mark.parametrize("overrides", [
     [], ["sim.omni.workspace_m=[0.03, 0.03, 0.03]"],  # clutches to re-centre
     ["sim.operator.task=line", "sim.operator.line_m=[0.01, 0.005, 0]"],

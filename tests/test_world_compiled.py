@@ -105,17 +105,20 @@ def _run(config, seed: int, steps: int, hand: bool) -> float:
     return worst_force
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 @pytest.mark.parametrize("seed", range(3))
 def test_the_compiled_world_reads_what_the_reference_reads(seed):
     worst = _run(load_config(), seed, 3000, hand=seed != 1)
     assert worst < 1e-9  # the friction's conditioning, above: 1e-11 N per ulp of depth
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 def test_without_friction_the_forces_agree_to_1e_12():
     config = load_config(["sim.eye.trocar_friction_N=0"])
     assert _run(config, 7, 3000, hand=True) < 1e-12
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 @pytest.mark.parametrize("fault", ["encoder-freeze", "encoder-jump", "drive-stall", "drive-runaway", "fbg-freeze",
                                    "fbg-nan", "fbg-drift", "handle-freeze", "handle-saturate"])  # fmt: skip
 def test_the_compiled_world_injects_each_fault_as_the_reference(fault):
@@ -155,6 +158,7 @@ def test_the_reference_is_there_on_request_and_the_compiled_world_is_the_default
     assert type(make_world(cfg, reference=True)) is SimWorld
 
 
+@pytest.mark.slow  # (seconds of closed-loop runs: CI's full suite runs it, the quick loop does not)
 def test_a_seeded_trial_of_the_live_nodes_is_the_same_on_either_world(monkeypatch):
     """The study's rig (live follower and leader nodes, the real codec, the simulated surgeon) gives the
     same bus samples for a seeded 1.5 s whichever world it runs on."""
