@@ -12,7 +12,9 @@ thread: the subscriber's callback only checks the key and size and notes the pay
 arrival time (a 1 kHz decode on a Python callback thread took the interpreter lock from the
 real-time loop). Up to ``INBOX_PER_CYCLE`` waiting are all decoded, in order. More (a stall of
 the loop, or a flood on the key) are read newest first until one is valid, at most
-``BACKLOG_DECODES``: the newest state is what the operator needs; the rest are dropped unread and
+``BACKLOG_DECODES``; either way for at most ``DECODE_BUDGET_S`` a cycle (a payload over
+``MAX_MEASURED_BYTES`` is refused before it is copied). The newest state is what the operator
+needs; the rest are dropped unread and
 counted as ``measured_backlog`` (as are those the inbox, ``INBOX_CAPACITY``, had no room for),
 and the sequence count starts anew there instead of calling them lost.
 """
@@ -37,6 +39,8 @@ log = logging.getLogger("sher.leader")
 INBOX_CAPACITY = 256  # measured samples not yet taken by the loop (the oldest dropped, counted)
 INBOX_PER_CYCLE = 8  # up to this many waiting are all decoded, in order
 BACKLOG_DECODES = 32  # more waiting: decoded newest first until a valid one, at most this many
+DECODE_BUDGET_S = 250e-6  # and never for longer than this a cycle (a crafted payload can take 0.7 ms to refuse)
+MAX_MEASURED_BYTES = 4096  # a valid measured is under 2 KiB (a 512-character fault, every rejection kind)
 
 
 class ZenohLeaderLink(MeasuredIntake):
@@ -66,7 +70,7 @@ class ZenohLeaderLink(MeasuredIntake):
 
     def _on_measured(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: no decoding here
         t_rx = time.monotonic_ns()
-        if exact_sample(self.rejections, sample, self.keys.measured, "measured"):
+        if exact_sample(self.rejections, sample, self.keys.measured, "measured", MAX_MEASURED_BYTES):
             inbox = self._inbox
             if len(inbox) == INBOX_CAPACITY:
                 self._overflowed += 1
@@ -78,17 +82,22 @@ class ZenohLeaderLink(MeasuredIntake):
         inbox = self._inbox
         waiting = len(inbox)
         overflow = self._overflowed - self._overflow_seen
+        clock = time.perf_counter
+        start = clock()
         if waiting <= INBOX_PER_CYCLE and not overflow:
-            for _ in range(waiting):
+            for _ in range(waiting):  # in order; past the time budget the rest wait for the next cycle
                 payload, t_rx = inbox.popleft()
                 self.take_measured(payload, t_rx)
+                if clock() - start > DECODE_BUDGET_S:
+                    break
             return self.newest
         self._overflow_seen += overflow
         pending = [inbox.popleft() for _ in range(waiting)]
         read = 0
         for payload, t_rx in reversed(pending):  # newest first, until one is valid
             read += 1
-            if self.take_measured(payload, t_rx, resync=True) or read == BACKLOG_DECODES:
+            if (self.take_measured(payload, t_rx, resync=True) or read == BACKLOG_DECODES
+                    or clock() - start > DECODE_BUDGET_S):  # fmt: skip
                 break
         unread = waiting - read + overflow
         if unread:

@@ -164,15 +164,16 @@ class Rejections:
             return {"counts": dict(self.counts), "last_reason": dict(self.last_reason)}
 
 
-def exact_sample(rejections: Rejections, sample, key: str, kind: str) -> bool:
+def exact_sample(rejections: Rejections, sample, key: str, kind: str, max_bytes: int = MAX_PAYLOAD_BYTES) -> bool:
     """Whether ``sample`` (a Zenoh sample) was put on exactly ``key`` with a payload of a possible
-    size; otherwise counted in ``rejections`` (``<kind>_key`` or ``<kind>``) and False. A wildcard
-    put that reaches a subscriber is dropped here; the size is checked before the payload is copied."""
+    size (at most ``max_bytes``); otherwise counted in ``rejections`` (``<kind>_key`` or ``<kind>``)
+    and False. A wildcard put that reaches a subscriber is dropped here; the size is checked before
+    the payload is copied."""
     got = str(sample.key_expr)
     if got != key:
         rejections.add(f"{kind}_key", f"rejected {kind} on key {got[:120]!r}: only {key!r} is taken")
         return False
-    if len(sample.payload) > MAX_PAYLOAD_BYTES:
+    if len(sample.payload) > max_bytes:
         rejections.add(kind, f"rejected {kind}: payload of {len(sample.payload)} bytes")
         return False
     return True

@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from common.kernel_cache import njit
 from common.kinematics import HANDLE_FRAME, N_JOINTS, TIP_FRAME, Kinematics, SherModel
 from common.poe import load_poe
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from common.kernel_cache import njit
 
 
 @njit(cache=True, nogil=True)
@@ -43,11 +43,12 @@ def exp3(v, R):
 @njit(cache=True, nogil=True)
 def log3(R, out):
     """The rotation vector (rad, norm in [0, pi]) of the rotation matrix R; NaN where R is not finite or
-    its determinant is not 1 to 1e-6. Callers check that a device's orientation is a rotation (the
+    its determinant is not 1 to 1e-3. Callers check that a device's orientation is a rotation (the
     leader core's ``device_problem``); this is the kernel's own guard: it never divides by zero."""
     det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
            + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))  # fmt: skip
-    if not abs(det - 1.0) <= 1e-6:  # (NaN fails too)
+    if not abs(det - 1.0) <= 1e-3:  # (NaN fails too; far looser than the device check: products of near
+        # rotations within its 1e-6 compound, and raising on one would stop the leader)
         out[0] = out[1] = out[2] = math.nan
         return
     s0 = 0.5 * (R[2, 1] - R[1, 2])  # sin(theta) times the axis

@@ -14,9 +14,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from common.config import ReadingsConfig
+from common.kernel_cache import njit
 from common.kinematics import JointLimits
 
 SUBSTEP_S = 1e-3  # a long step is integrated in substeps of at most this

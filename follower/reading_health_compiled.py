@@ -15,9 +15,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from common.config import ReadingsConfig
+from common.kernel_cache import njit
 from common.kinematics import JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
 from follower.drive_model import travel_into

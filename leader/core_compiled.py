@@ -10,8 +10,8 @@ clutch, epochs, scale changes, force plausibility, ordering) are the reference's
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from common.kernel_cache import njit
 from common.so3_kernel import exp3, log3
 from leader.core import LeaderCore
 

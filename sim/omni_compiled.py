@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from common.kernel_cache import njit
 from common.readings import DeviceSample
 from common.so3_kernel import exp3
 from sim.omni import OmniOperator, SimOmni

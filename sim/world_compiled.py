@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from common.config import SimConfig
+from common.kernel_cache import njit
 from common.kinematics import N_JOINTS, Kinematics, SherModel
 from common.poe_kernel import packed_kinematics, poe_constants
 from common.readings import FbgReading, JointReading, WrenchReading

@@ -57,3 +57,28 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
                     "sim.omni_compiled.tremor_at")  # fmt: skip
     assert all(started[name] == 1 for name in entry_points), started  # compiled (or loaded) once, at start-up
     assert after == started  # and nothing since
+
+
+def test_the_kernel_cache_is_named_by_every_kernel_source(tmp_path, monkeypatch):
+    """numba checks a cached kernel only against its own file: a kernel calling one in another file
+    kept the old callee after that file changed (found by review: the fixed ``log3`` did not run).
+    The cache directory is named by a hash of every kernel module, so a change to any of them,
+    a callee included, compiles everything anew."""
+    import shutil
+
+    import common.kernel_cache as kernel_cache
+
+    root = kernel_cache.ROOT
+    skip = {"tests", ".venv-ci", ".numba-cache"}
+    defining = {str(p.relative_to(root)) for p in root.rglob("*.py")
+                if not skip & set(p.relative_to(root).parts) and "@njit" in p.read_text()}  # fmt: skip
+    assert defining and defining <= set(kernel_cache.KERNEL_SOURCES)
+    for name in kernel_cache.KERNEL_SOURCES:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(root / name, tmp_path / name)
+    monkeypatch.setattr(kernel_cache, "ROOT", tmp_path)
+    before = kernel_cache.cache_dir()
+    assert before == kernel_cache.cache_dir()  # the same sources, the same directory
+    callee = tmp_path / "common" / "so3_kernel.py"
+    callee.write_text(callee.read_text() + "\n# changed\n")
+    assert kernel_cache.cache_dir() != before

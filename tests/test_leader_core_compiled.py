@@ -146,3 +146,16 @@ def test_log3_of_what_is_not_a_rotation_is_nan_and_never_raises():
             continue
         log3(np.ascontiguousarray(R, dtype=float), out)
         assert np.isnan(out).all(), name
+
+
+@pytest.mark.parametrize("cls", [LeaderCore, CompiledLeaderCore])
+def test_an_orientation_just_inside_the_device_check_moves_as_in_the_reference(cls):
+    """Found by review: the device check takes an orientation 1e-6 from orthonormal, and the kernel's
+    log3 refused anything whose determinant was 1e-6 off; their products compound, so the compiled
+    core raised (and the leader stopped) where the reference sent."""
+    core = cls(load_config().leader, "L", epoch_base=1000)
+    R = pin.exp3(np.array([0.2, 0.1, -0.3])) * (1.0 + 4e-7)  # 8e-7 from orthonormal: taken; det 1 + 1.2e-6
+    core.step(0, DeviceSample(0.0, np.zeros(3), R, True, False))
+    out = core.step(MS, DeviceSample(0.001, np.array([1e-3, 0.0, 0.0]), R @ pin.exp3(np.array([0.0, 0.0, 0.01])),
+                                      True, False))  # fmt: skip
+    assert out.transmitting and np.isfinite(out.servo.cr).all() and abs(np.linalg.norm(out.servo.cr) - 0.01) < 1e-5

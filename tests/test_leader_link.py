@@ -99,9 +99,11 @@ def test_a_stall_costs_the_loop_one_decode_takes_the_newest_and_counts_no_loss(m
 
 
 @pytest.mark.parametrize("junk", [20, 31])
-def test_a_junk_flood_on_the_key_does_not_hide_the_followers_sample_within_the_budget(junk):
+def test_a_junk_flood_on_the_key_does_not_hide_the_followers_sample_within_the_budget(junk, monkeypatch):
     """Junk around each real sample (the open configuration: with certificates only the follower may put
-    there): read newest first, the real sample is found within ``BACKLOG_DECODES``."""
+    there): read newest first, the real sample is found within ``BACKLOG_DECODES`` (the time budget,
+    tested below, is set aside here: on a loaded machine it may cut a read short)."""
+    monkeypatch.setattr(leader_link, "DECODE_BUDGET_S", 1.0)
     link, on_measured = _link()
     rng = np.random.default_rng(junk)
     taken = 0
@@ -122,3 +124,33 @@ def test_a_backlog_of_junk_read_in_full_counts_no_backlog():
         on_measured(Sample(KEYS.measured, b"\xc1"))
     assert link.measured.get() is None
     assert link.rejections.counts["measured"] == 9 and link.rejections.counts["measured_backlog"] == 0
+
+
+def test_an_oversized_measured_is_refused_before_it_is_copied_or_decoded(monkeypatch):
+    link, on_measured = _link()
+    decoded = _counting(monkeypatch)
+    on_measured(Sample(KEYS.measured, b"\x00" * (leader_link.MAX_MEASURED_BYTES + 1)))
+    assert link.measured.get() is None and decoded == [] and link.rejections.counts["measured"] == 1
+
+
+@pytest.mark.parametrize("waiting", [6, 40])
+def test_slow_payloads_cost_a_read_at_most_its_time_budget(monkeypatch, waiting):
+    """Found by review: a payload crafted to fail late in validation took 0.7 ms to refuse, and 32 of
+    them a cycle slowed the leader's loop to 30 Hz. Decoding stops past the budget."""
+    import time as time_module
+
+    link, on_measured = _link()
+    decoded = []
+
+    def slow(self, payload, t_rx, **kw):
+        decoded.append(t_rx)
+        end = time_module.perf_counter() + 1e-4  # 0.1 ms each
+        while time_module.perf_counter() < end:
+            pass
+        return False
+
+    monkeypatch.setattr(leader_link.MeasuredIntake, "take_measured", slow)
+    for _ in range(waiting):
+        on_measured(Sample(KEYS.measured, b"\xc1"))
+    link.measured.get()
+    assert 1 <= len(decoded) <= leader_link.DECODE_BUDGET_S / 1e-4 + 1

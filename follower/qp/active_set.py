@@ -18,7 +18,8 @@ from Python and cost 10-30 us a solve; this one runs inside the cycle's compiled
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from common.kernel_cache import njit
 
 MAX_ITERATIONS = 50  # a 5-joint problem needs at most ~10 (each bound entered and left once or twice)
 KKT_TOLERANCE = 1e-10  # residuals relative to max(|g|, |H| |x|): a Cholesky solve leaves ~1e-15

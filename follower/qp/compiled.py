@@ -20,9 +20,9 @@ import math
 import time
 
 import numpy as np
-from numba import njit
 
 from common.config import QpConfig
+from common.kernel_cache import njit
 from common.kinematics import JointLimits, Kinematics
 from follower.drive_model import DriveModel, step_into
 from follower.qp import active_set
