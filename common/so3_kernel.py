@@ -86,3 +86,19 @@ def log3(R, out):
         return
     sign = -1.0 if a0 * s0 + a1 * s1 + a2 * s2 < 0.0 else 1.0  # the axis along sin(theta) a
     out[0], out[1], out[2] = sign * theta * a0 / n, sign * theta * a1 / n, sign * theta * a2 / n
+
+
+@njit(cache=True, nogil=True)
+def mul3(A, B, out):
+    """out = A B for 3x3 matrices (out must not be A or B)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True, nogil=True)
+def mul3_t(A, B, out):
+    """out = A B^T for 3x3 matrices (out must not be A or B)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.kernel_cache import njit
-from common.so3_kernel import exp3, log3
+from common.so3_kernel import exp3, log3, mul3, mul3_t
 from leader.core import LeaderCore
 
 # the motion state, one array
@@ -20,21 +20,6 @@ CP, CP_BASE, P_ANCHOR, LAST_P, CR, DP, DR = (slice(0, 3), slice(3, 6), slice(6, 
                                              slice(15, 18), slice(18, 21))  # fmt: skip
 R_ANCHOR, R_BASE, R_CUM, LAST_R, R_REG = slice(21, 30), slice(30, 39), slice(39, 48), slice(48, 57), slice(57, 66)
 SIZE = 66
-
-
-@njit(cache=True, nogil=True)
-def _mul(A, B, out):
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-
-
-@njit(cache=True, nogil=True)
-def _mul_t(A, B, out):
-    """A B^T"""
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
 
 
 @njit(cache=True, nogil=True)
@@ -49,20 +34,20 @@ def leader_pose(state, p_device, R_device, transmitting, scale, rotation_scale):
         for i in range(3):
             cp[i] = base[i] + scale * (R_reg[i, 0] * (p_device[0] - anchor[0]) + R_reg[i, 1] * (p_device[1] - anchor[1])
                                        + R_reg[i, 2] * (p_device[2] - anchor[2]))  # fmt: skip
-        _mul(R_reg, R_device, A)  # R_reg R_dev R_anchor^T R_reg^T
-        _mul_t(A, state[R_ANCHOR].reshape((3, 3)), B)
-        _mul_t(B, R_reg, A)
+        mul3(R_reg, R_device, A)  # R_reg R_dev R_anchor^T R_reg^T
+        mul3_t(A, state[R_ANCHOR].reshape((3, 3)), B)
+        mul3_t(B, R_reg, A)
         log3(A, w)
         for i in range(3):
             w[i] *= rotation_scale
         exp3(w, B)
-        _mul(B, state[R_BASE].reshape((3, 3)), R_cum)
+        mul3(B, state[R_BASE].reshape((3, 3)), R_cum)
         log3(R_cum, state[CR])
     last_p, last_R = state[LAST_P], state[LAST_R].reshape((3, 3))
     dp = state[DP]
     for i in range(3):
         dp[i] = cp[i] - last_p[i]
-    _mul_t(R_cum, last_R, A)
+    mul3_t(R_cum, last_R, A)
     log3(A, state[DR])
     last_p[:] = cp
     last_R[:, :] = R_cum

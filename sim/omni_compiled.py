@@ -16,7 +16,7 @@ import numpy as np
 
 from common.kernel_cache import njit
 from common.readings import DeviceSample
-from common.so3_kernel import exp3
+from common.so3_kernel import exp3, mul3
 from sim.omni import OmniOperator, SimOmni
 
 
@@ -66,9 +66,7 @@ def _turn(v, R_hand):
     """R_hand = exp3(v) R_hand"""
     E, out = np.empty((3, 3)), np.empty((3, 3))
     exp3(v, E)
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = E[i, 0] * R_hand[0, j] + E[i, 1] * R_hand[1, j] + E[i, 2] * R_hand[2, j]
+    mul3(E, R_hand, out)
     R_hand[:, :] = out
 
 

@@ -120,13 +120,14 @@ def world_truth(constants, eye, rates, q, t, out, work):
     offset = np.empty(3)
     for k in range(3):
         offset[k] = p_tip[k] + depth * axis[k] - trocar[k]
+    offset_rate, offset_previous = rates[OFFSET_RATE], rates[OFFSET_PREVIOUS]
     if rates[HAS_PREVIOUS] != 0.0 and t > rates[T_PREVIOUS]:
         h = t - rates[T_PREVIOUS]
         for k in range(3):
-            rates[6 + k] = (offset[k] - rates[2 + k]) / h
+            offset_rate[k] = (offset[k] - offset_previous[k]) / h
         rates[DEPTH_RATE] = (depth - rates[DEPTH_PREVIOUS]) / h
     rates[HAS_PREVIOUS], rates[T_PREVIOUS], rates[DEPTH_PREVIOUS] = 1.0, t, depth
-    rates[OFFSET_PREVIOUS] = offset
+    offset_previous[:] = offset
     # the contact (sim.eye.tool_contact)
     fs, sclera, ftip, f_axial = out[FS], out[SCLERA], out[FTIP], out[F_AXIAL]
     for k in range(3):
@@ -138,10 +139,9 @@ def world_truth(constants, eye, rates, q, t, out, work):
         for k in range(3):
             fs[k] = eye[K_SCLERA] * (sclera[k] - trocar[k])
         if eye[DAMPING] > 0.0:
-            r0, r1, r2 = rates[6], rates[7], rates[8]
-            along = r0 * axis[0] + r1 * axis[1] + r2 * axis[2]
+            along = offset_rate[0] * axis[0] + offset_rate[1] * axis[1] + offset_rate[2] * axis[2]
             for k in range(3):
-                fs[k] = fs[k] + eye[DAMPING] * (rates[6 + k] - axis[k] * along)
+                fs[k] = fs[k] + eye[DAMPING] * (offset_rate[k] - axis[k] * along)
         if eye[FRICTION] > 0.0 and rates[DEPTH_RATE] != 0.0:
             drag = -eye[FRICTION] * math.tanh(rates[DEPTH_RATE] / eye[FRICTION_SPEED])
             for k in range(3):
@@ -198,6 +198,7 @@ def fbg_measure(truth, fbg, queue, ends, normals, taken, t, reading):
     ends[0], ends[1] = head, tail
     oldest = queue[head]
     t_taken = oldest[0]
+    bias = fbg[BIAS]
     # the bias's drift to t_taken (FbgTool._drift: Ornstein-Uhlenbeck, exact steps)
     if fbg[HAS_T_BIAS] == 0.0 or fbg[DRIFT] == 0.0:
         fbg[HAS_T_BIAS], fbg[T_BIAS] = 1.0, t_taken
@@ -207,13 +208,13 @@ def fbg_measure(truth, fbg, queue, ends, normals, taken, t, reading):
         keep = math.exp(-dt / fbg[DRIFT_TAU])
         spread = fbg[DRIFT] * math.sqrt(1.0 - keep * keep)
         i = taken[0]
-        fbg[8] = fbg[8] * keep + spread * normals[i]
-        fbg[9] = fbg[9] * keep + spread * normals[i + 1]
+        bias[0] = bias[0] * keep + spread * normals[i]
+        bias[1] = bias[1] * keep + spread * normals[i + 1]
         taken[0] = i + 2
     i = taken[0]
     reading[0] = t_taken
-    reading[1] = oldest[1] + fbg[8] + fbg[FORCE_NOISE] * normals[i]
-    reading[2] = oldest[2] + fbg[9] + fbg[FORCE_NOISE] * normals[i + 1]
+    reading[1] = oldest[1] + bias[0] + fbg[FORCE_NOISE] * normals[i]
+    reading[2] = oldest[2] + bias[1] + fbg[FORCE_NOISE] * normals[i + 1]
     reading[3] = oldest[3] + fbg[TIP_NOISE] * normals[i + 2]
     reading[4] = oldest[4] + fbg[DEPTH_NOISE] * normals[i + 3]
     taken[0] = i + 4
