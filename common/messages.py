@@ -28,12 +28,8 @@ MAX_ID_LENGTH = 64
 
 def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> tuple[float, ...]:
     """A tuple of ``n`` finite floats whose Euclidean norm is at most ``bound``."""
-    if value.__class__ is tuple and len(value) == n and list(map(type, value)).count(float) == n:
-        # fast path (every decoded sample, every sample the leader core builds): a NaN or inf makes the
-        # norm NaN or inf (hypot(nan, inf) is inf), and the checks below say which
-        norm = math.hypot(*value)
-        if norm <= bound and norm < math.inf:
-            return value
+    if floats_ok(value, n, bound):  # fast path (every decoded sample, every sample the leader core builds)
+        return value
     if not isinstance(value, (tuple, list)) or len(value) != n:
         raise InvalidInput(kind, f"'{name}' must be a list of {n} numbers, got {value!r:.80}.")
     out = []
@@ -59,7 +55,7 @@ def floats_ok(value: object, n: int, bound: float) -> bool:
     for x in value:  # (a loop: twice as fast as counting the types for these 2-6 elements)
         if x.__class__ is not float:
             return False
-    norm = math.hypot(*value)
+    norm = math.hypot(*value)  # a NaN or inf makes it NaN or inf (hypot(nan, inf) is inf): refused here
     return norm <= bound and norm < math.inf
 
 
