@@ -113,8 +113,8 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
         )
         t0 = time.perf_counter()
         out = core.step(inp)
-        world.command_joint_velocity(out.q_dot)
         t1 = time.perf_counter()
+        world.command_joint_velocity(out.q_dot)  # (the simulated drive's work: not the core's)
         if out.qp is not None:
             problem = build_problem(out.kin, out.v_des_body, rig.model.limits, config.qp, rig.dt)
             P, q, A, b = full.fill(problem)

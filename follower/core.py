@@ -38,7 +38,16 @@ from follower.qp import QpResult
 from follower.qp.compiled import CompiledQp
 from follower.qp.reference import ReferenceQp
 from follower.reading_health import ReadingHealth
-from follower.reading_health_compiled import CompiledReadingHealth
+from follower.reading_health_compiled import (
+    C_FBG,
+    C_FBG_HANDLE,
+    C_HANDLE,
+    C_JOINT,
+    C_JOINTS,
+    OK,
+    SLOW,
+    CompiledReadingHealth,
+)  # fmt: skip
 from follower.state_machine import Event, State, accepts_mode_change, transition
 from follower.teleoperation import TeleopTracker
 from follower.teleoperation_compiled import CompiledTeleopTracker
@@ -129,6 +138,7 @@ class FollowerCore:
         self._kinematics = model.kinematics if reference else PoeKinematics(model)
         health = ReadingHealth if reference else CompiledReadingHealth
         self._health = health(config.control.readings, model.limits, timeout)
+        self._fused_checks = not reference  # the three readings' checks in one compiled call
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
         self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
         self._moving_l = self._moving.tolist()
@@ -361,28 +371,43 @@ class FollowerCore:
         tele, adaptive = mode.is_teleoperation, mode.is_adaptive
         checks, health, t = self._checks, self._health, inp.t
         joints, fbg, handle = inp.joints, inp.fbg, inp.handle
+        codes = None  # per reading, what the compiled checks found (None: the reference checks all)
+        if self._fused_checks:
+            if not health.readings(t, joints, fbg, handle, self._q_dot_sent, tele, self._fbg_stale_s):
+                if self._reported:
+                    self._good("joints"), self._good("fbg"), self._good("handle")
+                return joints, fbg, handle, False
+            codes = health.codes
         bad = False
         try:
-            checks.joints(joints)
-            health.joints(t, joints, self._q_dot_sent)
+            if codes is None or codes[C_JOINTS] == SLOW:
+                checks.joints(joints)
+                health.joints(t, joints, self._q_dot_sent)
+            elif codes[C_JOINTS] != OK:
+                health.joint_fault(codes[C_JOINTS], codes[C_JOINT], joints)
             self._good("joints")
         except InvalidInput as exc:
             joints, bad = None, self._reject("joints", exc, events, True)
         try:
-            checks.fbg(fbg)
-            health.fbg(t, fbg, self._fbg_stale_s)
+            if codes is None or codes[C_FBG] == SLOW:
+                checks.fbg(fbg)
+                health.fbg(t, fbg, self._fbg_stale_s)
             self._good("fbg")
         except InvalidInput as exc:
             fbg, bad = None, self._reject("fbg", exc, events, adaptive) or bad
         try:
-            checks.wrench(handle)
-            health.handle(t, handle)
+            if codes is None or codes[C_HANDLE] == SLOW:
+                checks.wrench(handle)
+                health.handle(t, handle)
             self._good("handle")
         except InvalidInput as exc:
             handle, bad = None, self._reject("handle", exc, events, not tele) or bad
         if tele and fbg is not None and handle is not None:  # the hand is off the handle
             try:
-                health.fbg_against_handle(t, fbg, handle)
+                if codes is None or codes[C_FBG_HANDLE] == SLOW:
+                    health.fbg_against_handle(t, fbg, handle)
+                elif codes[C_FBG_HANDLE] != OK:
+                    health.fbg_mismatch()
             except SensorFault as exc:
                 fbg, bad = None, self._reject("fbg", exc, events, adaptive) or bad
         return joints, fbg, handle, bad

@@ -85,6 +85,7 @@ class _Unchanged:
     def check(self, t: float, value: tuple) -> None:
         if t == self.t:
             return
+        t = float(t)  # (a numpy scalar would show in the message as one)
         if not math.isfinite(t) or (self.t is not None and t < self.t):  # (a NaN stamp would never equal again)
             raise SensorFault(
                 self.stamp_kind,

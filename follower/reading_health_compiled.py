@@ -1,4 +1,5 @@
-"""The joint checks of ``follower.reading_health``, compiled: one kernel call per cycle.
+"""The reading checks of ``follower.reading_health`` and ``follower.interfaces``, compiled: one
+kernel call per cycle for the three readings.
 
 ``CompiledReadingHealth`` is ``ReadingHealth`` with its state in one array allocated once
 (``state``), which the reference's attributes read and write as views, so that the reference's
@@ -8,6 +9,14 @@ prediction, the leaky tracking, mismatch and unchanged-reading errors, the rest 
 the velocity error and the four bounds, in the reference's order. A fault comes back as a code
 and a joint; the sentence is built only then, by the reference's words. The tests run every
 reading-health test on both and compare the two over the fault traces.
+
+``readings_step`` takes one cycle's three readings together (packed into one block): each one's
+checks alone (``ReadingChecks``: finite stamp, every value in its range), its age, the handle's
+saturation, the FBG's and the handle's unchanged-value checks, the joints' ``joints_step`` and, in
+the teleoperation modes, the FBG against the handle. A reading it cannot pass without the
+reference's words (any refusal, any fault but the joints' and the mismatch's, the rare joint
+cases) comes back as ``SLOW`` before it changed that reading's state: the reference then checks
+it from the same state and raises what it raises.
 """
 
 from __future__ import annotations
@@ -21,7 +30,16 @@ from common.kernel_cache import njit
 from common.kinematics import JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
 from follower.drive_model import travel_into
-from follower.reading_health import FUTURE_TOLERANCE_S, JOINT_CHECKS, LATE_STEP_S, SETTLE_LAGS, ReadingHealth
+from follower.interfaces import FBG_DEPTH_RANGE_M, FBG_FORCE_RANGE_N, ReadingChecks
+from follower.reading_health import (
+    FUTURE_TOLERANCE_S,
+    JOINT_CHECKS,
+    LATE_STEP_S,
+    MIN_REPEATS,
+    SETTLE_LAGS,
+    ReadingHealth,
+    _Unchanged,
+)  # fmt: skip
 
 N = 5
 # rows of ``state`` (5 each): what the reference keeps between cycles ...
@@ -180,6 +198,115 @@ def joints_step(state, scalars, t, r_t, q, q_dot, q_dot_cmd):
     return OK, 0
 
 
+# ----------------------------------------------------------------- the three readings of a cycle in one call
+# slots of the block the caller packs (T: the cycle's time; JT, FT, HT: the readings' stamps, NaN when the
+# reading is not of the types the kernel takes, so that the reference checks it)
+B_T, B_JT, B_Q, B_QD, B_CMD, B_FT, B_FS, B_FTIP, B_DEPTH, B_HT, B_W = 0, 1, 2, 7, 12, 17, 18, 20, 21, 22, 23
+BLOCK = 29
+# the side state: the FBG's (4 values) and the handle's (6) unchanged-value checks, each [T, HAS_T, SINCE,
+# REPEATS, HAS_VALUE, values...] as ``_Unchanged`` keeps them, and the FBG against handle filter ...
+U_T, U_HAS_T, U_SINCE, U_REPEATS, U_HAS_VALUE, U_VALUE = range(6)
+FBG_U, HANDLE_U = 0, 9
+FH_X, FH_Y, FH_T, FH_GAP = 20, 21, 22, 23  # (FH_T NaN: None; FH_GAP: the mismatch found, for the message)
+# ... and the constants
+FBG_FROZEN_S, HANDLE_FROZEN_S, JOINT_STALE_S, HANDLE_STALE_S, GAP_S, MISMATCH_N, MISMATCH_FILTER_S = range(24, 31)
+SATURATION = 31  # 6 values
+SIDE = 37
+SLOW = -1  # a reading the reference must check (it has not been touched)
+FBG_MISMATCH = 1
+# readings_step's codes array: the joints' code and joint, the FBG's, the handle's, the FBG against the handle's
+C_JOINTS, C_JOINT, C_FBG, C_HANDLE, C_FBG_HANDLE = range(5)
+
+
+@njit(cache=True, nogil=True)
+def _in_range(block, limits, start, n):
+    """``follower.interfaces``' range checks (NaN fails)."""
+    for i in range(start, start + n):
+        if not limits[0, i] <= block[i] <= limits[1, i]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _unchanged_step(side, u, block, start, n, t, bound_s):
+    """``_Unchanged.check`` of the values ``block[start:start + n]`` stamped ``t``; ``SLOW``, having
+    changed nothing, where the reference raises."""
+    has_t = side[u + U_HAS_T] != 0.0
+    if has_t and t == side[u + U_T]:
+        return OK
+    if has_t and t < side[u + U_T]:
+        return SLOW
+    same = side[u + U_HAS_VALUE] != 0.0
+    if same:
+        for i in range(n):
+            if block[start + i] != side[u + U_VALUE + i]:
+                same = False
+                break
+    if same:
+        repeats = side[u + U_REPEATS] + 1.0
+        if t - side[u + U_SINCE] >= bound_s and repeats >= MIN_REPEATS:
+            return SLOW
+        side[u + U_REPEATS] = repeats
+    else:
+        for i in range(n):
+            side[u + U_VALUE + i] = block[start + i]
+        side[u + U_HAS_VALUE] = 1.0
+        side[u + U_SINCE] = t
+        side[u + U_REPEATS] = 0.0
+    side[u + U_T] = t
+    side[u + U_HAS_T] = 1.0
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def readings_step(state, scalars, side, limits, block, codes, tele, fbg_stale_s):
+    """The checks of one cycle's joint, FBG and handle readings (``block``); ``codes`` gets each
+    one's outcome (``C_*``). Returns whether any is not OK (then the caller looks at ``codes``)."""
+    t = block[B_T]
+    joints = SLOW
+    codes[C_JOINT] = 0
+    jt = block[B_JT]
+    if np.isfinite(jt) and _in_range(block, limits, B_Q, 10):
+        age = t - jt
+        dt = jt - scalars[PREV_T]
+        ordinary = scalars[HAS_PREV] != 0.0 and 0.0 < dt <= side[GAP_S]
+        if ordinary and -FUTURE_TOLERANCE_S <= age <= side[JOINT_STALE_S]:
+            joints, codes[C_JOINT] = joints_step(state, scalars, t, jt, block[B_Q:B_Q + N], block[B_QD:B_QD + N],
+                                                 block[B_CMD:B_CMD + N])  # fmt: skip
+    fbg = SLOW
+    ft = block[B_FT]
+    if np.isfinite(ft) and _in_range(block, limits, B_FS, 4):
+        age = t - ft
+        if -FUTURE_TOLERANCE_S <= age <= fbg_stale_s:
+            fbg = _unchanged_step(side, FBG_U, block, B_FS, 4, ft, side[FBG_FROZEN_S])
+    handle = SLOW
+    ht = block[B_HT]
+    if np.isfinite(ht) and _in_range(block, limits, B_W, 6):
+        age = t - ht
+        if -FUTURE_TOLERANCE_S <= age <= side[HANDLE_STALE_S]:
+            saturated = False
+            for i in range(6):
+                saturated = saturated or abs(block[B_W + i]) >= side[SATURATION + i]
+            if not saturated:
+                handle = _unchanged_step(side, HANDLE_U, block, B_W, 6, ht, side[HANDLE_FROZEN_S])
+    both = OK
+    if tele and (fbg != OK or handle != OK):
+        both = SLOW  # the reference's, once it knows whether both readings passed
+    elif tele:  # ``ReadingHealth.fbg_against_handle``
+        dt = 0.0 if np.isnan(side[FH_T]) else max(t - side[FH_T], 0.0)
+        side[FH_T] = t
+        a = 1.0 - math.exp(-dt / side[MISMATCH_FILTER_S]) if dt > 0 else 1.0
+        x, y = side[FH_X], side[FH_Y]
+        x, y = x + a * (block[B_FS] + block[B_W] - x), y + a * (block[B_FS + 1] + block[B_W + 1] - y)
+        side[FH_X], side[FH_Y] = x, y
+        gap = np.hypot(x, y) - abs(block[B_FTIP])
+        if gap > side[MISMATCH_N]:
+            side[FH_GAP] = gap
+            both = FBG_MISMATCH
+    codes[C_JOINTS], codes[C_FBG], codes[C_HANDLE], codes[C_FBG_HANDLE] = joints, fbg, handle, both
+    return joints != OK or fbg != OK or handle != OK or both != OK
+
+
 class _Peaks(dict):
     """``ReadingHealth.peaks`` kept in the packed scalars (which the kernel updates): read through
     ``CompiledReadingHealth.peaks``, which refreshes it; a write goes to both."""
@@ -215,15 +342,80 @@ def _row(index: int, flag: int | None = None):
     return property(get, set)
 
 
-def _time(index: int):
+def _time(index: int, packed: str = "_scalars"):
     def get(self):
-        value = self._scalars[index]
+        value = getattr(self, packed)[index]
         return None if math.isnan(value) else float(value)
 
     def set(self, value) -> None:
-        self._scalars[index] = NONE if value is None else value
+        getattr(self, packed)[index] = NONE if value is None else value
 
     return property(get, set)
+
+
+def _reading_limits(checks: ReadingChecks) -> np.ndarray:
+    """The block's (low, high) per slot: ``ReadingChecks``' ranges (the stamps' finiteness is checked apart)."""
+    limits = np.empty((2, BLOCK))
+    limits[0], limits[1] = -np.inf, np.inf
+    for start, low, high in ((B_Q, checks.q_low, checks.q_high), (B_QD, checks.q_dot_low, checks.q_dot_high),
+                             (B_FS, checks.fs_low, checks.fs_high),
+                             (B_FTIP, (-FBG_FORCE_RANGE_N,), (FBG_FORCE_RANGE_N,)),
+                             (B_DEPTH, (-FBG_DEPTH_RANGE_M,), (FBG_DEPTH_RANGE_M,)),
+                             (B_W, checks.wrench_low, checks.wrench_high)):  # fmt: skip
+        limits[0, start:start + len(low)], limits[1, start:start + len(high)] = low, high
+    return limits
+
+
+def _fits(a: object, n: int) -> bool:
+    """A float array of shape (n,), which the block takes exactly (float32 too: float64 holds every one)."""
+    return type(a) is np.ndarray and a.shape == (n,) and a.dtype.kind == "f" and a.dtype.itemsize <= 8
+
+
+class _PackedUnchanged(_Unchanged):
+    """``_Unchanged`` with its state in ``side[at:at + 5 + n]`` (which ``readings_step`` updates)."""
+
+    def __init__(self, like: _Unchanged, side: np.ndarray, at: int, n: int) -> None:
+        self._side, self._at, self._n = side, at, n
+        super().__init__(like.kind, like.what, like.bound_s, like.stamp_kind)
+
+    @property
+    def t(self) -> float | None:
+        side, at = self._side, self._at
+        return float(side[at + U_T]) if side[at + U_HAS_T] != 0.0 else None
+
+    @t.setter
+    def t(self, value: float | None) -> None:
+        side, at = self._side, self._at
+        side[at + U_HAS_T] = 0.0 if value is None else 1.0
+        side[at + U_T] = 0.0 if value is None else value
+
+    @property
+    def value(self) -> tuple | None:
+        side, at = self._side, self._at
+        return tuple(side[at + U_VALUE:at + U_VALUE + self._n].tolist()) if side[at + U_HAS_VALUE] != 0.0 else None
+
+    @value.setter
+    def value(self, value: tuple | None) -> None:
+        side, at = self._side, self._at
+        side[at + U_HAS_VALUE] = 0.0 if value is None else 1.0
+        if value is not None:
+            side[at + U_VALUE:at + U_VALUE + self._n] = value
+
+    @property
+    def since(self) -> float:
+        return float(self._side[self._at + U_SINCE])
+
+    @since.setter
+    def since(self, value: float) -> None:
+        self._side[self._at + U_SINCE] = value
+
+    @property
+    def repeats(self) -> int:
+        return int(self._side[self._at + U_REPEATS])
+
+    @repeats.setter
+    def repeats(self, value: int) -> None:
+        self._side[self._at + U_REPEATS] = value
 
 
 class CompiledReadingHealth(ReadingHealth):
@@ -240,12 +432,27 @@ class CompiledReadingHealth(ReadingHealth):
     _t_call = _time(T_CALL)
     _t_call_prev = _time(T_CALL_PREV)
 
+    _fbg_handle = property(lambda self: self._side[FH_X:FH_Y + 1], lambda self, v: self._side.__setitem__(
+        slice(FH_X, FH_Y + 1), v))  # fmt: skip
+    _fbg_handle_t = _time(FH_T, "_side")
+
     def __init__(self, cfg: ReadingsConfig, limits: JointLimits, drive_timeout_s: float) -> None:
         self._state = np.zeros((ROWS, N))
         self._scalars = np.zeros(SCALARS)
+        self._side = np.zeros(SIDE)
         self._inputs = np.zeros((3, N))  # q, q_dot, the command: copied in, so that no new signature is ever compiled
+        self._block = np.zeros(BLOCK)  # (the same, for ``readings``)
+        self._codes = np.zeros(5, dtype=np.int64)
         self._peaks = _Peaks(self._scalars)
         super().__init__(cfg, limits, drive_timeout_s)
+        side = self._side
+        self._fbg_frozen = _PackedUnchanged(self._fbg_frozen, side, FBG_U, 4)
+        self._handle_frozen = _PackedUnchanged(self._handle_frozen, side, HANDLE_U, 6)
+        side[FBG_FROZEN_S], side[HANDLE_FROZEN_S] = self._fbg_frozen.bound_s, self._handle_frozen.bound_s
+        side[JOINT_STALE_S], side[HANDLE_STALE_S], side[GAP_S] = self._joint_stale_s, self._handle_stale_s, self._gap_s
+        side[MISMATCH_N], side[MISMATCH_FILTER_S] = cfg.fbg_mismatch_N, cfg.fbg_mismatch_filter_s
+        side[SATURATION:SATURATION + 6] = self._saturation
+        self._limits = _reading_limits(ReadingChecks(limits))
         state, scalars = self._state, self._scalars
         state[FROZEN_BOUND], state[MISMATCH_BOUND] = self._frozen_bound, self._mismatch_bound
         state[TRACKING_BOUND], state[VELOCITY_BOUND] = self._tracking_bound, self._velocity_bound
@@ -262,6 +469,53 @@ class CompiledReadingHealth(ReadingHealth):
         scalars[T_CALL] = scalars[T_CALL_PREV] = 0.0
         inputs = self._inputs
         joints_step(state, scalars, 1e-3, 1e-3, inputs[0], inputs[1], inputs[2])
+        readings_step(state, scalars, self._side.copy(), self._limits, self._block.copy(), self._codes.copy(), True,
+                      0.0)  # fmt: skip
+
+    def readings(self, t: float, joints: JointReading, fbg: FbgReading, handle: WrenchReading,
+                 q_dot_cmd: np.ndarray, tele: bool, fbg_stale_s: float) -> bool:  # fmt: skip
+        """The checks of the cycle at ``t`` on its three readings (``ReadingChecks`` and this class's),
+        in one call: False if all three passed (and, in teleoperation, the FBG against the handle).
+        Else ``codes`` says, per reading, OK, ``SLOW`` (check it the reference's way: nothing of it was
+        touched) or the fault found (the joints' ``joints_step`` code and joint, ``FBG_MISMATCH``). A
+        reading not of the exact types the kernel takes (a float stamp, float arrays of the right
+        shapes) goes the reference's way too."""
+        b = self._block
+        b[B_T] = t
+        if (type(joints) is JointReading and isinstance(joints.t, float) and _fits(joints.q, N)
+                and _fits(joints.q_dot, N)):  # fmt: skip
+            b[B_JT] = joints.t
+            b[B_Q:B_Q + N] = joints.q
+            b[B_QD:B_QD + N] = joints.q_dot
+        else:
+            b[B_JT] = math.nan
+        b[B_CMD:B_CMD + N] = q_dot_cmd
+        if (type(fbg) is FbgReading and isinstance(fbg.t, float) and _fits(fbg.fs_body, 2)
+                and isinstance(fbg.ftip, float) and isinstance(fbg.depth, float)):  # fmt: skip
+            b[B_FT] = fbg.t
+            b[B_FS:B_FS + 2] = fbg.fs_body
+            b[B_FTIP], b[B_DEPTH] = fbg.ftip, fbg.depth
+        else:
+            b[B_FT] = math.nan
+        if type(handle) is WrenchReading and isinstance(handle.t, float) and _fits(handle.wrench_body, 6):
+            b[B_HT] = handle.t
+            b[B_W:B_W + 6] = handle.wrench_body
+        else:
+            b[B_HT] = math.nan
+        return readings_step(self._state, self._scalars, self._side, self._limits, b, self._codes, tele, fbg_stale_s)
+
+    @property
+    def codes(self) -> list[int]:
+        """The outcome per reading of the last ``readings`` (indexed by ``C_*``)."""
+        return self._codes.tolist()
+
+    def joint_fault(self, code: int, j: int, r: JointReading) -> None:
+        """Raise the fault ``readings`` found in the joints (a ``joints_step`` code), in the reference's words."""
+        self._raise(code, j, r)
+
+    def fbg_mismatch(self) -> None:
+        """Raise the FBG against handle mismatch ``readings`` found."""
+        self._fbg_mismatch(float(self._side[FH_GAP]))
 
     # the reference's other attributes, in the packed state too
     @property

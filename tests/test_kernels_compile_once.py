@@ -50,6 +50,7 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
     started, after = json.loads(out.stdout.strip().splitlines()[-1])
     entry_points = ("common.poe_kernel.poe_kinematics", "follower.qp.compiled.qp_build",
                     "follower.qp.compiled.qp_solve", "follower.reading_health_compiled.joints_step",
+                    "follower.reading_health_compiled.readings_step",
                     "sim.world_compiled.robot_step", "sim.world_compiled.world_truth",
                     "sim.world_compiled.fbg_measure", "sim.world_compiled.handle_measure",
                     "leader.core_compiled.leader_pose", "leader.core_compiled.haptic_force",

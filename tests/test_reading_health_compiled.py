@@ -115,3 +115,124 @@ def test_the_fbg_and_handle_checks_say_what_the_reference_says(config, model):
             outcomes.add(results[0] and results[0][1])
         assert np.array_equal(reference._fbg_handle, compiled._fbg_handle)
     assert {None, "handle_saturated", "handle_stale", "handle_future_stamp", "fbg_mismatch"} <= outcomes, outcomes
+
+
+# ----------------------------------------------------------------- the three readings in one call
+def _corrupt(rng, joints, fbg, handle, held):
+    """One cycle's readings, now and then broken the ways a backend or a fault breaks them: NaN, out of
+    range, the wrong types (lists, ints, bools, float32, numpy scalars, None), stale, future and repeated
+    stamps, frozen values, a saturated handle, an FBG drifting off the handle's reaction."""
+    roll = rng.random()
+    if roll < 0.55:
+        return joints, fbg, handle
+    which = int(rng.integers(3))
+    if roll < 0.75:  # a frozen value (the same reading restamped): the unchanged-value checks
+        old = held[which]
+        if old is not None:
+            new = (joints, fbg, handle)[which]
+            restamped = replace(old, t=new.t)
+            return tuple(restamped if i == which else r for i, r in enumerate((joints, fbg, handle)))
+        return joints, fbg, handle
+    bad = [joints, fbg, handle]
+    r = bad[which]
+    field = {0: ("q", "q_dot"), 1: ("fs_body", "ftip", "depth"), 2: ("wrench_body",)}[which]
+    kind = int(rng.integers(12))
+    name = field[int(rng.integers(len(field)))]
+    value = getattr(r, name)
+    if kind == 0:
+        value = np.array(value, dtype=float) if isinstance(value, np.ndarray) else value
+        if isinstance(value, np.ndarray):
+            value = value.copy()
+            value[int(rng.integers(len(value)))] = rng.choice([np.nan, np.inf, -np.inf])
+        else:
+            value = float(rng.choice([np.nan, np.inf]))
+        bad[which] = replace(r, **{name: value})
+    elif kind == 1:
+        scale = rng.choice([5.0, 50.0, 1e3])
+        bad[which] = replace(r, **{name: value * scale})
+    elif kind == 2:
+        bad[which] = replace(r, **{name: value.tolist() if isinstance(value, np.ndarray) else int(value)})
+    elif kind == 3:
+        bad[which] = replace(r, **{name: value.astype(np.float32) if isinstance(value, np.ndarray) else True})
+    elif kind == 4:
+        bad[which] = replace(r, t=r.t - rng.choice([0.004, 0.02, 0.2, 2.0]))  # stale, or stamped back
+    elif kind == 5:
+        bad[which] = replace(r, t=r.t + rng.choice([0.0005, 0.002, 0.05]))  # in the future
+    elif kind == 6:
+        bad[which] = replace(r, t=rng.choice([int(round(r.t)), np.float64(r.t), np.float32(r.t), True, np.nan]))
+    elif kind == 7 and which == 2:
+        w = value.copy()
+        w[int(rng.integers(6))] = rng.choice([-1, 1]) * rng.uniform(10.0, 19.0)  # saturated, within the range
+        bad[which] = replace(r, wrench_body=w)
+    elif kind == 8 and which == 1:
+        bad[which] = replace(r, fs_body=value + rng.choice([-1, 1]) * rng.uniform(0.02, 0.3, 2))  # off the handle
+    elif kind == 9 and isinstance(value, np.ndarray):
+        bad[which] = replace(r, **{name: value[:-1]})  # too short
+    elif kind == 10 and isinstance(value, np.ndarray):
+        bad[which] = replace(r, **{name: value.astype(np.int64)})
+    elif kind == 11 and isinstance(value, np.ndarray):
+        ro = value.copy()
+        ro.setflags(write=False)
+        bad[which] = replace(r, **{name: ro})
+    return tuple(bad)
+
+
+def _cycle(core, inp):
+    try:
+        return core.step(inp), None
+    except Exception as exc:  # noqa: BLE001 - both must raise the same
+        return None, (type(exc).__name__, str(exc))
+
+
+@pytest.mark.parametrize("mode", ["teleoperation", "adaptive-teleoperation", "cooperative", "adaptive-cooperative"])
+def test_the_fused_reading_checks_decide_as_the_reference_does(config, model, mode):
+    """The compiled core's one call for the three readings against the reference core's checks, on the
+    same corrupted readings: the same refusals and faults in the same words, the same counts, states
+    and commands, cycle by cycle."""
+    from common.modes import Mode
+    from follower.core import CycleInput, FollowerCore
+    from sim.world import SimWorld
+
+    rng = np.random.default_rng(len(mode))
+    m = Mode(mode)
+    ours, ref = FollowerCore(model, config, m), FollowerCore(model, config, m, reference=True)
+    assert ours._fused_checks and not ref._fused_checks
+    world = SimWorld(config.sim, model)
+    held = (None, None, None)
+    frozen = None
+    rejected = set()
+    faults = 0
+    for k in range(4000):
+        joints, fbg, handle = world.read_joints(), world.read_fbg(), world.read_wrench()
+        if frozen is None and rng.random() < 0.01:  # a sensor that freezes for a while (a few to 100 cycles)
+            which = int(rng.integers(3))
+            frozen = which, (joints, fbg, handle)[which], k + int(rng.integers(3, 100))
+        if frozen is not None:
+            which, value, until = frozen
+            new = replace(value, t=(joints, fbg, handle)[which].t)
+            joints, fbg, handle = (new if i == which else r for i, r in enumerate((joints, fbg, handle)))
+            frozen = None if k >= until else frozen
+        readings = _corrupt(rng, joints, fbg, handle, held)
+        held = (joints, fbg, handle) if rng.random() < 0.9 else held
+        inp = CycleInput(t=world.t, joints=readings[0], fbg=readings[1], handle=readings[2], pedal=k > 50)
+        a, ea = _cycle(ours, inp)
+        b, eb = _cycle(ref, inp)
+        assert ea == eb, k
+        if a is None:
+            continue
+        assert [(e.kind, e.cause, e.text) for e in a.events] == [(e.kind, e.cause, e.text) for e in b.events], k
+        assert (a.state, ours.fault_reason, ours.rejected) == (b.state, ref.fault_reason, ref.rejected), k
+        assert np.abs(a.q_dot - b.q_dot).max() <= 1e-12, k
+        assert (a.fbg is None, a.handle is None, a.kin is None) == (b.fbg is None, b.handle is None, b.kin is None)
+        rejected |= set(ours.rejected)
+        if a.state.value == "fault":
+            faults += 1
+            ours.reset_fault(), ref.reset_fault()
+        world.command_joint_velocity(a.q_dot)
+        slow = (k // 400) % 3 == 2  # now and then a loop that runs every few ms (fewer samples per frozen span)
+        for _ in range(int(rng.integers(2, 9)) if slow else 1):
+            world.advance(config.control.dt)
+    assert faults >= 3, faults
+    kinds = {"joints", "fbg", "handle", "joints_stale", "fbg_stale", "handle_stale", "handle_saturated",
+             "fbg_frozen", "handle_frozen", "encoder_frozen"}  # fmt: skip
+    assert len(rejected & kinds) >= 7, rejected
