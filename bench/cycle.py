@@ -17,6 +17,12 @@ p50 against the full baseline's update + solve; ``ratio_p99`` the same at p99).
 from __future__ import annotations
 
 import json
+import operator
+import os
+import re
+import subprocess
+import sys
+import tempfile
 import time
 
 import clarabel
@@ -92,7 +98,11 @@ def main(config: Config, cycles: int) -> dict:
     return result
 
 
-def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
+def measure(config: Config, cycles: int, x_of_t, verbose: bool = True, counted: str | None = None) -> dict:
+    """``counted`` ("step" or "clarabel"): that call goes through ``operator.call``, the one C function
+    callgrind collects under ``instructions`` (nothing else in the loop calls it)."""
+    step = (lambda inp: operator.call(core.step, inp)) if counted == "step" else None
+    solve = (lambda *a: operator.call(full.update_and_solve, *a)) if counted == "clarabel" else None
     rig = InProcessRig(config, Mode.ADAPTIVE_TELEOPERATION)
     leader = ScriptedLeader(lambda t: np.array([x_of_t(t), 0.0, 0.0]), engage_at=0.0)
     world, core = rig.world, rig.core
@@ -112,14 +122,14 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
             servo=((newest, t),) if newest else (),
         )
         t0 = time.perf_counter()
-        out = core.step(inp)
+        out = core.step(inp) if step is None else step(inp)
         t1 = time.perf_counter()
         world.command_joint_velocity(out.q_dot)  # (the simulated drive's work: not the core's)
         if out.qp is not None:
             problem = build_problem(out.kin, out.v_des_body, rig.model.limits, config.qp, rig.dt)
             P, q, A, b = full.fill(problem)
             t2 = time.perf_counter()
-            full.update_and_solve(P, q, A, b)
+            full.update_and_solve(P, q, A, b) if solve is None else solve(P, q, A, b)
             t3 = time.perf_counter()
             full.new_solver(P, q, A, b).solve()  # a solver built for this QP alone
             t4 = time.perf_counter()
@@ -142,6 +152,7 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
     result = {
         "bench": "cycle",
         "cycles": len(ours),
+        "steps": cycles,
         "ours_p50_us": float(np.median(ours_us)),
         "ours_p99_us": float(np.percentile(ours_us, 99)),
         "baseline_p50_us": float(np.median(base_us)),
@@ -175,3 +186,53 @@ def measure(config: Config, cycles: int, x_of_t, verbose: bool = True) -> dict:
         f"{result['ratio_vs_build_and_solve']:.2f} against build + solve"
     )
     return result
+
+
+# ----------------------------------------------------------------- instructions, which noise does not move
+TOTALS = re.compile(r"^(?:summary|totals):\s+(\d+)", re.MULTILINE)
+
+
+def instructions(overrides: list[str], cycles: int) -> dict:
+    """Instructions per call of the core's step and of the bare Clarabel update + solve, counted by
+    valgrind's callgrind in two runs of the plain sweep (each collecting only inside the one call it
+    counts, so start-up, the world and the timing are not counted). Needs valgrind."""
+    if subprocess.run(["valgrind", "--version"], capture_output=True).returncode != 0:
+        raise RuntimeError("--callgrind needs valgrind (apt-get install valgrind)")
+    # numba's cache is per CPU: under valgrind's emulated CPU every kernel would be compiled anew, under
+    # valgrind (tens of minutes). Kernels for a generic x86-64 are compiled once outside it, then loaded.
+    env = {**os.environ, "PYTHONHASHSEED": "0", "NUMBA_CPU_NAME": "generic"}
+    print("compiling the kernels for a generic CPU (once; valgrind's emulated CPU loads them)", flush=True)
+    warm = subprocess.run([sys.executable, "-m", "bench.cycle", "step", "100", *overrides], capture_output=True,
+                          text=True, env=env)  # fmt: skip
+    if warm.returncode != 0:
+        raise RuntimeError(f"the generic kernels did not build: {warm.stderr[-2000:]}")
+    counts = {}
+    for counted in ("step", "clarabel"):
+        with tempfile.TemporaryDirectory() as tmp:
+            out_file = os.path.join(tmp, "callgrind.out")
+            command = ["valgrind", "--tool=callgrind", "--collect-atstart=no", "--toggle-collect=_operator_call",
+                       f"--callgrind-out-file={out_file}", sys.executable, "-m", "bench.cycle", counted, str(cycles),
+                       *overrides]  # fmt: skip
+            print(f"counting the {counted}'s instructions under callgrind ({cycles} cycles; a few minutes)", flush=True)
+            run = subprocess.run(command, capture_output=True, text=True, env=env)
+            if run.returncode != 0:
+                raise RuntimeError(f"callgrind run failed: {run.stderr[-2000:]}")
+            calls = json.loads(run.stdout.strip().splitlines()[-1])[counted]
+            with open(out_file) as f:
+                total = int(TOTALS.search(f.read()).group(1))
+            counts[counted] = total / calls
+    result = {"bench": "cycle_instructions", "cycles": cycles, "step_instructions": counts["step"],
+              "clarabel_instructions": counts["clarabel"], "ratio": counts["step"] / counts["clarabel"]}  # fmt: skip
+    print(f"instructions per call: the core's step {counts['step']:,.0f}, bare Clarabel update + solve "
+          f"{counts['clarabel']:,.0f}: ratio {result['ratio']:.2f} (target <= 1.0)")  # fmt: skip
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":  # the counted run of ``instructions``: python -m bench.cycle step|clarabel CYCLES [overrides]
+    from common.config import load_config
+    from sim.scripted import triangle_sweep as _sweep
+
+    _counted, _cycles = sys.argv[1], int(sys.argv[2])
+    _result = measure(load_config(sys.argv[3:]), _cycles, _sweep, verbose=False, counted=_counted)
+    print(json.dumps({"step": _result["steps"], "clarabel": _result["cycles"]}))

@@ -640,7 +640,13 @@ class FollowerCore:
     def _command_is_safe(self, q_dot: np.ndarray) -> bool:
         """Last line of defence: one finite rate per joint, each within its velocity limit (NaN fails
         the test, and so does a command of another length)."""
-        return len(q_dot) == len(self._v_max_tol) and all(abs(x) <= v for x, v in zip(q_dot.tolist(), self._v_max_tol))
+        values = q_dot.tolist()
+        if len(values) != len(self._v_max_tol):
+            return False
+        for x, v in zip(values, self._v_max_tol):  # (a plain loop: a generator costs more than these five tests)
+            if not abs(x) <= v:
+                return False
+        return True
 
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
         zero6 = np.zeros(6)

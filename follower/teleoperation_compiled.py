@@ -13,12 +13,14 @@ import numpy as np
 
 from common.kernel_cache import njit
 from common.packed import packed
+from common.so3_kernel import exp3, log3, mul3, mul3_t
 from follower import teleoperation
 from follower.teleoperation import TeleopTracker
 
 # the state, one array
 ANCHOR_P, CP, FF_P, FF_R, TARGET_R = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 21)
-SIZE = 21
+ANCHOR_R, R_CR = slice(21, 30), slice(30, 39)
+SIZE = 39
 KP, V_MAX, KR, W_MAX = range(4)  # the law's gains and limits (``params``)
 
 
@@ -62,6 +64,32 @@ def reanchor(state, p_tip, R, x_axis, y_axis):
                 anchor[k] -= R[k, i] * error[i]
 
 
+@njit(cache=True, nogil=True)
+def tracker_update(state, x, y, z, a, b, c, rotated, dt_s, params, work):
+    """The arithmetic of ``TeleopTracker.update`` for a newer sample of increments (x, y, z) and
+    (a, b, c), ``dt_s`` after the last one by the sender's clock; ``rotated``: (a, b, c) is not the
+    last one's. ``work``: (3, 3, 3) scratch."""
+    cp = state[CP]
+    if dt_s > 0.0:  # feed-forward: rate of the cumulative increment between samples
+        ff = state[FF_P]
+        ff[0], ff[1], ff[2] = _saturated(1.0 / dt_s, x - cp[0], y - cp[1], z - cp[2], params[V_MAX])
+    cp[0], cp[1], cp[2] = x, y, z
+    if rotated:
+        R_cr, turn, v = work[0], work[1], work[2, 0]
+        v[0], v[1], v[2] = a, b, c
+        exp3(v, R_cr)
+        old = state[R_CR].reshape((3, 3))
+        if dt_s > 0.0:
+            mul3_t(R_cr, old, turn)
+            log3(turn, v)
+            ff = state[FF_R]
+            ff[0], ff[1], ff[2] = _saturated(1.0 / dt_s, v[0], v[1], v[2], params[W_MAX])
+        old[:, :] = R_cr
+        mul3(R_cr, state[ANCHOR_R].reshape((3, 3)), state[TARGET_R].reshape((3, 3)))
+    elif dt_s > 0.0:
+        state[FF_R] = 0.0
+
+
 class CompiledTeleopTracker(TeleopTracker):
     """``TeleopTracker`` with its twist and re-anchoring compiled (see the module docstring)."""
 
@@ -70,6 +98,8 @@ class CompiledTeleopTracker(TeleopTracker):
     _ff_p = packed(FF_P, (3,))
     _ff_r = packed(FF_R, (3,))
     _target_R = packed(TARGET_R, (3, 3))
+    _anchor_R = packed(ANCHOR_R, (3, 3))
+    _R_cr = packed(R_CR, (3, 3))
 
     def __init__(self, cfg) -> None:
         self._state = np.zeros(SIZE)
@@ -78,8 +108,25 @@ class CompiledTeleopTracker(TeleopTracker):
                                  cfg.max_angular_rad_s], dtype=float)  # fmt: skip
         self._ff_timeout_s = cfg.feedforward_timeout_ms * 1e-3
         R, p = np.eye(3), np.zeros(3)
+        self._work = np.zeros((3, 3, 3))
         tracker_twist(self._state.copy(), p, R, p, True, self._params, np.empty(6))  # compiled (or loaded) now
         reanchor(self._state.copy(), p, R, True, True)
+        tracker_update(self._state.copy(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True, 1e-3, self._params, self._work)
+
+    def update(self, sample, t_rx: float) -> bool:
+        if sample.epoch != self.epoch or sample.seq <= self.last_seq:
+            return False
+        (x, y, z), (a, b, c) = sample.cp, sample.cr
+        rotated = sample.cr != self._cr_tuple  # exact equality: an unchanged rotation costs nothing
+        tracker_update(self._state, float(x), float(y), float(z), float(a), float(b), float(c), rotated,
+                       (sample.t - self._t_last_ns) * 1e-9, self._params, self._work)  # fmt: skip
+        self._cp_tuple = sample.cp
+        if rotated:
+            self._cr_tuple = sample.cr
+        self.last_seq = sample.seq
+        self._t_last_ns = sample.t
+        self._rx_last = t_rx
+        return True
 
     def target(self) -> tuple[np.ndarray, np.ndarray]:
         p, R = super().target()

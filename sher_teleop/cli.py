@@ -437,6 +437,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--cycles", type=int, default=5000, help="cycles to time (default: %(default)s)")
     b.add_argument(
+        "--callgrind", action="store_true",
+        help="count instructions per call under valgrind's callgrind instead of timing (noise does not move them; "
+        "slow: use --cycles 1000)",
+    )  # fmt: skip
+    b.add_argument(
         "--robot", choices=("sim", "galil"), default="sim",
         help="galil: the real drivers (Galil, HYPERION, Net F/T) against their emulators, beside the simulated backend",
     )  # fmt: skip
@@ -576,7 +581,16 @@ def _cmd_config(args: argparse.Namespace, config: Config) -> int:
 def _bench_cycle(args: argparse.Namespace, config: Config) -> None:
     if args.cycles < 100:
         raise SherTeleopError("--cycles must be at least 100 for a meaningful median.")
-    if args.robot == "galil":
+    if args.callgrind:
+        if args.robot != "sim":
+            raise SherTeleopError("--callgrind counts the simulated robot's cycle only.")
+        from bench import cycle
+
+        try:
+            cycle.instructions(list(args.overrides), args.cycles)
+        except RuntimeError as exc:
+            raise SherTeleopError(str(exc)) from exc
+    elif args.robot == "galil":
         from bench import hardware
 
         hardware.main(config, args.cycles, args.overrides)
