@@ -229,7 +229,7 @@ def instructions(overrides: list[str], cycles: int) -> dict:
     return result
 
 
-if __name__ == "__main__":  # the counted run of ``instructions``: python -m bench.cycle step|clarabel CYCLES [overrides]
+if __name__ == "__main__":  # the counted run of ``instructions``: bench.cycle step|clarabel CYCLES [overrides]
     from common.config import load_config
     from sim.scripted import triangle_sweep as _sweep
 
