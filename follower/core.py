@@ -149,7 +149,10 @@ class FollowerCore:
         self._watchdog_s = control.watchdog_ms * 1e-3
         self._engage_window_s = control.teleoperation.engage_window_ms * 1e-3
         self._fbg_stale_s = control.fbg_stale_ms * 1e-3
-        senders = config.security.max_senders
+        security = config.security
+        self._max_rate_hz, self._clock_slack_s = security.max_sample_rate_hz, security.clock_slack_ms * 1e-3
+        self._tip_speed_max, self._cp_jump_margin = config.qp.tip_speed_max_m_s, security.cp_jump_margin_m
+        senders = security.max_senders
         # per leader (bounded, the engaged one never dropped): (epoch, follower time of its last
         # accepted sample) of the epoch it last engaged; and (epoch, seq) of its newest sample
         self._engaged_epochs: LruDict[str, tuple[int, float]] = LruDict(senders, lambda: self.leader)
@@ -548,14 +551,13 @@ class FollowerCore:
         send time must not go back, nor run ahead of the arrival times by more than the
         clock slack, and its seq cannot advance faster than ``max_sample_rate_hz``."""
         tr = self._tracker
-        sec = self.config.security
         dt_sender_s = (s.t - tr.last_t_ns) * 1e-9
         if dt_sender_s < 0.0:
             return f"its send time is {-dt_sender_s * 1e3:.3f} ms before the followed stream's last"
         ahead_s = self._runs_ahead(s, t_rx)
         if ahead_s is not None:
             return f"its send time runs {ahead_s * 1e3:.1f} ms ahead of what the stream's arrivals allow"
-        if s.seq - tr.last_seq > 1 + dt_sender_s * sec.max_sample_rate_hz:
+        if s.seq - tr.last_seq > 1 + dt_sender_s * self._max_rate_hz:
             return f"seq advanced by {s.seq - tr.last_seq} in {dt_sender_s * 1e3:.3f} ms of its clock"
         return None
 
@@ -565,11 +567,11 @@ class FollowerCore:
         offset plus the delay, so it is never below the smallest value the stream has shown
         (tracked downwards, which follows clock drift); a late arrival only raises it."""
         ahead_s = self._min_offset_s - (t_rx - s.t * 1e-9)
-        return ahead_s if ahead_s > self.config.security.clock_slack_ms * 1e-3 else None
+        return ahead_s if ahead_s > self._clock_slack_s else None
 
     def _cp_plausible(self, cp, cp_last, dt_s: float) -> bool:
         """``cp`` moved from ``cp_last`` by at most the tip speed limit over ``dt_s`` plus the margin."""
-        bound = self.config.qp.tip_speed_max_m_s * max(dt_s, 0.0) + self.config.security.cp_jump_margin_m
+        bound = self._tip_speed_max * max(dt_s, 0.0) + self._cp_jump_margin
         dx, dy, dz = cp[0] - cp_last[0], cp[1] - cp_last[1], cp[2] - cp_last[2]
         return dx * dx + dy * dy + dz * dz <= bound * bound
 
