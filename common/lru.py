@@ -61,6 +61,13 @@ class LruDict(Generic[K, V]):
         with self._lock:
             self._set(key, value)
 
+    def swap(self, key: K, value: V) -> V | None:
+        """Store ``value`` under ``key`` and return what was there (None): ``get`` then a store, in one lock."""
+        with self._lock:
+            old = self._d.get(key)
+            self._set(key, value)
+            return old
+
     def setdefault(self, key: K, default: V) -> V:
         with self._lock:
             d = self._d

@@ -475,9 +475,8 @@ class FollowerCore:
         docs/security.md): nothing a sender claims outlives the watchdog window unless it is
         followed, and a stream that cannot be the engaged one puts the follower in hold."""
         key = (s.epoch, s.seq)
-        if self._last_seen.get(s.leader) == key:
+        if self._last_seen.swap(s.leader, key) == key:
             return  # the same sample as last cycle (a ring of one is read every cycle)
-        self._last_seen[s.leader] = key
         if self.state == State.FOLLOWING and s.leader != self.leader:
             self.rejected["foreign_leader"] += 1
             if self._refused != s.leader:

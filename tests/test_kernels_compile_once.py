@@ -52,7 +52,7 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
     started, after = json.loads(out.stdout.strip().splitlines()[-1])
     entry_points = ("common.poe_kernel.poe_kinematics", "follower.qp.compiled.qp_build",
                     "follower.qp.compiled.qp_solve", "follower.reading_health_compiled.joints_step",
-                    "follower.reading_health_compiled.readings_step",
+                    "follower.reading_health_compiled.readings_step", "follower.qp.compiled.qp_step",
                     "follower.teleoperation_compiled.tracker_twist", "follower.teleoperation_compiled.tracker_update",
                     "follower.adaptive_compiled.adaptive_step",
                     "sim.world_compiled.robot_step", "sim.world_compiled.world_truth",

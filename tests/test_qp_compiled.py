@@ -132,13 +132,13 @@ def _boxed_problem(model, builder):
 def test_an_uncertified_active_set_falls_back_to_clarabel_and_is_counted(model, builder, compiled_qp, monkeypatch):
     kin, v = _boxed_problem(model, builder)
     expected = ClarabelQp(JOINT_NAMES, model.limits.velocity).solve(builder.build(kin, v, np.zeros(5)))
-    solve = compiled.qp_solve
+    solve = compiled.qp_step
 
     def uncertified(*args):
         code, mask, iterations = solve(*args)
         return (compiled.FALLBACK, 0, iterations) if code == compiled.ACTIVE_SET else (code, mask, iterations)
 
-    monkeypatch.setattr(compiled, "qp_solve", uncertified)
+    monkeypatch.setattr(compiled, "qp_step", uncertified)
     result = compiled_qp.step(kin, v, np.zeros(5))
     assert compiled_qp.fallbacks == 1 and "Clarabel" in result.status and result.ok
     assert np.abs(result.q_dot - expected.q_dot).max() <= 1e-12 and result.active == expected.active
@@ -146,7 +146,7 @@ def test_an_uncertified_active_set_falls_back_to_clarabel_and_is_counted(model, 
 
 def test_a_fallback_answer_that_fails_the_kkt_conditions_is_never_sent(model, builder, compiled_qp, monkeypatch):
     kin, v = _boxed_problem(model, builder)
-    monkeypatch.setattr(compiled, "qp_solve", lambda *args: (compiled.FALLBACK, 0, 50))
+    monkeypatch.setattr(compiled, "qp_step", lambda *args: (compiled.FALLBACK, 0, 50))
     reference = compiled_qp._reference
     box_least_squares = reference._box_least_squares
 

@@ -326,6 +326,14 @@ def qp_solve(P, S, x, state, work, L, index, q_dot, result):
     return ACTIVE_SET, qp_finish(P, S, x, True, True, q_dot, result, work), iterations
 
 
+@njit(cache=True, nogil=True)
+def qp_step(J_body, J_tip, R_spatial_body, q, v_des_body, previous, has_previous, P, S, L, x, state, work, index,
+            q_dot, result):  # fmt: skip
+    """``qp_build`` then ``qp_solve``: a cycle's problem built and solved in one call."""
+    qp_build(J_body, J_tip, R_spatial_body, q, v_des_body, previous, has_previous, P, S, L, work[0])
+    return qp_solve(P, S, x, state, work, L, index, q_dot, result)
+
+
 class CompiledQp:
     """The cycle's optimizer: ``QpBuilder`` and ``ClarabelQp`` in two compiled calls (same results)."""
 
@@ -369,6 +377,10 @@ class CompiledQp:
         J = np.vstack([np.eye(5), np.zeros((1, 5))])
         self._build(J, J[:3], np.eye(3), np.zeros(N), np.ones(6), None)
         self._solve()
+        kin = Kinematics(q=np.zeros(N), R_spatial_body=np.eye(3), p_spatial_body=np.zeros(3),
+                         p_spatial_tip=np.zeros(3), J_body=J, J_tip_linear_spatial=J[:3])  # fmt: skip
+        self.step(kin, np.ones(6), np.zeros(N))  # (qp_step, with and without the previous command)
+        self.step(kin, np.ones(6), None)
         box_guess = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
         self.P[FREE] = 1e3 * box_guess  # out of the box: through the active set
         self._solve()
@@ -385,8 +397,17 @@ class CompiledQp:
     def step(self, kin: Kinematics, v_des_body: np.ndarray, previous: np.ndarray | None = None) -> QpResult:
         """``ClarabelQp.solve(QpBuilder.build(kin, v_des_body, previous))``, compiled."""
         t0 = self._timer()
-        self._build(kin.J_body, kin.J_tip_linear_spatial, kin.R_spatial_body, kin.q, v_des_body, previous)
-        return self._solve(t0)
+        has_previous = previous is not None
+        self._in_J[:], self._in_J_tip[:], self._in_R[:] = kin.J_body, kin.J_tip_linear_spatial, kin.R_spatial_body
+        self._in_q[:], self._in_v[:] = kin.q, v_des_body
+        if has_previous:
+            self._in_previous[:] = previous
+        code, mask, iterations = qp_step(self._in_J, self._in_J_tip, self._in_R, self._in_q, self._in_v,
+                                         self._in_previous, has_previous, self.P, self.S, self._L, self.x,
+                                         self._state, self._work, self._index, self.q_dot, self.result)  # fmt: skip
+        if code == FALLBACK:
+            return self._fallback(t0, iterations)
+        return self._result(code != NON_FINITE, STATUS[code], mask, iterations, t0)
 
     def solve(self, problem: QpProblem) -> QpResult:
         """A reference problem solved by the kernels (what the tests compare); the constants of
