@@ -117,3 +117,10 @@ def test_the_protected_callback_may_read_its_own_table():
     threading.Thread(target=fill, daemon=True).start()
     assert done.wait(5), "deadlocked"
     assert "a" in table and len(table) == 2
+
+
+def test_swap_returns_the_old_value_stores_the_new_and_keeps_the_protected_entry():
+    table = LruDict(2, lambda: "engaged")
+    assert table.swap("engaged", 1) is None and table.swap("engaged", 2) == 1
+    assert table.swap("a", 3) is None and table.swap("b", 4) is None  # full: drops "a", never "engaged"
+    assert "a" not in table and table.peek("engaged") == 2 and table.peek("b") == 4 and table.dropped == 1
