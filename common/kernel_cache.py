@@ -20,6 +20,7 @@ KERNEL_SOURCES = (  # every module that defines a kernel (tests/test_kernels_com
     "common/kernel_cache.py", "common/poe_kernel.py", "common/so3_kernel.py", "follower/drive_model.py",
     "follower/qp/active_set.py", "follower/qp/compiled.py", "follower/reading_health_compiled.py",
     "follower/teleoperation.py", "follower/teleoperation_compiled.py", "follower/adaptive_compiled.py",
+    "follower/core_compiled.py",
     "leader/core_compiled.py", "sim/omni_compiled.py", "sim/world_compiled.py",
 )  # fmt: skip
 

@@ -159,5 +159,9 @@ class CompiledAdaptive(AdaptiveScleraForce):
         out = self._out
         adaptive_step(self._state, self._params, float(t), fx, fy, float(ix), float(iy), bool(following),
                       bool(may_activate), out)  # fmt: skip
-        a0, a1, v0, v1, f0, f1, d0, d1, c0, c1 = out.tolist()
+        return self.output()
+
+    def output(self) -> AdaptiveOutput:
+        """The last step's output (``step``'s return value), from the kernel's output array."""
+        a0, a1, v0, v1, f0, f1, d0, d1, c0, c1 = self._out.tolist()
         return AdaptiveOutput((a0 != 0.0, a1 != 0.0), (v0, v1), (f0, f1), (d0, d1), (c0, c1))

@@ -32,10 +32,11 @@ from common.vec import any_nonzero
 from follower.adaptive import AdaptiveOutput, AdaptiveScleraForce
 from follower.adaptive_compiled import CompiledAdaptive
 from follower.admittance import Admittance
+from follower.core_compiled import INFO, control_step
 from follower.drive_model import DriveModel
 from follower.interfaces import FbgReading, JointReading, ReadingChecks, WrenchReading
 from follower.qp import QpResult
-from follower.qp.compiled import CompiledQp
+from follower.qp.compiled import FALLBACK, NON_FINITE, STATUS, CompiledQp
 from follower.qp.reference import ReferenceQp
 from follower.reading_health import ReadingHealth
 from follower.reading_health_compiled import (
@@ -139,6 +140,7 @@ class FollowerCore:
         health = ReadingHealth if reference else CompiledReadingHealth
         self._health = health(config.control.readings, model.limits, timeout)
         self._fused_checks = not reference  # the three readings' checks in one compiled call
+        self._compiled_control = not reference  # and the twist, the adaptive law and the QP in another
         self._q_dot_sent = ZERO5  # the command of the previous cycle (what the drive applied since)
         self._moving = 1e-3 * model.limits.velocity  # joints slower than this are at rest (for the stop's shaping)
         self._moving_l = self._moving.tolist()
@@ -166,6 +168,13 @@ class FollowerCore:
         self._bad_cycles = 0
         self._qp_failures = 0
         self.qp_failures_total = 0  # cycles whose QP gave no (certified) answer, since start
+        if self._compiled_control:
+            # what the control kernel takes besides its parts' own state: copies of the readings (one type
+            # each, whatever a backend hands in), the cooperative twist, what ran
+            self._q_in, self._q_dot_in, self._v_in = np.zeros(5), np.zeros(5), np.zeros(6)
+            self._moving_in = np.array(self._moving, dtype=float)
+            self._info = np.zeros(INFO, dtype=np.int64)
+            self._warm_up_control()
 
     @property
     def qp_fallbacks(self) -> int:
@@ -283,51 +292,12 @@ class FollowerCore:
         else:
             self._pedal_events(inp, handle, events)
 
-        v_user = np.zeros(6)
-        if self.state == State.FOLLOWING:
-            v_user = self._tracker.twist(kin, t) if tele else self._admittance.twist()
-        v_des = v_user
-        adaptive = None
-        engaged_or_held = self.state in (State.FOLLOWING, State.HOLD)
-        if mode.is_adaptive and (engaged_or_held or (self.state == State.IDLE and self._adaptive.relieving)):
-            # The adaptive law acts on the lateral velocity of the shaft where it meets the
-            # sclera, which is what changes F_s; the user's rotation is kept. With the shaft
-            # point at (0, 0, -c) in {B}: v_sclera = v + w x (0, 0, -c), whose x, y parts are
-            # (v_x - c w_y, v_y + c w_x).
-            length = self.model.tool_length
-            c = length - min(max(fbg.depth, 0.0), length)
-            vx, vy, _, wx, wy, _ = v_user.tolist()
-            user_sclera_xy = (vx - c * wy, vy + c * wx)
-            was_active = tuple(self._adaptive.active)
-            # Outside following it only relieves; in idle (a relief carried over a mode change) it
-            # only finishes that relief.
-            following = self.state == State.FOLLOWING
-            adaptive = self._adaptive.step(t, fbg.fs_body, user_sclera_xy, following, engaged_or_held)
-            for i, axis in enumerate("xy"):
-                if adaptive.active[i] != was_active[i]:
-                    word = "on" if adaptive.active[i] else "off"
-                    kind = Kind.ADAPTIVE_ON if adaptive.active[i] else Kind.ADAPTIVE_OFF
-                    text = f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN"
-                    events.append(CoreEvent(kind, axis, text))
-            if adaptive.active[0] or adaptive.active[1]:
-                v_des = v_user.copy()
-                if adaptive.active[0]:
-                    v_des[0] = adaptive.velocity_body_xy[0] + c * wy
-                if adaptive.active[1]:
-                    v_des[1] = adaptive.velocity_body_xy[1] - c * wx
-                if tele and self.state == State.FOLLOWING:
-                    self._tracker.reanchor_body_axes(kin, adaptive.active)
-
-        qp = None
+        if self._compiled_control:
+            v_user, v_des, adaptive, qp = self._control_compiled(t, kin, joints, fbg, tele, mode, events)
+        else:
+            v_user, v_des, adaptive, qp = self._control_reference(t, kin, joints, fbg, tele, mode, events)
         q_dot = ZERO5
-        # Nothing asked while the joints still move (a release, a hold, the deadband): the stop goes
-        # through the QP's shaping too, which commands zero unless the drive, braking each joint at its
-        # own limit, would bend the motion into the eye (then it brakes along the motion's line).
-        asked = any_nonzero(v_des)
-        braking = not asked and self.state != State.FAULT and any(
-            abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l, strict=True))  # fmt: skip
-        if asked or braking:
-            qp = self._qp.step(kin, v_des, joints.q_dot)
+        if qp is not None:
             if qp.ok:
                 self._qp_failures = 0
                 q_dot = qp.q_dot
@@ -359,6 +329,94 @@ class FollowerCore:
             qp=qp,
             events=tuple(events),
         )
+
+    # ----------------------------------------------------------------- the control part of a cycle
+    def _control_reference(self, t, kin, joints, fbg, tele, mode, events):
+        """The user's twist, the adaptive law, the QP: (v_user, v_des, adaptive output, QP result)."""
+        v_user = np.zeros(6)
+        if self.state == State.FOLLOWING:
+            v_user = self._tracker.twist(kin, t) if tele else self._admittance.twist()
+        v_des = v_user
+        adaptive = None
+        engaged_or_held = self.state in (State.FOLLOWING, State.HOLD)
+        if mode.is_adaptive and (engaged_or_held or (self.state == State.IDLE and self._adaptive.relieving)):
+            # The adaptive law acts on the lateral velocity of the shaft where it meets the
+            # sclera, which is what changes F_s; the user's rotation is kept. With the shaft
+            # point at (0, 0, -c) in {B}: v_sclera = v + w x (0, 0, -c), whose x, y parts are
+            # (v_x - c w_y, v_y + c w_x).
+            length = self.model.tool_length
+            c = length - min(max(fbg.depth, 0.0), length)
+            vx, vy, _, wx, wy, _ = v_user.tolist()
+            user_sclera_xy = (vx - c * wy, vy + c * wx)
+            was_active = tuple(self._adaptive.active)
+            # Outside following it only relieves; in idle (a relief carried over a mode change) it
+            # only finishes that relief.
+            following = self.state == State.FOLLOWING
+            adaptive = self._adaptive.step(t, fbg.fs_body, user_sclera_xy, following, engaged_or_held)
+            _adaptive_events(was_active, adaptive.active, fbg, events)
+            if adaptive.active[0] or adaptive.active[1]:
+                v_des = v_user.copy()
+                if adaptive.active[0]:
+                    v_des[0] = adaptive.velocity_body_xy[0] + c * wy
+                if adaptive.active[1]:
+                    v_des[1] = adaptive.velocity_body_xy[1] - c * wx
+                if tele and self.state == State.FOLLOWING:
+                    self._tracker.reanchor_body_axes(kin, adaptive.active)
+        # Nothing asked while the joints still move (a release, a hold, the deadband): the stop goes
+        # through the QP's shaping too, which commands zero unless the drive, braking each joint at its
+        # own limit, would bend the motion into the eye (then it brakes along the motion's line).
+        asked = any_nonzero(v_des)
+        braking = not asked and self.state != State.FAULT and any(
+            abs(v) > m for v, m in zip(joints.q_dot.tolist(), self._moving_l, strict=True))  # fmt: skip
+        qp = self._qp.step(kin, v_des, joints.q_dot) if asked or braking else None
+        return v_user, v_des, adaptive, qp
+
+    def _control_compiled(self, t, kin, joints, fbg, tele, mode, events):
+        """``_control_reference`` in one kernel call (``follower.core_compiled``)."""
+        state = self.state
+        following = state == State.FOLLOWING
+        engaged_or_held = following or state == State.HOLD
+        track = following and tele
+        tracker, law, qp, info = self._tracker, self._adaptive, self._qp, self._info
+        if following and not tele:
+            self._v_in[:] = self._admittance.twist()
+        else:
+            self._v_in[:] = 0.0
+        run_adaptive = mode.is_adaptive and (engaged_or_held or (state == State.IDLE and law.relieving))
+        fx = fy = depth = 0.0
+        if run_adaptive:
+            fx, fy = fbg.fs_body.tolist()
+            depth = float(fbg.depth)
+        self._q_in[:], self._q_dot_in[:] = joints.q, joints.q_dot
+        v_user, v_des = np.empty(6), np.empty(6)
+        t0 = qp._timer()  # (the QP's time then includes the twist's and the law's: under a microsecond)
+        control_step(tracker._state, tracker._params, track, t - tracker.last_rx <= tracker._ff_timeout_s, self._v_in,
+                     kin.p_spatial_tip, kin.R_spatial_body, kin.p_spatial_body, kin.J_body, kin.J_tip_linear_spatial,
+                     self._q_in, self._q_dot_in, self._moving_in, law._state, law._params, law._out, run_adaptive,
+                     float(t), fx, fy, depth, self.model.tool_length, following, engaged_or_held, track,
+                     state != State.FAULT, qp.P, qp.S, qp._L, qp.x, qp._state, qp._work, qp._index, qp.q_dot,
+                     qp.result, v_user, v_des, info)  # fmt: skip
+        ran, was_x, was_y, _, _, qp_ran, code, mask, iterations = info.tolist()  # (core_compiled's layout)
+        adaptive = None
+        if ran:
+            adaptive = law.output()
+            _adaptive_events((bool(was_x), bool(was_y)), adaptive.active, fbg, events)
+        if not qp_ran:
+            return v_user, v_des, adaptive, None
+        if code == FALLBACK:
+            return v_user, v_des, adaptive, qp._fallback(t0, iterations)
+        return v_user, v_des, adaptive, qp._result(code != NON_FINITE, STATUS[code], mask, iterations, t0)
+
+    def _warm_up_control(self) -> None:
+        """Compile (or load from numba's cache) the control kernel, on copies of its parts' state."""
+        tracker, law, qp = self._tracker, self._adaptive, self._qp
+        kin = self._kinematics(np.zeros(5))
+        control_step(tracker._state.copy(), tracker._params, True, True, self._v_in, kin.p_spatial_tip,
+                     kin.R_spatial_body, kin.p_spatial_body, kin.J_body, kin.J_tip_linear_spatial, self._q_in,
+                     self._q_dot_in, self._moving_in, law._state.copy(), law._params, law._out.copy(), True, 0.0,
+                     0.0, 0.0, 0.0, self.model.tool_length, True, True, True, True, qp.P.copy(), qp.S.copy(),
+                     qp._L.copy(), qp.x.copy(), qp._state.copy(), qp._work.copy(), qp._index.copy(), qp.q_dot.copy(),
+                     qp.result.copy(), np.empty(6), np.empty(6), self._info.copy())  # fmt: skip
 
     # ----------------------------------------------------------------- helpers
     def _checked_readings(
@@ -666,3 +724,13 @@ class FollowerCore:
             qp=None,
             events=tuple(events),
         )
+
+
+def _adaptive_events(was: tuple[bool, bool], now, fbg: FbgReading, events: list[CoreEvent]) -> None:
+    """The adaptive law's activations and releases of this cycle, as events."""
+    for i, axis in enumerate("xy"):
+        if now[i] != was[i]:
+            word = "on" if now[i] else "off"
+            kind = Kind.ADAPTIVE_ON if now[i] else Kind.ADAPTIVE_OFF
+            text = f"adaptive {axis} {word} at F_s{axis} = {1e3 * fbg.fs_body[i]:.1f} mN"
+            events.append(CoreEvent(kind, axis, text))

@@ -324,3 +324,24 @@ def test_a_stop_while_the_joints_still_move_goes_through_the_qp_shaping():
     held = [o for o in outs if o.state.value == "hold"]
     assert held and held[0].qp is not None and not held[0].v_des_body.any()  # braking: shaped by the QP
     assert held[-1].qp is None and not held[-1].q_dot.any()  # at rest: zero, no QP
+
+
+@pytest.mark.parametrize("reference", [False, True])
+def test_a_qp_without_an_answer_commands_zero_is_an_event_and_a_run_of_them_faults(reference, monkeypatch):
+    """A twist the QP cannot solve (not finite: a broken input to the law) gives no command, an event
+    each cycle, and after ``qp_fault_cycles`` of them a fault; the compiled control kernel and the
+    reference decide alike."""
+    r = rig(Mode.COOPERATIVE)
+    if reference:
+        from follower.core import FollowerCore
+
+        r.core = FollowerCore(r.model, r.config, Mode.COOPERATIVE, reference=True)
+    for _ in range(10):
+        r.cycle(pedal=True)
+    assert r.core.state.value == "following"
+    monkeypatch.setattr(r.core._admittance, "twist", lambda: np.array([np.nan, 0, 0, 0, 0, 0.0]))
+    outs = [r.cycle(pedal=True) for _ in range(r.config.control.qp_fault_cycles)]
+    assert all(not out.q_dot.any() for out in outs)
+    assert all(Kind.QP_FAILED in [e.kind for e in out.events] for out in outs)
+    assert [out.state.value for out in outs] == ["following"] * (len(outs) - 1) + ["fault"]
+    assert "consecutive QP failures" in r.core.fault_reason and r.core.qp_failures_total == len(outs)

@@ -21,11 +21,11 @@ from common.modes import Mode
 from study.rigs import FollowerNodeRig, NodeRig
 import common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled
 import sim.world_compiled, leader.core_compiled, common.so3_kernel, sim.omni_compiled
-import follower.teleoperation_compiled, follower.adaptive_compiled
+import follower.teleoperation_compiled, follower.adaptive_compiled, follower.core_compiled
 
 modules = (common.poe_kernel, follower.qp.active_set, follower.qp.compiled, follower.reading_health_compiled,
            sim.world_compiled, leader.core_compiled, common.so3_kernel, sim.omni_compiled,
-           follower.teleoperation_compiled, follower.adaptive_compiled)
+           follower.teleoperation_compiled, follower.adaptive_compiled, follower.core_compiled)
 def signatures():
     return {f"{m.__name__}.{name}": len(obj.signatures) for m in modules for name, obj in vars(m).items()
             if hasattr(obj, "signatures") and hasattr(obj, "py_func")}
@@ -54,7 +54,7 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
                     "follower.qp.compiled.qp_solve", "follower.reading_health_compiled.joints_step",
                     "follower.reading_health_compiled.readings_step", "follower.qp.compiled.qp_step",
                     "follower.teleoperation_compiled.tracker_twist", "follower.teleoperation_compiled.tracker_update",
-                    "follower.adaptive_compiled.adaptive_step",
+                    "follower.adaptive_compiled.adaptive_step", "follower.core_compiled.control_step",
                     "sim.world_compiled.robot_step", "sim.world_compiled.world_truth",
                     "sim.world_compiled.fbg_measure", "sim.world_compiled.handle_measure",
                     "leader.core_compiled.leader_pose", "leader.core_compiled.haptic_force",

@@ -57,16 +57,15 @@ def test_an_exception_in_the_cycle_faults_the_follower_publishes_why_and_the_loo
     """Found by injection: the QP raising at cycle 200 ended the loop with the last sample saying
     state hold, fault None."""
     node, link, commands = node_for()
-    solve, n = node.core._qp.step, [0]
+    n = [0]
 
-    def failing_solve(*args):
+    def failing_twist():  # some motion, so the QP runs; then the control part of the cycle raises
         n[0] += 1
         if n[0] == 200:
             raise RuntimeError("simulated solver panic")
-        return solve(*args)
+        return np.array([1e-3, 0, 0, 0, 0, 0])
 
-    node.core._qp.step = failing_solve
-    node.core._admittance.twist = lambda: np.array([1e-3, 0, 0, 0, 0, 0])  # some motion, so the QP runs
+    node.core._admittance.twist = failing_twist
     run_until(node, lambda: node.cycles > 0 and n[0] >= 200 and node.cycles > 400)
     faults = [m for m in link.published if m.state == "fault"]
     assert faults and faults[0].fault == "exception: RuntimeError: simulated solver panic"
