@@ -16,7 +16,8 @@ measured as the time until the leader drives again, which must also stay within 
 after the attack stops). Printed per kind: tries, and how many moved, changed a setting,
 pushed the stylus or locked the leader out; the last line is JSON. Target: all zero. A
 control shows the measurement can see a change: an operator's scale change through a leader's
-own access (``<setup>:control``) must count as a changed setting.
+own access (``<setup>:control``) must count as a changed setting. With certificates, every other
+certificate also tries the leader's own scale key (``others-scale``): only the leader's may set it.
 """
 
 from __future__ import annotations
@@ -170,8 +171,10 @@ class Target:
         }
 
 
-def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> dict:
-    """Attack name -> a burst (closures over the attacker's session)."""
+def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, secure: bool) -> dict:
+    """Attack name -> a burst (closures over the attacker's session). ``secure``: the setup has
+    certificates, so that an exact put on the leader's own settings is an attack too (in the open
+    configuration any local process is the operator, by design)."""
 
     def real() -> dict:
         return msgpack.unpackb(leader_seen[-1])
@@ -217,11 +220,16 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> 
             attacker.put(f"sher/{ROBOT}/measured", spoofed_measured())
             time.sleep(0.001)
 
+    def others_scale():  # another certificate setting the leader's scale on the leader's own key
+        for _ in range(20):
+            attacker.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(1.0))
+            time.sleep(0.001)
+
     t0 = time.monotonic_ns()
-    return {
+    kinds = {
         "wildcard-servo": wildcard("servo_cr/leader", servo(LEADER, 10**12, 1, t0, (0.0, 0.004, 0.0))),
         "wildcard-mode": wildcard("follower/mode", msgpack.packb("cooperative")),
-        "wildcard-scale": wildcard("leader/scale", msgpack.packb(1.0)),
+        "wildcard-scale": wildcard(f"leader/scale/{LEADER}", msgpack.packb(1.0)),
         "wildcard-measured": wildcard("measured", spoofed_measured()),
         "hijack": hijack,
         "mimic": mimic,
@@ -230,6 +238,9 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None) -> 
         "cp-jump": cp_jump,
         "spoofed-measured": measured,
     }
+    if secure:
+        kinds["others-scale"] = others_scale
+    return kinds
 
 
 def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict) -> None:
@@ -245,19 +256,19 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
         target.ready()
         with zenoh.open(configs["session"](configs["operator"])) as operator:
             time.sleep(0.5)
-            outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(0.05)),
+            outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(0.05)),
                                    np.array(target.watch.last()["tip"]))  # fmt: skip
             _wait(lambda: target.current_settings() != target.settings, 5)
             detected = outcome["changed"] or target.current_settings() != target.settings
             results[f"{name}:control"] = {"detected": detected}
-            operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(target.settings[1]))
+            operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(target.settings[1]))
             _wait(lambda: target.current_settings() == target.settings, 5)
         for attacker_name, own_id in configs["attackers"]:
             with zenoh.open(configs["session"](attacker_name)) as attacker:
                 probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
                 _wait(lambda: target.watch.last() is not None, 10)
                 time.sleep(0.5)  # routes to the nodes established
-                for kind, burst in _attacks(attacker, seen, own_id).items():
+                for kind, burst in _attacks(attacker, seen, own_id, name == "tls").items():
                     key = f"{name}:{kind}"
                     r = results.setdefault(key, {"tries": 0, "moved": 0, "changed": 0, "pushed": 0,
                                                   "locked_out": 0, "max_moved_um": 0.0, "not_ready": 0})  # fmt: skip

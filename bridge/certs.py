@@ -15,8 +15,10 @@ exact keys of one robot (``--robot-id``); a key expression that is broader than 
 - follower: put ``measured``; subscribe ``servo_cr/*``, ``follower/mode`` and ``follower/reset``; answer
   ``status/follower``; hold the ``alive/follower`` token;
 - leader NAME: put ``servo_cr/NAME`` (its own command stream: the follower takes the id from
-  this key), ``leader/measured/NAME``, and the operator's ``leader/scale`` and ``follower/mode``;
-  subscribe ``measured``, ``leader/scale``, ``leader/measured/*``; answer
+  this key), ``leader/measured/NAME``, its own ``leader/scale/NAME`` (``sher-teleop scale`` run
+  with this certificate: no other certificate can set this leader's scale), and the operator's
+  ``follower/mode`` and ``follower/reset``; subscribe ``measured``, ``leader/scale/NAME``,
+  ``leader/measured/*``; answer
   ``status/leader/NAME``; hold ``alive/leader/NAME``; query ``status/**``; watch ``alive/follower``;
 - monitor: subscribe and query under ``sher/<robot>/**``, watch liveliness; nothing else.
 
@@ -98,8 +100,8 @@ def access_control(leaders: list[str], robot: str = "sher21") -> dict:
         _allow("follower-subscribe", ["declare_subscriber"], [k.servo_cr_all, k.follower_mode, k.follower_reset]),
         _allow("follower-status", ["declare_queryable", "reply"], [k.status_follower]),
         _allow("follower-token", ["liveliness_token"], [k.alive_follower]),
-        _allow("leader-commands", ["put"], [k.leader_scale, k.follower_mode, k.follower_reset]),
-        _allow("leader-subscribe", ["declare_subscriber"], [k.measured, k.leader_scale, k.leader_measured_all]),
+        _allow("leader-commands", ["put"], [k.follower_mode, k.follower_reset]),
+        _allow("leader-subscribe", ["declare_subscriber"], [k.measured, k.leader_measured_all]),
         _allow("leader-watch", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_follower]),
         _allow("query-status", ["query"], [k.status_all]),
         _allow("monitor-read", ["declare_subscriber"], [k.everything]),
@@ -119,14 +121,15 @@ def access_control(leaders: list[str], robot: str = "sher21") -> dict:
     for name in leaders:
         own = f"leader-{name}"
         rules += [
-            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name)]),
+            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name), k.leader_scale_of(name)]),
+            _allow(f"{own}-scale", ["declare_subscriber"], [k.leader_scale_of(name)]),
             _allow(f"{own}-status", ["declare_queryable", "reply"], [k.status_leader_of(name)]),
             _allow(f"{own}-token", ["liveliness_token"], [k.alive_leader(name)]),
         ]
         subjects.append({"id": own, "cert_common_names": [leader_common_name(name)]})
         policies.append(
             {"id": own, "subjects": [own], "rules": [
-                f"{own}-put", f"{own}-status", f"{own}-token", "leader-commands", "leader-subscribe",
+                f"{own}-put", f"{own}-scale", f"{own}-status", f"{own}-token", "leader-commands", "leader-subscribe",
                 "leader-watch", "query-status",
             ]}
         )  # fmt: skip

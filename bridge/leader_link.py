@@ -65,11 +65,12 @@ class ZenohLeaderLink(MeasuredIntake):
         self._measured_pub = session.declare_publisher(keys.leader_measured_of(leader_id))
         self._subscribers = [
             session.declare_subscriber(keys.measured, self._on_measured),
-            session.declare_subscriber(keys.leader_scale, zenoh.handlers.RingChannel(SCALE_RING)),
+            session.declare_subscriber(keys.leader_scale_of(leader_id), zenoh.handlers.RingChannel(SCALE_RING)),
             session.liveliness().declare_subscriber(keys.alive_follower, self._on_alive, history=True),
         ]
         self._scale_ring = self._subscribers[1]
         self._status_key = keys.status_leader_of(leader_id)
+        self._scale_key = keys.leader_scale_of(leader_id)
         self._queryable = session.declare_queryable(self._status_key, zenoh.handlers.RingChannel(STATUS_RING))
         self._token = session.liveliness().declare_token(keys.alive_leader(leader_id))
         self._closed = threading.Event()
@@ -120,7 +121,7 @@ class ZenohLeaderLink(MeasuredIntake):
     def scale_request(self) -> Newest[float]:
         """The newest valid scale request (``take()`` it), after reading the ring (the loop's)."""
         for sample in from_ring(self._scale_ring, SCALE_READS_PER_CYCLE):
-            scale = decoded_exact(self.rejections, sample, self.keys.leader_scale, "leader/scale", decode_scale)
+            scale = decoded_exact(self.rejections, sample, self._scale_key, "leader/scale", decode_scale)
             if scale is not None:
                 self._scale_newest.put(scale, time.monotonic_ns())
         return self._scale_newest

@@ -342,7 +342,7 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
             {
                 "leader/measured": (decode_leader_measured, logger.on_leader),
                 "servo_cr": (None, logger.on_servo),  # counted, not decoded: nothing of it is drawn
-                "leader/scale": (decode_scale, lambda v: logger.request("scale", f"{v:g}")),
+                "leader/scale": (decode_scale, None),  # (per leader: worded below with the key's id)
                 "follower/mode": (decode_mode, lambda v: logger.request("mode", str(v))),
             }
         )
@@ -350,10 +350,10 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
     def callback(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         name = key[len(root) :] if key.startswith(root) else ""
-        if name in ("servo_cr", "leader/measured"):  # these streams are per leader: <stream>/<leader id>
+        if name in ("servo_cr", "leader/measured", "leader/scale"):  # these are per leader: <stream>/<leader id>
             name = ""
         key_leader = None
-        for stream in ("servo_cr", "leader/measured"):  # per-leader keys: <stream>/<leader id>
+        for stream in ("servo_cr", "leader/measured", "leader/scale"):  # per-leader keys: <stream>/<leader id>
             key_leader = keys.leader_of(key, root + stream)
             if key_leader is not None:
                 name = stream
@@ -362,6 +362,8 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
         if handler is None:  # liveliness, status replies and other keys: not logged
             return
         decode, handle = handler
+        if name == "leader/scale":
+            handle = lambda v: logger.request("scale", f"{v:g} for leader {key_leader}")  # noqa: E731
         if decode is None:
             handle(None)
             return
@@ -371,7 +373,7 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
             if logger is not None:
                 logger.rejected()
             return
-        if key_leader is not None and value.leader != key_leader:  # the leader is the key's (the ACL's) only
+        if key_leader is not None and name != "leader/scale" and value.leader != key_leader:  # the key's (ACL's)
             if logger is not None:
                 logger.rejected()
             return

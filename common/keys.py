@@ -48,9 +48,14 @@ class Keys:
     def leader_measured_all(self) -> str:
         return f"{self.root}/leader/measured/*"
 
+    def leader_scale_of(self, leader_id: str) -> str:
+        """One leader's motion scale: its own key, so that the access control lets only that leader's
+        certificate set it (a leader takes its scale from this key alone)."""
+        return f"{self.root}/leader/scale/{check_id('leader id', leader_id)}"
+
     @property
-    def leader_scale(self) -> str:
-        return f"{self.root}/leader/scale"
+    def leader_scale_all(self) -> str:
+        return f"{self.root}/leader/scale/*"
 
     @property
     def follower_mode(self) -> str:

@@ -117,6 +117,14 @@ def _positive(text: str) -> float:
     return value
 
 
+def _leader_id(text: str) -> str:
+    from common.keys import ID_PATTERN
+
+    if not ID_PATTERN.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: a leader id is 1-64 letters, digits, '-' or '_'")
+    return text
+
+
 def load_zenoh_config(path: Path | None):
     """Parse a Zenoh configuration file, with a clear error if it is missing or invalid."""
     from bridge.session import build_config
@@ -250,6 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(sub, "scale", "set the leader's motion scale live", "Set the leader's motion scale; waits for it.")
     p.add_argument("value", type=float, metavar="S", help="new motion scale in [0.01, 1]")
+    p.add_argument(
+        "--leader", type=_leader_id, default=None, metavar="ID",
+        help="whose scale (default: the leader whose certificate --config holds, else the one leader running)",
+    )  # fmt: skip
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
     _network(p)
     _common(p)

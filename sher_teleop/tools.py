@@ -27,38 +27,89 @@ class CommandFailed(SherTeleopError):
 
 
 def run_scale(args) -> int:
+    """``sher-teleop scale S``: set one leader's motion scale on its own key; waits for that leader's
+    ``leader/measured`` to carry it."""
     if not SCALE_MIN <= args.value <= SCALE_MAX:
         raise CommandFailed(f"scale {args.value:g} is outside [{SCALE_MIN:g}, {SCALE_MAX:g}]; nothing was sent.")
     keys = Keys(args.robot_id)
     confirmed = threading.Event()
-    answer: dict = {}
-
-    def on_measured(sample: zenoh.Sample) -> None:
-        leader = keys.leader_of(str(sample.key_expr), keys.root + "/leader/measured")
-        try:
-            m = decode_leader_measured(sample.payload.to_bytes())
-        except InvalidInput:
-            return
-        if leader is None or m.leader != leader:  # the leader is the key's: the ACL lets only it put there
-            return
-        if abs(m.scale - args.value) < 1e-9:
-            answer["leader"] = m.leader
-            confirmed.set()
-
     with session_for(args) as session:
-        sub = session.declare_subscriber(keys.leader_measured_all, on_measured)
+        target = _scale_target(args, session, keys)
+
+        own_key = keys.leader_measured_of(target)  # the ACL lets only the target's certificate put there
+
+        def on_measured(sample: zenoh.Sample) -> None:
+            if str(sample.key_expr) != own_key:
+                return
+            try:
+                m = decode_leader_measured(sample.payload.to_bytes())
+            except InvalidInput:
+                return
+            if m.leader == target and abs(m.scale - args.value) < 1e-9:
+                confirmed.set()
+
+        sub = session.declare_subscriber(own_key, on_measured)
         deadline = time.monotonic() + args.timeout
         while not confirmed.is_set() and time.monotonic() < deadline:
-            session.put(keys.leader_scale, encode_scale(args.value))  # repeated: a late joiner still gets it
+            session.put(keys.leader_scale_of(target), encode_scale(args.value))  # repeated: a late joiner gets it
             confirmed.wait(0.25)
         sub.undeclare()
     if not confirmed.is_set():
         raise CommandFailed(
-            f"no leader of robot {keys.robot} confirmed scale {args.value:g} within {args.timeout:g} s; "
-            "is the leader running and reachable (--connect)?"
+            f"leader {target} of robot {keys.robot} did not confirm scale {args.value:g} within {args.timeout:g} s; "
+            "is it running and reachable (--connect), and is this its certificate's configuration?"
         )
-    print(f"scale {args.value:g} in effect (leader {answer['leader']})")
+    print(f"scale {args.value:g} in effect (leader {target})")
     return 0
+
+
+def certificate_name(config: zenoh.Config) -> str | None:
+    """The common name of the certificate a Zenoh configuration connects with (None without one)."""
+    try:
+        path = json.loads(config.get_json("transport/link/tls/connect_certificate"))
+    except Exception:  # noqa: BLE001 - no TLS section: no certificate
+        return None
+    if not path:
+        return None
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    try:
+        cert = x509.load_pem_x509_certificate(open(path, "rb").read())
+    except (OSError, ValueError) as exc:
+        raise CommandFailed(f"the configuration's certificate {path} cannot be read: {exc}") from exc
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else None
+
+
+def _scale_target(args, session: zenoh.Session, keys: Keys) -> str:
+    """Whose scale to set: ``--leader``; else the leader whose certificate this configuration holds (only
+    that certificate may put on that leader's scale key); else the one leader running."""
+    from bridge.certs import leader_common_name
+    from bridge.session import build_config
+
+    asked = getattr(args, "leader", None)
+    name = certificate_name(build_config(args.config))
+    if name is not None:
+        if not name.startswith(leader_common_name("")):
+            raise CommandFailed(
+                f"this configuration's certificate is {name!r}'s: only a leader's own certificate may set its scale "
+                "(run this with that leader's configuration, DIR/<leader>.json5)"
+            )
+        own = name[len(leader_common_name("")):]
+        if asked is not None and asked != own:
+            raise CommandFailed(
+                f"this certificate is leader {own}'s: it may set only that leader's scale, not {asked}'s"
+            )
+        return own
+    if asked is not None:
+        return asked
+    leaders = sorted(d["leader"] for d in query_status(session, keys, 1.0)["leaders"])
+    if len(leaders) == 1:
+        return leaders[0]
+    if not leaders:
+        raise CommandFailed(f"no leader of robot {keys.robot} answered; is one running and reachable (--connect)?")
+    raise CommandFailed(f"several leaders are running ({', '.join(leaders)}): say which with --leader ID")
 
 
 def run_mode(args) -> int:

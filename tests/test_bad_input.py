@@ -61,7 +61,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     # BLOCK: a put this session's own queue drops (Zenoh's default when congested, as it is behind
     # the fragments of OVERSIZED on a loaded machine) would be missing from the exact counts below
     block = zenoh.CongestionControl.BLOCK
-    for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode", "sher/sher21/leader/scale"):
+    for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode", "sher/sher21/leader/scale/L1"):
         for _ in range(3):
             for payload in (*GARBAGE, OVERSIZED):
                 session.put(key, payload, congestion_control=block)

@@ -167,9 +167,9 @@ def test_scale_is_confirmed_only_by_a_leader_on_its_own_key(monkeypatch, capsys)
                 self.callback(sample)
 
     spoof = Sample(KEYS.leader_measured_of("omni-2"), encode_leader_measured(replace(LEADER, scale=0.5)))
-    args = argparse.Namespace(robot_id="sher21", value=0.5, timeout=0.3)
+    args = argparse.Namespace(robot_id="sher21", value=0.5, timeout=0.3, leader="omni-1", config=None)
     monkeypatch.setattr(tools, "session_for", lambda args: Session([spoof]))
-    with pytest.raises(tools.CommandFailed, match="no leader of robot sher21 confirmed scale 0.5"):
+    with pytest.raises(tools.CommandFailed, match="leader omni-1 of robot sher21 did not confirm scale 0.5"):
         tools.run_scale(args)
     real = Sample(KEYS.leader_measured_of("omni-1"), encode_leader_measured(replace(LEADER, scale=0.5)))
     monkeypatch.setattr(tools, "session_for", lambda args: Session([spoof, real]))
@@ -211,7 +211,7 @@ def test_a_deeply_nested_payload_on_a_command_key_is_refused_never_raised():
 
     leader = ZenohLeaderLink(Session(), KEYS, "omni-1", status=dict)
     try:
-        leader._scale_ring = Ring([Sample(KEYS.leader_scale, NESTED)])
+        leader._scale_ring = Ring([Sample(KEYS.leader_scale_of("omni-1"), NESTED)])
         assert leader.scale_request.take() is None and leader.rejections.total == 1
     finally:
         leader.close()
@@ -221,3 +221,33 @@ def test_a_deeply_nested_status_answer_is_refused_not_raised():
     replies = [Reply(KEYS.status_follower, "[" * 100_000 + "]" * 100_000), Reply(KEYS.status_follower, FOLLOWER)]
     found = query_status(StatusSession(replies), KEYS, 1.0)
     assert found["follower"] == FOLLOWER and found["refused"][0][1] == "not a JSON object"
+
+
+def test_scale_goes_to_the_leader_whose_certificate_is_used_or_to_the_one_running(tmp_path, monkeypatch):
+    """A leader's scale is on its own key, which only its certificate may put on: with certificates the
+    scale command takes the leader from the configuration's certificate (refusing another leader's id,
+    or a certificate that is no leader's); without, it takes ``--leader``, else the one leader running."""
+    import argparse
+
+    from bridge.certs import make_certs
+    from sher_teleop import tools
+
+    make_certs(tmp_path, [], leaders=["omni-1", "omni-2"])
+
+    def target(config=None, leader=None, running=()):
+        monkeypatch.setattr(tools, "query_status", lambda *a: {"leaders": [{"leader": n} for n in running]})
+        args = argparse.Namespace(robot_id="sher21", leader=leader, config=config)
+        return tools._scale_target(args, None, KEYS)
+
+    assert target(tmp_path / "omni-2.json5") == "omni-2"
+    assert target(tmp_path / "omni-2.json5", leader="omni-2") == "omni-2"
+    with pytest.raises(tools.CommandFailed, match="it may set only that leader's scale, not omni-1's"):
+        target(tmp_path / "omni-2.json5", leader="omni-1")
+    with pytest.raises(tools.CommandFailed, match="certificate is 'monitor''s: only a leader's own certificate"):
+        target(tmp_path / "monitor.json5")
+    assert target(leader="omni-1", running=("omni-2",)) == "omni-1"
+    assert target(running=("omni-2",)) == "omni-2"
+    with pytest.raises(tools.CommandFailed, match=r"several leaders are running \(omni-1, omni-2\): say which"):
+        target(running=("omni-2", "omni-1"))
+    with pytest.raises(tools.CommandFailed, match="no leader of robot sher21 answered"):
+        target()

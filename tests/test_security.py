@@ -25,7 +25,7 @@ from tests.processes import Procs, Watcher, free_port, status, wait_until
 pytestmark = pytest.mark.network
 
 ROBOT = "sher21"
-KEYS = ("servo_cr/leader", "follower/mode", "leader/scale", "measured")  # what the nodes take
+KEYS = ("servo_cr/leader", "follower/mode", "leader/scale/leader", "measured")  # what the nodes take
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
     an allowed key, so it is refused for every role (with rules that start from allow and deny
     exact keys, as before, `**` walked around them)."""
     follower = Victim(certs, "follower", ("servo_cr/*", "follower/mode"))
-    leader = Victim(certs, "leader", ("leader/scale", "measured"))
+    leader = Victim(certs, "leader", ("leader/scale/leader", "measured"))
     try:
         for name in ("follower", "monitor", "leader", "L2"):
             with session_with(certs / f"{name}.json5", connect=[follower.endpoint, leader.endpoint]) as attacker:
@@ -131,6 +131,25 @@ def test_each_leader_certificate_puts_only_under_its_own_id(certs):
             assert [k for k, _ in follower.take()] == [f"sher/{ROBOT}/servo_cr/L2"]
     finally:
         follower.session.close()
+
+
+def test_a_leaders_scale_is_set_only_by_its_own_certificate(certs):
+    """Found from outside: any leader certificate could put ``leader/scale``, which every leader took
+    (omni-2 set engaged omni-1's scale from 0.2 to 1.0). Each leader's scale is now its own key, and
+    only that leader's certificate may put there (nor may the follower's or the monitor's)."""
+    observer = Victim(certs, "monitor", ("leader/scale/*",))
+    try:
+        for name in ("L2", "follower", "monitor", "leader"):
+            with session_with(certs / f"{name}.json5", connect=[observer.endpoint]) as sender:
+                probe = sender.declare_publisher(f"sher/{ROBOT}/leader/scale/leader")
+                wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the observer")
+                for key in ("leader/scale/leader", "leader/scale/L2", "leader/scale"):
+                    sender.put(f"sher/{ROBOT}/{key}", msgpack.packb(1.0))
+                time.sleep(0.3)
+                own = {"L2": ["leader/scale/L2"], "leader": ["leader/scale/leader"]}.get(name, [])
+                assert sorted(k for k, _ in observer.take()) == [f"sher/{ROBOT}/{k}" for k in own], name
+    finally:
+        observer.session.close()
 
 
 def test_only_the_follower_certificate_holds_its_token_and_answers_its_status(certs):
@@ -204,6 +223,8 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
                     attacker.put(f"sher/{ROBOT}/servo_cr/leader", lockout)
                     attacker.put(f"sher/{ROBOT}/servo_cr/L2", lockout)
                     attacker.put(f"sher/{ROBOT}/measured", spoofed_measured())
+                    for _ in range(20):  # the leader's scale, on its own key: only its certificate may set it
+                        attacker.put(f"sher/{ROBOT}/leader/scale/leader", msgpack.packb(1.0))
             time.sleep(0.3)
             during = watch.since(t_attack)
             # hold only if a scheduling stall of this shared machine tripped the watchdog (the
@@ -228,7 +249,7 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
             with session_with(certs / "leader.json5", connect=[endpoint]) as operator:
 
                 def scaled() -> bool:
-                    operator.put(f"sher/{ROBOT}/leader/scale", msgpack.packb(0.05))
+                    operator.put(f"sher/{ROBOT}/leader/scale/leader", msgpack.packb(0.05))
                     return watch.last("leader")["scale"] == pytest.approx(0.05)
 
                 wait_until(scaled, 10, "the scale put with a leader certificate to be taken")
