@@ -45,13 +45,22 @@ class HandleSensorBackend(Protocol):
     def read_wrench(self) -> WrenchReading: ...
 
 
+def float_array(value: object, n: int) -> bool:
+    """A numpy array of shape (n,) of float32 or float64 in the machine's byte order: what a reading's
+    vectors must be. Other floats are refused (found by review): float16 holds 3 digits, a long double
+    is not what the checks compare (a frozen one never looked frozen), and Pinocchio misreads
+    another byte order."""
+    return (isinstance(value, np.ndarray) and value.shape == (n,) and value.dtype.kind == "f"
+            and value.dtype.itemsize in (4, 8) and value.dtype.isnative)  # fmt: skip
+
+
 def _vector_ok(value: object, n: int, low: tuple[float, ...], high: tuple[float, ...]) -> bool:
-    """Fast path: a float array of shape (n,) with every element in [low, high] (NaN fails).
+    """Fast path: ``float_array`` with every element in [low, high] (NaN fails).
 
     A plain loop over ``tolist()``: for 2-6 elements it is several times faster than the
     equivalent numpy expression, and this runs on every reading of every cycle.
     """
-    if not (isinstance(value, np.ndarray) and value.shape == (n,) and value.dtype.kind == "f"):
+    if not float_array(value, n):
         return False
     for x, lo, hi in zip(value.tolist(), low, high):
         if not lo <= x <= hi:
@@ -65,8 +74,8 @@ def _vector_problem(name: str, value: object, n: int, low, high) -> str:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         return f"'{name}' must be {n} numbers, got {value!r:.60}."
-    if not isinstance(value, np.ndarray) or arr.shape != (n,):
-        return f"'{name}' must be a float array of {n} numbers, got {value!r:.60}."
+    if not float_array(value, n):
+        return f"'{name}' must be a float32 or float64 array of {n} numbers (native byte order), got {value!r:.60}."
     if not np.isfinite(arr).all():
         return f"'{name}' holds a non-finite value: {arr}."
     return f"'{name}' = {arr} is outside its physical range [{low}, {high}]."

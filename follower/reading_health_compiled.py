@@ -30,7 +30,7 @@ from common.kernel_cache import njit
 from common.kinematics import JointLimits
 from common.readings import FbgReading, JointReading, WrenchReading
 from follower.drive_model import travel_into
-from follower.interfaces import FBG_DEPTH_RANGE_M, FBG_FORCE_RANGE_N, ReadingChecks
+from follower.interfaces import FBG_DEPTH_RANGE_M, FBG_FORCE_RANGE_N, ReadingChecks, float_array
 from follower.reading_health import (
     FUTURE_TOLERANCE_S,
     JOINT_CHECKS,
@@ -367,8 +367,8 @@ def _reading_limits(checks: ReadingChecks) -> np.ndarray:
 
 
 def _fits(a: object, n: int) -> bool:
-    """A float array of shape (n,), which the block takes exactly (float32 too: float64 holds every one)."""
-    return type(a) is np.ndarray and a.shape == (n,) and a.dtype.kind == "f" and a.dtype.itemsize <= 8
+    """A plain ``follower.interfaces.float_array``, which the block takes exactly (float64 holds every float32)."""
+    return type(a) is np.ndarray and float_array(a, n)
 
 
 class _PackedUnchanged(_Unchanged):
@@ -578,7 +578,7 @@ class CompiledReadingHealth(ReadingHealth):
         x, y = filtered.tolist()
         x, y = x + a * (fx + hx - x), y + a * (fy + hy - y)
         filtered[0], filtered[1] = x, y
-        gap = math.hypot(x, y) - abs(fbg.ftip)
+        gap = float(np.hypot(x, y)) - abs(fbg.ftip)  # (as the reference: math.hypot differs by an ulp)
         if gap > cfg.fbg_mismatch_N:
             self._fbg_mismatch(gap)
 

@@ -136,7 +136,7 @@ def _corrupt(rng, joints, fbg, handle, held):
     bad = [joints, fbg, handle]
     r = bad[which]
     field = {0: ("q", "q_dot"), 1: ("fs_body", "ftip", "depth"), 2: ("wrench_body",)}[which]
-    kind = int(rng.integers(12))
+    kind = int(rng.integers(13))
     name = field[int(rng.integers(len(field)))]
     value = getattr(r, name)
     if kind == 0:
@@ -174,6 +174,8 @@ def _corrupt(rng, joints, fbg, handle, held):
         ro = value.copy()
         ro.setflags(write=False)
         bad[which] = replace(r, **{name: ro})
+    elif kind == 12 and isinstance(value, np.ndarray):  # floats the checks refuse (found by review)
+        bad[which] = replace(r, **{name: value.astype(rng.choice([np.float16, np.longdouble, ">f8"]))})
     return tuple(bad)
 
 
@@ -236,3 +238,25 @@ def test_the_fused_reading_checks_decide_as_the_reference_does(config, model, mo
     kinds = {"joints", "fbg", "handle", "joints_stale", "fbg_stale", "handle_stale", "handle_saturated",
              "fbg_frozen", "handle_frozen", "encoder_frozen"}  # fmt: skip
     assert len(rejected & kinds) >= 7, rejected
+
+
+@pytest.mark.parametrize("dtype", [np.longdouble, np.float16, ">f8"])
+def test_a_reading_of_floats_the_checks_do_not_compare_is_refused_not_followed(config, model, dtype):
+    """Found by review: a frozen handle wrench delivered as long doubles never looked frozen to the compiled
+    core (its packed state rounds to float64), which kept the robot moving on it; Pinocchio misread another
+    byte order. Float32 and float64 in the machine's byte order are taken; anything else is refused."""
+    from common.modes import Mode
+    from follower.core import CycleInput, FollowerCore
+    from sim.world import SimWorld
+
+    for reference in (False, True):
+        core, world = FollowerCore(model, config, Mode.COOPERATIVE, reference=reference), SimWorld(config.sim, model)
+        for _ in range(5):
+            core.step(CycleInput(t=world.t, joints=world.read_joints(), fbg=world.read_fbg(), handle=world.read_wrench(),
+                                 pedal=True))  # fmt: skip
+            world.advance(config.control.dt)
+        h = world.read_wrench()
+        out = core.step(CycleInput(t=world.t, joints=world.read_joints(), fbg=world.read_fbg(),
+                                   handle=replace(h, wrench_body=h.wrench_body.astype(dtype)), pedal=True))  # fmt: skip
+        assert out.handle is None and core.rejected["handle"] == 1 and not out.q_dot.any()
+        assert "float32 or float64" in [e.text for e in out.events if e.cause == "handle"][0]
