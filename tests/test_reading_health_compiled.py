@@ -252,8 +252,8 @@ def test_a_reading_of_floats_the_checks_do_not_compare_is_refused_not_followed(c
     for reference in (False, True):
         core, world = FollowerCore(model, config, Mode.COOPERATIVE, reference=reference), SimWorld(config.sim, model)
         for _ in range(5):
-            core.step(CycleInput(t=world.t, joints=world.read_joints(), fbg=world.read_fbg(), handle=world.read_wrench(),
-                                 pedal=True))  # fmt: skip
+            j, f, h = world.read_joints(), world.read_fbg(), world.read_wrench()
+            core.step(CycleInput(t=world.t, joints=j, fbg=f, handle=h, pedal=True))
             world.advance(config.control.dt)
         h = world.read_wrench()
         out = core.step(CycleInput(t=world.t, joints=world.read_joints(), fbg=world.read_fbg(),
