@@ -53,7 +53,7 @@ def servo(
 ) -> bytes:
     """A well-formed ``servo_cr`` (schema 2): what an attacker who read the protocol sends."""
     return msgpack.packb({
-        "v": 2, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,
+        "v": 3, "leader": leader, "epoch": epoch, "seq": seq, "t": time.monotonic_ns() if t is None else t,
         "t0": t0, "engaged": engaged, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": list(cp),
         "cr": [0, 0, 0],
     })  # fmt: skip
@@ -61,7 +61,7 @@ def servo(
 
 def spoofed_measured(fs_N: float = 0.88) -> bytes:
     return msgpack.packb({
-        "v": 2, "seq": 2**40, "t": time.monotonic_ns(), "mode": "teleoperation", "state": "following",
+        "v": 3, "seq": 2**40, "t": time.monotonic_ns(), "mode": "teleoperation", "state": "following",
         "q": [0.0] * 5, "tip": [0.0] * 3, "rot": [0.0] * 3, "fs": [fs_N, 0.0], "fs_norm": fs_N, "ftip": 0.0,
         "depth": 0.0, "adaptive": [False, False], "echo": None, "leader": LEADER, "rejected": 0,
     })  # fmt: skip
@@ -228,7 +228,7 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
     t0 = time.monotonic_ns()
     kinds = {
         "wildcard-servo": wildcard("servo_cr/leader", servo(LEADER, 10**12, 1, t0, (0.0, 0.004, 0.0))),
-        "wildcard-mode": wildcard("follower/mode", msgpack.packb("cooperative")),
+        "wildcard-mode": wildcard(f"follower/mode/{LEADER}", msgpack.packb("cooperative")),
         "wildcard-scale": wildcard(f"leader/scale/{LEADER}", msgpack.packb(1.0)),
         "wildcard-measured": wildcard("measured", spoofed_measured()),
         "hijack": hijack,

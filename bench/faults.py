@@ -468,7 +468,7 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                     states = sorted({m.state for m in before})
                     print(f"\r{kind:20s} injection {k + 1} not counted: the follower was {states or 'silent'}",
                           file=sys.stderr, flush=True)  # fmt: skip
-                    session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
+                    session.put(f"sher/{robot}/follower/reset/operator/bench", msgpack.packb("bench faults"))
                     continue
                 window = stream.between(at_ns, at_ns + int(1e9 * SIM_EVERY_S / 2))
                 first = next((m for m in window if m.state == "fault"), None)
@@ -514,7 +514,7 @@ def sim_kind(kids: Children, kind: str, injections: int) -> list[dict]:
                 print(f"\r{kind:20s} {len(results):3d}/{injections}  {'ok' if r['ok'] else r['why']}",
                       end="", file=sys.stderr, flush=True)  # fmt: skip
                 # clear it once the injection is over (the one-shot kinds at once)
-                session.put(f"sher/{robot}/follower/reset", msgpack.packb("bench faults"))
+                session.put(f"sher/{robot}/follower/reset/operator/bench", msgpack.packb("bench faults"))
             stream.last()
             if stream.undecodable:
                 for r in results:

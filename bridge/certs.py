@@ -1,9 +1,10 @@
-"""``sher-teleop certs DIR``: a CA, certificates for the follower, each leader and the
-monitor, and Zenoh configurations with mutual TLS and deny-by-default access control.
+"""``sher-teleop certs DIR``: a CA, certificates for the follower, each leader, each operator and
+the monitor, and Zenoh configurations with mutual TLS and deny-by-default access control.
 
 Written with the ``cryptography`` package: EC P-256 keys, a self-signed CA, and per node a
 certificate whose common name the access control matches on (``follower``, ``monitor``,
-``leader-<NAME>`` for each ``--leader NAME``, default one leader named ``leader``) and whose
+``leader-<NAME>`` for each ``--leader NAME``, default one leader named ``leader``,
+``operator-<NAME>`` for each ``--operator NAME``) and whose
 subject alternative names are localhost, 127.0.0.1 and every ``--host``. Each
 ``DIR/<name>.json5`` allows TLS links only, requires the peer's certificate (mutual TLS) and
 carries the same access control, so a message is filtered at the first node it reaches.
@@ -12,14 +13,17 @@ The access control starts from deny. What a certificate may *send* is listed per
 exact keys of one robot (``--robot-id``); a key expression that is broader than an allowed key
 (``**``, ``sher/<robot>/*``, ``$*`` chunks) is not inside it, so it stays denied:
 
-- follower: put ``measured``; subscribe ``servo_cr/*``, ``follower/mode`` and ``follower/reset``; answer
-  ``status/follower``; hold the ``alive/follower`` token;
+- follower: put ``measured``; subscribe ``servo_cr/*``, ``follower/mode/**`` and
+  ``follower/reset/**``; answer ``status/follower``; hold the ``alive/follower`` token;
 - leader NAME: put ``servo_cr/NAME`` (its own command stream: the follower takes the id from
   this key), ``leader/measured/NAME``, its own ``leader/scale/NAME`` (``sher-teleop scale`` run
-  with this certificate: no other certificate can set this leader's scale), and the operator's
-  ``follower/mode`` and ``follower/reset``; subscribe ``measured``, ``leader/scale/NAME``,
-  ``leader/measured/*``; answer
-  ``status/leader/NAME``; hold ``alive/leader/NAME``; query ``status/**``; watch ``alive/follower``;
+  with this certificate: no other certificate can set this leader's scale), and its own
+  ``follower/mode/NAME`` and ``follower/reset/NAME`` (the follower takes the sender from the key:
+  in another leader's session it refuses them); subscribe ``measured``, ``leader/scale/NAME``,
+  ``leader/measured/*``; answer ``status/leader/NAME``; hold ``alive/leader/NAME``; query
+  ``status/**``; watch ``alive/follower``;
+- operator NAME: put ``follower/mode/operator/NAME`` and ``follower/reset/operator/NAME`` (taken
+  in any leader's session: the person supervising); read as the monitor does;
 - monitor: subscribe and query under ``sher/<robot>/**``, watch liveliness; nothing else.
 
 What a certificate may *receive* is everything under ``sher/<robot>/**`` (the monitor reads it
@@ -41,7 +45,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from common.errors import SherTeleopError
-from common.keys import Keys, check_id
+from common.keys import LEADER, OPERATOR, Keys, Sender, check_id
 
 RESERVED_NAMES = ("follower", "monitor", "ca")
 DEFAULT_LEADER = "leader"
@@ -57,6 +61,11 @@ ALL_MESSAGES = [
 def leader_common_name(name: str) -> str:
     """The certificate common name of leader ``name`` (the access control matches it)."""
     return f"leader-{name}"
+
+
+def operator_common_name(name: str) -> str:
+    """The certificate common name of operator ``name`` (``--operator NAME``)."""
+    return f"operator-{name}"
 
 
 def _name(common_name: str) -> x509.Name:
@@ -91,16 +100,16 @@ def _allow(rule_id: str, messages: list[str], keys: list[str], flow: str = "ingr
     return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
 
 
-def access_control(leaders: list[str], robot: str = "sher21") -> dict:
+def access_control(leaders: list[str], robot: str = "sher21", operators: list[str] = ()) -> dict:
     """Deny by default; per role, what it may send on exact keys (see the module docstring)."""
     k = Keys(robot)
     rules = [
         _allow("receive", ALL_MESSAGES, [k.everything], flow="egress"),
         _allow("follower-put", ["put"], [k.measured]),
-        _allow("follower-subscribe", ["declare_subscriber"], [k.servo_cr_all, k.follower_mode, k.follower_reset]),
+        _allow("follower-subscribe", ["declare_subscriber"],
+               [k.servo_cr_all, k.follower_mode_all, k.follower_reset_all]),
         _allow("follower-status", ["declare_queryable", "reply"], [k.status_follower]),
         _allow("follower-token", ["liveliness_token"], [k.alive_follower]),
-        _allow("leader-commands", ["put"], [k.follower_mode, k.follower_reset]),
         _allow("leader-subscribe", ["declare_subscriber"], [k.measured, k.leader_measured_all]),
         _allow("leader-watch", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_follower]),
         _allow("query-status", ["query"], [k.status_all]),
@@ -110,7 +119,8 @@ def access_control(leaders: list[str], robot: str = "sher21") -> dict:
     subjects = [
         {"id": "follower", "cert_common_names": ["follower"]},
         {"id": "monitor", "cert_common_names": ["monitor"]},
-        {"id": "every-node", "cert_common_names": ["follower", "monitor", *map(leader_common_name, leaders)]},
+        {"id": "every-node", "cert_common_names": ["follower", "monitor", *map(leader_common_name, leaders),
+                                                   *map(operator_common_name, operators)]},
     ]
     policies = [
         {"id": "receive", "rules": ["receive"], "subjects": ["every-node"]},
@@ -121,7 +131,9 @@ def access_control(leaders: list[str], robot: str = "sher21") -> dict:
     for name in leaders:
         own = f"leader-{name}"
         rules += [
-            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name), k.leader_scale_of(name)]),
+            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name), k.leader_scale_of(name),
+                                           k.follower_mode_of(Sender(LEADER, name)),
+                                           k.follower_reset_of(Sender(LEADER, name))]),
             _allow(f"{own}-scale", ["declare_subscriber"], [k.leader_scale_of(name)]),
             _allow(f"{own}-status", ["declare_queryable", "reply"], [k.status_leader_of(name)]),
             _allow(f"{own}-token", ["liveliness_token"], [k.alive_leader(name)]),
@@ -129,14 +141,23 @@ def access_control(leaders: list[str], robot: str = "sher21") -> dict:
         subjects.append({"id": own, "cert_common_names": [leader_common_name(name)]})
         policies.append(
             {"id": own, "subjects": [own], "rules": [
-                f"{own}-put", f"{own}-scale", f"{own}-status", f"{own}-token", "leader-commands", "leader-subscribe",
+                f"{own}-put", f"{own}-scale", f"{own}-status", f"{own}-token", "leader-subscribe",
                 "leader-watch", "query-status",
             ]}
         )  # fmt: skip
+    for name in operators:
+        own = operator_common_name(name)
+        sender = Sender(OPERATOR, name)
+        rules.append(_allow(f"{own}-commands", ["put"], [k.follower_mode_of(sender), k.follower_reset_of(sender)]))
+        subjects.append({"id": own, "cert_common_names": [own]})
+        policies.append({"id": own, "subjects": [own],
+                         "rules": [f"{own}-commands", "monitor-read", "monitor-watch", "query-status"]})  # fmt: skip
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "sher21") -> dict:
+def zenoh_config(
+    directory: Path, name: str, leaders: list[str], robot: str = "sher21", operators: list[str] = ()
+) -> dict:
     d = directory.resolve()
     return {
         "mode": "peer",
@@ -160,27 +181,35 @@ def zenoh_config(directory: Path, name: str, leaders: list[str], robot: str = "s
             },
             "shared_memory": {"enabled": False},  # a local process's payloads would skip the size bound
         },
-        "access_control": access_control(leaders, robot),
+        "access_control": access_control(leaders, robot, operators),
     }
 
 
-def _check_leaders(leaders: list[str]) -> list[str]:
-    names = list(dict.fromkeys(leaders or [DEFAULT_LEADER]))
-    for name in names:
-        check_id("leader name", name)
-        if name in RESERVED_NAMES:
-            raise SherTeleopError(f"--leader {name!r} is reserved (its files would clash); choose another name.")
-    return names
+def _check_names(leaders: list[str], operators: list[str]) -> tuple[list[str], list[str]]:
+    """The leaders' (default one, ``leader``) and operators' names: valid ids, none reserved, none twice
+    (each names its files ``DIR/<name>.*``)."""
+    leaders, operators = list(dict.fromkeys(leaders or [DEFAULT_LEADER])), list(dict.fromkeys(operators))
+    for option, names in (("--leader", leaders), ("--operator", operators)):
+        for name in names:
+            check_id(f"{option[2:]} name", name)
+            if name in RESERVED_NAMES:
+                raise SherTeleopError(f"{option} {name!r} is reserved (its files would clash); choose another name.")
+    both = sorted(set(leaders) & set(operators))
+    if both:
+        raise SherTeleopError(f"{', '.join(both)}: a name is a leader's or an operator's, not both (files clash).")
+    return leaders, operators
 
 
 def make_certs(
-    directory: Path, hosts: list[str], days: int = 825, leaders: list[str] | None = None, robot: str = "sher21"
+    directory: Path, hosts: list[str], days: int = 825, leaders: list[str] | None = None, robot: str = "sher21",
+    operators: list[str] | None = None,
 ) -> list[Path]:
-    """Write the CA, a certificate, key and configuration for the follower, the monitor and each
-    leader (``DIR/<leader name>.*``; the common name is ``leader-<name>``)."""
+    """Write the CA, a certificate, key and configuration for the follower, the monitor, each leader
+    (``DIR/<leader name>.*``; the common name is ``leader-<name>``) and each operator
+    (``DIR/<operator name>.*``, common name ``operator-<name>``)."""
     if days < 1:
         raise SherTeleopError("--days must be at least 1.")
-    leaders = _check_leaders(leaders or [])
+    leaders, operators = _check_names(leaders or [], operators or [])
     Keys(robot)
     directory.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
@@ -217,6 +246,7 @@ def make_certs(
     alt = x509.SubjectAlternativeName(_alt_names(hosts))
     names = [("follower", "follower"), ("monitor", "monitor")]
     names += [(name, leader_common_name(name)) for name in leaders]
+    names += [(name, operator_common_name(name)) for name in operators]
     for role, common_name in names:
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (
@@ -241,7 +271,7 @@ def make_certs(
         config.write_text(
             f"// Zenoh configuration of {common_name}, written by `sher-teleop certs`: mutual TLS and "
             "deny-by-default access control.\n"
-            + json.dumps(zenoh_config(directory, role, leaders, robot), indent=2)
+            + json.dumps(zenoh_config(directory, role, leaders, robot, operators), indent=2)
             + "\n"
         )
         written += [directory / f"{role}.pem", directory / f"{role}.key", config]

@@ -44,7 +44,7 @@ from bridge.intake import FOREIGN_LOOK_NS, ServoIntake
 from bridge.receivers import CachedDocument, Rejections, answer_queries, decoded_exact, from_ring
 from bridge.session import CONTROL_QOS
 from common.codec import decode_mode, decode_reset_request
-from common.keys import Keys
+from common.keys import Keys, Sender
 from common.modes import Mode
 
 log = logging.getLogger("sher.follower")
@@ -75,8 +75,8 @@ class ZenohFollowerLink(ServoIntake):
         self.session = session
         self.keys = keys
         ServoIntake.__init__(self, keys, Rejections(log), max_senders)
-        self._modes: deque[Mode] = deque(maxlen=8)
-        self._resets: deque[str] = deque(maxlen=4)
+        self._modes: deque[tuple[Mode, Sender]] = deque(maxlen=8)
+        self._resets: deque[tuple[str, Sender]] = deque(maxlen=4)
         self._rebias = self._rebias_taken = False  # a reset asked for a re-bias: since the last read, in it
         self._modes_per_cycle = mode_requests_per_cycle
         self._status = CachedDocument(status, status_refresh_s)
@@ -88,8 +88,8 @@ class ZenohFollowerLink(ServoIntake):
         self._inbox: deque[tuple[str, zenoh.ZBytes, int]] = deque(maxlen=INBOX_CAPACITY)  # (key, payload, t_rx ns)
         self._max_sample_rate_hz = max_sample_rate_hz
         self._t_taken_ns: int | None = None  # when the loop last took the inbox
-        self._mode_ring = session.declare_subscriber(keys.follower_mode, zenoh.handlers.RingChannel(COMMAND_RING))
-        self._reset_ring = session.declare_subscriber(keys.follower_reset, zenoh.handlers.RingChannel(COMMAND_RING))
+        self._mode_ring = session.declare_subscriber(keys.follower_mode_all, zenoh.handlers.RingChannel(COMMAND_RING))
+        self._reset_ring = session.declare_subscriber(keys.follower_reset_all, zenoh.handlers.RingChannel(COMMAND_RING))
         self._subscribers = [self._mode_ring, self._reset_ring]
         self._queryable = session.declare_queryable(keys.status_follower, zenoh.handlers.RingChannel(STATUS_RING))
         self._token = session.liveliness().declare_token(keys.alive_follower)  # keep a reference
@@ -150,19 +150,31 @@ class ZenohFollowerLink(ServoIntake):
         document = lambda: self._status.get("follower")  # noqa: E731
         answer_queries(self._queryable, self.keys.status_follower, document, STATUS_PER_PERIOD)
 
+    def _command(self, sample: zenoh.Sample, what: str, decode):
+        """(sender, decoded value) of a command put on a sender's own key (``Keys.sender_of``), else None,
+        counted: the sender is the key's, which under TLS only its certificate may put on."""
+        kind = f"follower/{what}"
+        sender = self.keys.sender_of(str(sample.key_expr), what)
+        if sender is None:
+            self.rejections.add(f"{kind}_key", f"rejected {kind} on key {str(sample.key_expr)[:120]!r}: only "
+                                f"{kind}/<leader-id> and {kind}/operator/<name> are taken")  # fmt: skip
+            return None
+        value = decoded_exact(self.rejections, sample, str(sample.key_expr), kind, decode)
+        return None if value is None else (sender, value)
+
     def _on_mode(self, sample: zenoh.Sample) -> None:
-        mode = decoded_exact(self.rejections, sample, self.keys.follower_mode, "follower/mode", decode_mode)
-        if mode is not None:
+        got = self._command(sample, "mode", decode_mode)
+        if got is not None:
             with self._lock:
-                self._modes.append(mode)
+                self._modes.append((got[1], got[0]))
 
     def _on_reset(self, sample: zenoh.Sample) -> None:
-        request = decoded_exact(self.rejections, sample, self.keys.follower_reset, "follower/reset",
-                                decode_reset_request)  # fmt: skip
-        if request is not None:
+        got = self._command(sample, "reset", decode_reset_request)
+        if got is not None:
+            sender, (note, rebias) = got
             with self._lock:
-                self._resets.append(request[0])
-                self._rebias = self._rebias or request[1]
+                self._resets.append((note, sender))
+                self._rebias = self._rebias or rebias
 
     # control loop --------------------------------------------------------------
     def servo(self):
@@ -188,15 +200,16 @@ class ZenohFollowerLink(ServoIntake):
                 self.order.unread(waiting, gap_s)  # may hide a second sender's stream (after a stall, they cannot)
         return ServoIntake.servo(self)
 
-    def mode_requests(self) -> list[Mode]:
-        """The oldest few queued mode requests (a flood of them is taken a few per cycle)."""
+    def mode_requests(self) -> list[tuple[Mode, Sender]]:
+        """The oldest few queued mode requests and their senders (a flood of them is taken a few per cycle)."""
         for sample in from_ring(self._mode_ring, COMMAND_READS_PER_CYCLE):
             self._on_mode(sample)
         with self._lock:
             n = min(self._modes_per_cycle, len(self._modes))
             return [self._modes.popleft() for _ in range(n)]
 
-    def reset_requests(self) -> list[str]:
+    def reset_requests(self) -> list[tuple[str, Sender]]:
+        """The queued reset requests: (note, sender)."""
         for sample in from_ring(self._reset_ring, COMMAND_READS_PER_CYCLE):
             self._on_reset(sample)
         with self._lock:

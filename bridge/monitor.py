@@ -343,7 +343,7 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
                 "leader/measured": (decode_leader_measured, logger.on_leader),
                 "servo_cr": (None, logger.on_servo),  # counted, not decoded: nothing of it is drawn
                 "leader/scale": (decode_scale, None),  # (per leader: worded below with the key's id)
-                "follower/mode": (decode_mode, lambda v: logger.request("mode", str(v))),
+                "follower/mode": (decode_mode, None),  # (per sender: worded below with the key's sender)
             }
         )
 
@@ -358,12 +358,19 @@ def attach(session: zenoh.Session, keys: Keys, logger: MonitorLogger | None, als
             if key_leader is not None:
                 name = stream
                 break
+        sender = keys.sender_of(key, "mode")
+        if sender is not None:
+            name = "follower/mode"
+        elif name.startswith("follower/mode"):
+            name = ""  # not a sender's own key
         handler = handlers.get(name)
         if handler is None:  # liveliness, status replies and other keys: not logged
             return
         decode, handle = handler
         if name == "leader/scale":
             handle = lambda v: logger.request("scale", f"{v:g} for leader {key_leader}")  # noqa: E731
+        elif name == "follower/mode":
+            handle = lambda v: logger.request("mode", f"{v} from {sender}")  # noqa: E731
         if decode is None:
             handle(None)
             return

@@ -104,12 +104,13 @@ class SimFollowerLink(ServoIntake):
         self._resets.append(note)
 
     def mode_requests(self) -> list:
+        """(mode, sender): a request given to this in-process link has no sender (the rig's own)."""
         out, self._modes = self._modes, []
-        return out
+        return [(mode, None) for mode in out]
 
-    def reset_requests(self) -> list[str]:
+    def reset_requests(self) -> list:
         out, self._resets = self._resets, []
-        return out
+        return [(note, None) for note in out]
 
     def publish_measured(self, payload: bytes) -> None:
         self.published += 1

@@ -59,7 +59,7 @@ def _map(payload: bytes, kind: str) -> dict:
     data = unpack(payload, kind)
     if not isinstance(data, dict):
         raise InvalidInput(kind, f"payload must be a msgpack map, got {type(data).__name__}.")
-    if type(data.get("v")) is not int or data["v"] != SCHEMA_VERSION:  # 2.0 == 2 in Python: not on the wire
+    if type(data.get("v")) is not int or data["v"] != SCHEMA_VERSION:  # 3.0 == 3 in Python: not on the wire
         raise InvalidInput(kind, f"schema version {shown(data.get('v'))} is not the supported {SCHEMA_VERSION}.")
     return data
 

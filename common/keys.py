@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from common.errors import ConfigError
 
@@ -15,6 +16,21 @@ def check_id(kind: str, value: str) -> str:
     if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
         raise ConfigError(f"{kind} {value!r} must be 1-64 letters, digits, '-' or '_'.")
     return value
+
+
+LEADER, OPERATOR = "leader", "operator"  # who may put a command: the roles of ``Sender``
+
+
+class Sender(NamedTuple):
+    """Who put a command (``follower/mode``, ``follower/reset``): a leader by its id, or an operator
+    (a certificate of its own, ``sher-teleop certs --operator NAME``) by name. Taken from the key it
+    was put on, which under TLS only that certificate may put on."""
+
+    role: str  # LEADER or OPERATOR
+    name: str
+
+    def __str__(self) -> str:
+        return f"{self.role} {self.name}"
 
 
 @dataclass(frozen=True)
@@ -57,13 +73,40 @@ class Keys:
     def leader_scale_all(self) -> str:
         return f"{self.root}/leader/scale/*"
 
-    @property
-    def follower_mode(self) -> str:
-        return f"{self.root}/follower/mode"
+    def follower_mode_of(self, sender: Sender) -> str:
+        """Where ``sender`` puts a mode request: ``follower/mode/<leader-id>`` for a leader,
+        ``follower/mode/operator/<name>`` for an operator."""
+        return self._command("mode", sender)
+
+    def follower_reset_of(self, sender: Sender) -> str:
+        """Where ``sender`` puts a reset request (as ``follower_mode_of``)."""
+        return self._command("reset", sender)
+
+    def _command(self, what: str, sender: Sender) -> str:
+        name = check_id(f"{sender.role} name", sender.name)
+        if sender.role == LEADER:
+            return f"{self.root}/follower/{what}/{name}"
+        if sender.role == OPERATOR:
+            return f"{self.root}/follower/{what}/{OPERATOR}/{name}"
+        raise ConfigError(f"a command's sender is a {LEADER} or an {OPERATOR}, not {sender.role!r}")
 
     @property
-    def follower_reset(self) -> str:
-        return f"{self.root}/follower/reset"
+    def follower_mode_all(self) -> str:
+        return f"{self.root}/follower/mode/**"
+
+    @property
+    def follower_reset_all(self) -> str:
+        return f"{self.root}/follower/reset/**"
+
+    def sender_of(self, key: str, what: str) -> Sender | None:
+        """The sender of a command put on ``key`` (``what``: "mode" or "reset"), if ``key`` is exactly
+        a leader's or an operator's key for it (``follower_mode_of``); else None."""
+        prefix = f"{self.root}/follower/{what}"
+        leader = self.leader_of(key, prefix)
+        if leader is not None:
+            return Sender(LEADER, leader)
+        name = self.leader_of(key, f"{prefix}/{OPERATOR}")
+        return None if name is None else Sender(OPERATOR, name)
 
     @property
     def status_follower(self) -> str:

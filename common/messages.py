@@ -15,8 +15,9 @@ from dataclasses import dataclass
 from common.errors import InvalidInput
 from common.keys import ID_PATTERN
 
-SCHEMA_VERSION = 2  # 2: measured carries null for a reading refused this cycle (no NaN on the wire);
-# servo_cr, leader/measured and the leader's status keyed by the leader id, t0 required
+SCHEMA_VERSION = 3  # 3: each leader's scale, mode and reset requests on the sender's own key (docs/protocol.md);
+# 2: measured carries null for a reading refused this cycle (no NaN on the wire); servo_cr, leader/measured
+# and the leader's status keyed by the leader id, t0 required
 SCALE_MIN, SCALE_MAX = 0.01, 1.0
 MAX_INCREMENT_M = 0.01  # one sample never carries more than 10 mm of motion
 MAX_CUMULATIVE_M = 0.5  # far beyond the robot's workspace

@@ -23,6 +23,7 @@ from common.clock import stalled_for_the_watchdog
 from common.config import Config
 from common.errors import InvalidInput, SensorFault
 from common.events import CoreEvent, Kind
+from common.keys import LEADER, Sender
 from common.kinematics import JOINT_NAMES, Kinematics, SherModel
 from common.lru import LruDict
 from common.messages import OutOfOrder, ServoCr
@@ -78,6 +79,9 @@ class CycleInput:
     reset_requests: tuple[str, ...] = ()
     fault: str | None = None
     mode_requests: tuple[Mode, ...] = ()
+    # who put each request, by index (the key's: ``Keys.sender_of``); None, or none given: the node's own
+    reset_senders: tuple[Sender | None, ...] = ()
+    mode_senders: tuple[Sender | None, ...] = ()
     out_of_order: OutOfOrder | None = None  # the link's count for the followed stream (every sample, not the newest)
 
 
@@ -96,8 +100,9 @@ class CycleOutput(NamedTuple):
     adaptive: AdaptiveOutput | None  # None in the non-adaptive modes
     qp: QpResult | None  # None when nothing was asked (zero twist)
     events: tuple[CoreEvent, ...] = ()
-    # (note, accepted, the fault it cleared, the fault the same cycle then found: None if none)
-    reset_replies: tuple[tuple[str, bool, str | None, str | None], ...] = ()
+    # (note, accepted, the fault it cleared, the fault the same cycle then found: None if none, why its
+    # sender may not reset now: None if it may)
+    reset_replies: tuple[tuple[str, bool, str | None, str | None, str | None], ...] = ()
     mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
 
@@ -120,6 +125,9 @@ class FollowerCore:
         self.rejected: Counter[str] = Counter()
         self.fault_reason: str | None = None
         self.leader: str | None = None  # leader holding the engagement
+        # the leader whose session it is, from its engage until the follower is idle again (through a hold
+        # and a fault): while there is one, only it or an operator may change the mode or reset
+        self.session_leader: str | None = None
         self.watchdog_trips = 0
         self.last_trip_age_s: float | None = None  # age of the newest sample when the watchdog tripped
         self.last_trip_gap_s: float | None = None  # time since the previous cycle at that trip
@@ -194,15 +202,31 @@ class FollowerCore:
         return tuple(self._adaptive.compliance)
 
     # ----------------------------------------------------------------- requests
-    def request_mode(self, mode: Mode, events: list[CoreEvent] | None = None) -> tuple[bool, str]:
-        """Switch the control mode; refused (with the reason) while engaged or faulted. The change
-        of state it makes is added to ``events``."""
+    def refusal_of(self, sender: Sender | None) -> str | None:
+        """Why ``sender`` may not change the mode or reset now (None: it may). While a leader's session
+        lasts (engaged, in hold, or faulted during it), only that leader or an operator may; before
+        one began and once the follower is idle again, any leader or operator. ``None`` is the node's
+        own request (a rig, a test)."""
+        holder = self.session_leader
+        if sender is None or holder is None or sender.role != LEADER or sender.name == holder:
+            return None
+        return (f"refused: this is leader {holder!r}'s session ({self.state}); only that leader or an operator "
+                f"may change the mode or reset, not {sender}")  # fmt: skip
+
+    def request_mode(
+        self, mode: Mode, events: list[CoreEvent] | None = None, sender: Sender | None = None
+    ) -> tuple[bool, str]:
+        """Switch the control mode; refused (with the reason) while engaged or faulted, or when ``sender``
+        may not (``refusal_of``). The change of state it makes is added to ``events``."""
         if mode == self.mode:
             return True, f"already in {mode}"
         if not accepts_mode_change(self.state):
             if self.state == State.FAULT:
                 return False, f"refused: the follower is in fault ({self.fault_reason}); reset it first"
             return False, "refused: the operator is engaged; release (clutch) before changing mode"
+        why = self.refusal_of(sender)
+        if why is not None:
+            return False, why
         self._apply(Event.MODE_CHANGE, [] if events is None else events, f"mode {self.mode} -> {mode}", ev.REQUEST)
         if not (self.mode.is_adaptive and mode.is_adaptive):  # between adaptive modes a relief carries on
             self._adaptive.deactivate()
@@ -248,20 +272,25 @@ class FollowerCore:
         events: list[CoreEvent] = []
         resets = []
         cleared = None  # the fault a reset of this cycle cleared: a second one (two operators, a repeated put) is
-        for note in inp.reset_requests:  # answered the same, not "not in fault" over the reply that cleared it
-            was = self.fault_reason
-            ok = self.reset_fault(events)
+        senders = inp.reset_senders  # (who may reset is judged by the fault's session, before any reset clears it)
+        whys = [self.refusal_of(senders[i] if i < len(senders) else None) if self.state == State.FAULT else None
+                for i in range(len(inp.reset_requests))]  # fmt: skip
+        for note, why in zip(inp.reset_requests, whys):  # answered the same, not "not in fault" over the reply
+            was = self.fault_reason  # that cleared it
+            ok = why is None and self.reset_fault(events)
             if ok:
                 cleared = was
-            elif cleared is not None:
+            elif cleared is not None and why is None:
                 ok, was = True, cleared
-            resets.append((note, ok, was))
+            resets.append((note, ok, was, why))
         if inp.fault is not None:
             events.extend(self.fault(inp.fault, ev.LOOP_STALL))
-        modes = tuple((mode, *self.request_mode(mode, events)) for mode in inp.mode_requests)
+        senders = inp.mode_senders
+        modes = tuple((mode, *self.request_mode(mode, events, senders[i] if i < len(senders) else None))
+                      for i, mode in enumerate(inp.mode_requests))  # fmt: skip
         out = self._step(inp)
         again = self.fault_reason if self.state == State.FAULT else None  # a reset taken, then a new fault
-        replies = tuple((note, ok, was, again if ok else None) for note, ok, was in resets)
+        replies = tuple((note, ok, was, again if ok else None, why) for note, ok, was, why in resets)
         return out._replace(events=(*events, *out.events), reset_replies=replies, mode_replies=modes)
 
     def _step(self, inp: CycleInput) -> CycleOutput:
@@ -494,6 +523,8 @@ class FollowerCore:
     def _apply(self, event: Event, events: list[CoreEvent], note: str, cause: str) -> None:
         before = self.state
         self.state = transition(self.state, event)
+        if self.state == State.IDLE:
+            self.session_leader = None  # a session ends when the follower is idle again
         text = f"{event}: {note} ({before} -> {self.state})"
         events.append(CoreEvent(Kind(event.value), cause, text, before.value, self.state.value))
         if self.state != State.FOLLOWING:
@@ -681,13 +712,14 @@ class FollowerCore:
         self._ooo_count = 0
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
         self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}", ev.LEADER_EPOCH)
-        self.leader = s.leader
+        self.leader = self.session_leader = s.leader
         self._refused = None
 
     def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[CoreEvent]) -> None:
         """Cooperative modes: the pedal engages and releases; a stale wrench is a timeout."""
         if inp.pedal and not self._pedal and self.state != State.FAULT:
             self._apply(Event.ENGAGE, events, "pedal pressed", ev.PEDAL)
+            self.session_leader = None  # the hand at the robot: no leader's session
         elif not inp.pedal and self._pedal:
             self._apply(Event.RELEASE, events, "pedal released", ev.PEDAL)
         self._pedal = inp.pedal

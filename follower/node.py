@@ -307,8 +307,10 @@ class FollowerNode:
         t0 = self.clock.perf_counter()
         # the loop guard's fault is taken by the core in this cycle's input; it is cleared only once the core
         # has it (a cycle that raises before leaves it for _cycle_failed, which applies it first)
-        resets, guard_fault, modes = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
-        self._unanswered = (resets, modes)  # answered by _replies, or refused by _cycle_failed
+        # (the requests with their senders, which the core's rules on who may ask need: Keys.sender_of)
+        resets_in, guard_fault, modes_in = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
+        self._unanswered = (resets_in, modes_in)  # answered by _replies, or refused by _cycle_failed
+        resets = tuple(note for note, _ in resets_in)
         rebias = bool(resets) and getattr(link, "rebias_requested", bool)()
         backend.sync(now)
         # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it
@@ -317,13 +319,15 @@ class FollowerNode:
         unseen = backend.fault() if counts is not None and counts != self._latches_given else None
         if resets and rebias:  # a re-bias first: the reset that clears the fault comes once it is done
             refused, started = self._start_rebias()
-            self._replies(tuple((note, False, None, None) for note in resets), (), refused, rebias=started)
-            resets, self._unanswered = (), ((), modes)
+            self._replies(tuple((note, False, None, None, None, s) for note, s in resets_in), (), refused,
+                          rebias=started)  # fmt: skip
+            resets, resets_in, self._unanswered = (), (), ((), modes_in)
         if resets:
             still = self._backend_still_faulted(counts)
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
-                self._replies(tuple((note, False, None, None) for note in resets), (), f"refused: {still}")
-                resets, self._unanswered = (), ((), modes)
+                refused = tuple((note, False, None, None, None, s) for note, s in resets_in)
+                self._replies(refused, (), f"refused: {still}")
+                resets, resets_in, self._unanswered = (), (), ((), modes_in)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
         inp = CycleInput(
@@ -335,14 +339,18 @@ class FollowerNode:
             pedal=backend.pedal(),
             backend_fault=unseen or (backend.fault() if hasattr(backend, "fault") else None),
             reset_requests=resets,
+            reset_senders=tuple(s for _, s in resets_in),
             fault=guard_fault,
-            mode_requests=modes,
+            mode_requests=tuple(mode for mode, _ in modes_in),
+            mode_senders=tuple(s for _, s in modes_in),
             out_of_order=link.out_of_order(),
         )
         self.last_input = inp
         self._latches_given = counts
         out = core.step(inp)
-        self._unanswered, self._answers = ((), ()), (out.reset_replies, out.mode_replies)  # given at the cycle's end
+        self._unanswered = ((), ())  # the core's answers, with each request's sender, are given at the cycle's end
+        self._answers = (tuple((*r, s) for r, (_, s) in zip(out.reset_replies, resets_in, strict=True)),
+                         tuple((*m, s) for m, (_, s) in zip(out.mode_replies, modes_in, strict=True)))  # fmt: skip
         with self._guard_lock:  # the guard cannot trip between this check and the command (see _loop_stalled)
             if guard_fault is not None and self._guard_fault == guard_fault:
                 self._guard_fault = None  # the core took it
@@ -407,18 +415,23 @@ class FollowerNode:
     def _replies(self, resets, modes, refused: str = "refused: the follower was not in fault",
                  rebias: bool | None = None) -> None:  # fmt: skip
         """The core's answers to this cycle's requests: status and the log (the drives are powered
-        on again by the cycle after a reset, off in fault)."""
+        on again by the cycle after a reset, off in fault). ``resets``: (note, accepted, the fault cleared,
+        a fault found again, why the sender may not, sender); ``modes``: (mode, accepted, reason, sender)."""
         self._unanswered = ((), ())
-        for note, ok, was, again in resets:
-            reason = f"fault cleared ({was})" if ok else refused
+        for note, ok, was, again, why, sender in resets:
+            reason = f"fault cleared ({was})" if ok else (why or refused)
             if again is not None:  # taken, but the follower is in fault again: not a reset the operator can act on
                 ok, reason = False, f"fault cleared ({was}), then the same cycle faulted again: {again}"
             n = 1 + (self.last_reset_request or {"n": 0})["n"]
-            self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note, "rebias": rebias}
-            self._request_log("reset", logging.WARNING, f"reset request{f' ({note})' if note else ''}: {reason}")
-        for mode, ok, reason in modes:
-            self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason}
-            self._request_log("mode", logging.INFO, f"mode request {mode}: {reason}")
+            self.last_reset_request = {"n": n, "accepted": ok, "reason": reason, "note": note, "rebias": rebias,
+                                       "from": None if sender is None else str(sender)}  # fmt: skip
+            by = "" if sender is None else f" from {sender}"
+            self._request_log("reset", logging.WARNING, f"reset request{by}{f' ({note})' if note else ''}: {reason}")
+        for mode, ok, reason, sender in modes:
+            self.last_mode_request = {"mode": str(mode), "accepted": ok, "reason": reason,
+                                      "from": None if sender is None else str(sender)}  # fmt: skip
+            by = "" if sender is None else f" from {sender}"
+            self._request_log("mode", logging.INFO, f"mode request {mode}{by}: {reason}")
 
     def _request_log(self, kind: str, level: int, text: str) -> None:
         """A request's answer in the log: each new answer, but the same answer again (a flood) at
@@ -443,8 +456,8 @@ class FollowerNode:
         if resets or modes:
             core = self.core
             now = core.fault_reason if core.state == State.FAULT else self._guard_fault
-            self._replies(tuple((note, ok, was, again or (now if ok else None)) for note, ok, was, again in resets),
-                          modes)  # fmt: skip
+            self._replies(tuple((note, ok, was, again or (now if ok else None), why, sender)
+                                for note, ok, was, again, why, sender in resets), modes)  # fmt: skip
 
     def _refuse_unanswered(self) -> None:
         """Requests taken by a cycle that raised before the core answered them: refused, and
@@ -452,8 +465,8 @@ class FollowerNode:
         resets, modes = self._unanswered
         self._unanswered = ((), ())
         why = "refused: the cycle that took it raised (the follower is in fault; ask again after a reset)"
-        self._replies(tuple((note, False, None, None) for note in resets), tuple((mode, False, why) for mode in modes),
-                      why)  # fmt: skip
+        self._replies(tuple((note, False, None, None, None, s) for note, s in resets),
+                      tuple((mode, False, why, s) for mode, s in modes), why)  # fmt: skip
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""
@@ -631,6 +644,7 @@ class FollowerNode:
             "mode": str(core.mode),
             "state": "fault" if self._guard_fault is not None else str(core.state),
             "leader": core.leader,
+            "session_leader": core.session_leader,  # whose session it is (only it or an operator changes mode, resets)
             "scale": self._scale_of.peek(core.leader or self._loss_leader),  # engaged (else last heard) leader
             "fault": core.fault_reason or self._guard_fault,
             "uptime_s": self.clock.now() - self.started,

@@ -386,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("directory", type=Path, metavar="DIR", help="where to write them")
     p.add_argument("--leader", action="append", default=[], metavar="NAME",
                    help="a leader (repeatable; default one named 'leader'): run it with --leader-id NAME")  # fmt: skip
+    p.add_argument("--operator", action="append", default=[], metavar="NAME",
+                   help="an operator (repeatable): may change the mode and reset in any leader's session; "
+                   "use DIR/NAME.json5 with `sher-teleop mode` and `reset`")  # fmt: skip
     p.add_argument("--robot-id", default="sher21", metavar="ID", help="robot id the rules name (default: %(default)s)")
     p.add_argument("--host", action="append", default=[], metavar="NAME", help="robot PC name or address (repeatable)")
     p.add_argument("--days", type=int, default=825, help="validity (default: %(default)s days)")
@@ -742,7 +745,8 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
 def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
     from bridge.certs import make_certs
 
-    for path in make_certs(args.directory, args.host, args.days, leaders=args.leader, robot=args.robot_id):
+    for path in make_certs(args.directory, args.host, args.days, leaders=args.leader, robot=args.robot_id,
+                           operators=args.operator):  # fmt: skip
         print(path)
     return 0
 

@@ -30,7 +30,7 @@ from bridge.session import build_config, free_port, open_session, query_status
 from common.codec import encode_reset
 from common.config import Config, load_config
 from common.errors import SherTeleopError
-from common.keys import Keys
+from common.keys import OPERATOR, Keys, Sender
 from common.messages import FollowerMeasured
 from common.phantom import eye_and_vessels
 from common.signals import sigterm_exits
@@ -92,7 +92,8 @@ class DropScript:
                 elif elapsed > start + d["for_s"] + RESET_AFTER_S + RESET_FOR_S:
                     d["phase"] = "not cleared"
                 elif state == "fault" and elapsed >= self._next_reset:
-                    self.session.put(self.keys.follower_reset, encode_reset(f"demo: {d['device']} link back"))
+                    self.session.put(self.keys.follower_reset_of(Sender(OPERATOR, "demo")),
+                                     encode_reset(f"demo: {d['device']} link back"))
                     d["resets"] += 1
                     d["reset_at_s"] = d["reset_at_s"] or elapsed
                     self._next_reset = elapsed + RESET_EVERY_S

@@ -14,7 +14,7 @@ from bridge.session import query_status
 from common.clock import stalled_for_the_watchdog
 from common.codec import decode_leader_measured, encode_mode, encode_reset, encode_scale
 from common.errors import InvalidInput, SherTeleopError
-from common.keys import Keys
+from common.keys import LEADER, OPERATOR, Keys, Sender
 from common.messages import SCALE_MAX, SCALE_MIN
 from common.modes import Mode
 from sher_teleop.process import session_for, stop_on_signals
@@ -89,7 +89,7 @@ def _scale_target(args, session: zenoh.Session, keys: Keys) -> str:
     from bridge.session import build_config
 
     asked = getattr(args, "leader", None)
-    name = certificate_name(build_config(args.config))
+    name = certificate_name(build_config(getattr(args, "config", None)))
     if name is not None:
         if not name.startswith(leader_common_name("")):
             raise CommandFailed(
@@ -112,9 +112,30 @@ def _scale_target(args, session: zenoh.Session, keys: Keys) -> str:
     raise CommandFailed(f"several leaders are running ({', '.join(leaders)}): say which with --leader ID")
 
 
+DEFAULT_OPERATOR = Sender(OPERATOR, "cli")  # who asks without a certificate (the open configuration)
+
+
+def command_sender(args) -> Sender:
+    """Who this command speaks as, for ``follower/mode`` and ``follower/reset``: the leader or the
+    operator whose certificate its configuration holds (only that certificate may put on that key);
+    without certificates, the operator ``cli``."""
+    from bridge.certs import leader_common_name, operator_common_name
+    from bridge.session import build_config
+
+    name = certificate_name(build_config(getattr(args, "config", None)))
+    if name is None:
+        return DEFAULT_OPERATOR
+    for role, prefix in ((LEADER, leader_common_name("")), (OPERATOR, operator_common_name(""))):
+        if name.startswith(prefix):
+            return Sender(role, name[len(prefix):])
+    raise CommandFailed(f"this configuration's certificate is {name!r}'s: only a leader's or an operator's may change "
+                        "the mode or reset (sher-teleop certs --operator NAME makes an operator's)")  # fmt: skip
+
+
 def run_mode(args) -> int:
     keys = Keys(args.robot_id)
     mode = Mode(args.value)
+    sender = command_sender(args)
     with session_for(args) as session:
         deadline = time.monotonic() + args.timeout
         sent = False
@@ -130,7 +151,7 @@ def run_mode(args) -> int:
             if sent and request.get("mode") == mode.value and not request.get("accepted"):
                 raise CommandFailed(f"the follower refused mode {mode}: {request.get('reason')}")
             if not sent:
-                session.put(keys.follower_mode, encode_mode(mode))
+                session.put(keys.follower_mode_of(sender), encode_mode(mode))
                 sent = True
             time.sleep(0.05)
     raise CommandFailed(
@@ -146,25 +167,26 @@ def run_reset(args) -> int:
     """``sher-teleop reset``: clear the follower's fault; waits for its status to confirm.
     ``--rebias``: first a new bias of the devices that hold one (the Net F/T, the handle free)."""
     keys = Keys(args.robot_id)
+    key = keys.follower_reset_of(command_sender(args))
     with session_for(args) as session:
         deadline = time.monotonic() + args.timeout
         if getattr(args, "rebias", False):
-            first, _, request = _answered_reset(session, keys, encode_reset(args.note, rebias=True), deadline)
+            first, _, request = _answered_reset(session, keys, key, encode_reset(args.note, rebias=True), deadline)
             if not request.get("rebias"):
                 raise CommandFailed(f"the follower refused the re-bias: {request['reason']}")
             print(f"follower {keys.robot}: {request['reason']}")
             _wait_rebiased(session, keys, _rebiases(first), time.monotonic() + REBIAS_TIMEOUT_S)
             deadline = time.monotonic() + args.timeout
-        _, status, request = _answered_reset(session, keys, encode_reset(args.note), deadline)
+        _, status, request = _answered_reset(session, keys, key, encode_reset(args.note), deadline)
         if request["accepted"]:
             print(f"follower {keys.robot}: {request['reason']}; state {status.get('state')}")
             return 0
         raise CommandFailed(f"the follower refused the reset: {request['reason']}")
 
 
-def _answered_reset(session, keys: Keys, payload: bytes, deadline: float) -> tuple[dict, dict, dict]:
-    """Put a reset and wait for the follower's answer: (its status before, its status then, and
-    ``last_reset_request``)."""
+def _answered_reset(session, keys: Keys, key: str, payload: bytes, deadline: float) -> tuple[dict, dict, dict]:
+    """Put a reset on ``key`` and wait for the follower's answer: (its status before, its status then,
+    and ``last_reset_request``)."""
     before, sent, first = 0, False, None
     while time.monotonic() < deadline:
         status = query_status(session, keys, 0.5)["follower"]
@@ -174,7 +196,7 @@ def _answered_reset(session, keys: Keys, payload: bytes, deadline: float) -> tup
         request = status.get("last_reset_request") or {"n": 0}
         if not sent:
             before, first = request["n"], status
-            session.put(keys.follower_reset, payload)
+            session.put(key, payload)
             sent = True
         elif request["n"] > before:
             return first, status, request

@@ -85,7 +85,7 @@ class RecordingLink:
     def reset_requests(self):
         out, self.resets = self.resets, []
         self._rebias_taken, self.rebias = self.rebias and bool(out), self.rebias and not out
-        return out
+        return [r if isinstance(r, tuple) else (r, None) for r in out]  # (note, sender): a bare note has none
 
     def rebias_requested(self):
         return self._rebias_taken

@@ -19,14 +19,14 @@ GARBAGE = [
     b"",
     b"\xc1\xc1",
     b"\x93\x01\x02",  # truncated array
-    msgpack.packb({"v": 2, "leader": "L1"})[:-3],  # truncated map
+    msgpack.packb({"v": 3, "leader": "L1"})[:-3],  # truncated map
     msgpack.packb([1, 2, 3]),
     msgpack.packb({"v": 99, "leader": "L1", "epoch": 1}),  # wrong schema version
-    msgpack.packb({"v": 2, "leader": "L1", "epoch": "x", "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 3, "leader": "L1", "epoch": "x", "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0], "dr": [0, 0, 0], "cp": [0, 0, 0], "cr": [0, 0, 0]}),  # wrong types and shapes
-    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 3, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [math.nan, 0, 0], "dr": [0, 0, 0], "cp": [math.inf, 0, 0], "cr": [0, 0, 0]}),
-    msgpack.packb({"v": 2, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
+    msgpack.packb({"v": 3, "leader": "L1", "epoch": 1, "seq": 1, "t": 1, "engaged": True, "scale": 0.2,
                    "dp": [0, 0, 0], "dr": [0, 0, 0], "cp": [1e300, 0, 0], "cr": [0, 0, 0]}),  # huge
     bytes(range(256)) * 60,  # 15,360 B: too large for the decoder (MAX_PAYLOAD_BYTES), small enough for Zenoh
 ]  # fmt: skip
@@ -61,7 +61,7 @@ def test_garbage_on_every_key_is_counted_logged_once_and_moves_nothing(nodes):
     # BLOCK: a put this session's own queue drops (Zenoh's default when congested, as it is behind
     # the fragments of OVERSIZED on a loaded machine) would be missing from the exact counts below
     block = zenoh.CongestionControl.BLOCK
-    for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode", "sher/sher21/leader/scale/L1"):
+    for key in ("sher/sher21/servo_cr/L1", "sher/sher21/follower/mode/L1", "sher/sher21/leader/scale/L1"):
         for _ in range(3):
             for payload in (*GARBAGE, OVERSIZED):
                 session.put(key, payload, congestion_control=block)

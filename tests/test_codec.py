@@ -22,7 +22,7 @@ from common.codec import (
     encode_servo,
 )
 from common.errors import InvalidInput
-from common.messages import Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
+from common.messages import SCHEMA_VERSION, Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
 from common.modes import Mode
 
 SERVO = ServoCr("omni-1", 5, 10, 2_000, 1_000, True, 0.2, (1e-5, 0, 0), (0, 0, 1e-4), (1e-3, 0, 0), (0, 0, 1e-3))
@@ -73,7 +73,7 @@ def test_third_party_servo_without_echo_is_taken():
         (b"\xc1", "not valid msgpack"),
         (msgpack.packb([1, 2]), "must be a msgpack map"),
         (msgpack.packb({"v": 99}), "schema version"),
-        (msgpack.packb({"v": 2}), "field 'leader' is missing"),
+        (msgpack.packb({"v": 3}), "field 'leader' is missing"),
         (b"\x00" * 70000, "exceeds"),
     ],
 )
@@ -130,7 +130,7 @@ def test_a_refused_reading_is_null_on_the_wire_and_the_sample_still_decodes():
     faulted = dataclasses.replace(MEASURED, state="fault", fault="joints_stale: reading 13 ms old", q_dot=(0.0,) * 5,
                                   **{name: None for name in READINGS})  # fmt: skip
     raw = msgpack.unpackb(encode_measured(faulted))
-    assert all(raw[name] is None for name in READINGS) and raw["v"] == 2
+    assert all(raw[name] is None for name in READINGS) and raw["v"] == SCHEMA_VERSION == 3
     assert decode_measured(encode_measured(faulted)) == faulted
     for name in READINGS:  # a NaN is still refused: null is the only way to say "no reading"
         bad = dict(raw)

@@ -117,11 +117,11 @@ BAD_SERVO = [
     *[(f"leader {v!r}", servo(leader=v), LEADER_ID) for v in ("omni 1", "omni/1", "*", "omni.1", "\uff4fmni-1")],
     *[(f"echo.{n} above 2^62", echo(**{n: MAX_TIME_NS + 1}), f"'echo.{n}' = \\d+ is outside") for n in ECHO_TIMES],
     *[(f"without {n}", without(n), f"field '{n}' is missing") for n in RAW if n not in ("v", "echo")],
-    ("without v", without("v"), "schema version None is not the supported 2"),
+    ("without v", without("v"), "schema version None is not the supported 3"),
     *[
-        (f"v {v!r}", servo(v=v), "schema version .* is not the supported 2")
-        for v in (1, 3, "2", None, True, -2, [2], 2.0)
-    ],  # 2.0: equal to 2 in Python, not an int on the wire
+        (f"v {v!r}", servo(v=v), "schema version .* is not the supported 3")
+        for v in (1, 2, 4, "3", None, True, -3, [3], 3.0)
+    ],  # 3.0: equal to 3 in Python, not an int on the wire
     ("echo list", servo(echo=[3, 99, 100, 200]), "'echo' must be a map or nil"),
     ("echo int", servo(echo=3), "'echo' must be a map or nil"),
     ("echo string", servo(echo="seq"), "'echo' must be a map or nil"),
@@ -263,8 +263,8 @@ BAD_MEASURED = [
     ("lost negative", measured(lost=-1), "'lost' = -1 is outside"),
     ("echo.t_leader bool", measured(echo={**MEASURED_RAW["echo"], "t_leader": True}), "'echo.t_leader' must be an"),
     ("echo without t_leader", measured(echo={"seq": 1, "t_rx": 1, "t_tx": 1}), "field 't_leader' is missing"),
-    ("v 1", measured(v=1), "schema version 1 is not the supported 2"),
-    ("v 2.0", measured(v=2.0), "schema version 2.0 is not the supported 2"),
+    ("v 2", measured(v=2), "schema version 2 is not the supported 3"),
+    ("v 3.0", measured(v=3.0), "schema version 3.0 is not the supported 3"),
     *[
         (f"without {n}", msgpack.packb({k: v for k, v in MEASURED_RAW.items() if k != n}), f"field '{n}' is missing")
         for n in REQUIRED_MEASURED

@@ -58,8 +58,8 @@ def test_a_flood_of_mode_reset_and_status_requests_leaves_the_follower_at_its_ra
                     asking.start()
                     while time.monotonic() - t0 < SLICE_S:
                         for _ in range(50):
-                            s.put(f"{root}/follower/mode", mode)
-                            s.put(f"{root}/follower/reset", reset)
+                            s.put(f"{root}/follower/mode/flooder", mode)
+                            s.put(f"{root}/follower/reset/flooder", reset)
                             puts += 2
                     asking.join()
                     gets = gets[0]

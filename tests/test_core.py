@@ -135,7 +135,7 @@ def test_a_reset_and_a_mode_change_are_events_too_and_a_reset_with_a_new_fault_i
     step_now(r, fault="first")
     out = step_now(r, reset_requests=("operator",), backend_fault="galil: the drive faulted")
     assert changes_of(out) == [(Kind.RESET, "fault", "idle"), (Kind.FAULT, "idle", "fault")]
-    assert out.reset_replies == (("operator", True, "first", "galil: the drive faulted"),)  # the reply says both
+    assert out.reset_replies == (("operator", True, "first", "galil: the drive faulted", None),)  # says both
     assert out.events[-1].cause == ev.BACKEND
     step_now(r, reset_requests=("operator",))
     run_leader(r, ScriptedLeader(MOVING, engage_at=r.world.t, epoch=7), 0.1)
@@ -152,10 +152,10 @@ def test_resets_asked_twice_in_one_cycle_get_one_answer_and_a_reset_without_a_fa
     r = rig(Mode.TELEOPERATION)
     step_now(r, fault="first")
     out = step_now(r, reset_requests=("A", "B"))
-    assert out.reset_replies == (("A", True, "first", None), ("B", True, "first", None))
+    assert out.reset_replies == (("A", True, "first", None, None), ("B", True, "first", None, None))
     assert changes_of(out) == [(Kind.RESET, "fault", "idle")]  # one reset, not two
     out = step_now(r, reset_requests=("C", "D"))
-    assert out.reset_replies == (("C", False, None, None), ("D", False, None, None))
+    assert out.reset_replies == (("C", False, None, None, None), ("D", False, None, None, None))
 
 
 def test_invalid_leader_samples_cannot_even_be_built():
@@ -345,3 +345,41 @@ def test_a_qp_without_an_answer_commands_zero_is_an_event_and_a_run_of_them_faul
     assert all(Kind.QP_FAILED in [e.kind for e in out.events] for out in outs)
     assert [out.state.value for out in outs] == ["following"] * (len(outs) - 1) + ["fault"]
     assert "consecutive QP failures" in r.core.fault_reason and r.core.qp_failures_total == len(outs)
+
+
+def test_in_a_leaders_session_only_it_or_an_operator_changes_the_mode_or_resets():
+    """Found from outside: any leader certificate could put follower/mode and follower/reset, so omni-2
+    switched the follower to cooperative during a 150 ms hold of engaged omni-1 (which left omni-1 out).
+    From its engage until the follower is idle again (through a hold and a fault) the session is that
+    leader's: another leader is refused, saying whose session it is; the leader and an operator are not."""
+    from common.keys import LEADER, OPERATOR, Sender
+
+    r, leader = engaged_rig()
+    owner, other, op = Sender(LEADER, leader.leader_id), Sender(LEADER, "omni-2"), Sender(OPERATOR, "nurse")
+    assert r.core.session_leader == leader.leader_id
+    for _ in range(100):
+        r.cycle(None)  # the leader's samples stop: the watchdog holds
+    assert r.core.state.value == "hold"
+    out = step_now(r, mode_requests=(Mode.COOPERATIVE,), mode_senders=(other,))
+    (mode, ok, reason), = out.mode_replies
+    assert not ok and f"leader {leader.leader_id!r}'s session" in reason and "leader omni-2" in reason
+    assert r.core.mode == Mode.TELEOPERATION and r.core.state.value == "hold" and not changes_of(out)
+    out = step_now(r, mode_requests=(Mode.ADAPTIVE_TELEOPERATION,), mode_senders=(owner,))
+    assert out.mode_replies[0][1] and r.core.state.value == "idle" and r.core.session_leader is None
+    # once idle, anyone may: the session ended
+    out = step_now(r, mode_requests=(Mode.TELEOPERATION,), mode_senders=(other,))
+    assert out.mode_replies[0][1] and r.core.mode == Mode.TELEOPERATION
+    # a fault during a leader's session: only it or an operator resets it
+    run_leader(r, ScriptedLeader(MOVING, engage_at=r.world.t, epoch=9, leader_id=leader.leader_id), 0.1)
+    assert r.core.state.value == "following"
+    step_now(r, fault="the loop stalled 80 ms")
+    out = step_now(r, reset_requests=("mine now",), reset_senders=(other,))
+    assert out.reset_replies[0][:2] == ("mine now", False) and "leader omni-2" in out.reset_replies[0][4]
+    assert r.core.state.value == "fault"
+    out = step_now(r, reset_requests=("checked", "again"), reset_senders=(op, other))  # the second: refused still
+    assert [reply[1] for reply in out.reset_replies] == [True, False] and r.core.state.value == "idle"
+    # the pedal of a cooperative mode is no leader's session
+    step_now(r, mode_requests=(Mode.COOPERATIVE,), mode_senders=(other,))
+    for _ in range(5):
+        r.cycle(pedal=True)
+    assert r.core.state.value == "following" and r.core.session_leader is None

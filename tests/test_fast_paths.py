@@ -19,7 +19,7 @@ from common.errors import InvalidInput
 from common.messages import MAX_CUMULATIVE_M, MAX_INCREMENT_M, MAX_TIME_NS, ServoCr
 from tests.test_codec import MEASURED, SERVO
 
-NUMBERS = [0, 1, 2, 2.0, -1, 0.0, -0.0, 1.0, -1.0, 0.5, 1e-3, 2**53, 2**62, 2**62 + 1, 2**63 - 1, 2**63, 2**64,
+NUMBERS = [0, 1, 2, 2.0, 3, 3.0, -1, 0.0, -0.0, 1.0, -1.0, 0.5, 1e-3, 2**53, 2**62, 2**62 + 1, 2**63 - 1, 2**63, 2**64,
            -(2**63), math.nan, math.inf, -math.inf, 1e300, True, False, None, "1", b"1", 0.01, 0.009999,
            1.0000001]  # fmt: skip
 VECTORS = [(0.0, 0.0, 0.0), (1e-3, 0.0, 0.0), [1e-3, 0.0, 0.0], (0, 0, 0), (True, 0.0, 0.0), (0.0, 0.0),
@@ -79,7 +79,7 @@ def test_pairs_of_times_the_fast_test_takes_are_ordered():
 
 
 def _servo_payload(**changes) -> bytes:
-    raw = msgpack.unpackb(msgpack.packb({"v": 2, "leader": SERVO.leader, "epoch": SERVO.epoch, "seq": SERVO.seq,
+    raw = msgpack.unpackb(msgpack.packb({"v": 3, "leader": SERVO.leader, "epoch": SERVO.epoch, "seq": SERVO.seq,
                                          "t": SERVO.t, "t0": SERVO.t0, "engaged": SERVO.engaged, "scale": SERVO.scale,
                                          "dp": SERVO.dp, "dr": SERVO.dr, "cp": SERVO.cp, "cr": SERVO.cr}))  # fmt: skip
     raw.update(changes)

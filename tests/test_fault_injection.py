@@ -147,7 +147,7 @@ def _reset_when_quiet(session, robot) -> dict:
 
     before = wait_until(quiet, 30, "a pause between injections")
     n = (before.get("last_reset_request") or {"n": 0})["n"]
-    session.put(f"sher/{robot}/follower/reset", msgpack.packb("test"))
+    session.put(f"sher/{robot}/follower/reset/operator/test", msgpack.packb("test"))
     return wait_until(
         lambda: (d := status(session, robot)["follower"]) is not None
         and (d.get("last_reset_request") or {"n": 0})["n"] > n and d,

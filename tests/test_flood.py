@@ -102,7 +102,7 @@ def test_a_flood_of_ids_and_large_payloads_leaves_the_follower_bounded_and_follo
 
             def sample(i: int) -> bytes:
                 t = time.monotonic_ns()
-                return msgpack.packb({"v": 2, "leader": f"x{i}", "epoch": 1, "seq": 1, "t": t, "t0": t,
+                return msgpack.packb({"v": 3, "leader": f"x{i}", "epoch": 1, "seq": 1, "t": t, "t0": t,
                                       "engaged": True, "scale": 1.0, "dp": [0, 0, 0], "dr": [0, 0, 0],
                                       "cp": [0, 0, 0], "cr": [0, 0, 0]})  # fmt: skip
 

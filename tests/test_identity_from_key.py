@@ -16,7 +16,7 @@ from bridge.recorder import Recorder
 from bridge.recording import RowWriter
 from bridge.session import query_status
 from common.codec import encode_leader_measured, encode_measured, encode_servo
-from common.keys import Keys
+from common.keys import Keys, Sender
 from tests.test_codec import LEADER, MEASURED, SERVO
 from tests.test_follower_link import Sample
 
@@ -195,8 +195,8 @@ def test_a_deeply_nested_payload_on_a_command_key_is_refused_never_raised():
 
     link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
     try:
-        link._mode_ring = Ring([Sample(KEYS.follower_mode, NESTED)])
-        link._reset_ring = Ring([Sample(KEYS.follower_reset, NESTED)])
+        link._mode_ring = Ring([Sample(KEYS.follower_mode_of(Sender("leader", "omni-1")), NESTED)])
+        link._reset_ring = Ring([Sample(KEYS.follower_reset_of(Sender("operator", "nurse")), NESTED)])
         assert link.mode_requests() == [] and link.reset_requests() == []
         assert link.rejections.counts["follower/mode"] == 1 and link.rejections.counts["follower/reset"] == 1
     finally:
@@ -251,3 +251,63 @@ def test_scale_goes_to_the_leader_whose_certificate_is_used_or_to_the_one_runnin
         target(running=("omni-2", "omni-1"))
     with pytest.raises(tools.CommandFailed, match="no leader of robot sher21 answered"):
         target()
+
+
+def test_mode_and_reset_speak_as_the_certificate_of_their_configuration(tmp_path):
+    """``sher-teleop mode`` and ``reset`` put on the sender's own key: a leader's or an operator's, from the
+    configuration's certificate (no other may put there); a certificate that is neither is refused
+    before anything is sent; without certificates the command is the operator ``cli``."""
+    import argparse
+
+    from bridge.certs import make_certs
+    from sher_teleop import tools
+
+    make_certs(tmp_path, [], leaders=["omni-1"], operators=["nurse"])
+
+    def sender(config=None):
+        return tools.command_sender(argparse.Namespace(config=config))
+
+    assert sender(tmp_path / "omni-1.json5") == Sender("leader", "omni-1")
+    assert sender(tmp_path / "nurse.json5") == Sender("operator", "nurse")
+    assert sender() == tools.DEFAULT_OPERATOR == Sender("operator", "cli")
+    assert KEYS.follower_mode_of(sender(tmp_path / "nurse.json5")) == "sher/sher21/follower/mode/operator/nurse"
+    for other in ("monitor", "follower"):
+        with pytest.raises(tools.CommandFailed, match="only a leader's or an operator's may change the mode"):
+            sender(tmp_path / f"{other}.json5")
+    assert KEYS.sender_of("sher/sher21/follower/reset/omni-1", "reset") == Sender("leader", "omni-1")
+    assert KEYS.sender_of("sher/sher21/follower/reset/operator/nurse", "reset") == Sender("operator", "nurse")
+    for key in ("sher/sher21/follower/reset", "sher/sher21/follower/reset/*", "sher/sher21/follower/reset/a/b",
+                "sher/sher21/follower/reset/operator/**", "sher/sher21/follower/mode/omni-1"):  # fmt: skip
+        assert KEYS.sender_of(key, "reset") is None, key
+
+
+def test_the_follower_link_takes_who_asks_from_the_key_and_refuses_any_other_key():
+    """A mode or reset request reaches the core with its sender, from the key it was put on; one on the
+    old shared key, a wildcard or a longer key is refused and counted, never taken."""
+    import msgpack
+
+    from bridge.follower_link import ZenohFollowerLink
+    from common.modes import Mode
+    from tests.test_follower_link import FakeSession
+
+    class Ring:
+        def __init__(self, samples):
+            self.samples = list(samples)
+
+        def try_recv(self):
+            return self.samples.pop(0) if self.samples else None
+
+    link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
+    try:
+        mode = msgpack.packb("cooperative")
+        keys = ("", "/*", "/omni-1/x", "/operator/**", "/omni-1", "/operator/nurse")
+        link._mode_ring = Ring([Sample(f"sher/sher21/follower/mode{k}", mode) for k in keys])
+        link._reset_ring = Ring([Sample("sher/sher21/follower/reset", msgpack.packb("x")),
+                                 Sample("sher/sher21/follower/reset/omni-2", msgpack.packb("checked"))])  # fmt: skip
+        modes = link.mode_requests() + link.mode_requests()
+        cooperative = Mode.COOPERATIVE
+        assert modes == [(cooperative, Sender("leader", "omni-1")), (cooperative, Sender("operator", "nurse"))]
+        assert link.reset_requests() == [("checked", Sender("leader", "omni-2"))]
+        assert link.rejections.counts["follower/mode_key"] == 4 and link.rejections.counts["follower/reset_key"] == 1
+    finally:
+        link.close()

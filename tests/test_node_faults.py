@@ -153,7 +153,7 @@ def test_requests_taken_by_a_cycle_that_raises_are_answered_refused_not_lost():
     """Before: the reset and mode requests a failing cycle had drained got no reply at all."""
     node, link, _ = node_for(mode=Mode.TELEOPERATION)
     node.backend.read_fbg = RaisingOnce(node.backend.read_fbg, at=3)
-    modes = [[], [], [Mode.COOPERATIVE], []]
+    modes = [[], [], [(Mode.COOPERATIVE, None)], []]
     link.mode_requests = lambda: modes.pop(0) if modes else []
     now = time.monotonic()
     for k in range(2):
@@ -164,7 +164,8 @@ def test_requests_taken_by_a_cycle_that_raises_are_answered_refused_not_lost():
     reset, mode = node.last_reset_request, node.last_mode_request
     assert reset is not None and not reset["accepted"] and "raised" in reset["reason"]
     assert reset["note"] == "operator checked"
-    assert mode == {"mode": "cooperative", "accepted": False, "reason": mode["reason"]} and "raised" in mode["reason"]
+    assert mode == {"mode": "cooperative", "accepted": False, "reason": mode["reason"], "from": None}
+    assert "raised" in mode["reason"]
     assert node.core.mode == Mode.TELEOPERATION
     # asked again, after the fault: taken
     link.resets.append("again")

@@ -35,8 +35,10 @@ def test_the_doc_lists_every_field_the_issue_requires():
     assert {"v", "leader", "epoch", "seq", "t", "engaged", "scale", "dp", "dr", "cp", "cr"} <= set(servo)
     assert {"v", "seq", "t", "mode", "state", "q", "tip", "fs", "fs_norm", "ftip", "depth", "adaptive", "echo",
             "rejected"} <= set(measured)  # fmt: skip
-    assert re.search(r"`sher/<robot>/leader/scale`.*msgpack float", DOC)
-    assert re.search(r"`sher/<robot>/follower/mode`.*msgpack string", DOC)
+    assert re.search(r"`sher/<robot>/leader/scale/<leader-id>`.*msgpack float", DOC)
+    assert re.search(r"`sher/<robot>/follower/mode/<leader-id>`, `sher/<robot>/follower/mode/operator/<name>`.*"
+                     r"msgpack string", DOC)  # fmt: skip
+    assert re.search(r"`sher/<robot>/follower/reset/<leader-id>`, `sher/<robot>/follower/reset/operator/<name>`", DOC)
 
 
 @pytest.fixture
@@ -52,7 +54,7 @@ def value_for(name: str, spec: dict, k: int, t0: int, epoch: int, x: float):
     """A value for each documented required field (semantics as the doc describes them)."""
     now = time.monotonic_ns()
     known = {
-        "v": 2, "leader": "raw-client", "epoch": epoch, "seq": k + 1, "t": now, "t0": t0, "engaged": True,
+        "v": 3, "leader": "raw-client", "epoch": epoch, "seq": k + 1, "t": now, "t0": t0, "engaged": True,
         "scale": 1.0, "dp": [0.0, 0.0, 0.0], "dr": [0.0, 0.0, 0.0], "cp": [x, 0.0, 0.0], "cr": [0.0, 0.0, 0.0],
     }  # fmt: skip
     if name not in known:

@@ -25,13 +25,13 @@ from tests.processes import Procs, Watcher, free_port, status, wait_until
 pytestmark = pytest.mark.network
 
 ROBOT = "sher21"
-KEYS = ("servo_cr/leader", "follower/mode", "leader/scale/leader", "measured")  # what the nodes take
+KEYS = ("servo_cr/leader", "follower/mode/leader", "leader/scale/leader", "measured")  # what the nodes take
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory):
     directory = tmp_path_factory.mktemp("certs")
-    make_certs(directory, ["robot-pc.example"], leaders=["leader", "L2"])
+    make_certs(directory, ["robot-pc.example"], leaders=["leader", "L2"], operators=["nurse"])
     return directory
 
 
@@ -89,12 +89,12 @@ def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
     """The rules start from deny and allow exact keys: a broader key expression is not inside
     an allowed key, so it is refused for every role (with rules that start from allow and deny
     exact keys, as before, `**` walked around them)."""
-    follower = Victim(certs, "follower", ("servo_cr/*", "follower/mode"))
+    follower = Victim(certs, "follower", ("servo_cr/*", "follower/mode/**"))
     leader = Victim(certs, "leader", ("leader/scale/leader", "measured"))
     try:
         for name in ("follower", "monitor", "leader", "L2"):
             with session_with(certs / f"{name}.json5", connect=[follower.endpoint, leader.endpoint]) as attacker:
-                probe = attacker.declare_publisher(f"sher/{ROBOT}/follower/mode")
+                probe = attacker.declare_publisher(f"sher/{ROBOT}/servo_cr/leader")
                 wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the follower")
                 time.sleep(0.2)  # the leader victim's routes too (no matching status across both)
                 for key in KEYS:
@@ -148,6 +148,28 @@ def test_a_leaders_scale_is_set_only_by_its_own_certificate(certs):
                 time.sleep(0.3)
                 own = {"L2": ["leader/scale/L2"], "leader": ["leader/scale/leader"]}.get(name, [])
                 assert sorted(k for k, _ in observer.take()) == [f"sher/{ROBOT}/{k}" for k in own], name
+    finally:
+        observer.session.close()
+
+
+def test_mode_and_reset_requests_are_put_only_on_the_senders_own_key(certs):
+    """Found from outside: any leader certificate could put follower/mode and follower/reset (one key
+    for all), so another leader switched the mode during an engaged leader's hold. Each leader and each
+    operator now puts on its own key, from which the follower takes who asks; nobody else may."""
+    observer = Victim(certs, "monitor", ("follower/mode/**", "follower/reset/**"))
+    keys = ("leader", "L2", "operator/nurse", "operator/L2", "")
+    try:
+        for name in ("L2", "leader", "nurse", "follower", "monitor"):
+            with session_with(certs / f"{name}.json5", connect=[observer.endpoint]) as sender:
+                probe = sender.declare_publisher(f"sher/{ROBOT}/follower/mode/leader")
+                wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the observer")
+                for what in ("mode", "reset"):
+                    for key in keys:
+                        sender.put(f"sher/{ROBOT}/follower/{what}" + (f"/{key}" if key else ""), msgpack.packb("x"))
+                time.sleep(0.3)
+                own = {"L2": "L2", "leader": "leader", "nurse": "operator/nurse"}.get(name)
+                expected = [] if own is None else [f"sher/{ROBOT}/follower/{w}/{own}" for w in ("mode", "reset")]
+                assert sorted(k for k, _ in observer.take()) == expected, name
     finally:
         observer.session.close()
 
@@ -207,7 +229,7 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
             t_attack = time.monotonic()
             for name in ("follower", "monitor", "L2"):
                 with session_with(certs / f"{name}.json5", connect=[endpoint]) as attacker:
-                    probe = attacker.declare_publisher(f"sher/{ROBOT}/follower/mode")
+                    probe = attacker.declare_publisher(f"sher/{ROBOT}/servo_cr/leader")
                     wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the follower")
                     for key in KEYS:
                         for expr in wildcards(key):
