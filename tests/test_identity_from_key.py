@@ -176,6 +176,16 @@ def test_scale_is_confirmed_only_by_a_leader_on_its_own_key(monkeypatch, capsys)
     assert tools.run_scale(args) == 0 and "(leader omni-1)" in capsys.readouterr().out
 
 
+class Ring:
+    """A Zenoh ring channel holding these samples."""
+
+    def __init__(self, samples):
+        self.samples = list(samples)
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
 NESTED = b"\x91" * 1000 + b"\xc0"  # a list nested 1000 deep: 1001 bytes, under every size bound
 
 
@@ -185,13 +195,6 @@ def test_a_deeply_nested_payload_on_a_command_key_is_refused_never_raised():
     from bridge.follower_link import ZenohFollowerLink
     from bridge.leader_link import ZenohLeaderLink
     from tests.test_follower_link import FakeSession, _Declared
-
-    class Ring:
-        def __init__(self, samples):
-            self.samples = list(samples)
-
-        def try_recv(self):
-            return self.samples.pop(0) if self.samples else None
 
     link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
     try:
@@ -289,13 +292,6 @@ def test_the_follower_link_takes_who_asks_from_the_key_and_refuses_any_other_key
     from bridge.follower_link import ZenohFollowerLink
     from common.modes import Mode
     from tests.test_follower_link import FakeSession
-
-    class Ring:
-        def __init__(self, samples):
-            self.samples = list(samples)
-
-        def try_recv(self):
-            return self.samples.pop(0) if self.samples else None
 
     link = ZenohFollowerLink(FakeSession(), KEYS, status=dict)
     try:
