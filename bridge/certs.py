@@ -48,6 +48,7 @@ from common.errors import SherTeleopError
 from common.keys import LEADER, OPERATOR, Keys, Sender, check_id
 
 RESERVED_NAMES = ("follower", "monitor", "ca")
+MAX_COMMON_NAME = 64  # X.509's upper bound on a common name
 DEFAULT_LEADER = "leader"
 MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
 BATCH_BYTES = 8192  # a larger message is fragmented, and only fragmented ones are held to MAX_MESSAGE_BYTES
@@ -189,9 +190,13 @@ def _check_names(leaders: list[str], operators: list[str]) -> tuple[list[str], l
     """The leaders' (default one, ``leader``) and operators' names: valid ids, none reserved, none twice
     (each names its files ``DIR/<name>.*``)."""
     leaders, operators = list(dict.fromkeys(leaders or [DEFAULT_LEADER])), list(dict.fromkeys(operators))
-    for option, names in (("--leader", leaders), ("--operator", operators)):
+    for option, names, common in (("--leader", leaders, leader_common_name),
+                                  ("--operator", operators, operator_common_name)):  # fmt: skip
         for name in names:
             check_id(f"{option[2:]} name", name)
+            if len(common(name)) > MAX_COMMON_NAME:  # (checked before any file is written)
+                raise SherTeleopError(f"{option} {name!r}: at most {MAX_COMMON_NAME - len(common(''))} characters "
+                                      f"(its certificate's name, {common('NAME')!r}, is at most {MAX_COMMON_NAME})")
             if name in RESERVED_NAMES:
                 raise SherTeleopError(f"{option} {name!r} is reserved (its files would clash); choose another name.")
     both = sorted(set(leaders) & set(operators))

@@ -204,9 +204,9 @@ class FollowerCore:
     # ----------------------------------------------------------------- requests
     def refusal_of(self, sender: Sender | None) -> str | None:
         """Why ``sender`` may not change the mode or reset now (None: it may). While a leader's session
-        lasts (engaged, in hold, or faulted during it), only that leader or an operator may; before
-        one began and once the follower is idle again, any leader or operator. ``None`` is the node's
-        own request (a rig, a test)."""
+        lasts (engaged, in hold, or faulted during it; another leader taking over in its hold does not
+        end it), only that leader or an operator may; before one began and once the follower is idle
+        again, any leader or operator. ``None`` is the node's own request (a rig, a test)."""
         holder = self.session_leader
         if sender is None or holder is None or sender.role != LEADER or sender.name == holder:
             return None
@@ -218,15 +218,15 @@ class FollowerCore:
     ) -> tuple[bool, str]:
         """Switch the control mode; refused (with the reason) while engaged or faulted, or when ``sender``
         may not (``refusal_of``). The change of state it makes is added to ``events``."""
+        why = self.refusal_of(sender)
+        if why is not None:
+            return False, why
         if mode == self.mode:
             return True, f"already in {mode}"
         if not accepts_mode_change(self.state):
             if self.state == State.FAULT:
                 return False, f"refused: the follower is in fault ({self.fault_reason}); reset it first"
             return False, "refused: the operator is engaged; release (clutch) before changing mode"
-        why = self.refusal_of(sender)
-        if why is not None:
-            return False, why
         self._apply(Event.MODE_CHANGE, [] if events is None else events, f"mode {self.mode} -> {mode}", ev.REQUEST)
         if not (self.mode.is_adaptive and mode.is_adaptive):  # between adaptive modes a relief carries on
             self._adaptive.deactivate()
@@ -712,7 +712,10 @@ class FollowerCore:
         self._ooo_count = 0
         self._engaged_epochs[s.leader] = (s.epoch, t_rx)
         self._apply(Event.ENGAGE, events, f"epoch {s.epoch} from leader {s.leader!r}", ev.LEADER_EPOCH)
-        self.leader = self.session_leader = s.leader
+        self.leader = s.leader
+        if self.session_leader is None:  # a session is its first leader's until the follower is idle again:
+            self.session_leader = s.leader  # another leader engaging in its hold drives, but gets no say on its
+            # mode or resets (found by review: engaging for 20 ms, then releasing, made it the session's)
         self._refused = None
 
     def _pedal_events(self, inp: CycleInput, handle: WrenchReading | None, events: list[CoreEvent]) -> None:

@@ -28,6 +28,7 @@ import pinocchio as pin
 from common import events as ev
 from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
+from common.keys import Sender
 from common.latency import LatencyWindow, RingBuffer, SequenceLoss, order_statistics
 from common.lru import LruDict
 from common.messages import Echo, FollowerMeasured, OutOfOrder, ServoCr, bounded_fault
@@ -163,9 +164,13 @@ class Link(Protocol):
         """The followed stream's samples that arrived out of order (``bridge.intake.StreamOrder``)."""
         ...
 
-    def mode_requests(self) -> list[Mode]: ...
+    def mode_requests(self) -> list[tuple[Mode, Sender | None]]:
+        """(mode, who asked: the key's sender, ``Keys.sender_of``; None for the node's own rig)."""
+        ...
 
-    def reset_requests(self) -> list[str]: ...
+    def reset_requests(self) -> list[tuple[str, Sender | None]]:
+        """(note, who asked)."""
+        ...
 
     def rebias_requested(self) -> bool:
         """Whether a reset of the last ``reset_requests`` asked for a re-bias (optional)."""
@@ -310,8 +315,10 @@ class FollowerNode:
         # (the requests with their senders, which the core's rules on who may ask need: Keys.sender_of)
         resets_in, guard_fault, modes_in = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
         self._unanswered = (resets_in, modes_in)  # answered by _replies, or refused by _cycle_failed
+        rebias = bool(resets_in) and getattr(link, "rebias_requested", bool)()
+        resets_in, rebias = self._refuse_others_resets(resets_in, rebias)
+        self._unanswered = (resets_in, modes_in)
         resets = tuple(note for note, _ in resets_in)
-        rebias = bool(resets) and getattr(link, "rebias_requested", bool)()
         backend.sync(now)
         # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it
         # (counted by latch, not by text: the same fault again, or a second device's behind a first one's)
@@ -374,6 +381,25 @@ class FollowerNode:
             log.log(event.level, "%s", event)
         self._answer()
         return out
+
+    def _refuse_others_resets(self, resets_in: tuple, rebias: bool) -> tuple[tuple, bool]:
+        """Resets from a sender the fault's session does not take (``FollowerCore.refusal_of``), refused
+        here, before anything acts on them: a device's reset or a re-bias are the session's (found by
+        review: another leader's refused reset still cleared a device's latched fault and started a
+        re-bias). A re-bias asked in the same cycle as such a reset cannot be told apart from it: then
+        every reset of the cycle is refused, to be asked again. Returns the resets left, and the re-bias."""
+        core = self.core
+        if not resets_in or core.state != State.FAULT:
+            return resets_in, rebias
+        whys = [core.refusal_of(sender) for _, sender in resets_in]
+        if all(why is None for why in whys):
+            return resets_in, rebias
+        unclear = "refused: a re-bias was asked in the same cycle as a reset this session does not take; ask again"
+        self._replies(tuple((note, False, None, None, why or (unclear if rebias else None), sender)
+                            for (note, sender), why in zip(resets_in, whys) if why is not None or rebias), ())
+        if rebias:
+            return (), False
+        return tuple(r for r, why in zip(resets_in, whys) if why is None), False
 
     def _backend_still_faulted(self, latches: tuple[int, ...] | None = None) -> str | None:
         """The operator's reset, given to the backend first: what still faults it (None: nothing).

@@ -148,7 +148,8 @@ def run_mode(args) -> int:
                 print(f"mode {mode} in effect (follower {keys.robot}, state {status.get('state')})")
                 return 0
             request = status.get("last_mode_request") or {}
-            if sent and request.get("mode") == mode.value and not request.get("accepted"):
+            ours = request.get("from") == str(sender)  # (another sender's answer is not this command's)
+            if sent and ours and request.get("mode") == mode.value and not request.get("accepted"):
                 raise CommandFailed(f"the follower refused mode {mode}: {request.get('reason')}")
             if not sent:
                 session.put(keys.follower_mode_of(sender), encode_mode(mode))
@@ -167,26 +168,30 @@ def run_reset(args) -> int:
     """``sher-teleop reset``: clear the follower's fault; waits for its status to confirm.
     ``--rebias``: first a new bias of the devices that hold one (the Net F/T, the handle free)."""
     keys = Keys(args.robot_id)
-    key = keys.follower_reset_of(command_sender(args))
+    sender = command_sender(args)
+    key = keys.follower_reset_of(sender)
     with session_for(args) as session:
         deadline = time.monotonic() + args.timeout
         if getattr(args, "rebias", False):
-            first, _, request = _answered_reset(session, keys, key, encode_reset(args.note, rebias=True), deadline)
+            first, _, request = _answered_reset(session, keys, key, sender, encode_reset(args.note, rebias=True),
+                                                deadline)  # fmt: skip
             if not request.get("rebias"):
                 raise CommandFailed(f"the follower refused the re-bias: {request['reason']}")
             print(f"follower {keys.robot}: {request['reason']}")
             _wait_rebiased(session, keys, _rebiases(first), time.monotonic() + REBIAS_TIMEOUT_S)
             deadline = time.monotonic() + args.timeout
-        _, status, request = _answered_reset(session, keys, key, encode_reset(args.note), deadline)
+        _, status, request = _answered_reset(session, keys, key, sender, encode_reset(args.note), deadline)
         if request["accepted"]:
             print(f"follower {keys.robot}: {request['reason']}; state {status.get('state')}")
             return 0
         raise CommandFailed(f"the follower refused the reset: {request['reason']}")
 
 
-def _answered_reset(session, keys: Keys, key: str, payload: bytes, deadline: float) -> tuple[dict, dict, dict]:
-    """Put a reset on ``key`` and wait for the follower's answer: (its status before, its status then,
-    and ``last_reset_request``)."""
+def _answered_reset(
+    session, keys: Keys, key: str, sender: Sender, payload: bytes, deadline: float
+) -> tuple[dict, dict, dict]:
+    """Put a reset on ``key`` and wait for the follower's answer to ``sender``: (its status before, its
+    status then, and ``last_reset_request``)."""
     before, sent, first = 0, False, None
     while time.monotonic() < deadline:
         status = query_status(session, keys, 0.5)["follower"]
@@ -198,7 +203,7 @@ def _answered_reset(session, keys: Keys, key: str, payload: bytes, deadline: flo
             before, first = request["n"], status
             session.put(key, payload)
             sent = True
-        elif request["n"] > before:
+        elif request["n"] > before and request.get("from") == str(sender):  # (not another sender's answer)
             return first, status, request
         time.sleep(0.05)
     raise CommandFailed(

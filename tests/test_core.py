@@ -383,3 +383,23 @@ def test_in_a_leaders_session_only_it_or_an_operator_changes_the_mode_or_resets(
     for _ in range(5):
         r.cycle(pedal=True)
     assert r.core.state.value == "following" and r.core.session_leader is None
+
+
+def test_another_leader_taking_over_a_held_session_gets_no_say_on_its_mode():
+    """Found by review: in A's hold, B engaged a fresh epoch for 20 ms and released, which made the
+    session B's: B's mode change was then taken and A's refused. The session stays its first leader's
+    until the follower is idle again."""
+    from common.keys import LEADER, Sender
+
+    r, leader = engaged_rig()
+    for _ in range(100):
+        r.cycle(None)  # A's samples stop: hold
+    run_leader(r, ScriptedLeader(MOVING, engage_at=r.world.t, leader_id="omni-2"), 0.05)
+    assert r.core.state.value == "following" and r.core.leader == "omni-2"
+    for _ in range(100):
+        r.cycle(None)
+    assert r.core.state.value == "hold" and r.core.session_leader == leader.leader_id
+    out = step_now(r, mode_requests=(Mode.COOPERATIVE,), mode_senders=(Sender(LEADER, "omni-2"),))
+    assert not out.mode_replies[0][1] and r.core.mode == Mode.TELEOPERATION
+    out = step_now(r, mode_requests=(Mode.COOPERATIVE,), mode_senders=(Sender(LEADER, leader.leader_id),))
+    assert out.mode_replies[0][1] and r.core.mode == Mode.COOPERATIVE

@@ -343,11 +343,12 @@ def test_reset_rebias_asks_waits_for_the_new_bias_then_resets(monkeypatch, capsy
             n = self.request["n"] + 1
             if rebias:
                 self.request = {"n": n, "accepted": False, "reason": "re-biasing (keep the handle free)",
-                                "rebias": True}  # fmt: skip
+                                "rebias": True, "from": "operator cli"}  # fmt: skip
                 self.pending = 3  # queries until the bias is done
             else:
                 ok = self.pending is None
-                self.request = {"n": n, "accepted": ok, "reason": "fault cleared (x)" if ok else "re-biasing: 5 of 20"}
+                self.request = {"n": n, "accepted": ok, "reason": "fault cleared (x)" if ok else "re-biasing: 5 of 20",
+                                "from": "operator cli"}  # (the command's sender without certificates)
 
         def status(self):
             if self.pending is not None:
@@ -379,7 +380,7 @@ def test_reset_rebias_asks_waits_for_the_new_bias_then_resets(monkeypatch, capsy
     follower.__init__()
     follower.put = lambda key, payload: setattr(follower, "request", {  # a follower not in fault refuses it
         "n": 1, "accepted": False, "reason": "refused: a re-bias is taken only while the follower is in fault",
-        "rebias": False})  # fmt: skip
+        "rebias": False, "from": "operator cli"})  # fmt: skip
     with pytest.raises(tools.CommandFailed, match="refused the re-bias: refused: a re-bias is taken only"):
         tools.run_reset(args)
 

@@ -238,3 +238,28 @@ def test_two_resets_in_one_cycle_that_cleared_the_fault_both_say_accepted():
     reply = node.last_reset_request
     assert node.core.state.value == "idle"
     assert reply["n"] == 2 and reply["accepted"] and "first (test)" in reply["reason"], reply
+
+
+@pytest.mark.parametrize("rebias", [False, True])
+def test_another_leaders_reset_in_a_faulted_session_never_reaches_the_devices(rebias):
+    """Found by review: the core refused omni-2's reset in omni-1's faulted session, but the node had
+    already given it to the backend (clearing a device's latched fault) or started the Net F/T's re-bias
+    for it. Refused first now, in the node; the session's own reset still works."""
+    from common.keys import LEADER, Sender
+
+    node, link, _ = node_for()
+    calls = []
+    node.backend.reset_fault = lambda *a: calls.append("reset") or None
+    node.backend.rebias = lambda: calls.append("rebias") or None
+    node.cycle(time.monotonic())
+    node.core.session_leader = "omni-1"  # (as an engage of omni-1 leaves it)
+    node.core.fault("first (test)")
+    link.resets.append(("mine now", Sender(LEADER, "omni-2")))
+    link.rebias = rebias
+    node.cycle(time.monotonic())
+    reply = node.last_reset_request
+    assert not reply["accepted"] and "leader 'omni-1'" in reply["reason"] and reply["from"] == "leader omni-2"
+    assert calls == [] and node.core.state.value == "fault"
+    link.resets.append(("checked", Sender(LEADER, "omni-1")))
+    node.cycle(time.monotonic())
+    assert node.last_reset_request["accepted"] and calls == ["reset"] and node.core.state.value == "idle"

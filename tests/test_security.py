@@ -47,6 +47,18 @@ def attack_payloads() -> list[bytes]:
     return [servo("leader", 10**12, 1, t0), msgpack.packb("cooperative"), msgpack.packb(0.05), spoofed_measured()]
 
 
+def test_a_name_too_long_for_its_certificate_is_refused_before_anything_is_written(tmp_path):
+    """Found by review: ids may have 64 characters but a certificate's name not more: a leader of 58 or an
+    operator of 56 raised halfway through, the CA and the first nodes' files written."""
+    from common.errors import SherTeleopError
+
+    for kind, n in (("leaders", 58), ("operators", 56)):
+        with pytest.raises(SherTeleopError, match="at most"):
+            make_certs(tmp_path / kind, [], **{kind: ["x" * n]})
+        assert not (tmp_path / kind).exists() or not any((tmp_path / kind).iterdir())
+    make_certs(tmp_path / "ok", [], leaders=["x" * 57], operators=["y" * 55])
+
+
 def test_certificates_name_the_nodes_and_keys_are_private(certs):
     from cryptography import x509
 
