@@ -253,7 +253,10 @@ def test_the_follower_holds_through_a_dropped_galil_stream_and_resumes_after_the
         f.link.resets.append("too early")
         f.until(lambda: f.node.last_reset_request is not None, "the reply")
         early = f.node.last_reset_request
-        assert not early["accepted"] and early["reason"].startswith("refused: galil: the link to the Galil is being")
+        # (refused either way; which words depends on whether the reconnect thread has begun its outage yet,
+        # which a loaded machine delays: seen in CI with two CPU hogs)
+        assert not early["accepted"] and early["reason"].startswith(
+            ("refused: galil: the link to the Galil is being", "refused: galil: the controller is being made ready"))
         lab.galil.restore_link()
         f.until(lambda: f.robot.reconnects == 1, "the reconnection")
         for _ in range(30):
