@@ -371,6 +371,18 @@ def _fits(a: object, n: int) -> bool:
     return type(a) is np.ndarray and float_array(a, n)
 
 
+def _slot(offset: int, kind: type):
+    """An ``_Unchanged`` attribute kept at ``side[at + offset]``, read back as ``kind``."""
+
+    def get(self):
+        return kind(self._side[self._at + offset])
+
+    def set(self, value) -> None:
+        self._side[self._at + offset] = value
+
+    return property(get, set)
+
+
 class _PackedUnchanged(_Unchanged):
     """``_Unchanged`` with its state in ``side[at:at + 5 + n]`` (which ``readings_step`` updates)."""
 
@@ -401,25 +413,13 @@ class _PackedUnchanged(_Unchanged):
         if value is not None:
             side[at + U_VALUE:at + U_VALUE + self._n] = value
 
-    @property
-    def since(self) -> float:
-        return float(self._side[self._at + U_SINCE])
-
-    @since.setter
-    def since(self, value: float) -> None:
-        self._side[self._at + U_SINCE] = value
-
-    @property
-    def repeats(self) -> int:
-        return int(self._side[self._at + U_REPEATS])
-
-    @repeats.setter
-    def repeats(self, value: int) -> None:
-        self._side[self._at + U_REPEATS] = value
+    since = _slot(U_SINCE, float)
+    repeats = _slot(U_REPEATS, int)
 
 
 class CompiledReadingHealth(ReadingHealth):
-    """``ReadingHealth`` with the joint check of each ordinary cycle in one compiled call."""
+    """``ReadingHealth`` with the checks of an ordinary cycle's three readings in one compiled call
+    (``readings``); its own methods, run on the packed state, check the rest."""
 
     _v_pred = _row(V_PRED)
     _tracking = _row(TRACKING)
@@ -460,7 +460,6 @@ class CompiledReadingHealth(ReadingHealth):
         scalars[LAG], scalars[DRIVE_TIMEOUT], scalars[LEAK_S] = self._drive.lag_s, drive_timeout_s, cfg.error_leak_s
         scalars[LATE_ENVELOPE] = float(cfg.late_step_envelope)
         scalars[VELOCITY_CYCLES] = cfg.velocity_error_cycles
-        self._saturation_l = self._saturation.tolist()
         self.warm_up()
 
     def warm_up(self) -> None:
@@ -564,32 +563,6 @@ class CompiledReadingHealth(ReadingHealth):
         code, j = joints_step(self._state, scalars, float(t), float(r.t), inputs[0], inputs[1], inputs[2])
         if code != OK:
             self._raise(code, j, r)
-
-    # the FBG and handle checks: the reference's arithmetic on plain floats (two numpy expressions on 2 and 6
-    # values cost more than the rest of these checks together)
-    def fbg_against_handle(self, t: float, fbg: FbgReading, handle: WrenchReading) -> None:
-        cfg = self.cfg
-        dt = 0.0 if self._fbg_handle_t is None else max(t - self._fbg_handle_t, 0.0)
-        self._fbg_handle_t = t
-        a = 1.0 - math.exp(-dt / cfg.fbg_mismatch_filter_s) if dt > 0 else 1.0
-        fx, fy = fbg.fs_body.tolist()
-        hx, hy = handle.wrench_body.tolist()[:2]
-        filtered = self._fbg_handle
-        x, y = filtered.tolist()
-        x, y = x + a * (fx + hx - x), y + a * (fy + hy - y)
-        filtered[0], filtered[1] = x, y
-        gap = float(np.hypot(x, y)) - abs(fbg.ftip)  # (as the reference: math.hypot differs by an ulp)
-        if gap > cfg.fbg_mismatch_N:
-            self._fbg_mismatch(gap)
-
-    def handle(self, t: float, r: WrenchReading) -> None:
-        self._handle_age(t, r)
-        w = r.wrench_body
-        values = w.tolist()
-        for i, (x, rated) in enumerate(zip(values, self._saturation_l, strict=True)):
-            if abs(x) >= rated:
-                self._saturated(i, w)
-        self._handle_frozen.check(r.t, tuple(values))
 
     def _raise(self, code: int, j: int, r: JointReading) -> None:
         """The reference's fault, in its words."""
