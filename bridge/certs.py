@@ -69,6 +69,15 @@ def operator_common_name(name: str) -> str:
     return f"operator-{name}"
 
 
+def sender_of_common_name(common_name: str) -> Sender | None:
+    """The leader or operator a certificate's common name names (the inverse of the two above); None
+    for any other certificate (the follower's, the monitor's)."""
+    for role, prefix in ((LEADER, leader_common_name("")), (OPERATOR, operator_common_name(""))):
+        if common_name.startswith(prefix):
+            return Sender(role, common_name[len(prefix):])
+    return None
+
+
 def _name(common_name: str) -> x509.Name:
     return x509.Name(
         [

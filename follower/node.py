@@ -314,10 +314,9 @@ class FollowerNode:
         # has it (a cycle that raises before leaves it for _cycle_failed, which applies it first)
         # (the requests with their senders, which the core's rules on who may ask need: Keys.sender_of)
         resets_in, guard_fault, modes_in = tuple(link.reset_requests()), self._guard_fault, tuple(link.mode_requests())
-        self._unanswered = (resets_in, modes_in)  # answered by _replies, or refused by _cycle_failed
         rebias = bool(resets_in) and getattr(link, "rebias_requested", bool)()
         resets_in, rebias = self._refuse_others_resets(resets_in, rebias)
-        self._unanswered = (resets_in, modes_in)
+        self._unanswered = (resets_in, modes_in)  # answered by _replies, or refused by _cycle_failed
         resets = tuple(note for note, _ in resets_in)
         backend.sync(now)
         # a device's fault latched since the last cycle reaches the core even if this cycle's reset clears it

@@ -82,21 +82,28 @@ def certificate_name(config: zenoh.Config) -> str | None:
     return str(names[0].value) if names else None
 
 
+def certificate_identity(args) -> tuple[str | None, Sender | None]:
+    """(the common name of the certificate ``args.config`` connects with, the leader or operator it names):
+    (None, None) without certificates."""
+    from bridge.certs import sender_of_common_name
+    from bridge.session import build_config
+
+    name = certificate_name(build_config(getattr(args, "config", None)))
+    return name, None if name is None else sender_of_common_name(name)
+
+
 def _scale_target(args, session: zenoh.Session, keys: Keys) -> str:
     """Whose scale to set: ``--leader``; else the leader whose certificate this configuration holds (only
     that certificate may put on that leader's scale key); else the one leader running."""
-    from bridge.certs import leader_common_name
-    from bridge.session import build_config
-
     asked = getattr(args, "leader", None)
-    name = certificate_name(build_config(getattr(args, "config", None)))
+    name, sender = certificate_identity(args)
     if name is not None:
-        if not name.startswith(leader_common_name("")):
+        if sender is None or sender.role != LEADER:
             raise CommandFailed(
                 f"this configuration's certificate is {name!r}'s: only a leader's own certificate may set its scale "
                 "(run this with that leader's configuration, DIR/<leader>.json5)"
             )
-        own = name[len(leader_common_name("")):]
+        own = sender.name
         if asked is not None and asked != own:
             raise CommandFailed(
                 f"this certificate is leader {own}'s: it may set only that leader's scale, not {asked}'s"
@@ -119,15 +126,11 @@ def command_sender(args) -> Sender:
     """Who this command speaks as, for ``follower/mode`` and ``follower/reset``: the leader or the
     operator whose certificate its configuration holds (only that certificate may put on that key);
     without certificates, the operator ``cli``."""
-    from bridge.certs import leader_common_name, operator_common_name
-    from bridge.session import build_config
-
-    name = certificate_name(build_config(getattr(args, "config", None)))
+    name, sender = certificate_identity(args)
     if name is None:
         return DEFAULT_OPERATOR
-    for role, prefix in ((LEADER, leader_common_name("")), (OPERATOR, operator_common_name(""))):
-        if name.startswith(prefix):
-            return Sender(role, name[len(prefix):])
+    if sender is not None:
+        return sender
     raise CommandFailed(f"this configuration's certificate is {name!r}'s: only a leader's or an operator's may change "
                         "the mode or reset (sher-teleop certs --operator NAME makes an operator's)")  # fmt: skip
 
