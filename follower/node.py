@@ -309,7 +309,7 @@ class FollowerNode:
 
     def _cycle(self, now: float) -> CycleOutput:
         link, core, backend = self.link, self.core, self.backend
-        t0 = self.clock.perf_counter()
+        t0, t_entry = self.clock.perf_counter(), self.clock.now()
         # the loop guard's fault is taken by the core in this cycle's input; it is cleared only once the core
         # has it (a cycle that raises before leaves it for _cycle_failed, which applies it first)
         # (the requests with their senders, which the core's rules on who may ask need: Keys.sender_of)
@@ -336,11 +336,15 @@ class FollowerNode:
                 resets, resets_in, self._unanswered = (), (), ((), modes_in)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
+        joints, fbg, handle = backend.read_joints(), backend.read_fbg(), backend.read_wrench()
         inp = CycleInput(
-            t=now,
-            joints=backend.read_joints(),
-            fbg=backend.read_fbg(),
-            handle=backend.read_wrench(),
+            # the readings' ages as of when they are in hand: a driver's thread may have stamped one after this
+            # cycle began (the cycle waiting for a lock or the interpreter lock), which is not a stamp from the
+            # future (the elapsed time on the node's clock, added to ``now``, whatever time base it is in)
+            t=now + max(0.0, self.clock.now() - t_entry),
+            joints=joints,
+            fbg=fbg,
+            handle=handle,
             servo=servo,
             pedal=backend.pedal(),
             backend_fault=unseen or (backend.fault() if hasattr(backend, "fault") else None),

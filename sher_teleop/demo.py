@@ -58,7 +58,11 @@ class DropScript:
     """``demo --drop DEVICE:AT:FOR``: the emulated lab cuts a device's link AT s into the run for
     FOR s (``sher-teleop emulate --commands``); once it is back the demo does what the operator
     would, the documented reset (``follower/reset``), again while the follower stays in fault.
-    A drop waits, past its AT, until the outage before it is over (each is one fault to see)."""
+    A drop waits, past its AT, until the outage before it is over (each is one fault to see).
+
+    The follower's state comes from its status queryable, asked afresh at each look: the demo's
+    ``measured`` subscription can lag seconds behind on a loaded machine, and a script reading it
+    would reset a follower that left its fault long ago and start the next drop late."""
 
     def __init__(self, drops, lab_stdin, session, keys: Keys) -> None:
         self.drops = [
@@ -72,8 +76,7 @@ class DropScript:
     def step(self, elapsed: float, watch: Watch, may_start: bool = True) -> None:
         """One look, ``elapsed`` s into the run; ``may_start``: a pending drop may begin (not once the
         run's duration is over)."""
-        with watch.lock:
-            state = watch.last.state if watch.last is not None else None
+        state = self._follower_state(watch) if self._wants_state(elapsed) else None
         busy = False  # an earlier drop's outage is not over yet
         for d in self.drops:
             start = d["started_s"]
@@ -100,6 +103,24 @@ class DropScript:
             elif d["phase"] == "cleared" and state == "following":
                 d["resumed"] = True
             busy = busy or _under_way(d)
+
+    def _wants_state(self, elapsed: float) -> bool:
+        """A look that decides something: a drop under way, or a pending one whose time has come."""
+        return any(_under_way(d) or (d["phase"] == "pending" and elapsed >= d["at_s"]) for d in self.drops)
+
+    def _follower_state(self, watch: Watch) -> str | None:
+        """The follower's state now, from ``status/follower`` (its key, never the payload's word);
+        the newest ``measured`` sample's if the follower did not answer within a second."""
+        for reply in self.session.get(self.keys.status_follower, timeout=1.0):
+            if reply.ok is not None and str(reply.ok.key_expr) == self.keys.status_follower:
+                try:
+                    state = json.loads(reply.ok.payload.to_string()).get("state")
+                except Exception:  # noqa: BLE001 - not a JSON object: not an answer to go by
+                    continue
+                if isinstance(state, str):
+                    return state
+        with watch.lock:
+            return watch.last.state if watch.last is not None else None
 
     def outage_under_way(self) -> bool:
         """A drop made and not yet over (the follower following again, or given up on)."""

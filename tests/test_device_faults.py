@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -221,3 +222,33 @@ def test_a_fault_longer_than_measured_carries_is_cut_not_made_undecodable():
         node.cycle(time.monotonic())
     faults = [m.fault for m in link.published if m.fault]
     assert faults and all(len(f) <= 512 for f in faults) and faults[-1].endswith("...")
+
+
+class LateStamps(LiveSimBackend):
+    """A driver whose threads stamp each reading as it arrives: the newest is stamped on the
+    follower's clock at the moment the cycle takes it; taking them waits for a lock a driver's
+    thread holds for 4 ms."""
+
+    def sync(self, now):
+        super().sync(now)
+        time.sleep(0.004)
+
+    def read_fbg(self):
+        return replace(super().read_fbg(), t=time.monotonic())
+
+    def read_wrench(self):
+        return replace(super().read_wrench(), t=time.monotonic())
+
+
+def test_a_reading_stamped_after_the_cycle_began_is_not_taken_for_a_stamp_from_the_future():
+    """On a loaded machine a cycle may wait milliseconds (for a driver's lock, or the interpreter lock)
+    between beginning and taking the readings; a reading a driver's thread stamped meanwhile is the newest there is, not a
+    bad clock (it was refused as ``fbg_future_stamp`` under two CPU hogs)."""
+    cfg, model = load_config(), SherModel()
+    node = FollowerNode(FollowerCore(model, cfg, Mode.TELEOPERATION),
+                        LateStamps(cfg.sim, model, t_start=time.monotonic()), cfg.control.rate_hz)  # fmt: skip
+    node.attach(RecordingLink())
+    for _ in range(20):
+        node.cycle(time.monotonic())
+    assert not {k for k in node.core.rejected if "future" in k}, node.core.rejected
+    assert node.core.state.value == "idle", node.core.fault_reason
