@@ -241,9 +241,10 @@ class LateStamps(LiveSimBackend):
 
 
 def test_a_reading_stamped_after_the_cycle_began_is_not_taken_for_a_stamp_from_the_future():
-    """On a loaded machine a cycle may wait milliseconds (for a driver's lock, or the interpreter lock)
-    between beginning and taking the readings; a reading a driver's thread stamped meanwhile is the newest there is, not a
-    bad clock (it was refused as ``fbg_future_stamp`` under two CPU hogs)."""
+    """On a loaded machine a cycle may wait milliseconds (for a driver's lock, or the interpreter
+    lock) between beginning and taking the readings; a reading a driver's thread stamped meanwhile
+    is the newest there is, not a bad clock (it was refused as ``fbg_future_stamp`` under two CPU
+    hogs)."""
     cfg, model = load_config(), SherModel()
     node = FollowerNode(FollowerCore(model, cfg, Mode.TELEOPERATION),
                         LateStamps(cfg.sim, model, t_start=time.monotonic()), cfg.control.rate_hz)  # fmt: skip
