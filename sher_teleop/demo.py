@@ -81,7 +81,9 @@ class DropScript:
         for d in self.drops:
             start = d["started_s"]
             if d["phase"] == "pending":
-                ready = state == "following" or elapsed >= d["at_s"] + RESET_FOR_S
+                # in an operator's session (following, or held: on a loaded machine a session flickers into
+                # hold for a few cycles a second), or at last whatever the follower does
+                ready = state in ("following", "hold") or elapsed >= d["at_s"] + RESET_FOR_S
                 if may_start and not busy and elapsed >= d["at_s"] and ready:
                     self._say(f"drop {d['device']}")
                     d["phase"], d["started_s"] = "dropped", elapsed

@@ -77,3 +77,18 @@ def test_an_answer_on_another_key_is_not_the_followers_and_the_stream_is_the_fal
     assert lab.lines == []  # the stream's fault, not the impostor's "following"
     script.step(0.2, lagging_watch("following"))
     assert lab.lines == ["drop galil"]
+
+
+def test_a_drop_begins_in_a_held_session_but_not_before_the_operator_engaged():
+    """On a loaded machine a session flickers into hold (a late leader sample): the drop is made then
+    too, not put off until the end of the run; never while the follower is idle or in fault."""
+    keys = Keys()
+    session, lab = Session(keys), Lines()
+    script = DropScript([("netft", 1.0, 0.5)], lab, session, keys)
+    for t, state in ((1.0, "idle"), (1.1, "fault")):
+        session.state = state
+        script.step(t, lagging_watch(state))
+    assert lab.lines == []
+    session.state = "hold"
+    script.step(1.2, lagging_watch("hold"))
+    assert lab.lines == ["drop netft"]
