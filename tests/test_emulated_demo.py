@@ -12,6 +12,14 @@ import pytest
 from tests.processes import ROOT
 
 DROPS = (("hyperion", 2.5, 0.5), ("netft", 6.5, 0.5), ("galil", 10.5, 0.5))  # (each waits for the one before)
+# The tip's travel from the fault to rest: from at most the 5 mm/s tip limit, the Galil's 500 mm/s^2
+# deceleration is 25 um; the rest is the time until the stop is sent and the joint reading that shows
+# it arrives. Here the emulated lab shares the two cores with both nodes (together about 1.9 cores):
+# with anything else running, Linux's fair server then takes each core from every real-time thread on
+# it for up to 50 ms a second, so a stop may go out, or its reading come back, 50 ms late (0.25 mm
+# at the limit; 0.15-0.18 mm seen). The stop's distance on a machine that does not stall is checked
+# in virtual time (tests/test_reading_health.py: 0.1 mm); the motion after the stop stays at 2 um.
+STOP_MM = 0.3
 
 
 @pytest.mark.network
@@ -38,6 +46,6 @@ def test_the_demo_runs_through_the_galil_hyperion_and_netft_drivers_and_rides_ou
     for drop, episode in zip(summary["drops"], episodes):
         assert drop["phase"] == "cleared" and drop["resets"] >= 1 and drop["resumed"], drop
         assert episode["moved_after_stop_mm"] < 0.002, episode  # (encoder noise: a few counts of 0.25 um)
-        assert episode["moved_mm"] < 0.1, episode  # the stop from at most the tip speed limit
+        assert episode["moved_mm"] < STOP_MM, episode
     assert "closed the command connection" not in log  # the demo stops the follower before the emulated lab
     assert 0 < summary["max_fs_mN"] < 1000 and summary["rtt_p50_ms"] > 0
