@@ -35,6 +35,7 @@ import zenoh
 
 from bench.procs import Children, bare_zenoh_config, free_port
 from bridge.certs import make_certs
+from common import jsonout
 from common.config import load_config
 
 ROBOT = "sher21"
@@ -348,5 +349,5 @@ def main(tries: int = 20, setups=("tls", "open")) -> dict:
         "not_ready": sum(r["not_ready"] for r in attacks.values()),
         "seconds": time.monotonic() - started,
     }
-    print(json.dumps(out))
+    print(jsonout.dumps(out))
     return out

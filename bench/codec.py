@@ -13,14 +13,13 @@ Last line JSON.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable
 
 import msgpack
 
-from common import codec
+from common import codec, jsonout
 from common.messages import Echo, FollowerMeasured, LeaderLatency, LeaderMeasured, ServoCr
 from common.modes import Mode
 
@@ -98,5 +97,5 @@ def main(calls: int = 20_000, rounds: int = 7) -> dict:
             f"({unpack_us:5.2f})   encode {encode_us:6.2f} us = {k['encode_ratio']:5.2f} x packb ({pack_us:5.2f})"
         )
     result = {"bench": "codec", "calls": calls, "rounds": rounds, "kinds": kinds}
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

@@ -29,6 +29,7 @@ import clarabel
 import numpy as np
 from scipy import sparse
 
+from common import jsonout
 from common.config import Config
 from common.modes import Mode
 from follower.core import CycleInput
@@ -94,7 +95,7 @@ def main(config: Config, cycles: int) -> dict:
         f"p99 {limited['ours_p99_us']:.1f} us, bare Clarabel p50 {limited['baseline_p50_us']:.1f} us "
         f"p99 {limited['baseline_p99_us']:.1f} us: ratio p50 {limited['ratio']:.2f}, p99 {limited['ratio_p99']:.2f}"
     )
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result
 
 
@@ -225,7 +226,7 @@ def instructions(overrides: list[str], cycles: int) -> dict:
               "clarabel_instructions": counts["clarabel"], "ratio": counts["step"] / counts["clarabel"]}  # fmt: skip
     print(f"instructions per call: the core's step {counts['step']:,.0f}, bare Clarabel update + solve "
           f"{counts['clarabel']:,.0f}: ratio {result['ratio']:.2f} (target <= 1.0)")  # fmt: skip
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result
 
 
@@ -235,4 +236,4 @@ if __name__ == "__main__":  # the counted run of ``instructions``: bench.cycle s
 
     _counted, _cycles = sys.argv[1], int(sys.argv[2])
     _result = measure(load_config(sys.argv[3:]), _cycles, _sweep, verbose=False, counted=_counted)
-    print(json.dumps({"step": _result["steps"], "clarabel": _result["cycles"]}))
+    print(jsonout.dumps({"step": _result["steps"], "clarabel": _result["cycles"]}))

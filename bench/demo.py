@@ -21,6 +21,7 @@ import sys
 import numpy as np
 from scipy import stats
 
+from common import jsonout
 from common.errors import SherTeleopError
 from study.metrics import METRICS
 
@@ -103,5 +104,5 @@ def main(runs: int = 4, duration_s: float = 20.0, overrides: list[str] | None = 
     print(f"sclera force figures within noise: {result['force_within_noise']}; study metrics within noise: "
           f"{result['study_within_noise']}; round trip p50 emulated / simulated {result['rtt_p50_ratio']:.2f}; "
           f"runs in fault {result['faults']}")  # fmt: skip
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

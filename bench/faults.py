@@ -46,6 +46,7 @@ import zenoh
 
 from bench.procs import Children, free_port
 from bridge.relay import FaultRelay
+from common import jsonout
 from common.config import load_config
 
 KINDS = ("leader_killed", "leader_frozen", "link_stalled", "link_cut", "delay_spike", "follower_restarted")
@@ -333,7 +334,7 @@ def main(injections: int = 20, kinds: tuple[str, ...] = KINDS, sim_kinds: tuple[
         "hung_processes": hung,
         "seconds": time.monotonic() - started,
     }
-    print(json.dumps(out))
+    print(jsonout.dumps(out))
     return out
 
 

@@ -12,7 +12,6 @@ command breaks a limit. Last line JSON: examples and crashes per key.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -22,6 +21,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from common import jsonout
 from common.codec import decode_measured, decode_mode, decode_scale, decode_servo, encode_servo, unpack
 from common.config import load_config
 from common.errors import InvalidInput
@@ -137,5 +137,5 @@ def main(examples: int = 10_000) -> dict:
         "core_cycles": clock["cycles"],
         "seconds": time.perf_counter() - started,
     }
-    print(json.dumps(out))
+    print(jsonout.dumps(out))
     return out

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from common import jsonout
 from common.config import Config, load_config
 from common.kinematics import SherModel
 from common.modes import Mode
@@ -116,5 +117,5 @@ def main(config: Config, cycles: int, overrides: list[str]) -> dict:
         f"{result['sim_io_p99_us']:.1f} us; core step p50 {result['sim_core_p50_us']:.1f} us"
     )
     print(f"ratio (drivers / simulated backend, p50) {result['ratio']:.2f}")
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

@@ -16,7 +16,6 @@ baseline-alone p50.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -25,6 +24,7 @@ import numpy as np
 from bench.pingpong import ping
 from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session, query_status
+from common import jsonout
 from common.clock import REALTIME_PRIORITY
 from common.codec import encode_measured, encode_servo
 from common.keys import Keys
@@ -129,5 +129,5 @@ def main(seconds: float = 20.0, realtime: bool = True, overrides=()) -> dict:
     )
     print(f"ratio (p50, vs alone)             {r['ratio']:.2f}  (target <= 1.5)")
     print(f"ratio (p50, vs same load)         {r['ratio_same_load']:.2f}")
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

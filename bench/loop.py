@@ -34,6 +34,7 @@ import numpy as np
 
 from bench.procs import Children, free_port, start_nodes
 from bridge.session import build_config, open_session, query_status
+from common import jsonout
 from common.clock import PeriodicLoop
 from common.config import load_config
 from common.keys import Keys
@@ -66,7 +67,7 @@ if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] in ("bare", "ba
     if len(sys.argv) == 4:  # same scheduling as the nodes under test
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[3])))
     if sys.argv[1] == "bare":
-        print(json.dumps(dict(zip(("cycles", "misses"), bare_loop(float(sys.argv[2]))))))
+        print(jsonout.dumps(dict(zip(("cycles", "misses"), bare_loop(float(sys.argv[2]))))))
     else:  # one line per half second: the windows are cut out of it afterwards (CLOCK_MONOTONIC is the host's)
         bare_loop(float(sys.argv[2]), timeline=lambda t, c, m: print(f"{t:.6f} {c} {m}", flush=True))
     sys.exit(0)
@@ -405,7 +406,7 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz
     if ros_view_hz is None:
         result = measure(seconds, realtime, overrides)
         _print(result)
-        print(json.dumps(result))
+        print(jsonout.dumps(result))
         return result
     if rounds < 1:
         raise ValueError(f"--rounds {rounds}: at least one pair of windows")
@@ -426,5 +427,5 @@ def main(seconds: float = 30.0, realtime: bool = True, overrides=(), ros_view_hz
         )
     else:
         print(f"no quiet pair (bare loop <= {QUIET_BARE_PCT} % in both windows): the machine was busy throughout")
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

@@ -8,13 +8,13 @@ share of a core each would take at the follower's 1 kHz; last line JSON.
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
 
 from bridge.recording import RowWriter, row
 from bridge.rosbag import BagWriter
+from common import jsonout
 from common.config import load_config
 from common.modes import Mode
 from study.rigs import NodeRig
@@ -55,5 +55,5 @@ def main(rows: int = 5000) -> dict:
     print(f"CSV (baseline) {csv_us:.1f} us per follower sample, {100 * csv_us * 1e-3:.1f} % of a core at 1 kHz")
     print(f"rosbag2 MCAP   {mcap_us:.1f} us per follower sample, {100 * mcap_us * 1e-3:.1f} % of a core at 1 kHz")
     print(f"ratio MCAP / CSV {result['ratio']:.1f}")
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

@@ -10,7 +10,6 @@ line: JSON with ``speedup`` and ``speedup_per_core``.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
@@ -18,6 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from bridge.recording import RowWriter, row
+from common import jsonout
 from study.modes import DEFAULT_SEED, PAPER_MODES
 from study.runner import TrialSpec, prepare, run_study, teleoperation_rig, trial_seed
 
@@ -98,5 +98,5 @@ def main(trials: int, jobs: int | None, overrides, breakdown_s: float = 5.0) -> 
     }
     print(f"study: {result['simulated_s']} simulated s in {result['wall_s']} wall s on {result['jobs']} jobs: "
           f"{result['speedup']:g}x real time, {result['speedup_per_core']:g}x per core (target 10)")  # fmt: skip
-    print(json.dumps(result))
+    print(jsonout.dumps(result))
     return result

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from common import jsonout
 from common.clock import REALTIME_PRIORITY
 from common.config import SIM_FAULT_KINDS, Config, load_config
 from common.errors import SherTeleopError
@@ -573,14 +573,14 @@ def _cmd_simulate(args: argparse.Namespace, config: Config) -> int:
         result = run_scenario(config, args.scenario)
         if not args.json:
             print(format_scenario(result))
-        print(json.dumps({k: v for k, v in result.items() if k != "words"}))
+        print(jsonout.dumps({k: v for k, v in result.items() if k != "words"}))
         return 0
     if not args.duration > 0:
         raise SherTeleopError("--duration must be a positive number of seconds.")
     modes = list(Mode) if args.all_modes else [Mode(args.mode)]
     summaries = [run(config, mode, args.duration, progress=not args.json) for mode in modes]
     if args.json:
-        print(json.dumps(summaries if args.all_modes else summaries[0]))
+        print(jsonout.dumps(summaries if args.all_modes else summaries[0]))
     else:
         print("\n\n".join(format_summary(s) for s in summaries))
     return 0
@@ -589,7 +589,7 @@ def _cmd_simulate(args: argparse.Namespace, config: Config) -> int:
 def _cmd_config(args: argparse.Namespace, config: Config) -> int:
     import dataclasses
 
-    print(json.dumps(dataclasses.asdict(config), indent=2))
+    print(jsonout.dumps(dataclasses.asdict(config), indent=2))
     return 0
 
 
@@ -729,7 +729,7 @@ def _cmd_study(args: argparse.Namespace, config: Config) -> int:
         args.trials, args.modes, args.seed, args.overrides, args.out, args.jobs, progress=True, scheduler=args.scheduler
     )
     if args.json:
-        print(json.dumps({k: v for k, v in summary.items() if k != "results"}, indent=2))
+        print(jsonout.dumps({k: v for k, v in summary.items() if k != "results"}, indent=2))
     else:
         print(format_summary(summary))
     return 0 if summary["incomplete"] == 0 else 1

@@ -27,6 +27,7 @@ import numpy as np
 from bridge.monitor import attach
 from bridge.recording import AXES3, WRENCH
 from bridge.session import build_config, free_port, open_session, query_status
+from common import jsonout
 from common.codec import encode_reset
 from common.config import Config, load_config
 from common.errors import SherTeleopError
@@ -348,7 +349,7 @@ def _run_demo(args, overrides: list[str]) -> int:
         # the emulated lab only once the nodes have exited: the follower stops its robot first
         stop_children([p for p in children if p not in lab][::-1])
         stop_children(lab)
-    print(format_summary(summary) if not args.json else json.dumps(summary, indent=2))
+    print(format_summary(summary) if not args.json else jsonout.dumps(summary, indent=2))
     return 0 if summary["engaged"] else 1
 
 

@@ -11,6 +11,7 @@ import time
 import zenoh
 
 from bridge.session import query_status
+from common import jsonout
 from common.clock import stalled_for_the_watchdog
 from common.codec import decode_leader_measured, encode_mode, encode_reset, encode_scale
 from common.errors import InvalidInput, SherTeleopError
@@ -245,7 +246,7 @@ def run_status(args) -> int:
     with session_for(args) as session:
         time.sleep(min(0.3, args.timeout / 2))  # let the scouting find the nodes
         found = query_status(session, keys, args.timeout)
-    print(json.dumps(found, indent=2) if args.json else "\n".join(status_lines(found, keys.robot)))
+    print(jsonout.dumps(found, indent=2) if args.json else "\n".join(status_lines(found, keys.robot)))
     return 0 if found["follower"] or found["leaders"] else 1
 
 
@@ -350,7 +351,7 @@ def run_record(args) -> int:
         except RecordingWriteError as exc:
             failed = failed or exc
     summary = rec.summary()
-    print(json.dumps(summary) if args.json else recorder.format_summary(summary))
+    print(jsonout.dumps(summary) if args.json else recorder.format_summary(summary))
     error = failed or getattr(writer, "error", None)
     if error is not None:
         raise CommandFailed(str(error))
@@ -397,7 +398,7 @@ def run_ros(args, config) -> int:
             summary = view.summary()
             view.close()
     if args.json:
-        print(json.dumps(summary))
+        print(jsonout.dumps(summary))
     else:
         rejected = f"; rejected {summary['rejected']}" if summary["rejected"] else ""
         print(f"ros: {summary['rows']} follower samples published as {summary['node']}'s topics{rejected}")
