@@ -186,13 +186,7 @@ class LeaderCore:
         if scale_request is not None:
             self.request_scale(scale_request)
         events: list[CoreEvent] = []
-        problem, lists = device_pose(device)
-        if problem is None:
-            pose = (t_ns, *lists)
-            if self.transmitting and device.engage and not device.clutch:  # (otherwise nothing moves: a new
-                # epoch anchors wherever the device then is)
-                problem = device_jump(self._previous_pose, *pose)
-            self._previous_pose = pose
+        problem = self._check_device(t_ns, device)
         if problem is not None:
             self._refuse_device(t_ns, problem, events)
         elif self._device_problem is not None and t_ns >= self._settle_until_ns:
@@ -241,6 +235,19 @@ class LeaderCore:
         if self.follower is not None:
             echo = Echo(seq=self.follower.seq, t_origin=self.follower.t, t_rx=self.follower_rx_ns, t_tx=t_ns)
         return LeaderOutput(servo, echo, self._haptic, self.transmitting, tuple(events))
+
+    def _check_device(self, t_ns: int, device: DeviceSample) -> str | None:
+        """Why the device sample is not a pose, or not one a hand can reach from the previous pose
+        while transmitting (``device_pose``, ``device_jump``); None if it is good. A pose becomes
+        the previous one, a jumped one too (the device stays where it jumped: no second refusal)."""
+        problem, lists = device_pose(device)
+        if problem is None:
+            pose = (t_ns, *lists)
+            if self.transmitting and device.engage and not device.clutch:  # (otherwise nothing moves: a new
+                # epoch anchors wherever the device then is)
+                problem = device_jump(self._previous_pose, *pose)
+            self._previous_pose = pose
+        return problem
 
     def release_sample(self, t_ns: int) -> ServoCr | None:
         """A last sample with ``engaged`` false, so the follower holds at once (shutdown)."""

@@ -58,6 +58,7 @@ def test_no_kernel_is_compiled_after_the_cores_are_built():
                     "sim.world_compiled.robot_step", "sim.world_compiled.world_truth",
                     "sim.world_compiled.fbg_measure", "sim.world_compiled.handle_measure",
                     "leader.core_compiled.leader_pose", "leader.core_compiled.haptic_force",
+                    "leader.core_compiled.device_plainly_good",
                     "sim.omni_compiled.hand_move", "sim.omni_compiled.stylus",
                     "sim.omni_compiled.tremor_at")  # fmt: skip
     assert all(started[name] == 1 for name in entry_points), started  # compiled (or loaded) once, at start-up

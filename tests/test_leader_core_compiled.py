@@ -289,3 +289,60 @@ def test_a_flickering_device_is_said_once_and_moves_nothing(cls):
         events += out.events
         assert not out.transmitting and out.servo.dp == (0.0, 0.0, 0.0)
     assert [(e.kind.value, e.cause) for e in events] == [("release", "device")]
+
+
+def _near(rng, p0, R0, previous, t_ns):
+    """A device pose near one of the device checks' bounds, or past it, in one of the forms a driver gives;
+    a jump is from the ``previous`` pose the core holds (t_ns, p, R), just under or over the bound of its dt."""
+    kind = rng.integers(8)
+    p, R = p0.copy(), R0.copy()
+    dt = min(max((t_ns - previous[0]) * 1e-9, 0.0), 0.01) if previous is not None else 0.0
+    if kind == 0:  # orthonormality at the tolerance: one row scaled by 1 +- about 5e-7 (|dot - 1| about 1e-6)
+        R[rng.integers(3)] *= 1.0 + rng.choice([-1.0, 1.0]) * rng.uniform(4.9e-7, 5.1e-7)
+    elif kind == 1 and previous is not None:  # a jump of the bound (3 m/s * dt + 15 mm) +- 1e-4 of it
+        d = rng.normal(size=3)
+        p = np.array(previous[1]) + d / np.linalg.norm(d) * (3.0 * dt + 0.015) * rng.uniform(0.9999, 1.0001)
+        R = np.array(previous[2])
+    elif kind == 2 and previous is not None:  # a turn of the bound (40 rad/s * dt + 0.1 rad) +- 1e-4 of it
+        w = rng.normal(size=3)
+        R = pin.exp3(w / np.linalg.norm(w) * (40.0 * dt + 0.1) * rng.uniform(0.9999, 1.0001)) @ np.array(previous[2])
+        p = np.array(previous[1])
+    elif kind == 3:
+        R = -R  # a reflection
+    elif kind == 4:
+        p = p.astype(np.float32)
+        R = R.astype(np.float32)  # float32: within the float32 rounding of a rotation (about 1e-7)
+    elif kind == 5:
+        R = np.asfortranarray(R)  # a column-major copy, as some drivers hand over
+    elif kind == 6:
+        p = np.broadcast_to(p, (3,))  # a read-only view
+    return p, R
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_the_compiled_device_checks_judge_every_pose_near_their_bounds_as_the_reference(seed):
+    """The compiled core passes a pose by one kernel call only well inside every bound; at the bounds,
+    and for the other forms a driver gives (float32, column-major, read-only), its verdict, words and
+    state are the reference's, cycle by cycle."""
+    cfg = load_config().leader
+    reference, compiled = LeaderCore(cfg, "L", epoch_base=1000), CompiledLeaderCore(cfg, "L", epoch_base=1000)
+    rng = np.random.default_rng(seed)
+    p, R = np.zeros(3), pin.exp3(np.array([0.2, -0.1, 0.4]))
+    refused = 0
+    for k in range(8000):
+        t_ns = (k + 1000) * MS + int(rng.integers(-400_000, 400_000))  # irregular stamps, 0.2-1.8 ms apart
+        p = p + rng.normal(size=3) * 1e-4
+        R = pin.exp3(rng.normal(size=3) * 0.003) @ R
+        near = rng.random() < 0.04  # (rare: after a refusal the core waits 100 ms before a new epoch)
+        sample_p, sample_R = _near(rng, p, R, reference._previous_pose, t_ns) if near else (p.copy(), R.copy())
+        device = DeviceSample(t_ns * 1e-9, sample_p, sample_R, rng.random() < 0.97, rng.random() < 0.02)
+        a, b = reference.step(t_ns, device), compiled.step(t_ns, device)
+        assert a.events == b.events and a.transmitting == b.transmitting, k
+        assert (a.servo.epoch, a.servo.engaged, a.servo.dp, a.servo.cp) == (b.servo.epoch, b.servo.engaged,
+                                                                            b.servo.dp, b.servo.cp) or np.allclose(
+            np.r_[a.servo.dp, a.servo.cp], np.r_[b.servo.dp, b.servo.cp], rtol=0, atol=1e-12), k  # fmt: skip
+        assert reference.rejected == compiled.rejected, k
+        assert reference._previous_pose[0] == compiled._previous_pose[0], k
+        np.testing.assert_array_equal(np.array(reference._previous_pose[2]), np.array(compiled._previous_pose[2]))
+        refused = reference.rejected["device"]
+    assert refused > 40  # many samples were past a bound, and were refused alike
