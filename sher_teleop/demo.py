@@ -68,7 +68,7 @@ class DropScript:
     def __init__(self, drops, lab_stdin, session, keys: Keys) -> None:
         self.drops = [
             {"device": d, "at_s": at, "for_s": span, "phase": "pending", "started_s": None, "resets": 0,
-             "reset_at_s": None, "cleared_s": None, "resumed": False}
+             "reset_at_s": None, "cleared_s": None, "resumed": False, "fault": None}
             for d, at, span in sorted(drops, key=lambda x: x[1])
         ]  # fmt: skip
         self.stdin, self.session, self.keys = lab_stdin, session, keys
@@ -77,10 +77,12 @@ class DropScript:
     def step(self, elapsed: float, watch: Watch, may_start: bool = True) -> None:
         """One look, ``elapsed`` s into the run; ``may_start``: a pending drop may begin (not once the
         run's duration is over)."""
-        state = self._follower_state(watch) if self._wants_state(elapsed) else None
+        state, fault = self._follower_state(watch) if self._wants_state(elapsed) else (None, None)
         busy = False  # an earlier drop's outage is not over yet
         for d in self.drops:
             start = d["started_s"]
+            if d["phase"] in ("dropped", "restored") and state == "fault" and d["fault"] is None:
+                d["fault"] = fault  # what the follower said, from its status (the stream may miss it all)
             if d["phase"] == "pending":
                 # in an operator's session (following, or held: on a loaded machine a session flickers into
                 # hold for a few cycles a second), or at last whatever the follower does
@@ -111,19 +113,21 @@ class DropScript:
         """A look that decides something: a drop under way, or a pending one whose time has come."""
         return any(_under_way(d) or (d["phase"] == "pending" and elapsed >= d["at_s"]) for d in self.drops)
 
-    def _follower_state(self, watch: Watch) -> str | None:
-        """The follower's state now, from ``status/follower`` (its key, never the payload's word);
-        the newest ``measured`` sample's if the follower did not answer within a second."""
+    def _follower_state(self, watch: Watch) -> tuple[str | None, str | None]:
+        """The follower's state and fault now, from ``status/follower`` (its key, never the payload's
+        word); the newest ``measured`` sample's if the follower did not answer within a second."""
         for reply in self.session.get(self.keys.status_follower, timeout=1.0):
             if reply.ok is not None and str(reply.ok.key_expr) == self.keys.status_follower:
                 try:
-                    state = json.loads(reply.ok.payload.to_string()).get("state")
+                    doc = json.loads(reply.ok.payload.to_string())
+                    state, fault = doc.get("state"), doc.get("fault")
                 except Exception:  # noqa: BLE001 - not a JSON object: not an answer to go by
                     continue
                 if isinstance(state, str):
-                    return state
+                    return state, fault if isinstance(fault, str) else None
         with watch.lock:
-            return watch.last.state if watch.last is not None else None
+            m = watch.last
+        return (m.state, m.fault) if m is not None else (None, None)
 
     def outage_under_way(self) -> bool:
         """A drop made and not yet over (the follower following again, or given up on)."""
@@ -457,7 +461,7 @@ def _drop_lines(drops: list[dict], episodes: list[dict]) -> list[str]:
     for d in drops:
         what = f"drop {d['device']} at {d['at_s']:g} s for {d['for_s']:g} s"
         line = f"{what:42s}{d['phase']} after {d['resets']} reset(s)" + (", following again" if d["resumed"] else "")
-        lines.append(line)
+        lines.append(line + (f"; the follower said: {d['fault']}" if d.get("fault") else ""))
     for e in episodes:
         lines.append(f"{'  fault ' + format(e['start_s'], '.1f') + ' s':42s}{e['fault']}; tip moved "
                      f"{e['moved_mm']:.3f} mm, {e['moved_after_stop_mm']:.4f} mm after its stop")  # fmt: skip

@@ -20,7 +20,13 @@ class Session:
 
     def get(self, key, timeout):
         assert key == self.keys.status_follower and timeout <= 1.0
-        doc = json.dumps({"role": "follower", "state": self.state})
+        doc = json.dumps(
+            {
+                "role": "follower",
+                "state": self.state,
+                "fault": "hyperion: connection lost" if self.state == "fault" else None,
+            }
+        )
         ok = SimpleNamespace(key_expr=self.answer_on, payload=SimpleNamespace(to_string=lambda: doc))
         return [SimpleNamespace(ok=ok)]
 
@@ -41,7 +47,7 @@ class Lines:
 
 def lagging_watch(state: str) -> Watch:
     watch = Watch()
-    watch.last = SimpleNamespace(state=state)
+    watch.last = SimpleNamespace(state=state, fault="an old fault" if state == "fault" else None)
     return watch
 
 
@@ -60,7 +66,7 @@ def test_an_outage_is_over_once_the_follower_says_so_even_if_the_measured_stream
     assert len(session.puts) == 1
     session.state = "idle"
     script.step(2.6, watch)
-    assert script.drops[0]["phase"] == "cleared"
+    assert script.drops[0]["phase"] == "cleared" and script.drops[0]["fault"] == "hyperion: connection lost"
     session.state = "following"
     script.step(2.7, watch)  # following again; the next drop's time has come
     assert script.drops[0]["resumed"] and lab.lines[-1] == "drop netft"

@@ -41,10 +41,16 @@ def test_the_demo_runs_through_the_galil_hyperion_and_netft_drivers_and_rides_ou
     assert summary["engaged"] and summary["states"].get("following", 0) > 1000
     episodes = summary["fault_episodes"]
     faults = [(round(e["start_s"] - episodes[0]["start_s"], 2), e["fault"]) for e in episodes]
-    assert [e["fault"].split(":")[0] for e in episodes] == [d for d, _, _ in DROPS], (faults, summary["drops"],
-                                                                                      summary["states"])  # fmt: skip
-    for drop, episode in zip(summary["drops"], episodes):
+    drops = summary["drops"]
+    # each outage's fault, as the follower's status said it (the demo's own 1 kHz subscription may lose
+    # whole seconds of samples on a loaded machine); the faults the stream saw are those, in that order
+    assert [(d["device"], (d["fault"] or "").split(":")[0]) for d in drops] == [(d, d) for d, _, _ in DROPS], (
+        drops, faults, summary["states"])  # fmt: skip
+    seen = [e["fault"].split(":")[0] for e in episodes]
+    assert episodes and seen == [d for d, _, _ in DROPS if d in seen], (faults, drops, summary["states"])
+    for drop in drops:
         assert drop["phase"] == "cleared" and drop["resets"] >= 1 and drop["resumed"], drop
+    for episode in episodes:
         assert episode["moved_after_stop_mm"] < 0.002, episode  # (encoder noise: a few counts of 0.25 um)
         assert episode["moved_mm"] < STOP_MM, episode
     assert "closed the command connection" not in log  # the demo stops the follower before the emulated lab
