@@ -17,6 +17,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from bridge.recording import load  # noqa: E402
 from study.metrics import SAFETY_N, following_window  # noqa: E402
@@ -54,25 +55,15 @@ def write_figures(out: Path, results: Sequence[dict], modes: Sequence[str]) -> l
     ax.legend(loc="upper right", fontsize=8)
     written.append(_save(fig, figures / "fig3_sclera_force.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    depths = {}
     for mode in modes:
         c = _window(_recording(out, mode, first[mode]))
-        ax.plot(c["t"], 1e3 * c["depth_m"], lw=0.9, label=mode)
-    ax.set(xlabel="time (s)", ylabel="insertion depth (mm)", title="Tool insertion depth, one trial per mode")
-    ax.legend(fontsize=8)
-    written.append(_save(fig, figures / "fig4_insertion_depth.png"))
+        depths[mode] = (c["t"], c["depth_m"], first[mode])
+    written.append(_save(insertion_depth_figure(depths), figures / "fig4_insertion_depth.png"))
 
     adaptive = [m for m in modes if m.startswith("adaptive")]
     if adaptive:
-        fig, axes = plt.subplots(1, len(adaptive), figsize=(5 * len(adaptive), 4), squeeze=False)
-        for ax, mode in zip(axes[0], adaptive):
-            rows = sorted((r for r in results if r["mode"] == mode), key=lambda r: r["trial"])
-            values = np.array([1e3 * r["mean_fs_N"] for r in rows])
-            ax.bar([r["trial"] for r in rows], values, color="tab:blue")
-            ax.axhline(values.mean(), color="k", lw=1, label=f"mean {values.mean():.1f} mN")
-            ax.set(xlabel="trial", ylabel="mean sclera force (mN)", title=mode)
-            ax.legend(fontsize=8)
-        written.append(_save(fig, figures / "fig5_mean_sclera_force.png"))
+        written.append(_save(mean_force_figure(results, adaptive), figures / "fig5_mean_sclera_force.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for i, mode in enumerate(modes):
@@ -84,6 +75,35 @@ def write_figures(out: Path, results: Sequence[dict], modes: Sequence[str]) -> l
     ax.set(ylabel="max sclera force (mN)", title="Max sclera force per trial")
     written.append(_save(fig, figures / "max_sclera_force.png"))
     return written
+
+
+def insertion_depth_figure(depths: dict[str, tuple[np.ndarray, np.ndarray, int]]):
+    """Fig. 4: insertion depth over one trial of each mode (``depths``: mode -> time (s), depth (m),
+    trial), one panel per mode on shared axes: the trials of one seed insert alike in the adaptive
+    and the plain mode, so on one panel the four lines lie on top of each other and read as two."""
+    fig, axes = plt.subplots(len(depths), 1, figsize=(8, 1.6 + 1.4 * len(depths)), sharex=True, sharey=True,
+                             squeeze=False)  # fmt: skip
+    for ax, (mode, (t, depth, trial)) in zip(axes[:, 0], depths.items()):
+        ax.plot(t, 1e3 * depth, lw=0.9, color="tab:blue")
+        ax.set_title(f"{mode}, trial {trial}", fontsize=9, loc="left")
+        ax.set_ylabel("depth (mm)", fontsize=8)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle("Tool insertion depth, one trial per mode")
+    return fig
+
+
+def mean_force_figure(results: Sequence[dict], modes: Sequence[str]):
+    """Fig. 5: the mean sclera force of every trial of each of ``modes``, trials on a whole-number axis."""
+    fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 4), squeeze=False)
+    for ax, mode in zip(axes[0], modes):
+        rows = sorted((r for r in results if r["mode"] == mode), key=lambda r: r["trial"])
+        values = np.array([1e3 * r["mean_fs_N"] for r in rows])
+        ax.bar([r["trial"] for r in rows], values, color="tab:blue")
+        ax.axhline(values.mean(), color="k", lw=1, label=f"mean {values.mean():.1f} mN")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # trial numbers, never 0.75, 1.25
+        ax.set(xlabel="trial", ylabel="mean sclera force (mN)", title=mode)
+        ax.legend(fontsize=8)
+    return fig
 
 
 def _save(fig, path: Path) -> Path:
