@@ -41,6 +41,11 @@ def run_demo(duration_s: float, emulated: bool, overrides: list[str]) -> dict:
     return json.loads(done.stdout)
 
 
+def _f(value, spec: str) -> str:
+    """A summary figure for the progress line; null (the demo had no such figure) as "-"."""
+    return "-" if value is None else format(value, spec)
+
+
 def compare(simulated: list[dict], emulated: list[dict]) -> dict:
     """The two groups of demo summaries, figure by figure (pure: the bench's judgment)."""
     if min(len(simulated), len(emulated)) < 2:
@@ -90,9 +95,10 @@ def main(runs: int = 4, duration_s: float = 20.0, overrides: list[str] | None = 
         for which in order:
             s = run_demo(duration_s, which == "emulated", overrides)
             groups[which].append(s)
-            print(f"run {i + 1}/{runs} {which:9s}: rtt p50 {s['rtt_p50_ms']:.2f} ms, |Fs| mean {s['mean_fs_mN']:.1f} "
-                  f"max {s['max_fs_mN']:.1f} mN, {s['pct_time_above_120mN']:.1f} % above 120 mN, "
-                  f"states {s['states']}", file=sys.stderr, flush=True)  # fmt: skip
+            print(f"run {i + 1}/{runs} {which:9s}: rtt p50 {_f(s['rtt_p50_ms'], '.2f')} ms, |Fs| mean "
+                  f"{_f(s['mean_fs_mN'], '.1f')} max {_f(s['max_fs_mN'], '.1f')} mN, "
+                  f"{_f(s['pct_time_above_120mN'], '.1f')} % above 120 mN, states {s['states']}",
+                  file=sys.stderr, flush=True)  # fmt: skip
     result = {"bench": "demo", "runs": runs, "duration_s": duration_s,
               **compare(groups["simulated"], groups["emulated"])}  # fmt: skip
     for key, f in result["figures"].items():

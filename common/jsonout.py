@@ -16,8 +16,9 @@ def finite(value: Any) -> Any:
     """``value`` with every non-finite float (also in nested dicts, lists and tuples) made None."""
     if value.__class__ is float:
         return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, dict):  # (a non-finite float key: json's own text for it, "NaN", a string)
+        return {(json.dumps(k) if isinstance(k, float) and not math.isfinite(k) else k): finite(v)
+                for k, v in value.items()}  # fmt: skip
     if isinstance(value, (list, tuple)):
         return [finite(v) for v in value]
     if isinstance(value, float):  # a float subclass (numpy's float64)

@@ -266,6 +266,7 @@ class FollowerNode:
         self.last_reset_request: dict | None = None
         self._request_logged: dict[str, tuple] = {}  # kind -> (window start, lines in it, last text, answers unsaid)
         self._unanswered: tuple[tuple, tuple] = ((), ())  # requests a cycle took and the core has not answered yet
+        self._t_in = 0.0  # the time the core was given in the cycle under way (its fault sample is stamped no earlier)
         self._answers: tuple[tuple, tuple] = ((), ())  # the core's answers, given once the cycle has ended
         self._latches_given: tuple[int, ...] | None = None  # the devices' latch counts handed on with the last input
         self.exceptions = 0  # cycles that raised since start
@@ -299,10 +300,11 @@ class FollowerNode:
         """One cycle at node time ``now`` (s). An exception in it faults the follower (zero
         velocity, drives off, the fault published, the traceback logged once); the loop goes on
         and only a reset clears the fault."""
+        self._t_in = now
         try:
             return self._cycle(now)
         except Exception as exc:
-            self._cycle_failed(now, exc)
+            self._cycle_failed(self._t_in, exc)  # (the time the core was given: ``measured`` never goes back)
             return None
         finally:
             self.guard.beat()
@@ -341,7 +343,7 @@ class FollowerNode:
             # the readings' ages as of when they are in hand: a driver's thread may have stamped one after this
             # cycle began (the cycle waiting for a lock or the interpreter lock), which is not a stamp from the
             # future (the elapsed time on the node's clock, added to ``now``, whatever time base it is in)
-            t=now + max(0.0, self.clock.now() - t_entry),
+            t=(t_in := now + max(0.0, self.clock.now() - t_entry)),
             joints=joints,
             fbg=fbg,
             handle=handle,
@@ -355,7 +357,7 @@ class FollowerNode:
             mode_senders=tuple(s for _, s in modes_in),
             out_of_order=link.out_of_order(),
         )
-        self.last_input = inp
+        self.last_input, self._t_in = inp, t_in
         self._latches_given = counts
         out = core.step(inp)
         self._unanswered = ((), ())  # the core's answers, with each request's sender, are given at the cycle's end

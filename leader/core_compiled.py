@@ -169,7 +169,8 @@ class CompiledLeaderCore(LeaderCore):
         if (p.__class__ is np.ndarray and p.shape == (3,) and p.dtype in POSE_DTYPES
                 and R.__class__ is np.ndarray and R.shape == (3, 3) and R.dtype in POSE_DTYPES):  # fmt: skip
             self._p_dev[:], self._R_dev[:, :] = p, R  # (float32 exactly in float64, as the reference's lists)
-            jump = self.transmitting and device.engage and not device.clutch and self._t_prev is not None
+            # (a bool, whatever a driver gave for its buttons: another type would compile the kernel anew mid-loop)
+            jump = bool(self.transmitting and device.engage and not device.clutch and self._t_prev is not None)
             dt = min(max((t_ns - self._t_prev) * 1e-9, 0.0), JUMP_DT_MAX_S) if jump else 0.0
             if device_plainly_good(self._p_dev, self._R_dev, jump, dt, self._p_prev, self._R_prev):
                 self._t_prev = t_ns

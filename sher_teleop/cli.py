@@ -588,8 +588,10 @@ def _cmd_simulate(args: argparse.Namespace, config: Config) -> int:
 
 def _cmd_config(args: argparse.Namespace, config: Config) -> int:
     import dataclasses
+    import json
 
-    print(jsonout.dumps(dataclasses.asdict(config), indent=2))
+    # (Python's json: an override of inf is a setting, printed as Infinity so that it reads back, as JSON5 does)
+    print(json.dumps(dataclasses.asdict(config), indent=2))
     return 0
 
 

@@ -77,7 +77,11 @@ class DropScript:
     def step(self, elapsed: float, watch: Watch, may_start: bool = True) -> None:
         """One look, ``elapsed`` s into the run; ``may_start``: a pending drop may begin (not once the
         run's duration is over)."""
-        state, fault = self._follower_state(watch) if self._wants_state(elapsed) else (None, None)
+        state = fault = None
+        if self._wants_state(elapsed):
+            asked = time.monotonic()
+            state, fault = self._follower_state(watch)
+            elapsed += time.monotonic() - asked  # (the answer may take up to a second on a loaded machine)
         busy = False  # an earlier drop's outage is not over yet
         for d in self.drops:
             start = d["started_s"]
@@ -123,11 +127,11 @@ class DropScript:
                     state, fault = doc.get("state"), doc.get("fault")
                 except Exception:  # noqa: BLE001 - not a JSON object: not an answer to go by
                     continue
-                if isinstance(state, str):
+                if doc.get("role") == "follower" and isinstance(state, str):  # (as query_status: the role agrees)
                     return state, fault if isinstance(fault, str) else None
-        with watch.lock:
+        with watch.lock:  # the stream's state; not its fault, which may be an earlier outage's
             m = watch.last
-        return (m.state, m.fault) if m is not None else (None, None)
+        return (m.state if m is not None else None), None
 
     def outage_under_way(self) -> bool:
         """A drop made and not yet over (the follower following again, or given up on)."""

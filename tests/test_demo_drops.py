@@ -60,15 +60,15 @@ def test_an_outage_is_over_once_the_follower_says_so_even_if_the_measured_stream
     assert lab.lines == ["drop hyperion"]
     session.state = "fault"
     watch = lagging_watch("fault")  # from here on the subscription stays seconds behind
-    script.step(1.5, watch)
+    script.step(1.55, watch)
     assert lab.lines[-1] == "restore hyperion"
-    script.step(2.5, watch)  # the link is back for a second: the operator resets
+    script.step(2.55, watch)  # the link is back for a second: the operator resets
     assert len(session.puts) == 1
     session.state = "idle"
-    script.step(2.6, watch)
+    script.step(2.65, watch)
     assert script.drops[0]["phase"] == "cleared" and script.drops[0]["fault"] == "hyperion: connection lost"
     session.state = "following"
-    script.step(2.7, watch)  # following again; the next drop's time has come
+    script.step(2.75, watch)  # following again; the next drop's time has come
     assert script.drops[0]["resumed"] and lab.lines[-1] == "drop netft"
     assert len(session.puts) == 1, session.puts  # no reset of a follower that had left its fault
 
@@ -98,3 +98,21 @@ def test_a_drop_begins_in_a_held_session_but_not_before_the_operator_engaged():
     session.state = "hold"
     script.step(1.2, lagging_watch("hold"))
     assert lab.lines == ["drop netft"]
+
+
+def test_the_fault_of_an_outage_is_the_status_s_never_the_lagging_stream_s():
+    """Found by review: with the status silent, the second drop recorded the first one's fault from the
+    stream; and a document on the follower's key with another role is not the follower's word."""
+    keys = Keys()
+    session, lab = Session(keys), Lines()
+    script = DropScript([("netft", 0.0, 0.5)], lab, session, keys)
+    script.step(0.1, lagging_watch("following"))
+    assert lab.lines == ["drop netft"]
+    session.get = lambda key, timeout: []  # the follower does not answer in time
+    script.step(0.2, lagging_watch("fault"))
+    assert script.drops[0]["fault"] is None  # "an old fault" of the stream is not taken
+    doc = json.dumps({"role": "leader", "state": "fault", "fault": "netft: a leader's word"})
+    ok = SimpleNamespace(key_expr=keys.status_follower, payload=SimpleNamespace(to_string=lambda: doc))
+    session.get = lambda key, timeout: [SimpleNamespace(ok=ok)]
+    script.step(0.3, lagging_watch("following"))
+    assert script.drops[0]["fault"] is None

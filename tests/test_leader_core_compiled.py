@@ -346,3 +346,15 @@ def test_the_compiled_device_checks_judge_every_pose_near_their_bounds_as_the_re
         np.testing.assert_array_equal(np.array(reference._previous_pose[2]), np.array(compiled._previous_pose[2]))
         refused = reference.rejected["device"]
     assert refused > 40  # many samples were past a bound, and were refused alike
+
+
+def test_buttons_of_any_type_never_compile_the_device_check_anew():
+    """Found by review: a driver giving its buttons as 0 or None made numba compile a new version of the
+    device check inside the control loop (8.8 s for ``engage=0``): a stall the follower's watchdog holds."""
+    from leader.core_compiled import device_plainly_good
+
+    core, R, _ = _engaged(CompiledLeaderCore)
+    before = len(device_plainly_good.signatures)
+    for k, (engage, clutch) in enumerate([(0, 0), (None, None), ("", 0), (1, 0), (np.bool_(True), np.bool_(False))]):
+        core.step((3 + k) * MS, DeviceSample((3 + k) * 1e-3, np.zeros(3), R, engage, clutch))
+    assert len(device_plainly_good.signatures) == before
