@@ -70,8 +70,11 @@ def test_a_flood_of_mode_reset_and_status_requests_leaves_the_follower_at_its_ra
             f = status(s, timeout_s=5.0)["follower"]
         quiet, flood = totals["sher/nobody"], totals["sher/sher21"]
         print(f"quiet {quiet}, flood {flood}")
-        assert flood[3] / flood[2] > 10_000 and flood[4] / flood[2] > 100  # a flood: tens of kHz of commands, and
-        # hundreds to thousands of status queries a second
+        # a flood: several commands per control cycle (tens of kHz on a quiet machine; 9.8 kHz from this test's
+        # own process under two CPU hogs and the rest of the suite, when the follower's subscription makes Zenoh
+        # send each one: the loop takes a few a cycle and its rings drop the rest either way), and hundreds to
+        # thousands of status queries a second
+        assert flood[3] / flood[2] > 5_000 and flood[4] / flood[2] > 100
         rate = lambda t: t[1] / t[2]  # noqa: E731  cycles a second
         assert rate(flood) >= 0.9 * rate(quiet), (quiet, flood)  # was 40-50 % of it
         miss = lambda t: t[0] / max(t[1], 1)  # noqa: E731
