@@ -106,6 +106,11 @@ class CycleOutput(NamedTuple):
     mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
 
+def _senders(senders: tuple, n: int) -> tuple:
+    """The senders of ``n`` requests: those given, by index, then None (the node's own) for the rest."""
+    return (*senders[:n], *(None,) * (n - len(senders)))
+
+
 class FollowerCore:
     """State of the follower controller between cycles, and its step function."""
 
@@ -272,9 +277,9 @@ class FollowerCore:
         events: list[CoreEvent] = []
         resets = []
         cleared = None  # the fault a reset of this cycle cleared: a second one (two operators, a repeated put) is
-        senders = inp.reset_senders  # (who may reset is judged by the fault's session, before any reset clears it)
-        whys = [self.refusal_of(senders[i] if i < len(senders) else None) if self.state == State.FAULT else None
-                for i in range(len(inp.reset_requests))]  # fmt: skip
+        # (who may reset is judged by the fault's session, before any reset clears it)
+        senders = _senders(inp.reset_senders, len(inp.reset_requests))
+        whys = [self.refusal_of(sender) if self.state == State.FAULT else None for sender in senders]
         for note, why in zip(inp.reset_requests, whys):  # answered the same, not "not in fault" over the reply
             was = self.fault_reason  # that cleared it
             ok = why is None and self.reset_fault(events)
@@ -285,9 +290,9 @@ class FollowerCore:
             resets.append((note, ok, was, why))
         if inp.fault is not None:
             events.extend(self.fault(inp.fault, ev.LOOP_STALL))
-        senders = inp.mode_senders
-        modes = tuple((mode, *self.request_mode(mode, events, senders[i] if i < len(senders) else None))
-                      for i, mode in enumerate(inp.mode_requests))  # fmt: skip
+        senders = _senders(inp.mode_senders, len(inp.mode_requests))
+        modes = tuple((mode, *self.request_mode(mode, events, sender))
+                      for mode, sender in zip(inp.mode_requests, senders, strict=True))  # fmt: skip
         out = self._step(inp)
         again = self.fault_reason if self.state == State.FAULT else None  # a reset taken, then a new fault
         replies = tuple((note, ok, was, again if ok else None, why) for note, ok, was, why in resets)

@@ -229,6 +229,11 @@ def _p50_p99(window: RingBuffer) -> tuple[float, float]:
     return p50, p99
 
 
+def _refused_resets(resets_in) -> tuple:
+    """``FollowerNode._replies``' form of (note, sender) requests refused before the core saw them."""
+    return tuple((note, False, None, None, None, sender) for note, sender in resets_in)
+
+
 class FollowerNode:
     def __init__(
         self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21", clock: Clock = MONOTONIC
@@ -327,14 +332,12 @@ class FollowerNode:
         unseen = backend.fault() if counts is not None and counts != self._latches_given else None
         if resets and rebias:  # a re-bias first: the reset that clears the fault comes once it is done
             refused, started = self._start_rebias()
-            self._replies(tuple((note, False, None, None, None, s) for note, s in resets_in), (), refused,
-                          rebias=started)  # fmt: skip
+            self._replies(_refused_resets(resets_in), (), refused, rebias=started)
             resets, resets_in, self._unanswered = (), (), ((), modes_in)
         if resets:
             still = self._backend_still_faulted(counts)
             if still is not None:  # the core stays in fault: a reset is taken only with every device good again
-                refused = tuple((note, False, None, None, None, s) for note, s in resets_in)
-                self._replies(refused, (), f"refused: {still}")
+                self._replies(_refused_resets(resets_in), (), f"refused: {still}")
                 resets, resets_in, self._unanswered = (), (), ((), modes_in)
         received = link.servo()
         servo = tuple((s, t_rx * 1e-9) for (s, _), t_rx in received)
@@ -496,8 +499,7 @@ class FollowerNode:
         resets, modes = self._unanswered
         self._unanswered = ((), ())
         why = "refused: the cycle that took it raised (the follower is in fault; ask again after a reset)"
-        self._replies(tuple((note, False, None, None, None, s) for note, s in resets),
-                      tuple((mode, False, why, s) for mode, s in modes), why)  # fmt: skip
+        self._replies(_refused_resets(resets), tuple((mode, False, why, s) for mode, s in modes), why)
 
     def _stop_drives(self) -> None:
         """Zero velocity and drives off; never raises (it runs when something already went wrong)."""
