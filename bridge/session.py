@@ -190,6 +190,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+NOT_AN_OBJECT = "not a JSON object"
+
+
 def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
     """{"follower": {...} or None, "leaders": [...], "refused": [...]} from the status queryables.
 
@@ -199,27 +202,12 @@ def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
     answer for the same key and one that is not a JSON object are refused (``refused``: key and why)."""
     found: dict = {"follower": None, "leaders": [], "refused": []}
     seen: set[str] = set()
-    leader_prefix = keys.root + "/status/leader"
     for reply in session.get(keys.status_all, timeout=timeout_s):
         if reply.ok is None:
             continue
-        key = str(reply.ok.key_expr)
-        try:
-            doc = json.loads(reply.ok.payload.to_string())
-        except Exception:  # noqa: BLE001 - not JSON, or JSON nested too deep to parse (RecursionError)
-            doc = None
-        leader = keys.leader_of(key, leader_prefix)
-        if not isinstance(doc, dict):
-            why = "not a JSON object"
-        elif key in seen:
+        key, doc, leader, why = status_document(reply.ok, keys)
+        if key in seen and why != NOT_AN_OBJECT:
             why = "a second answer on this key"
-        elif key == keys.status_follower:
-            why = None if doc.get("role") == "follower" else f"role {doc.get('role')!r} on the follower's key"
-        elif leader is not None:
-            why = None if doc.get("role") == "leader" and doc.get("leader") == leader else (
-                f"role {doc.get('role')!r}, leader {doc.get('leader')!r} on leader {leader!r}'s key")  # fmt: skip
-        else:
-            why = "not a status key"
         if why is not None:
             found["refused"].append((key, why))
             continue
@@ -229,3 +217,25 @@ def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict:
         else:
             found["leaders"].append(doc)
     return found
+
+
+def status_document(sample: zenoh.Sample, keys: Keys) -> tuple[str, dict | None, str | None, str | None]:
+    """One status answer: (its key, its document, the leader id of a leader's key (None: the follower's),
+    why it is refused (None: taken)). The role and the leader come from the key; a document that is not
+    a JSON object, or whose ``role`` or ``leader`` disagrees with its key, or on another key, is refused."""
+    key = str(sample.key_expr)
+    try:
+        doc = json.loads(sample.payload.to_string())
+    except Exception:  # noqa: BLE001 - not JSON, or JSON nested too deep to parse (RecursionError)
+        doc = None
+    leader = keys.leader_of(key, keys.root + "/status/leader")
+    if not isinstance(doc, dict):
+        why = NOT_AN_OBJECT
+    elif key == keys.status_follower:
+        why = None if doc.get("role") == "follower" else f"role {doc.get('role')!r} on the follower's key"
+    elif leader is not None:
+        why = None if doc.get("role") == "leader" and doc.get("leader") == leader else (
+            f"role {doc.get('role')!r}, leader {doc.get('leader')!r} on leader {leader!r}'s key")  # fmt: skip
+    else:
+        why = "not a status key"
+    return key, doc if why is None else None, leader, why

@@ -118,11 +118,13 @@ def _positive(text: str) -> float:
 
 
 def _leader_id(text: str) -> str:
-    from common.keys import ID_PATTERN
+    from common.errors import ConfigError
+    from common.keys import check_id
 
-    if not ID_PATTERN.fullmatch(text):
-        raise argparse.ArgumentTypeError(f"{text!r}: a leader id is 1-64 letters, digits, '-' or '_'")
-    return text
+    try:
+        return check_id("leader id", text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def load_zenoh_config(path: Path | None):

@@ -26,7 +26,7 @@ import numpy as np
 
 from bridge.monitor import attach
 from bridge.recording import AXES3, WRENCH
-from bridge.session import build_config, free_port, open_session, query_status
+from bridge.session import build_config, free_port, open_session, query_status, status_document
 from common import jsonout
 from common.codec import encode_reset
 from common.config import Config, load_config
@@ -121,14 +121,12 @@ class DropScript:
         """The follower's state and fault now, from ``status/follower`` (its key, never the payload's
         word); the newest ``measured`` sample's if the follower did not answer within a second."""
         for reply in self.session.get(self.keys.status_follower, timeout=1.0):
-            if reply.ok is not None and str(reply.ok.key_expr) == self.keys.status_follower:
-                try:
-                    doc = json.loads(reply.ok.payload.to_string())
-                    state, fault = doc.get("state"), doc.get("fault")
-                except Exception:  # noqa: BLE001 - not a JSON object: not an answer to go by
-                    continue
-                if doc.get("role") == "follower" and isinstance(state, str):  # (as query_status: the role agrees)
-                    return state, fault if isinstance(fault, str) else None
+            if reply.ok is None:
+                continue
+            key, doc, leader, why = status_document(reply.ok, self.keys)  # (query_status's rules)
+            if why is None and leader is None and isinstance(state := doc.get("state"), str):
+                fault = doc.get("fault")
+                return state, fault if isinstance(fault, str) else None
         with watch.lock:  # the stream's state; not its fault, which may be an earlier outage's
             m = watch.last
         return (m.state if m is not None else None), None
