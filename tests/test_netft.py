@@ -347,8 +347,12 @@ def test_reset_rebias_asks_waits_for_the_new_bias_then_resets(monkeypatch, capsy
                 self.pending = 3  # queries until the bias is done
             else:
                 ok = self.pending is None
-                self.request = {"n": n, "accepted": ok, "reason": "fault cleared (x)" if ok else "re-biasing: 5 of 20",
-                                "from": "operator cli"}  # (the command's sender without certificates)
+                self.request = {
+                    "n": n,
+                    "accepted": ok,
+                    "reason": "fault cleared (x)" if ok else "re-biasing: 5 of 20",
+                    "from": "operator cli",
+                }  # (the command's sender without certificates)
 
         def status(self):
             if self.pending is not None:
@@ -398,6 +402,10 @@ def test_a_re_bias_taken_while_the_handle_moves_is_refused(lab):
     wait_until(lambda: handle.status()["rebias_refused"], 3.0, "the refusal")
     assert "the handle was touched" in handle.status()["rebias_refused"] and handle.rebiases == 0
     lab.netft.raw = lambda: base  # the hand off: taken
+    # (once the records sent with the hand on are in: under load a few were still on their way, and a
+    # re-bias asked at once took them and was refused, as it should)
+    clean = np.round((base - lab.netft.bias) * lab.netft.scale).astype(int)  # the box's counts, the hand off
+    wait_until(lambda: np.array_equal(handle._newest[1], clean), 3.0, "a record with the hand off")
     assert handle.rebias() is None and handle.status()["rebias_refused"] is None
     wait_until(lambda: handle.rebiases == 1, 3.0, "the re-bias")
     handle.close()
