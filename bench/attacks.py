@@ -302,8 +302,8 @@ def _tls_configs(directory: Path) -> dict:
 
     return {
         "endpoint": endpoint,
-        "follower": ["--config", str(directory / "follower.json5")],
-        "leader": ["--config", str(directory / "leader.json5"), "--listen", "tls/127.0.0.1:0"],
+        "follower": ["--zenoh", str(directory / "follower.json5")],
+        "leader": ["--zenoh", str(directory / "leader.json5"), "--listen", "tls/127.0.0.1:0"],
         "session": session,
         "attackers": [("follower", None), ("monitor", None), ("L2", "L2")],
         "operator": LEADER,

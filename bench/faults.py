@@ -130,7 +130,7 @@ class Rig:
 
     def start_leader(self, n: int) -> subprocess.Popen:
         return self.kids.start(
-            f"leader{n}", "leader", "--config", str(self.config), "--connect", f"tcp/127.0.0.1:{self.r_port}",
+            f"leader{n}", "leader", "--zenoh", str(self.config), "--connect", f"tcp/127.0.0.1:{self.r_port}",
             "--device", "sim", "--leader-id", f"L{n}", "--set", "sim.operator.task=line",
             "--set", "sim.operator.line_m=[0.02, 0, 0]", "--set", "sim.operator.line_speed_m_s=0.004",
         )  # fmt: skip

@@ -60,7 +60,7 @@ def build_config(
     """The Zenoh configuration of a node: the file, plus command-line endpoints."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.is_file():
-        raise TransportError(f"Zenoh configuration {path} does not exist; pass --config FILE with a JSON5 file.")
+        raise TransportError(f"Zenoh configuration {path} does not exist; pass --zenoh FILE with a JSON5 file.")
     try:
         config = zenoh.Config.from_file(str(path))
     except Exception as exc:
@@ -163,7 +163,7 @@ def guard(config: zenoh.Config, insecure: bool, log=None) -> None:
         raise TransportError(
             f"refusing to start: {', '.join(exposed)} would let anyone on the network command the robot "
             "without authentication. Make certificates with `sher-teleop certs DIR` and pass "
-            "--config DIR/<node>.json5 with tls/ endpoints, or stay on loopback (127.0.0.1); --insecure "
+            "--zenoh DIR/<node>.json5 with tls/ endpoints, or stay on loopback (127.0.0.1); --insecure "
             "overrides this."
         )
     if log is not None:

@@ -1,13 +1,16 @@
-"""Typed configuration: ``defaults.toml`` plus ``--set dotted.key=value`` overrides.
+"""Typed configuration: ``defaults.toml``, then a lab's own TOML file (``--params FILE``, any of
+its values), then ``--set dotted.key=value`` overrides.
 
 Every nominal number lives in ``common/defaults.toml`` with its source; the dataclasses
-here only give them types and check them. Unknown or missing keys are errors that name the
-key, so a typo in ``--set`` never passes silently.
+here only give them types and check them (a tuple's length by its type, in ``_coerce``).
+Unknown or missing keys are errors that name the key, so a typo never passes silently.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import tomllib
 import typing
 from collections.abc import Iterable
@@ -122,7 +125,7 @@ class ReadingsConfig:
         not_bounds = ("handle_saturation_N", "late_step_envelope")
         names = [f.name for f in dataclasses.fields(self) if f.name not in not_bounds]
         _positive(self, *names)
-        if len(self.handle_saturation_N) != 3 or min(self.handle_saturation_N) <= 0:
+        if min(self.handle_saturation_N) <= 0:
             raise ConfigError("control.readings.handle_saturation_N must hold 3 positive forces (N).")
         if self.resync_gap_ms <= self.joint_stale_ms:
             raise ConfigError(
@@ -181,8 +184,6 @@ class LeaderConfig:
         _non_negative(self, "rotation_scale", "haptic_gain")
         if not 0.01 <= self.scale <= 1.0:
             raise ConfigError(f"leader.scale must lie in [0.01, 1], got {self.scale}.")
-        if len(self.registration_rpy_deg) != 3:
-            raise ConfigError("leader.registration_rpy_deg must hold 3 angles (deg).")
 
 
 @dataclass(frozen=True)
@@ -243,7 +244,7 @@ class SimEyeMotionConfig:
 
     def __post_init__(self) -> None:
         _non_negative(self, "amplitude_deg")
-        if len(self.period_s) != 2 or not 0 < self.period_s[0] <= self.period_s[1]:
+        if not 0 < self.period_s[0] <= self.period_s[1]:
             raise ConfigError("sim.eye_motion.period_s must be [shortest, longest] with 0 < shortest <= longest.")
 
 
@@ -265,8 +266,6 @@ class SimStartConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "depth_m")
-        if len(self.stages_m) != 3:
-            raise ConfigError("sim.start.stages_m must hold 3 stage positions (m).")
 
 
 @dataclass(frozen=True)
@@ -299,7 +298,7 @@ class SimOmniConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "resolution_m")
-        if len(self.workspace_m) != 3 or min(self.workspace_m) <= 0:
+        if min(self.workspace_m) <= 0:
             raise ConfigError("sim.omni.workspace_m must hold 3 positive sizes (m).")
 
 
@@ -340,7 +339,7 @@ class SimOperatorConfig:
         _positive(self, "line_speed_m_s")
         if self.vessel not in ("red", "green", "blue", "yellow"):
             raise ConfigError(f"sim.operator.vessel {self.vessel!r} must be red, green, blue or yellow.")
-        if len(self.tremor_band_hz) != 2 or not 0 < self.tremor_band_hz[0] < self.tremor_band_hz[1]:
+        if not 0 < self.tremor_band_hz[0] < self.tremor_band_hz[1]:
             raise ConfigError("sim.operator.tremor_band_hz must be [low, high] with 0 < low < high.")
 
 
@@ -597,11 +596,47 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
         return value
     if hint is str:
         return str(value)
-    if typing.get_origin(hint) is tuple:
+    if typing.get_origin(hint) is tuple:  # tuple[float, float] holds exactly 2; tuple[float, ...] any number
+        kinds = typing.get_args(hint)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where} must be a list, got {value!r}.")
-        return tuple(_coerce(typing.get_args(hint)[0], v, where) for v in value)
+        if kinds[-1] is not Ellipsis and len(value) != len(kinds):
+            raise ConfigError(f"{where} must hold {len(kinds)} values, got {len(value)}: {list(value)!r}.")
+        kinds = [kinds[0]] * len(value) if kinds[-1] is Ellipsis else kinds
+        return tuple(_coerce(kind, v, f"{where}[{k}]") for k, (kind, v) in enumerate(zip(kinds, value)))
     raise ConfigError(f"{where}: unsupported configuration type {hint!r}.")  # pragma: no cover
+
+
+def _toml_value(value: Any) -> str:
+    """``value`` (as ``tomllib`` reads it) written back as TOML."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, (int, float, str)):
+        return json.dumps(value)  # (JSON's numbers and basic strings are TOML's)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ConfigError(f"a value of type {type(value).__name__} ({value!r}) has no place in the configuration.")
+
+
+def params_overrides(path: str | Path) -> list[str]:
+    """A TOML file of settings (any values of ``defaults.toml``, in its sections) as the
+    ``dotted.key=value`` overrides it amounts to: what ``--params FILE`` hands on, as ``--set`` does,
+    to every process and study worker. A key that is not a setting fails in ``load_config``, named."""
+    try:
+        tree = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"could not read the settings file {path}: {exc}") from exc
+
+    def flat(node: dict, prefix: str):
+        for key, value in node.items():
+            if isinstance(value, dict):
+                yield from flat(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}={_toml_value(value)}"
+
+    return list(flat(tree, ""))
 
 
 def load_config(overrides: Iterable[str] = (), path: str | Path = DEFAULTS_PATH) -> Config:

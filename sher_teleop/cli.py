@@ -1,7 +1,8 @@
 """The ``sher-teleop`` command line.
 
-Every subcommand takes ``--set dotted.key=value`` (repeatable) to override any value of
-``common/defaults.toml`` and ``--config FILE`` for a Zenoh configuration file; the network
+Every subcommand takes ``--params FILE`` (a TOML file of settings) and ``--set dotted.key=value``
+(repeatable, over it) to override any value of ``common/defaults.toml``, and ``--zenoh FILE`` for a
+Zenoh configuration file (``--config FILE``, its old name, for one release); the network
 commands also take ``--connect EP`` / ``--listen EP`` (repeatable), ``--robot-id ID`` and
 ``--no-multicast``. Errors are one sentence on stderr, exit status 2 (bad usage or
 configuration) or 1 (the nodes did not do what was asked).
@@ -17,8 +18,8 @@ from pathlib import Path
 
 from common import jsonout
 from common.clock import REALTIME_PRIORITY
-from common.config import SIM_FAULT_KINDS, Config, load_config
-from common.errors import SherTeleopError
+from common.config import SIM_FAULT_KINDS, Config, load_config, params_overrides
+from common.errors import ConfigError, SherTeleopError
 from common.modes import MODE_NAMES, Mode
 from sher_teleop import __version__
 from study.modes import DEFAULT_SEED, HAPTIC, PAPER_MODES, STUDY_MODES
@@ -26,22 +27,43 @@ from study.modes import DEFAULT_SEED, HAPTIC, PAPER_MODES, STUDY_MODES
 DEFAULT_MODE = Mode.ADAPTIVE_TELEOPERATION.value
 
 
+class _ZenohFileOldName(argparse.Action):
+    """``--config FILE``, the old name of ``--zenoh FILE``: still taken, with a warning, for one release."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print("sher-teleop: warning: --config FILE is now --zenoh FILE (the Zenoh configuration); "
+              "--config goes in the next release", file=sys.stderr)  # fmt: skip
+        setattr(namespace, self.dest, values)
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a TOML file of settings (any values of common/defaults.toml, in its sections) over the defaults",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a configuration value, e.g. --set sim.eye.sclera_stiffness_N_m=400 (repeatable)",
+        help="override a configuration value, e.g. --set sim.eye.sclera_stiffness_N_m=400 (repeatable; over --params)",
     )
     parser.add_argument(
-        "--config",
+        "--zenoh",
+        dest="config",
         type=Path,
         default=None,
         metavar="FILE",
         help="Zenoh configuration file (JSON5); default: the project's zenoh.json5",
     )
+    parser.add_argument(
+        "--config", dest="config", type=Path, action=_ZenohFileOldName, metavar="FILE",
+        help="the old name of --zenoh (taken, with a warning, until the next release)",
+    )  # fmt: skip
 
 
 def _network(parser: argparse.ArgumentParser, robot_only: bool = False) -> None:
@@ -118,7 +140,6 @@ def _positive(text: str) -> float:
 
 
 def _leader_id(text: str) -> str:
-    from common.errors import ConfigError
     from common.keys import check_id
 
     try:
@@ -262,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("value", type=float, metavar="S", help="new motion scale in [0.01, 1]")
     p.add_argument(
         "--leader", type=_leader_id, default=None, metavar="ID",
-        help="whose scale (default: the leader whose certificate --config holds, else the one leader running)",
+        help="whose scale (default: the leader whose certificate --zenoh holds, else the one leader running)",
     )  # fmt: skip
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S", help="seconds to wait (default: %(default)s)")
     _network(p)
@@ -560,8 +581,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ros-view", type=_positive, default=None, metavar="HZ", help="alternate windows of --duration "
                    "with a ROS view at HZ (`sher-teleop ros --rate HZ`'s) switched off and on beside the nodes; "
                    "report the miss rate on / off")  # fmt: skip
-    b.add_argument("--rounds", type=int, default=6,
-                   help="--ros-view: pairs of windows of --duration, off and on (default: %(default)s)")
+    b.add_argument(
+        "--rounds",
+        type=int,
+        default=6,
+        help="--ros-view: pairs of windows of --duration, off and on (default: %(default)s)",
+    )
     _common(b)
     return parser
 
@@ -775,6 +800,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.params is not None:
+            params = params_overrides(args.params)
+            try:
+                load_config(params)  # (so that a wrong key or value is said to be the file's)
+            except ConfigError as exc:
+                raise ConfigError(f"{args.params}: {exc}") from None
+            args.overrides = [*params, *args.overrides]  # (handed on, as --set is, to children and workers)
         config = load_config([*args.overrides, *_option_overrides(args)])
         if args.config is not None:
             load_zenoh_config(args.config)

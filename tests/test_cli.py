@@ -28,7 +28,7 @@ def test_every_subcommand_has_help(capsys):
             main([name, "--help"] if name != "bench" else [name, "cycle", "--help"])
         assert info.value.code == 0
         out = capsys.readouterr().out
-        assert "--set" in out and "--config" in out
+        assert "--set" in out and "--params" in out and "--zenoh" in out
     assert {"simulate", "config", "bench"} <= set(names)
 
 
@@ -49,7 +49,7 @@ def test_config_applies_overrides(capsys):
     "argv, message",
     [
         (["config", "--set", "sim.eye.nope=1"], "unknown configuration key"),
-        (["config", "--config", "/nonexistent.json5"], "does not exist"),
+        (["config", "--zenoh", "/nonexistent.json5"], "does not exist"),
         (["simulate", "--duration", "-1"], "--duration"),
     ],
 )
@@ -62,8 +62,57 @@ def test_errors_are_one_clear_sentence_and_exit_2(capsys, argv, message):
 def test_invalid_zenoh_config_is_reported(tmp_path, capsys):
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: 42 ")
-    assert main(["config", "--config", str(bad)]) == 2
+    assert main(["config", "--zenoh", str(bad)]) == 2
     assert "is not valid" in capsys.readouterr().err
+
+
+def test_config_its_old_name_is_still_taken_with_a_warning(tmp_path, capsys):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 42 ")
+    assert main(["config", "--config", str(bad)]) == 2  # still read (and refused) under its old name
+    err = capsys.readouterr().err
+    assert "--config FILE is now --zenoh FILE" in err and "is not valid" in err
+    assert main(["config", "--zenoh", str(bad)]) == 2
+    assert "now --zenoh" not in capsys.readouterr().err
+
+
+def test_a_settings_file_sets_any_value_under_set_and_is_handed_on(tmp_path, capsys, monkeypatch):
+    mine = tmp_path / "lab.toml"
+    mine.write_text('[sim.eye]\nsclera_stiffness_N_m = 400\n[leader]\nscale = 0.3\nregistration_rpy_deg = [0, 0, 5]\n'
+                    '[study]\nvessels = 2\n')  # fmt: skip
+    assert main(["config", "--params", str(mine), "--set", "leader.scale=0.25"]) == 0
+    c = json.loads(capsys.readouterr().out)
+    assert c["sim"]["eye"]["sclera_stiffness_N_m"] == 400.0 and c["leader"]["registration_rpy_deg"] == [0, 0, 5]
+    assert c["leader"]["scale"] == 0.25  # --set over the file
+    import study.runner
+
+    seen = {}
+    monkeypatch.setattr(
+        study.runner, "run_study", lambda *a, **k: seen.setdefault("overrides", a[3]) and {"incomplete": 0}
+    )
+    monkeypatch.setattr(study.runner, "format_summary", lambda summary: "")
+    main(["study", "--params", str(mine), "--trials", "1", "--out", str(tmp_path / "s")])
+    assert {"study.vessels=2", "sim.eye.sclera_stiffness_N_m=400"} <= set(seen["overrides"])  # to every worker
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[sim.eye]\nsclera_stifness = 3\n", "unknown configuration key 'sim.eye.sclera_stifness'"),
+        ("[sim.operator]\nline_m = [1.0, 2.0]\n", "sim.operator.line_m must hold 3 values, got 2"),
+        ("[sim.operator]\ntremor_band_hz = [1.0, 2.0, 3.0]\n", "tremor_band_hz must hold 2 values, got 3"),
+        ("[leader]\nscale = 'big'\n", "leader.scale must be a number"),
+        ("[leader]\nscale = 5.0\n", "leader.scale must lie in"),
+        ("[sim]\neye = 3\n", "'sim.eye' is a section"),
+        ("[sim.eye\n", "could not read the settings file"),
+    ],
+)
+def test_a_wrong_settings_file_is_one_line_naming_the_file_and_key_and_exit_2(tmp_path, capsys, text, message):
+    mine = tmp_path / "lab.toml"
+    mine.write_text(text)
+    assert main(["config", "--params", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(mine) in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_console_script_runs_as_a_module():

@@ -224,9 +224,9 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
     procs = Procs(tmp_path)
     endpoint = f"tls/127.0.0.1:{free_port()}"
     try:
-        procs.start("follower", "--config", str(certs / "follower.json5"), "--listen", endpoint,
+        procs.start("follower", "--zenoh", str(certs / "follower.json5"), "--listen", endpoint,
                     "--mode", "teleoperation", name="follower")  # fmt: skip
-        procs.start("leader", "--config", str(certs / "leader.json5"), "--connect", endpoint,
+        procs.start("leader", "--zenoh", str(certs / "leader.json5"), "--connect", endpoint,
                     "--listen", "tls/127.0.0.1:0", "--device", "sim", "--leader-id", "leader", "--set", "sim.operator.task=line",
                     "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]", name="leader")  # fmt: skip
         with session_with(certs / "monitor.json5", connect=[endpoint]) as monitor:
