@@ -76,6 +76,28 @@ COLUMNS: tuple[str, ...] = (
     "rtt_p50_s",
     "one_way_p50_s",
 )
+# What each message's fields the recording leaves out, and why (tests/test_message_fields.py: a
+# field is in the row or here)
+UNRECORDED: dict[type, dict[str, str]] = {
+    FollowerMeasured: {
+        "echo": "the latency it gives is the leader's rtt_p50_s and one_way_p50_s",
+        "leader": "the leader_id of the servo_cr taken is",
+        "rejects": "by kind, carried at 10 Hz; the total is rejected",
+        "active": "names of the QP's active limits: the joint rates that follow from them are recorded",
+    },
+    ServoCr: {
+        "t0": "the epoch's engage time: leader_epoch and leader_t_s place the sample",
+        "dr": "the rotation is recorded cumulative (cr_*)",
+    },
+    LeaderMeasured: {
+        "seq": "the follower's seq orders the row", "t": "the follower's t_s stamps the row",
+        "leader": "leader_id", "engaged": "leader_engaged", "scale": "scale (of the servo_cr taken)",
+        "epoch": "leader_epoch", "p_device": "the follower's tip and the servo_cr's cp are the motion",
+        "rot_device": "cr", "buttons": "clutch and leader_engaged",
+        "latency.rtt_p99": "p50s only", "latency.rtt_max": "p50s only", "latency.offset": "p50s only",
+        "latency.loss_pct": "servo_lost is the follower's count",
+    },
+}  # fmt: skip
 TEXT_COLUMNS = frozenset({"trial", "mode", "state", "fault", "leader_id"})
 N_FOLLOWER = COLUMNS.index("leader_id")
 N_SERVO = COLUMNS.index("clutch") - N_FOLLOWER
