@@ -105,6 +105,13 @@ class CycleOutput(NamedTuple):
     reset_replies: tuple[tuple[str, bool, str | None, str | None, str | None], ...] = ()
     mode_replies: tuple[tuple[Mode, bool, str], ...] = ()  # (mode, accepted, reason)
 
+    @classmethod
+    def still(cls, t: float, state: State, mode: Mode, fbg=None, handle=None, events=()) -> CycleOutput:
+        """A cycle that commands nothing: zero joint rates and twists, no kinematics, adaptive law or QP."""
+        zero6 = np.zeros(6)
+        return cls(t=t, q_dot=np.zeros(5), state=state, mode=mode, v_user_body=zero6, v_des_body=zero6, kin=None,
+                   fbg=fbg, handle=handle, adaptive=None, qp=None, events=tuple(events))  # fmt: skip
+
 
 def _senders(senders: tuple, n: int) -> tuple:
     """The senders of ``n`` requests: those given, by index, then None (the node's own) for the rest."""
@@ -748,22 +755,8 @@ class FollowerCore:
         return True
 
     def _idle_output(self, inp, joints, fbg, handle, events) -> CycleOutput:
-        zero6 = np.zeros(6)
         self._q_dot_sent = ZERO5
-        return CycleOutput(
-            t=inp.t,
-            q_dot=ZERO5,
-            state=self.state,
-            mode=self.mode,
-            v_user_body=zero6,
-            v_des_body=zero6,
-            kin=None,
-            fbg=fbg,
-            handle=handle,
-            adaptive=None,
-            qp=None,
-            events=tuple(events),
-        )
+        return CycleOutput.still(inp.t, self.state, self.mode, fbg, handle, events)
 
 
 def _adaptive_events(was: tuple[bool, bool], now, fbg: FbgReading, events: list[CoreEvent]) -> None:

@@ -519,11 +519,7 @@ class FollowerNode:
         core = self.core
         state = State.FAULT if reason is not None else core.state
         base = self.last_output
-        zero6 = np.zeros(6)
-        out = CycleOutput(
-            t=now, q_dot=np.zeros(5), state=state, mode=core.mode, v_user_body=zero6, v_des_body=zero6,
-            kin=None, fbg=None, handle=None, adaptive=None, qp=None,
-        ) if base is None else base._replace(
+        out = CycleOutput.still(now, state, core.mode) if base is None else base._replace(
             t=now, q_dot=np.zeros(5), state=state, kin=None, fbg=None, handle=None, adaptive=None, qp=None,
             events=(),
         )  # fmt: skip
