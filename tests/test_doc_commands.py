@@ -98,3 +98,15 @@ def test_a_synopsis_in_the_text_names_a_command_and_its_options(page, synopsis):
         flag = re.match(r"\[?(--?[a-zA-Z][\w-]*)", word)
         if flag:
             assert flag.group(1) in known, f"{page}: `{synopsis}`: no option {flag.group(1)} of {words[0]}"
+
+
+def test_the_readme_starts_with_the_demo_and_the_ci_test_command():
+    """The README's first block: one command that sets up and runs the demo, one that sets up and
+    runs the tests, and that test command is the one .ci/run runs."""
+    first = BLOCK.findall((ROOT / "README.md").read_text())[0]
+    commands = [line for line in first.splitlines() if line and not line.startswith("#")]
+    assert len(commands) == 2 and commands[0].endswith("&& sher-teleop demo"), commands
+    test_command = commands[1].rsplit("&&", 1)[1].strip()
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines() if line.strip()]
+    assert ci[-1] == test_command, (ci[-1], test_command)
+    assert commands[0].rsplit("&&", 1)[0] == commands[1].rsplit("&&", 1)[0]  # the same set-up
