@@ -244,18 +244,30 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
     return kinds
 
 
+def _open(config: zenoh.Config, wait_s: float = 60.0) -> zenoh.Session:
+    """A session; a client asks again until the follower it connects to has started listening."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            if "Unable to connect" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict) -> None:
     """One setup: start the nodes, then every attack ``tries`` times from every attacker."""
     endpoint = configs["endpoint"]
     kids.start(f"follower-{name}", "follower", *configs["follower"], "--listen", endpoint, "--mode", "teleoperation")
     kids.start(f"leader-{name}", "leader", *configs["leader"], "--connect", endpoint, "--device", "sim",
                "--leader-id", LEADER, *STILL)  # fmt: skip
-    with zenoh.open(configs["session"]("monitor")) as watching, zenoh.open(configs["session"]("monitor")) as asking:
+    with _open(configs["session"]("monitor")) as watching, _open(configs["session"]("monitor")) as asking:
         target = Target(watching, asking)
         seen: list[bytes] = []
         watching.declare_subscriber(f"sher/{ROBOT}/servo_cr/{LEADER}", lambda s: seen.append(s.payload.to_bytes()))
         target.ready()
-        with zenoh.open(configs["session"](configs["operator"])) as operator:
+        with _open(configs["session"](configs["operator"])) as operator:
             time.sleep(0.5)
             outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(0.05)),
                                    np.array(target.watch.last()["tip"]))  # fmt: skip
@@ -265,11 +277,13 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
             operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(target.settings[1]))
             _wait(lambda: target.current_settings() == target.settings, 5)
         for attacker_name, own_id in configs["attackers"]:
-            with zenoh.open(configs["session"](attacker_name)) as attacker:
+            with _open(configs["session"](attacker_name)) as attacker:
                 probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
                 _wait(lambda: target.watch.last() is not None, 10)
                 time.sleep(0.5)  # routes to the nodes established
                 for kind, burst in _attacks(attacker, seen, own_id, name == "tls").items():
+                    if attacker_name == "follower" and kind == "spoofed-measured":
+                        continue  # (``measured`` is the follower certificate's own key: whoever holds it is the robot)
                     key = f"{name}:{kind}"
                     r = results.setdefault(key, {"tries": 0, "moved": 0, "changed": 0, "pushed": 0,
                                                   "locked_out": 0, "max_moved_um": 0.0, "not_ready": 0})  # fmt: skip
@@ -298,12 +312,13 @@ def _tls_configs(directory: Path) -> dict:
         c = zenoh.Config.from_file(str(directory / f"{name}.json5"))
         c.insert_json5("connect/endpoints", json.dumps([endpoint]))
         c.insert_json5("listen/endpoints", "[]")
-        return c
+        c.insert_json5("mode", '"client"')  # (as the certificates make every node but the follower; two peers
+        return c  # with the follower's certificate would exchange no declarations, and attack nothing)
 
     return {
         "endpoint": endpoint,
         "follower": ["--zenoh", str(directory / "follower.json5")],
-        "leader": ["--zenoh", str(directory / "leader.json5"), "--listen", "tls/127.0.0.1:0"],
+        "leader": ["--zenoh", str(directory / "leader.json5")],
         "session": session,
         "attackers": [("follower", None), ("monitor", None), ("L2", "L2")],
         "operator": LEADER,

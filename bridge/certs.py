@@ -1,13 +1,17 @@
-"""``sher-teleop certs DIR``: a CA, certificates for the follower, each leader, each operator and
-the monitor, and Zenoh configurations with mutual TLS and deny-by-default access control.
+"""``sher-teleop certs DIR``: a CA, certificates for the follower, each leader, each operator,
+the monitor and (``--router HOST``) a router, and Zenoh configurations with mutual TLS and
+deny-by-default access control.
 
 Written with the ``cryptography`` package: EC P-256 keys, a self-signed CA, and per node a
 certificate whose common name the access control matches on (``follower``, ``monitor``,
-``leader-<NAME>`` for each ``--leader NAME``, default one leader named ``leader``,
-``operator-<NAME>`` for each ``--operator NAME``) and whose
-subject alternative names are localhost, 127.0.0.1 and every ``--host``. Each
-``DIR/<name>.json5`` allows TLS links only, requires the peer's certificate (mutual TLS) and
-carries the same access control, so a message is filtered at the first node it reaches.
+``router``, ``leader-<NAME>`` for each ``--leader NAME``, default one leader named ``leader``,
+``operator-<NAME>`` for each ``--operator NAME``). Only the follower's (subject alternative names
+localhost, 127.0.0.1 and every ``--host``) and the router's (localhost, 127.0.0.1 and every
+``--router``) may serve a TLS link; the others are client certificates and name no host. Each
+``DIR/<name>.json5`` allows TLS links only and requires the other side's certificate (mutual TLS).
+The follower (a peer that listens) and the router carry the per-role rules below and route for
+their clients; every other node is a client of one of them and trusts only them (a router
+forwards under its own name, so the rules are enforced where a message comes in).
 
 The access control starts from deny. What a certificate may *send* is listed per role on
 exact keys of one robot (``--robot-id``); a key expression that is broader than an allowed key
@@ -47,7 +51,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from common.errors import SherTeleopError
 from common.keys import LEADER, OPERATOR, Keys, Sender, check_id
 
-RESERVED_NAMES = ("follower", "monitor", "ca")
+ROUTER = "router"  # the common name of the router's certificate (``--router HOST``)
+HUBS = ("follower", ROUTER)  # the certificates that serve: listen and route, with the per-role rules
+RESERVED_NAMES = ("follower", "monitor", "ca", ROUTER)
 MAX_COMMON_NAME = 64  # X.509's upper bound on a common name
 DEFAULT_LEADER = "leader"
 MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
@@ -74,7 +80,7 @@ def sender_of_common_name(common_name: str) -> Sender | None:
     for any other certificate (the follower's, the monitor's)."""
     for role, prefix in ((LEADER, leader_common_name("")), (OPERATOR, operator_common_name(""))):
         if common_name.startswith(prefix):
-            return Sender(role, common_name[len(prefix):])
+            return Sender(role, common_name[len(prefix) :])
     return None
 
 
@@ -110,14 +116,16 @@ def _allow(rule_id: str, messages: list[str], keys: list[str], flow: str = "ingr
     return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
 
 
-def access_control(leaders: list[str], robot: str = "sher21", operators: list[str] = ()) -> dict:
-    """Deny by default; per role, what it may send on exact keys (see the module docstring)."""
+def access_control(leaders: list[str], robot: str = "sher21", operators: list[str] = (), hub: str = "follower") -> dict:
+    """Deny by default; per role, what it may send on exact keys (see the module docstring). At the
+    follower (``hub``), a router's messages are taken as they come (it checked them by these rules)."""
     k = Keys(robot)
     rules = [
         _allow("receive", ALL_MESSAGES, [k.everything], flow="egress"),
         _allow("follower-put", ["put"], [k.measured]),
-        _allow("follower-subscribe", ["declare_subscriber"],
-               [k.servo_cr_all, k.follower_mode_all, k.follower_reset_all]),
+        _allow(
+            "follower-subscribe", ["declare_subscriber"], [k.servo_cr_all, k.follower_mode_all, k.follower_reset_all]
+        ),
         _allow("follower-status", ["declare_queryable", "reply"], [k.status_follower]),
         _allow("follower-token", ["liveliness_token"], [k.alive_follower]),
         _allow("leader-subscribe", ["declare_subscriber"], [k.measured, k.leader_measured_all]),
@@ -129,8 +137,15 @@ def access_control(leaders: list[str], robot: str = "sher21", operators: list[st
     subjects = [
         {"id": "follower", "cert_common_names": ["follower"]},
         {"id": "monitor", "cert_common_names": ["monitor"]},
-        {"id": "every-node", "cert_common_names": ["follower", "monitor", *map(leader_common_name, leaders),
-                                                   *map(operator_common_name, operators)]},
+        {
+            "id": "every-node",
+            "cert_common_names": [
+                "follower",
+                "monitor",
+                *map(leader_common_name, leaders),
+                *map(operator_common_name, operators),
+            ],
+        },
     ]
     policies = [
         {"id": "receive", "rules": ["receive"], "subjects": ["every-node"]},
@@ -141,9 +156,17 @@ def access_control(leaders: list[str], robot: str = "sher21", operators: list[st
     for name in leaders:
         own = f"leader-{name}"
         rules += [
-            _allow(f"{own}-put", ["put"], [k.servo_cr_of(name), k.leader_measured_of(name), k.leader_scale_of(name),
-                                           k.follower_mode_of(Sender(LEADER, name)),
-                                           k.follower_reset_of(Sender(LEADER, name))]),
+            _allow(
+                f"{own}-put",
+                ["put"],
+                [
+                    k.servo_cr_of(name),
+                    k.leader_measured_of(name),
+                    k.leader_scale_of(name),
+                    k.follower_mode_of(Sender(LEADER, name)),
+                    k.follower_reset_of(Sender(LEADER, name)),
+                ],
+            ),
             _allow(f"{own}-scale", ["declare_subscriber"], [k.leader_scale_of(name)]),
             _allow(f"{own}-status", ["declare_queryable", "reply"], [k.status_leader_of(name)]),
             _allow(f"{own}-token", ["liveliness_token"], [k.alive_leader(name)]),
@@ -162,18 +185,40 @@ def access_control(leaders: list[str], robot: str = "sher21", operators: list[st
         subjects.append({"id": own, "cert_common_names": [own]})
         policies.append({"id": own, "subjects": [own],
                          "rules": [f"{own}-commands", "monitor-read", "monitor-watch", "query-status"]})  # fmt: skip
+    if hub == "follower":
+        rules.append(_allow("from-the-router", ALL_MESSAGES, ["**"]))
+        subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
+        policies.append({"id": ROUTER, "subjects": [ROUTER], "rules": ["from-the-router", "receive"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def trust_the_hubs() -> dict:
+    """The access control of a client (a leader, an operator, the monitor): it has links to the follower
+    or a router only, which check every message against the per-role rules where it came in (a router
+    forwards under its own name: the rules are enforced there); anything else is denied."""
+    return {
+        "enabled": True, "default_permission": "deny",
+        "rules": [_allow("hub", ALL_MESSAGES, ["**"]), _allow("hub-out", ALL_MESSAGES, ["**"], flow="egress")],
+        "subjects": [{"id": "hubs", "cert_common_names": list(HUBS)}],
+        "policies": [{"id": "hubs", "rules": ["hub", "hub-out"], "subjects": ["hubs"]}],
+    }  # fmt: skip
 
 
 def zenoh_config(
     directory: Path, name: str, leaders: list[str], robot: str = "sher21", operators: list[str] = ()
 ) -> dict:
+    """``name``'s configuration. The follower is a peer that listens and routes for its clients; a
+    router (``router``) does the same for PCs that cannot reach each other; both enforce the per-role
+    rules. Every other node is a client of one of them (it cannot listen: its certificate is for
+    clients only) and trusts them alone."""
     d = directory.resolve()
+    hub = name in HUBS
     return {
-        "mode": "peer",
+        "mode": {"follower": "peer", ROUTER: "router"}.get(name, "client"),
         "scouting": {"multicast": {"enabled": False}},  # give --connect: TLS peers are configured, not discovered
         "listen": {"endpoints": []},  # give --listen tls/HOST:PORT (the default would be a plain TCP port)
-        "connect": {"retry": CONNECT_RETRY},  # a peer not up yet is tried again within a second
+        # a node not up yet is tried again within a second (a client too: it does not give up at its start)
+        "connect": {"retry": CONNECT_RETRY, "exit_on_failure": False},
         "transport": {
             "link": {
                 "protocols": ["tls"],  # no plain TCP or UDP link can be opened
@@ -191,7 +236,7 @@ def zenoh_config(
             },
             "shared_memory": {"enabled": False},  # a local process's payloads would skip the size bound
         },
-        "access_control": access_control(leaders, robot, operators),
+        "access_control": access_control(leaders, robot, operators, hub=name) if hub else trust_the_hubs(),
     }
 
 
@@ -204,8 +249,10 @@ def _check_names(leaders: list[str], operators: list[str]) -> tuple[list[str], l
         for name in names:
             check_id(f"{option[2:]} name", name)
             if len(common(name)) > MAX_COMMON_NAME:  # (checked before any file is written)
-                raise SherTeleopError(f"{option} {name!r}: at most {MAX_COMMON_NAME - len(common(''))} characters "
-                                      f"(its certificate's name, {common('NAME')!r}, is at most {MAX_COMMON_NAME})")
+                raise SherTeleopError(
+                    f"{option} {name!r}: at most {MAX_COMMON_NAME - len(common(''))} characters "
+                    f"(its certificate's name, {common('NAME')!r}, is at most {MAX_COMMON_NAME})"
+                )
             if name in RESERVED_NAMES:
                 raise SherTeleopError(f"{option} {name!r} is reserved (its files would clash); choose another name.")
     both = sorted(set(leaders) & set(operators))
@@ -215,12 +262,21 @@ def _check_names(leaders: list[str], operators: list[str]) -> tuple[list[str], l
 
 
 def make_certs(
-    directory: Path, hosts: list[str], days: int = 825, leaders: list[str] | None = None, robot: str = "sher21",
+    directory: Path,
+    hosts: list[str],
+    days: int = 825,
+    leaders: list[str] | None = None,
+    robot: str = "sher21",
     operators: list[str] | None = None,
+    router_hosts: list[str] | None = None,
 ) -> list[Path]:
     """Write the CA, a certificate, key and configuration for the follower, the monitor, each leader
-    (``DIR/<leader name>.*``; the common name is ``leader-<name>``) and each operator
-    (``DIR/<operator name>.*``, common name ``operator-<name>``)."""
+    (``DIR/<leader name>.*``; the common name is ``leader-<name>``), each operator
+    (``DIR/<operator name>.*``, common name ``operator-<name>``) and, with ``router_hosts``, a router.
+
+    Only the follower's certificate (the robot PC's names, ``hosts``) and the router's (its names) may
+    serve a TLS link; the others are for clients only and name no host, so none of them can pose as
+    the robot PC or the router to a node that connects."""
     if days < 1:
         raise SherTeleopError("--days must be at least 1.")
     leaders, operators = _check_names(leaders or [], operators or [])
@@ -257,13 +313,16 @@ def make_certs(
     written = [directory / "ca.pem", directory / "ca.key"]
     written[0].write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     _write_key(written[1], ca_key)
-    alt = x509.SubjectAlternativeName(_alt_names(hosts))
+    serves = {"follower": _alt_names(hosts)}
     names = [("follower", "follower"), ("monitor", "monitor")]
+    if router_hosts:
+        names.append((ROUTER, ROUTER))
+        serves[ROUTER] = _alt_names(router_hosts)
     names += [(name, leader_common_name(name)) for name in leaders]
     names += [(name, operator_common_name(name)) for name in operators]
     for role, common_name in names:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
+        builder = (
             x509.CertificateBuilder()
             .subject_name(_name(common_name))
             .issuer_name(ca_cert.subject)
@@ -272,13 +331,13 @@ def make_certs(
             .not_valid_before(start)
             .not_valid_after(end)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(alt, critical=False)
-            .add_extension(
-                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                critical=False,
-            )
-            .sign(ca_key, hashes.SHA256())
         )
+        if role in serves:  # (a serving certificate authenticates clients too: the follower connects to a router)
+            builder = builder.add_extension(x509.SubjectAlternativeName(serves[role]), critical=False)
+            usages = [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        else:
+            usages = [ExtendedKeyUsageOID.CLIENT_AUTH]
+        cert = builder.add_extension(x509.ExtendedKeyUsage(usages), critical=False).sign(ca_key, hashes.SHA256())
         (directory / f"{role}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         _write_key(directory / f"{role}.key", key)
         config = directory / f"{role}.json5"

@@ -12,6 +12,7 @@ import ipaddress
 import json
 import re
 import socket
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -170,17 +171,45 @@ def guard(config: zenoh.Config, insecure: bool, log=None) -> None:
         log.warning("%s (%s)", INSECURE_WARNING, ", ".join(exposed))
 
 
-def open_session(config: zenoh.Config) -> zenoh.Session:
+CLIENT_RETRY_S = 0.5  # a client node asks again for its follower or router this often until one answers
+
+
+def open_session(config: zenoh.Config, wait: bool = False, log=None) -> zenoh.Session:
     """``zenoh.open`` with an error that says what to check. Close it (``with`` or ``finally``).
-    Zenoh's own log goes to stderr at the level of ``RUST_LOG`` if it is set (e.g. ``RUST_LOG=zenoh=debug``)."""
+    A Zenoh client opens only once a router or peer it connects to answers: with ``wait`` (a node,
+    not a one-shot tool) it asks again every ``CLIENT_RETRY_S`` until then (saying so once; Ctrl-C
+    stops it). Zenoh's own log goes to stderr at the level of ``RUST_LOG`` if it is set."""
     zenoh.try_init_log_from_env()
+    client = _mode(config) == "client"
+    said = False
+    while True:
+        try:
+            return zenoh.open(config)
+        except Exception as exc:
+            unreachable = client and "Unable to connect" in str(exc)
+            if unreachable and wait:
+                if not said and log is not None:
+                    log.warning("waiting for the follower or router at %s (a client connects only to them; "
+                                "Ctrl-C to stop)", ", ".join(_endpoints(config, "connect/endpoints")))  # fmt: skip
+                said = True
+                time.sleep(CLIENT_RETRY_S)
+                continue
+            if unreachable:
+                raise TransportError(
+                    f"no follower or router answers at {', '.join(_endpoints(config, 'connect/endpoints'))}: is it "
+                    "running, and is this the right --connect endpoint and certificate?"
+                ) from exc
+            raise TransportError(
+                f"could not open the Zenoh session ({exc}); check that the listen endpoints are free "
+                "and the certificates of a TLS configuration exist."
+            ) from exc
+
+
+def _mode(config: zenoh.Config) -> str:
     try:
-        return zenoh.open(config)
-    except Exception as exc:
-        raise TransportError(
-            f"could not open the Zenoh session ({exc}); check that the listen endpoints are free "
-            "and the certificates of a TLS configuration exist."
-        ) from exc
+        return json.loads(config.get_json("mode")) or "peer"
+    except Exception:
+        return "peer"
 
 
 def free_port() -> int:

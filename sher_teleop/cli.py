@@ -392,10 +392,14 @@ def build_parser() -> argparse.ArgumentParser:
         sub,
         "router",
         "run a Zenoh router for PCs that cannot reach each other directly",
-        "Run a Zenoh router; both nodes connect to it (default listen tcp/0.0.0.0:7447).",
+        "Run a Zenoh router; the nodes connect to it. With --zenoh DIR/router.json5 (sher-teleop certs "
+        "--router HOST) and --listen tls/0.0.0.0:7447 it takes mutual-TLS links only and enforces every "
+        "role's rules; without certificates it stays on loopback (default listen tcp/127.0.0.1:7447) "
+        "unless --insecure.",
     )
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S seconds")
     _network(p)
+    _insecure(p)
     _common(p)
 
     p = _sub(
@@ -414,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "use DIR/NAME.json5 with `sher-teleop mode` and `reset`")  # fmt: skip
     p.add_argument("--robot-id", default="sher21", metavar="ID", help="robot id the rules name (default: %(default)s)")
     p.add_argument("--host", action="append", default=[], metavar="NAME", help="robot PC name or address (repeatable)")
+    p.add_argument("--router", action="append", default=[], metavar="HOST",
+                   help="also a router's certificate and DIR/router.json5, for PCs that cannot reach each other: "
+                   "the router's name or address (repeatable)")  # fmt: skip
     p.add_argument("--days", type=int, default=825, help="validity (default: %(default)s days)")
     _common(p)
 
@@ -775,7 +782,7 @@ def _cmd_certs(args: argparse.Namespace, config: Config) -> int:
     from bridge.certs import make_certs
 
     for path in make_certs(args.directory, args.host, args.days, leaders=args.leader, robot=args.robot_id,
-                           operators=args.operator):  # fmt: skip
+                           operators=args.operator, router_hosts=args.router):  # fmt: skip
         print(path)
     return 0
 

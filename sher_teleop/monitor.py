@@ -89,7 +89,7 @@ def run_monitor(args, config: Config) -> int:
     rec, told = open_recording(args.save, args.spawn, args.connect_viewer, args.web)
     logger = make_logger(rec, config, args.series_hz, args.scene_hz)
     try:
-        with session_for(args) as session:
+        with session_for(args, wait=True) as session:
             sub = attach(session, keys, logger)
             for line in told:
                 log.info("%s", line)

@@ -45,9 +45,11 @@ def stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(sig, old)
 
 
-def session_for(args, mode: str | None = None, protected: bool = False):
+def session_for(args, mode: str | None = None, protected: bool = False, wait: bool = False):
     """The node's Zenoh session; ``protected`` (follower, leader): refuse endpoints reachable
-    from the network without certificates unless ``--insecure`` (bridge.session.guard)."""
+    from the network without certificates unless ``--insecure`` (bridge.session.guard). A node
+    (``protected`` or ``wait``) that is a client waits for its follower or router; a one-shot tool
+    does not."""
     if mode is None and getattr(args, "client", False):
         if not args.connect:
             raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
@@ -57,4 +59,4 @@ def session_for(args, mode: str | None = None, protected: bool = False):
     )
     if protected:
         guard(config, getattr(args, "insecure", False), log)
-    return open_session(config)
+    return open_session(config, wait=protected or wait, log=log)

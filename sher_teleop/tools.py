@@ -305,13 +305,23 @@ def _watchdog_lines(w: dict) -> list[str]:
 
 
 def run_router(args) -> int:
-    if not args.listen:
-        args.listen = ["tcp/0.0.0.0:7447"]
-    with session_for(args, mode="router") as session:
+    """A Zenoh router. With ``--zenoh DIR/router.json5`` (``sher-teleop certs --router HOST``) it
+    takes mutual-TLS links only and enforces the per-role rules for every node behind it; without
+    certificates it refuses a network endpoint unless ``--insecure``, as the nodes do."""
+    if not args.listen and not _configured_listen(args.config):
+        args.listen = ["tcp/127.0.0.1:7447"]
+    with session_for(args, mode="router", protected=True) as session:
         log.info("zenoh router up (id %s) listening on %s; Ctrl-C to stop", session.zid(), ", ".join(args.listen))
         with stop_on_signals() as stop:
             stop.wait(args.duration)
     return 0
+
+
+def _configured_listen(path) -> bool:
+    """Whether the Zenoh file ``path`` (None: the project's) names listen endpoints of its own."""
+    from bridge.session import build_config
+
+    return bool(build_config(path).get_json("listen/endpoints") not in ("[]", "null", ""))
 
 
 def run_record(args) -> int:
@@ -334,7 +344,7 @@ def run_record(args) -> int:
     failed = None
     rec = recorder.Recorder(writer, trial=args.trial)
     try:
-        with session_for(args) as session:
+        with session_for(args, wait=True) as session:
             subs = recorder.attach(session, keys, rec)
             log.info("recording sher/%s to %s; Ctrl-C to stop", keys.robot, args.out)
             with stop_on_signals() as stop:

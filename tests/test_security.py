@@ -35,11 +35,22 @@ def certs(tmp_path_factory):
     return directory
 
 
-def session_with(config_path, connect=(), listen=()) -> zenoh.Session:
+def session_with(config_path, connect=(), listen=(), mode: str | None = None, wait_s: float = 30.0) -> zenoh.Session:
+    """A session with this configuration (``mode`` over its own); a client asks again until what it
+    connects to answers (a node does the same: bridge.session.open_session)."""
     c = zenoh.Config.from_file(str(config_path))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return zenoh.open(c)
+    if mode is not None:
+        c.insert_json5("mode", json.dumps(mode))
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(c)
+        except zenoh.ZError as exc:
+            if "Unable to connect" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
 
 
 def attack_payloads() -> list[bytes]:
@@ -62,27 +73,48 @@ def test_a_name_too_long_for_its_certificate_is_refused_before_anything_is_writt
 def test_certificates_name_the_nodes_and_keys_are_private(certs):
     from cryptography import x509
 
-    for name, cn in (("follower", "follower"), ("monitor", "monitor"), ("leader", "leader-leader"), ("L2", "leader-L2")):
+    for name, cn in (
+        ("follower", "follower"),
+        ("monitor", "monitor"),
+        ("leader", "leader-leader"),
+        ("L2", "leader-L2"),
+    ):
         cert = x509.load_pem_x509_certificate((certs / f"{name}.pem").read_bytes())
         assert cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value == cn
-        names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        assert "localhost" in names.get_values_for_type(x509.DNSName)
-        assert "robot-pc.example" in names.get_values_for_type(x509.DNSName)
+        usages = set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+        if name == "follower":  # the robot PC's names, and it alone may serve a link (found by an attack:
+            # every certificate served under the robot PC's names, and a leader took a monitor's as the robot)
+            names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert "localhost" in names.get_values_for_type(x509.DNSName)
+            assert "robot-pc.example" in names.get_values_for_type(x509.DNSName)
+            assert usages == {x509.oid.ExtendedKeyUsageOID.SERVER_AUTH, x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH}
+        else:
+            assert usages == {x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH}
+            with pytest.raises(x509.ExtensionNotFound):
+                cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
         assert (certs / f"{name}.key").stat().st_mode & 0o077 == 0
         config = json.loads((certs / f"{name}.json5").read_text().split("\n", 1)[1])
         link = config["transport"]["link"]
         assert link["tls"]["enable_mtls"] and link["protocols"] == ["tls"]
         assert link["rx"]["max_message_size"] <= 70_000
         assert config["access_control"]["default_permission"] == "deny"
+        assert config["mode"] == ("peer" if name == "follower" else "client")
     assert leader_common_name("L2") == "leader-L2"
 
 
 class Victim:
-    """A session with a role's certificate holding that role's subscriptions; records what arrives."""
+    """A session with a role's certificate holding that role's subscriptions; records what arrives.
+    The follower's listens (it is the hub: its access control checks what every client sends); every
+    other role's is a client of a hub (``hub``: a follower Victim), as the certificates' configurations
+    make them (a leader's or the monitor's certificate cannot serve a link)."""
 
-    def __init__(self, certs, name: str, keys: tuple[str, ...]) -> None:
-        self.endpoint = f"tls/127.0.0.1:{free_port()}"
-        self.session = session_with(certs / f"{name}.json5", listen=[self.endpoint])
+    def __init__(self, certs, name: str, keys: tuple[str, ...], hub: Victim | None = None) -> None:
+        if hub is None:
+            self.endpoint = f"tls/127.0.0.1:{free_port()}"
+            self.session = session_with(certs / f"{name}.json5", listen=[self.endpoint])
+        else:
+            self.endpoint = hub.endpoint
+            self.session = session_with(certs / f"{name}.json5", connect=[hub.endpoint])
         self.got: list[tuple[str, bytes]] = []
         self.lock = threading.Lock()
         self.subs = [self.session.declare_subscriber(f"sher/{ROBOT}/{k}", self._add) for k in keys]
@@ -97,15 +129,22 @@ class Victim:
         return out
 
 
+def observer_behind_a_hub(certs, keys: tuple[str, ...]) -> tuple[Victim, Victim]:
+    """A follower hub with no subscriptions of its own, and a monitor client of it holding ``keys``."""
+    hub = Victim(certs, "follower", ())
+    return hub, Victim(certs, "monitor", keys, hub=hub)
+
+
 def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
     """The rules start from deny and allow exact keys: a broader key expression is not inside
     an allowed key, so it is refused for every role (with rules that start from allow and deny
     exact keys, as before, `**` walked around them)."""
     follower = Victim(certs, "follower", ("servo_cr/*", "follower/mode/**"))
-    leader = Victim(certs, "leader", ("leader/scale/leader", "measured"))
+    leader = Victim(certs, "leader", ("leader/scale/leader", "measured"), hub=follower)
     try:
         for name in ("follower", "monitor", "leader", "L2"):
-            with session_with(certs / f"{name}.json5", connect=[follower.endpoint, leader.endpoint]) as attacker:
+            # (the follower's certificate as a client too: two peers with it exchange no declarations)
+            with session_with(certs / f"{name}.json5", connect=[follower.endpoint], mode="client") as attacker:
                 probe = attacker.declare_publisher(f"sher/{ROBOT}/servo_cr/leader")
                 wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the follower")
                 time.sleep(0.2)  # the leader victim's routes too (no matching status across both)
@@ -124,8 +163,8 @@ def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
                 leaked = [k for k, p in got if p != b"control"]
                 assert leaked == [], f"with the {name} certificate, wildcard puts reached {sorted(set(leaked))}"
     finally:
-        follower.session.close()
         leader.session.close()
+        follower.session.close()
 
 
 def test_each_leader_certificate_puts_only_under_its_own_id(certs):
@@ -149,12 +188,15 @@ def test_a_leaders_scale_is_set_only_by_its_own_certificate(certs):
     """Found from outside: any leader certificate could put ``leader/scale``, which every leader took
     (omni-2 set engaged omni-1's scale from 0.2 to 1.0). Each leader's scale is now its own key, and
     only that leader's certificate may put there (nor may the follower's or the monitor's)."""
-    observer = Victim(certs, "monitor", ("leader/scale/*",))
+    hub, observer = observer_behind_a_hub(certs, ("leader/scale/*",))
     try:
         for name in ("L2", "follower", "monitor", "leader"):
-            with session_with(certs / f"{name}.json5", connect=[observer.endpoint]) as sender:
+            with session_with(certs / f"{name}.json5", connect=[hub.endpoint], mode="client") as sender:
                 probe = sender.declare_publisher(f"sher/{ROBOT}/leader/scale/leader")
-                wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the observer")
+                if name == "follower":  # (its own rules take no leader/scale subscription from a hub: no route)
+                    time.sleep(0.5)
+                else:
+                    wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the observer")
                 for key in ("leader/scale/leader", "leader/scale/L2", "leader/scale"):
                     sender.put(f"sher/{ROBOT}/{key}", msgpack.packb(1.0))
                 time.sleep(0.3)
@@ -162,17 +204,18 @@ def test_a_leaders_scale_is_set_only_by_its_own_certificate(certs):
                 assert sorted(k for k, _ in observer.take()) == [f"sher/{ROBOT}/{k}" for k in own], name
     finally:
         observer.session.close()
+        hub.session.close()
 
 
 def test_mode_and_reset_requests_are_put_only_on_the_senders_own_key(certs):
     """Found from outside: any leader certificate could put follower/mode and follower/reset (one key
     for all), so another leader switched the mode during an engaged leader's hold. Each leader and each
     operator now puts on its own key, from which the follower takes who asks; nobody else may."""
-    observer = Victim(certs, "monitor", ("follower/mode/**", "follower/reset/**"))
+    hub, observer = observer_behind_a_hub(certs, ("follower/mode/**", "follower/reset/**"))
     keys = ("leader", "L2", "operator/nurse", "operator/L2", "")
     try:
         for name in ("L2", "leader", "nurse", "follower", "monitor"):
-            with session_with(certs / f"{name}.json5", connect=[observer.endpoint]) as sender:
+            with session_with(certs / f"{name}.json5", connect=[hub.endpoint], mode="client") as sender:
                 probe = sender.declare_publisher(f"sher/{ROBOT}/follower/mode/leader")
                 wait_until(lambda p=probe: p.matching_status.matching, 10, f"{name}: a route to the observer")
                 for what in ("mode", "reset"):
@@ -184,19 +227,23 @@ def test_mode_and_reset_requests_are_put_only_on_the_senders_own_key(certs):
                 assert sorted(k for k, _ in observer.take()) == expected, name
     finally:
         observer.session.close()
+        hub.session.close()
 
 
 def test_only_the_follower_certificate_holds_its_token_and_answers_its_status(certs):
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    with session_with(certs / "monitor.json5", listen=[endpoint]) as observer:
+    hub, observer_victim = observer_behind_a_hub(certs, ())
+    observer = observer_victim.session
+    try:
 
         def seen() -> tuple[list, list]:
-            tokens = [str(r.ok.key_expr) for r in observer.liveliness().get(f"sher/{ROBOT}/alive/**", timeout=1.0) if r.ok]
+            tokens = [
+                str(r.ok.key_expr) for r in observer.liveliness().get(f"sher/{ROBOT}/alive/**", timeout=1.0) if r.ok
+            ]
             replies = [r.ok.payload.to_string() for r in observer.get(f"sher/{ROBOT}/status/**", timeout=1.0) if r.ok]
             return tokens, replies
 
         for name in ("leader", "L2", "monitor"):
-            with session_with(certs / f"{name}.json5", connect=[endpoint]) as spoofer:
+            with session_with(certs / f"{name}.json5", connect=[hub.endpoint]) as spoofer:
                 token = spoofer.liveliness().declare_token(f"sher/{ROBOT}/alive/follower")  # noqa: F841 (kept alive)
                 q = spoofer.declare_queryable(
                     f"sher/{ROBOT}/status/follower",
@@ -205,15 +252,18 @@ def test_only_the_follower_certificate_holds_its_token_and_answers_its_status(ce
                 time.sleep(0.5)
                 tokens, replies = seen()
                 assert f"sher/{ROBOT}/alive/follower" not in tokens and replies == [], (name, tokens, replies)
-        # control: the follower's own certificate is seen doing the same
-        with session_with(certs / "follower.json5", connect=[endpoint]) as real:
-            token = real.liveliness().declare_token(f"sher/{ROBOT}/alive/follower")  # noqa: F841
-            q = real.declare_queryable(
-                f"sher/{ROBOT}/status/follower",
-                lambda query: query.reply(f"sher/{ROBOT}/status/follower", json.dumps({"role": "follower"})),
-            )  # noqa: F841
-            wait_until(lambda: seen()[1], 10, "the follower's status over mTLS")
-            assert f"sher/{ROBOT}/alive/follower" in seen()[0]
+        # control: the follower's own certificate (the hub's) is seen doing the same
+        real = hub.session
+        token = real.liveliness().declare_token(f"sher/{ROBOT}/alive/follower")  # noqa: F841
+        q = real.declare_queryable(  # noqa: F841
+            f"sher/{ROBOT}/status/follower",
+            lambda query: query.reply(f"sher/{ROBOT}/status/follower", json.dumps({"role": "follower"})),
+        )  # noqa: F841
+        wait_until(lambda: seen()[1], 10, "the follower's status over mTLS")
+        assert f"sher/{ROBOT}/alive/follower" in seen()[0]
+    finally:
+        observer.close()
+        hub.session.close()
 
 
 def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_path):
@@ -227,14 +277,16 @@ def test_no_certificate_moves_the_running_robot_or_changes_a_setting(certs, tmp_
         procs.start("follower", "--zenoh", str(certs / "follower.json5"), "--listen", endpoint,
                     "--mode", "teleoperation", name="follower")  # fmt: skip
         procs.start("leader", "--zenoh", str(certs / "leader.json5"), "--connect", endpoint,
-                    "--listen", "tls/127.0.0.1:0", "--device", "sim", "--leader-id", "leader", "--set", "sim.operator.task=line",
+                    "--device", "sim", "--leader-id", "leader", "--set", "sim.operator.task=line",
                     "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]", name="leader")  # fmt: skip
         with session_with(certs / "monitor.json5", connect=[endpoint]) as monitor:
             watch = Watcher(monitor)
             seen: list[dict] = []
-            monitor.declare_subscriber(f"sher/{ROBOT}/servo_cr/leader", lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes())))
-            wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following" and m["leader"] == "leader",
-                       40, "following the leader over mTLS")  # fmt: skip
+            monitor.declare_subscriber(
+                f"sher/{ROBOT}/servo_cr/leader", lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes()))
+            )
+            wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following"
+                       and m["leader"] == "leader", 40, "following the leader over mTLS")  # fmt: skip
             wait_until(lambda: seen and seen[-1]["engaged"], 10, "an engaged sample of the leader")
             real = seen[-1]
             tip0 = np.array(watch.last()["tip"])
