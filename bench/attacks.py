@@ -35,6 +35,7 @@ import zenoh
 
 from bench.procs import Children, bare_zenoh_config, free_port
 from bridge.certs import make_certs
+from bridge.session import open_session
 from common import jsonout
 from common.config import load_config
 
@@ -244,16 +245,9 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
     return kinds
 
 
-def _open(config: zenoh.Config, wait_s: float = 60.0) -> zenoh.Session:
+def _open(config: zenoh.Config) -> zenoh.Session:
     """A session; a client asks again until the follower it connects to has started listening."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            return zenoh.open(config)
-        except zenoh.ZError as exc:
-            if "Unable to connect" not in str(exc) or time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+    return open_session(config, wait=True, wait_s=60.0)
 
 
 def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict) -> None:

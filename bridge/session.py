@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import math
 import re
 import socket
 import time
@@ -174,20 +175,20 @@ def guard(config: zenoh.Config, insecure: bool, log=None) -> None:
 CLIENT_RETRY_S = 0.5  # a client node asks again for its follower or router this often until one answers
 
 
-def open_session(config: zenoh.Config, wait: bool = False, log=None) -> zenoh.Session:
+def open_session(config: zenoh.Config, wait: bool = False, log=None, wait_s: float = math.inf) -> zenoh.Session:
     """``zenoh.open`` with an error that says what to check. Close it (``with`` or ``finally``).
     A Zenoh client opens only once a router or peer it connects to answers: with ``wait`` (a node,
-    not a one-shot tool) it asks again every ``CLIENT_RETRY_S`` until then (saying so once; Ctrl-C
-    stops it). Zenoh's own log goes to stderr at the level of ``RUST_LOG`` if it is set."""
+    not a one-shot tool) it asks again every ``CLIENT_RETRY_S`` until then, or ``wait_s`` (saying so
+    once; Ctrl-C stops it). Zenoh's own log goes to stderr at the level of ``RUST_LOG`` if it is set."""
     zenoh.try_init_log_from_env()
     client = _mode(config) == "client"
-    said = False
+    said, deadline = False, time.monotonic() + wait_s
     while True:
         try:
             return zenoh.open(config)
         except Exception as exc:
             unreachable = client and "Unable to connect" in str(exc)
-            if unreachable and wait:
+            if unreachable and wait and time.monotonic() < deadline:
                 if not said and log is not None:
                     log.warning("waiting for the follower or router at %s (a client connects only to them; "
                                 "Ctrl-C to stop)", ", ".join(_endpoints(config, "connect/endpoints")))  # fmt: skip

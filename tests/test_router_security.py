@@ -16,6 +16,7 @@ import zenoh
 
 from bench.attacks import servo
 from bridge.certs import make_certs
+from bridge.session import TransportError
 from sher_teleop.cli import main
 from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh_config
 from tests.test_security import session_with
@@ -48,7 +49,7 @@ def test_no_certificate_but_the_followers_and_the_routers_can_pose_as_them(certs
     with session_with(certs / f"{server}.json5", listen=[endpoint], mode="peer") as fake:
         got = []
         fake.declare_subscriber("sher/**", lambda s: got.append(s))
-        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        with pytest.raises(TransportError, match="no follower or router answers"):
             session_with(certs / "leader.json5", connect=[endpoint], wait_s=2.0)
         assert got == []
     for real in ("follower", "router"):  # control: these two may serve

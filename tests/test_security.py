@@ -20,6 +20,7 @@ import zenoh
 
 from bench.attacks import servo, spoofed_measured, wildcards
 from bridge.certs import leader_common_name, make_certs
+from bridge.session import open_session
 from tests.processes import Procs, Watcher, free_port, status, wait_until
 
 pytestmark = pytest.mark.network
@@ -37,20 +38,13 @@ def certs(tmp_path_factory):
 
 def session_with(config_path, connect=(), listen=(), mode: str | None = None, wait_s: float = 30.0) -> zenoh.Session:
     """A session with this configuration (``mode`` over its own); a client asks again until what it
-    connects to answers (a node does the same: bridge.session.open_session)."""
+    connects to answers, for up to ``wait_s`` (as a node does: bridge.session.open_session)."""
     c = zenoh.Config.from_file(str(config_path))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if mode is not None:
         c.insert_json5("mode", json.dumps(mode))
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            return zenoh.open(c)
-        except zenoh.ZError as exc:
-            if "Unable to connect" not in str(exc) or time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+    return open_session(c, wait=True, wait_s=wait_s)
 
 
 def attack_payloads() -> list[bytes]:
