@@ -209,8 +209,8 @@ def zenoh_config(
 ) -> dict:
     """``name``'s configuration. The follower is a peer that listens and routes for its clients; a
     router (``router``) does the same for PCs that cannot reach each other; both enforce the per-role
-    rules. Every other node is a client of one of them (it cannot listen: its certificate is for
-    clients only) and trusts them alone."""
+    rules. Every other node is a client of one of them and trusts them alone (given ``--listen`` it
+    would open the port, but nothing can complete a handshake with it: its certificate is a client's)."""
     d = directory.resolve()
     hub = name in HUBS
     return {

@@ -58,8 +58,10 @@ def build_config(
     connect: Iterable[str] = (),
     multicast: bool | None = None,
     mode: str | None = None,
+    replace_listen: bool = False,
 ) -> zenoh.Config:
-    """The Zenoh configuration of a node: the file, plus command-line endpoints."""
+    """The Zenoh configuration of a node: the file, plus command-line endpoints (``replace_listen``:
+    ``listen`` instead of the file's listen endpoints)."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.is_file():
         raise TransportError(f"Zenoh configuration {path} does not exist; pass --zenoh FILE with a JSON5 file.")
@@ -72,7 +74,8 @@ def build_config(
         if mode is not None:
             config.insert_json5("mode", json.dumps(mode))
         if listen:
-            config.insert_json5("listen/endpoints", json.dumps(_endpoints(config, "listen/endpoints") + listen))
+            kept = [] if replace_listen else _endpoints(config, "listen/endpoints")
+            config.insert_json5("listen/endpoints", json.dumps(kept + listen))
         if connect:
             config.insert_json5("connect/endpoints", json.dumps(_endpoints(config, "connect/endpoints") + connect))
         if multicast is not None:
@@ -190,15 +193,16 @@ def open_session(config: zenoh.Config, wait: bool = False, log=None, wait_s: flo
             unreachable = client and "Unable to connect" in str(exc)
             if unreachable and wait and time.monotonic() < deadline:
                 if not said and log is not None:
-                    log.warning("waiting for the follower or router at %s (a client connects only to them; "
-                                "Ctrl-C to stop)", ", ".join(_endpoints(config, "connect/endpoints")))  # fmt: skip
+                    log.warning("waiting for the follower or router at %s (a client connects only to them; if it "
+                                "runs, the TLS handshake fails: check this certificate's CA; Ctrl-C to stop)",
+                                ", ".join(_endpoints(config, "connect/endpoints")))  # fmt: skip
                 said = True
                 time.sleep(CLIENT_RETRY_S)
                 continue
             if unreachable:
                 raise TransportError(
                     f"no follower or router answers at {', '.join(_endpoints(config, 'connect/endpoints'))}: is it "
-                    "running, and is this the right --connect endpoint and certificate?"
+                    "running, and are this --connect endpoint and this certificate (its CA) the right ones?"
                 ) from exc
             raise TransportError(
                 f"could not open the Zenoh session ({exc}); check that the listen endpoints are free "

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 import typing
 from collections.abc import Iterable
@@ -539,7 +540,9 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ConfigError(f"--set expects dotted.key=value, got {text!r}.")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
+    except tomllib.TOMLDecodeError as exc:
+        if raw.strip()[:1] in ('"', "'", "["):  # meant as a TOML string or list, and not one
+            raise ConfigError(f"--set {key}: {raw.strip()!r} is not a valid TOML value ({exc}).") from None
         value = raw.strip()
     return key, value
 
@@ -585,6 +588,8 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number, got {value!r}.")
+        if not math.isfinite(value):  # (a NaN bound passes every comparison: a check that never trips)
+            raise ConfigError(f"{where} must be a finite number, got {value!r}.")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -607,17 +612,22 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported configuration type {hint!r}.")  # pragma: no cover
 
 
-def _toml_value(value: Any) -> str:
-    """``value`` (as ``tomllib`` reads it) written back as TOML."""
+_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _toml_value(key: str, value: Any) -> str:
+    """``value`` (as ``tomllib`` reads it) written back as TOML; ``key`` names it in an error."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float) and not math.isfinite(value):
         return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    if isinstance(value, (int, float, str)):
-        return json.dumps(value)  # (JSON's numbers and basic strings are TOML's)
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):  # a TOML basic string: UTF-8 as is, control characters and DEL escaped
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise ConfigError(f"a value of type {type(value).__name__} ({value!r}) has no place in the configuration.")
+        return "[" + ", ".join(_toml_value(key, v) for v in value) + "]"
+    raise ConfigError(f"{key}: a value of type {type(value).__name__} ({value!r}) is no setting.")
 
 
 def params_overrides(path: str | Path) -> list[str]:
@@ -631,12 +641,17 @@ def params_overrides(path: str | Path) -> list[str]:
 
     def flat(node: dict, prefix: str):
         for key, value in node.items():
+            if not _KEY.match(key):  # (a quoted key may hold '.', '=' or spaces: no setting's name does)
+                raise ConfigError(f"{path}: {prefix}{key!r} is not a setting's name.")
             if isinstance(value, dict):
                 yield from flat(value, f"{prefix}{key}.")
             else:
-                yield f"{prefix}{key}={_toml_value(value)}"
+                yield f"{prefix}{key}={_toml_value(prefix + key, value)}"
 
-    return list(flat(tree, ""))
+    try:
+        return list(flat(tree, ""))
+    except ConfigError as exc:
+        raise ConfigError(str(exc) if str(exc).startswith(f"{path}:") else f"{path}: {exc}") from None
 
 
 def load_config(overrides: Iterable[str] = (), path: str | Path = DEFAULTS_PATH) -> Config:

@@ -807,11 +807,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        given = [*args.overrides, *_option_overrides(args)]
         if args.params is not None:
             params = params_overrides(args.params)
             try:
-                load_config(params)  # (so that a wrong key or value is said to be the file's)
+                load_config([*params, *given])
             except ConfigError as exc:
+                load_config(given)  # (a fault of --set's own is said as such; else it is the file's)
                 raise ConfigError(f"{args.params}: {exc}") from None
             args.overrides = [*params, *args.overrides]  # (handed on, as --set is, to children and workers)
         config = load_config([*args.overrides, *_option_overrides(args)])

@@ -6,6 +6,7 @@ fill, a client's start-up time is mostly its imports."""
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import sys
 import threading
@@ -55,8 +56,10 @@ def session_for(args, mode: str | None = None, protected: bool = False, wait: bo
             raise SherTeleopError("--client needs --connect with the router's (or a peer's) endpoint.")
         mode = "client"
     config = build_config(
-        args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode
-    )
+        args.config, args.listen, args.connect, multicast=False if args.no_multicast else None, mode=mode,
+        replace_listen=getattr(args, "replace_listen", False),
+    )  # fmt: skip
     if protected:
         guard(config, getattr(args, "insecure", False), log)
-    return open_session(config, wait=protected or wait, log=log)
+    duration = getattr(args, "duration", None)  # (a node asked to run S seconds waits no longer for its hub)
+    return open_session(config, wait=protected or wait, log=log, wait_s=math.inf if duration is None else duration)

@@ -304,24 +304,24 @@ def _watchdog_lines(w: dict) -> list[str]:
     return [line]
 
 
+ROUTER_PORT = 7447
+
+
 def run_router(args) -> int:
     """A Zenoh router. With ``--zenoh DIR/router.json5`` (``sher-teleop certs --router HOST``) it
     takes mutual-TLS links only and enforces the per-role rules for every node behind it; without
     certificates it refuses a network endpoint unless ``--insecure``, as the nodes do."""
-    if not args.listen and not _configured_listen(args.config):
-        args.listen = ["tcp/127.0.0.1:7447"]
+    from bridge.session import build_config
+
+    if not args.listen:  # the router's default port, on loopback: over TLS when the file allows only TLS
+        tls_only = build_config(args.config).get_json("transport/link/protocols") == '["tls"]'
+        args.listen = [f"{'tls' if tls_only else 'tcp'}/127.0.0.1:{ROUTER_PORT}"]
+        args.replace_listen = True  # (instead of the file's: the project's listens on a free loopback port)
     with session_for(args, mode="router", protected=True) as session:
         log.info("zenoh router up (id %s) listening on %s; Ctrl-C to stop", session.zid(), ", ".join(args.listen))
         with stop_on_signals() as stop:
             stop.wait(args.duration)
     return 0
-
-
-def _configured_listen(path) -> bool:
-    """Whether the Zenoh file ``path`` (None: the project's) names listen endpoints of its own."""
-    from bridge.session import build_config
-
-    return bool(build_config(path).get_json("listen/endpoints") not in ("[]", "null", ""))
 
 
 def run_record(args) -> int:

@@ -105,6 +105,12 @@ def test_a_settings_file_sets_any_value_under_set_and_is_handed_on(tmp_path, cap
         ("[leader]\nscale = 5.0\n", "leader.scale must lie in"),
         ("[sim]\neye = 3\n", "'sim.eye' is a section"),
         ("[sim.eye\n", "could not read the settings file"),
+        # found by review: these passed, or were said without the file or the key
+        ("[study]\nvessels = 1979-05-27T07:32:00Z\n", "study.vessels: a value of type datetime"),
+        ('[leader]\n"scale=0.5 #" = 1\n', "is not a setting's name"),
+        ('[sim]\n"operator.task" = "line"\n', "is not a setting's name"),
+        ("[control.readings]\nhandle_saturation_N = [nan, 100.0, 100.0]\n", "must be a finite number"),
+        ("[sim.operator]\nline_m = [inf, 0.0, 0.0]\n", "must be a finite number"),
     ],
 )
 def test_a_wrong_settings_file_is_one_line_naming_the_file_and_key_and_exit_2(tmp_path, capsys, text, message):
@@ -154,3 +160,23 @@ def test_status_names_the_watchdog_trips_and_a_stall_of_the_follower_itself():
     stalled = status_lines({"follower": follower(trips=4, last_trip_age_ms=51.0, last_trip_cycle_gap_ms=52.0),
                             "leaders": []}, "sher21")  # fmt: skip
     assert any("trips 4" in line and "own loop had stopped" in line for line in stalled)
+
+
+def test_a_settings_file_hands_on_any_string_intact_and_a_fault_of_set_is_said_as_such(tmp_path, capsys):
+    """Found by review: a character outside the BMP came back as its JSON escape, quotes and all; and
+    a --set value that conflicts was blamed on the file."""
+    mine = tmp_path / "lab.toml"
+    topic = '/pedals/\U0001f600 "quoted" back\\slash\tand\x7f'
+    text = json.dumps(topic, ensure_ascii=False).replace("\x7f", "\\u007f")  # (TOML: UTF-8 as is, DEL escaped)
+    mine.write_text(f"[ros]\noperator_present_topic = {text}\n", encoding="utf-8")
+    assert main(["config", "--params", str(mine)]) == 0
+    assert json.loads(capsys.readouterr().out)["ros"]["operator_present_topic"] == topic
+    combo = tmp_path / "combo.toml"
+    combo.write_text("[control.readings]\njoint_stale_ms = 30\n")
+    assert main(["config", "--params", str(combo), "--set", "control.readings.resync_gap_ms=40"]) == 0
+    capsys.readouterr()
+    assert main(["config", "--params", str(combo), "--set", "leader.scale=7"]) == 2
+    err = capsys.readouterr().err
+    assert "leader.scale must lie in" in err and str(combo) not in err
+    assert main(["config", "--set", 'ros.clutch_topic="/a']) == 2  # meant as a string, and not one
+    assert "not a valid TOML value" in capsys.readouterr().err

@@ -16,7 +16,7 @@ import zenoh
 
 from bench.attacks import servo
 from bridge.certs import make_certs
-from bridge.session import TransportError
+from bridge.session import TransportError, open_session
 from sher_teleop.cli import main
 from tests.processes import Procs, Watcher, free_port, status, wait_until, zenoh_config
 from tests.test_security import session_with
@@ -74,6 +74,9 @@ def test_through_a_router_with_certificates_the_leader_drives_and_no_one_else_do
                     "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]", name="leader")  # fmt: skip
         with session_with(certs / "monitor.json5", connect=[router]) as monitor:
             watch = Watcher(monitor)
+            injected: list[dict] = []
+            monitor.declare_subscriber(f"sher/{ROBOT}/servo_cr/leader",
+                                       lambda m: injected.append(msgpack.unpackb(m.payload.to_bytes())))  # fmt: skip
             following = "the follower following the leader through the router"
             wait_until(lambda: (m := watch.last()) is not None and m["state"] == "following"
                        and m["leader"] == "leader", 60, following)  # fmt: skip
@@ -96,7 +99,10 @@ def test_through_a_router_with_certificates_the_leader_drives_and_no_one_else_do
 
             s = wait_until(both, 10, "the follower's and the leader's status through the router")
             assert s["leaders"][0]["scale"] == pytest.approx(0.2)  # L2 could not set it
-            assert s["follower"]["rejected"].get("conflicting_stream", 0) == 0  # nor did its stream reach the core
+            # nor did its stream pass the router: no one behind it saw one of its 200 samples (the core's count of
+            # conflicting samples may hold a few of the leader's own around a hold on a loaded machine)
+            assert injected and [m for m in injected if m.get("epoch") == 10**12] == []  # (the leader's own: seen)
+            assert s["follower"]["rejected"].get("conflicting_stream", 0) < 20
             assert {m["leader"] for m in watch.since(t_attack)} <= {"leader", None}
             assert np.linalg.norm(np.array(watch.last()["tip"]) - tip0) < 2e-4
             with session_with(certs / "leader.json5", connect=[router]) as operator:  # control: its own certificate
@@ -108,3 +114,16 @@ def test_through_a_router_with_certificates_the_leader_drives_and_no_one_else_do
                 wait_until(scaled, 10, "the scale put with the leader's certificate to be taken")
     finally:
         procs.cleanup()
+
+
+@pytest.mark.network
+def test_a_client_node_waits_for_its_hub_no_longer_than_it_was_asked_to_run():
+    """Found by review: ``record --duration 2`` with nothing at its endpoint waited for ever."""
+    c = zenoh_config(connect=[f"tcp/127.0.0.1:{free_port()}"])
+    c.insert_json5("mode", '"client"')
+    t0 = time.monotonic()
+    with pytest.raises(TransportError, match="no follower or router answers"):
+        open_session(c, wait=True, wait_s=0.6)
+    assert 0.5 <= time.monotonic() - t0 < 10
+    assert main(["record", "--client", "--connect", f"tcp/127.0.0.1:{free_port()}", "--out", "/dev/null",
+                 "--duration", "0.6"]) == 2  # fmt: skip
