@@ -149,8 +149,13 @@ def test_wildcard_puts_with_any_certificate_reach_no_subscriber(certs):
                 # control: an exact key this certificate may put arrives, on the same links
                 own = {"follower": "measured", "monitor": None, "leader": "servo_cr/leader", "L2": "servo_cr/L2"}[name]
                 if own is not None:
-                    attacker.put(f"sher/{ROBOT}/{own}", b"control")
-                    wait_until(lambda: any(p == b"control" for v in (follower, leader) for _, p in v.got), 10,
+
+                    def control_arrived(own=own) -> bool:  # (put again each look: a loaded link drops a put)
+                        block = zenoh.CongestionControl.BLOCK
+                        attacker.put(f"sher/{ROBOT}/{own}", b"control", congestion_control=block)
+                        return any(p == b"control" for v in (follower, leader) for _, p in v.got)
+
+                    wait_until(control_arrived, 20,
                                f"{name}'s exact put on {own}")  # fmt: skip
                 time.sleep(0.3)
                 got = follower.take() + leader.take()
@@ -170,10 +175,14 @@ def test_each_leader_certificate_puts_only_under_its_own_id(certs):
             wait_until(lambda: own.matching_status.matching, 10, "L2's route to the follower")
             for key in ("servo_cr/leader", "servo_cr/L2/x", "servo_cr/leader-L2", "servo_cr/follower"):
                 l2.put(f"sher/{ROBOT}/{key}", servo("leader", 10**12, 1, t0))
-            own.put(b"own key")
-            wait_until(lambda: any(p == b"own key" for _, p in follower.got), 10, "L2's put on its own key")
+
+            def arrived() -> bool:  # (put again each look: a loaded link drops a put)
+                own.put(b"own key")
+                return any(p == b"own key" for _, p in follower.got)
+
+            wait_until(arrived, 20, "L2's put on its own key")
             time.sleep(0.2)
-            assert [k for k, _ in follower.take()] == [f"sher/{ROBOT}/servo_cr/L2"]
+            assert {k for k, _ in follower.take()} == {f"sher/{ROBOT}/servo_cr/L2"}
     finally:
         follower.session.close()
 
