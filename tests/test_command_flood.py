@@ -27,7 +27,8 @@ SLICES, SLICE_S = 2, 2.0
 
 
 # The status queries come from a process of their own: from a thread of this one they shared its GIL
-# with the flood, and a loaded CI machine then asked 50 a second.
+# with the flood, and a loaded CI machine then asked 50 a second. Each query's replies go to a ring of
+# one, not a Python callback: thousands a second beside two CPU hogs, against under two hundred.
 ASKER = """
 import sys, time, zenoh
 DROP = zenoh.CongestionControl.DROP
@@ -38,7 +39,7 @@ with zenoh.open(bare_zenoh_config(connect=[sys.argv[1]])) as q:
         root, seconds = line.split()
         t0, gets = time.monotonic(), 0
         while time.monotonic() - t0 < float(seconds):
-            q.get(root + "/status/**", lambda reply: None, congestion_control=DROP)  # none awaited
+            q.get(root + "/status/**", zenoh.handlers.RingChannel(1), congestion_control=DROP)  # none awaited
             gets += 1
         print(gets, flush=True)
 """
