@@ -120,8 +120,7 @@ def _all_endpoints(config: zenoh.Config, key: str) -> list[str]:
     except Exception:
         return []
     if isinstance(value, dict):  # per mode: {"router": [...], "peer": [...], "client": [...]}
-        mode = json.loads(config.get_json("mode") or '"peer"') or "peer"
-        value = value.get(mode, [])
+        value = value.get(_mode(config), [])
     return [e for e in value if isinstance(e, str)] if isinstance(value, list) else []
 
 

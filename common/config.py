@@ -642,7 +642,7 @@ def params_overrides(path: str | Path) -> list[str]:
     def flat(node: dict, prefix: str):
         for key, value in node.items():
             if not _KEY.match(key):  # (a quoted key may hold '.', '=' or spaces: no setting's name does)
-                raise ConfigError(f"{path}: {prefix}{key!r} is not a setting's name.")
+                raise ConfigError(f"{prefix}{key!r} is not a setting's name.")
             if isinstance(value, dict):
                 yield from flat(value, f"{prefix}{key}.")
             else:
@@ -651,7 +651,7 @@ def params_overrides(path: str | Path) -> list[str]:
     try:
         return list(flat(tree, ""))
     except ConfigError as exc:
-        raise ConfigError(str(exc) if str(exc).startswith(f"{path}:") else f"{path}: {exc}") from None
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def load_config(overrides: Iterable[str] = (), path: str | Path = DEFAULTS_PATH) -> Config:

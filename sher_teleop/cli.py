@@ -808,15 +808,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         given = [*args.overrides, *_option_overrides(args)]
-        if args.params is not None:
+        if args.params is None:
+            config = load_config(given)
+        else:
             params = params_overrides(args.params)
             try:
-                load_config([*params, *given])
+                config = load_config([*params, *given])
             except ConfigError as exc:
                 load_config(given)  # (a fault of --set's own is said as such; else it is the file's)
                 raise ConfigError(f"{args.params}: {exc}") from None
             args.overrides = [*params, *args.overrides]  # (handed on, as --set is, to children and workers)
-        config = load_config([*args.overrides, *_option_overrides(args)])
         if args.config is not None:
             load_zenoh_config(args.config)
         if args.command not in QUICK_COMMANDS:
