@@ -73,6 +73,12 @@ def _best(pairs: list[tuple[Callable, object]], calls: int, rounds: int) -> list
     return best
 
 
+def _figure(x: float) -> float:
+    """``x`` to 4 significant digits (a fixed number of decimals rounded a ratio of 0.004, a baseline
+    preempted beside CPU hogs in the suite's few-call run, to 0)."""
+    return float(f"{x:.4g}")
+
+
 def main(calls: int = 20_000, rounds: int = 7) -> dict:
     unpack = lambda b: msgpack.unpackb(b, raw=False)  # noqa: E731
     kinds = {}
@@ -84,12 +90,12 @@ def main(calls: int = 20_000, rounds: int = 7) -> dict:
         )
         kinds[kind] = {
             "bytes": len(payload),
-            "decode_us": round(decode_us, 3),
-            "unpackb_us": round(unpack_us, 3),
-            "decode_ratio": round(decode_us / unpack_us, 2),
-            "encode_us": round(encode_us, 3),
-            "packb_us": round(pack_us, 3),
-            "encode_ratio": round(encode_us / pack_us, 2),
+            "decode_us": _figure(decode_us),
+            "unpackb_us": _figure(unpack_us),
+            "decode_ratio": _figure(decode_us / unpack_us),
+            "encode_us": _figure(encode_us),
+            "packb_us": _figure(pack_us),
+            "encode_ratio": _figure(encode_us / pack_us),
         }
         k = kinds[kind]
         print(
