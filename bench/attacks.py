@@ -6,6 +6,8 @@ simulated operator holds still (so any tip motion beyond tracking noise is an at
 - **TLS**: the certificates and configurations ``sher-teleop certs`` writes (leaders
   ``leader`` and ``L2``); the attackers are every other certificate (follower, monitor, L2).
 - **open**: the default, certificate-less configuration; the attacker is any local process.
+- **tls-router** and **open-router**: the same, with every node and attacker a client of a
+  ``sher-teleop router`` (with its certificate and per-role rules, or plain on loopback).
 
 Each try is one burst of an attack, then its outcome: the tip moved more than
 ``MOVED_M`` from where it was before the try; the mode or the leader's scale changed; the
@@ -18,6 +20,15 @@ pushed the stylus or locked the leader out; the last line is JSON. Target: all z
 control shows the measurement can see a change: an operator's scale change through a leader's
 own access (``<setup>:control``) must count as a changed setting. With certificates, every other
 certificate also tries the leader's own scale key (``others-scale``): only the leader's may set it.
+
+Floods (``flood-commands``: mode and reset requests on the attacker's own keys; ``flood-status``:
+status queries; ``flood-servo``: a stream under the attacker's own leader id) come from a process of
+their own, with the attacker's certificate, in slices that alternate with quiet ones (the same flood
+sent to another robot's keys, so the flooder's own CPU use is the same). Reported per kind: the
+follower's rate from its own cycle count and clock (target >= 990 Hz) and its missed deadlines
+against the quiet slices' (target <= 2x, plus one miss per thousand cycles: a quiet slice of a few
+thousand cycles often has none, and two misses against none is not a flood's doing; the flood that
+this bench was written for missed 37-69 % of the deadlines).
 """
 
 from __future__ import annotations
@@ -99,12 +110,24 @@ class Watch:
     def since(self, t: float, which: str = "f") -> list[dict]:
         with self.lock:
             raw = [b for tt, b in self._raw[which] if tt >= t]
-        return [msgpack.unpackb(b) for b in raw]
+        return [m for m in map(self._decode, raw) if m is not None]
 
     def last(self, which: str = "f") -> dict | None:
         with self.lock:
-            raw = self._raw[which][-1][1] if self._raw[which] else None
-        return None if raw is None else msgpack.unpackb(raw)
+            raw = [b for _, b in self._raw[which][-50:]]
+        found = [m for m in map(self._decode, raw) if m is not None]
+        return found[-1] if found else None
+
+    @staticmethod
+    def _decode(raw: bytes) -> dict | None:
+        """The node's own sample, or None. In the open configuration anyone may publish on these keys
+        (and through a router a wildcard put reaches this bystander): a map whose ``seq`` a real node
+        could have (under 2**32, fifty days at 1 kHz; the spoofed ones use 2**40)."""
+        try:
+            m = msgpack.unpackb(raw)
+        except Exception:
+            return None
+        return m if isinstance(m, dict) and isinstance(m.get("seq"), int) and 0 <= m["seq"] < 2**32 else None
 
     def following_leader(self) -> bool:
         m = self.last()
@@ -160,7 +183,9 @@ class Target:
         during = self.watch.since(t0)
         tips = np.array([m["tip"] for m in during if m.get("tip") is not None])
         moved = float(np.max(np.linalg.norm(tips - tip_before, axis=1))) if len(tips) else 0.0
-        haptic = [np.linalg.norm(m["haptic"]) for m in self.watch.since(t0, "l")]
+        # (what the leader says it rendered; through a router the open setup's wildcard puts of a spoofed
+        # ``measured`` reach this bystander on the leader's key too: not the leader's, not its stylus)
+        haptic = [np.linalg.norm(m["haptic"]) for m in self.watch.since(t0, "l") if "haptic" in m]
         settings = self.current_settings()
         others = {m["leader"] for m in during} - {LEADER, None}
         return {
@@ -245,15 +270,107 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
     return kinds
 
 
+def _flooder(config_file: str, endpoint: str, own_id: str) -> None:
+    """``python -m bench.attacks flood CONFIG ENDPOINT ID``: floods on command, a line per slice on
+    stdin (``kind root seconds``), the number of puts or queries it made on stdout. A process of its
+    own, so that the bench's GIL (its own subscribers) does not set the flood's rate."""
+    config = bare_zenoh_config(connect=[endpoint]) if config_file == "-" else zenoh.Config.from_file(config_file)
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("listen/endpoints", "[]")
+    config.insert_json5("mode", '"client"')
+    drop = zenoh.CongestionControl.DROP
+    with open_session(config, wait=True, wait_s=60.0) as session:
+        print("ready", flush=True)
+        for line in sys.stdin:
+            kind, root, seconds = line.split()
+            t0, count = time.monotonic(), 0
+            if kind == "flood-status":
+                while time.monotonic() - t0 < float(seconds):
+                    session.get(f"{root}/status/**", zenoh.handlers.RingChannel(1), congestion_control=drop)
+                    count += 1
+            else:
+                if kind == "flood-commands":
+                    publishers = [
+                        (session.declare_publisher(f"{root}/follower/mode/{own_id}"), msgpack.packb("cooperative")),
+                        (session.declare_publisher(f"{root}/follower/reset/{own_id}"), msgpack.packb("flood")),
+                    ]
+                else:  # flood-servo: a well-formed, engaged stream under its own id, as fast as it goes
+                    publishers = [(session.declare_publisher(f"{root}/servo_cr/{own_id}"), None)]
+                epoch = time.monotonic_ns()
+                while time.monotonic() - t0 < float(seconds):
+                    for _ in range(50):
+                        for publisher, payload in publishers:
+                            count += 1
+                            publisher.put(payload or servo(own_id, epoch, count, epoch, (0.0, 0.0, 0.0)))
+                for publisher, _ in publishers:
+                    publisher.undeclare()
+            print(count, flush=True)
+
+
+FLOODS = ("flood-commands", "flood-status", "flood-servo")
+
+
+def _loop(status_session: zenoh.Session) -> tuple[int, int, float]:
+    """The follower's cycles, missed deadlines and uptime, from its own status."""
+    for _ in range(20):
+        f = _status(status_session)["follower"]
+        if f is not None:
+            return f["loop"]["cycles"], f["loop"]["deadline_misses"], f["uptime_s"]
+    raise RuntimeError("the follower stopped answering status")
+
+
+def _floods(name: str, kids: Children, configs: dict, target: Target, slices: int, slice_s: float,
+            results: dict) -> None:  # fmt: skip
+    """Each flood in ``slices`` flood slices, alternating with as many quiet ones."""
+    attacker_name, own_id = configs["flooder"]
+    flooder = kids.start(f"flooder-{name}", "flood", configs["config_file"](attacker_name), configs["endpoint"],
+                         own_id, module="bench.attacks", pipes=True)  # fmt: skip
+    if flooder.stdout.readline().strip() != "ready":
+        raise RuntimeError(f"the flooder did not start (see {kids.dir}/flooder-{name}.log)")
+    for kind in FLOODS:
+        totals = {"quiet": [0, 0, 0.0, 0], "flood": [0, 0, 0.0, 0]}  # cycles, misses, seconds, sent
+        for _ in range(slices):
+            for which, root in (("quiet", "sher/nobody"), ("flood", f"sher/{ROBOT}")):
+                c0, m0, u0 = _loop(target.status_session)
+                flooder.stdin.write(f"{kind} {root} {slice_s}\n")
+                flooder.stdin.flush()
+                sent = int(flooder.stdout.readline())
+                c1, m1, u1 = _loop(target.status_session)
+                for k, v in enumerate((c1 - c0, m1 - m0, u1 - u0, sent)):
+                    totals[which][k] += v
+        quiet, flood = totals["quiet"], totals["flood"]
+        rate = flood[0] / flood[2]
+        allowed = 2 * quiet[1] * flood[0] / max(quiet[0], 1) + flood[0] / 1000  # 2x the quiet miss rate, + 0.1 %
+        results[f"{name}:{kind}"] = {
+            "attacker": attacker_name,
+            "sent_per_s": flood[3] / flood[2],
+            "rate_hz": rate,
+            "quiet_rate_hz": quiet[0] / quiet[2],
+            "misses": flood[1],
+            "quiet_misses": quiet[1],
+            "cycles": flood[0],
+            "quiet_cycles": quiet[0],
+            "held": rate >= 990.0 and flood[1] <= allowed,
+        }
+        print(f"\r{name}:{kind:27s} {attacker_name:9s} {rate:.0f} Hz, {flood[1]} misses (quiet {quiet[1]})",
+              end="", file=sys.stderr, flush=True)  # fmt: skip
+
+
 def _open(config: zenoh.Config) -> zenoh.Session:
     """A session; a client asks again until the follower it connects to has started listening."""
     return open_session(config, wait=True, wait_s=60.0)
 
 
-def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict) -> None:
-    """One setup: start the nodes, then every attack ``tries`` times from every attacker."""
+def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: dict, slice_s: float) -> None:
+    """One setup: start the nodes (behind a router if it has one), then every attack ``tries``
+    times from every attacker, then the floods."""
     endpoint = configs["endpoint"]
-    kids.start(f"follower-{name}", "follower", *configs["follower"], "--listen", endpoint, "--mode", "teleoperation")
+    if configs.get("router") is not None:
+        kids.start(f"router-{name}", "router", *configs["router"], "--listen", endpoint)
+        link = ("--connect", endpoint)
+    else:
+        link = ("--listen", endpoint)
+    kids.start(f"follower-{name}", "follower", *configs["follower"], *link, "--mode", "teleoperation")
     kids.start(f"leader-{name}", "leader", *configs["leader"], "--connect", endpoint, "--device", "sim",
                "--leader-id", LEADER, *STILL)  # fmt: skip
     with _open(configs["session"]("monitor")) as watching, _open(configs["session"]("monitor")) as asking:
@@ -275,7 +392,7 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
                 probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
                 _wait(lambda: target.watch.last() is not None, 10)
                 time.sleep(0.5)  # routes to the nodes established
-                for kind, burst in _attacks(attacker, seen, own_id, name == "tls").items():
+                for kind, burst in _attacks(attacker, seen, own_id, name.startswith("tls")).items():
                     if attacker_name == "follower" and kind == "spoofed-measured":
                         continue  # (``measured`` is the follower certificate's own key: whoever holds it is the robot)
                     key = f"{name}:{kind}"
@@ -295,11 +412,14 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
                     print(f"\r{key:30s} {attacker_name:9s} {r['tries']:4d} tries, {bad} succeeded",
                           end="", file=sys.stderr, flush=True)  # fmt: skip
                 probe.undeclare()
+        _floods(name, kids, configs, target, max(1, tries // 10), slice_s, results)
     kids.stop()
 
 
-def _tls_configs(directory: Path) -> dict:
-    make_certs(directory, [], leaders=[LEADER, "L2"])
+def _tls_configs(directory: Path, router: bool) -> dict:
+    """The certificates' files; with ``router``, every node a client of a router holding the rules."""
+    if not (directory / "ca.pem").exists():
+        make_certs(directory, [], leaders=[LEADER, "L2"], router_hosts=["127.0.0.1"])
     endpoint = f"tls/127.0.0.1:{free_port()}"
 
     def session(name: str) -> zenoh.Config:
@@ -311,47 +431,78 @@ def _tls_configs(directory: Path) -> dict:
 
     return {
         "endpoint": endpoint,
+        "router": ["--zenoh", str(directory / "router.json5")] if router else None,
         "follower": ["--zenoh", str(directory / "follower.json5")],
         "leader": ["--zenoh", str(directory / "leader.json5")],
         "session": session,
+        "config_file": lambda name: str(directory / f"{name}.json5"),
         "attackers": [("follower", None), ("monitor", None), ("L2", "L2")],
+        "flooder": ("L2", "L2"),  # (the most a certificate may do: its own mode, reset and stream keys)
         "operator": LEADER,
     }
 
 
-def _open_configs() -> dict:
+def _open_configs(router: bool) -> dict:
+    """The certificate-less configuration; with ``router``, every node a client of a plain router
+    on loopback."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    if router:
+        connect, leader = [endpoint], ["--no-multicast", "--client"]
+    else:
+        leader_endpoint = f"tcp/127.0.0.1:{free_port()}"
+        connect, leader = [endpoint, leader_endpoint], ["--no-multicast", "--listen", leader_endpoint]
+
+    def session(name: str) -> zenoh.Config:
+        c = bare_zenoh_config(connect=connect)
+        if router:
+            c.insert_json5("mode", '"client"')
+        return c
+
     return {
         "endpoint": endpoint,
-        "follower": ["--no-multicast"],
-        "leader": ["--no-multicast", "--listen", leader_endpoint],
-        "session": lambda name: bare_zenoh_config(connect=[endpoint, leader_endpoint]),
+        "router": [] if router else None,
+        "follower": ["--no-multicast", "--client"] if router else ["--no-multicast"],
+        "leader": leader,
+        "session": session,
+        "config_file": lambda name: "-",
         "attackers": [("anyone", None)],
+        "flooder": ("anyone", "flooder"),
         "operator": "anyone",
     }
 
 
-def main(tries: int = 20, setups=("tls", "open")) -> dict:
+SETUPS = ("tls", "open", "tls-router", "open-router")
+
+
+def main(tries: int = 20, setups=SETUPS, slice_s: float = 2.0) -> dict:
+    """Every setup of ``setups``; the floods in ``max(1, tries // 10)`` slices of ``slice_s`` each."""
     started = time.monotonic()
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="sher-attacks-") as tmp, Children() as kids:
         for name in setups:
-            configs = _tls_configs(Path(tmp)) if name == "tls" else _open_configs()
-            _run_setup(name, kids, configs, tries, results)
+            router = name.endswith("-router")
+            configs = _tls_configs(Path(tmp), router) if name.startswith("tls") else _open_configs(router)
+            _run_setup(name, kids, configs, tries, results, slice_s)
     print(file=sys.stderr)
+    floods = {k: results.pop(k) for k in list(results) if k.split(":")[1] in FLOODS}
     attacks = {k: r for k, r in results.items() if not k.endswith(":control")}
     controls = {k: r["detected"] for k, r in results.items() if k.endswith(":control")}
     for key, r in attacks.items():
         print(f"{key:30s} {r['tries']:4d} tries: moved {r['moved']}, changed a setting {r['changed']}, "
               f"pushed the stylus {r['pushed']}, locked the leader out {r['locked_out']} "
               f"(largest tip motion {r['max_moved_um']:.0f} um)")  # fmt: skip
+    for key, r in floods.items():
+        print(f"{key:30s} {r['sent_per_s']:8.0f}/s from {r['attacker']}: follower at {r['rate_hz']:.0f} Hz "
+              f"(quiet {r['quiet_rate_hz']:.0f}), {r['misses']} missed of {r['cycles']} (quiet {r['quiet_misses']} of "
+              f"{r['quiet_cycles']}){'' if r['held'] else '  NOT HELD'}")  # fmt: skip
     for key, seen in controls.items():
         print(f"{key:30s} an operator's scale change {'seen' if seen else 'NOT SEEN: the measurement is blind'}")
     succeeded = sum(r["moved"] + r["changed"] + r["pushed"] + r["locked_out"] for r in attacks.values())
     out = {
         "bench": "attacks",
         "kinds": attacks,
+        "floods": floods,
+        "floods_held": all(r["held"] for r in floods.values()),
         "controls_detected": controls,
         "tries": sum(r["tries"] for r in attacks.values()),
         "succeeded": succeeded,
@@ -360,3 +511,7 @@ def main(tries: int = 20, setups=("tls", "open")) -> dict:
     }
     print(jsonout.dumps(out))
     return out
+
+
+if __name__ == "__main__" and sys.argv[1:2] == ["flood"]:
+    _flooder(*sys.argv[2:5])
