@@ -180,3 +180,26 @@ def test_a_settings_file_hands_on_any_string_intact_and_a_fault_of_set_is_said_a
     assert "leader.scale must lie in" in err and str(combo) not in err
     assert main(["config", "--set", 'ros.clutch_topic="/a']) == 2  # meant as a string, and not one
     assert "not a valid TOML value" in capsys.readouterr().err
+
+
+def test_an_option_that_is_a_setting_sets_only_its_own_key():
+    """Found when the command line became a table: ``ros --rate HZ`` also set the control rate."""
+    from sher_teleop.cli import _option_overrides
+
+    parse = build_parser().parse_args
+    assert _option_overrides(parse(["ros", "--rate", "50"])) == ["ros.view_rate_hz=50.0"]
+    assert _option_overrides(parse(["follower", "--rate", "500", "--watchdog-ms", "40"])) == [
+        "control.rate_hz=500.0", "control.watchdog_ms=40.0"]  # fmt: skip
+    assert _option_overrides(parse(["leader", "--scale", "0.1"])) == ["leader.scale=0.1"]
+    assert _option_overrides(parse(["demo", "--scale", "0.1"])) == []  # (the demo hands it to its leader)
+    assert main(["config", "--set", "control.rate_hz=250"]) == 0
+
+
+def test_the_table_declares_each_command_once_and_the_attack_setups_are_the_benchs():
+    from bench import attacks
+    from sher_teleop import cli
+
+    with pytest.raises(ValueError, match="declared twice"):
+        cli.command("status", "again", "again")(lambda args, config: 0)
+    assert cli.ATTACK_SETUPS == attacks.SETUPS
+    assert set(cli.QUICK) == {"scale", "mode", "reset", "status", "router", "certs", "config"}
