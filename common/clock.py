@@ -196,6 +196,20 @@ class PeriodicLoop:
         )  # fmt: skip
 
 
+class LoopCounts:
+    """What a node tells of its ``loop`` (a ``PeriodicLoop``): cycles run and deadlines missed."""
+
+    loop: PeriodicLoop
+
+    @property
+    def cycles(self) -> int:
+        return self.loop.cycles
+
+    @property
+    def misses(self) -> int:
+        return self.loop.misses
+
+
 class LoopScheduler:
     """Several loops on one clock: the cycle whose deadline comes first runs next (ties in list
     order), each at its own deadline. A loop's first cycle is at the scheduler's start, or at

@@ -127,9 +127,7 @@ class NetFtConfig:
     def __post_init__(self) -> None:
         _port(self, "port")
         _positive(self, "counts_per_force", "counts_per_torque", "bias_samples", "stale_ms", "connect_timeout_s")
-        _backoff(self, "netft")
-        if len(self.rotation_rpy_deg) != 3:
-            raise ConfigError("hardware.netft.rotation_rpy_deg must hold roll, pitch, yaw (deg).")
+        _backoff(self, "netft")  # (rotation_rpy_deg's length: by its type, in common.config)
 
 
 @dataclass(frozen=True)
@@ -148,8 +146,6 @@ class GalilAnalogConfig:
                 'carry the Nano17\'s gauges 0-5, e.g. "ABCDEF".'
             )
         _positive(self, "volts_per_count", "bias_samples")
-        if len(self.rotation_rpy_deg) != 3:
-            raise ConfigError("hardware.galil_analog.rotation_rpy_deg must hold roll, pitch, yaw (deg).")
 
 
 @dataclass(frozen=True)

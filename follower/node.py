@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from common import events as ev
-from common.clock import MONOTONIC, Clock, PeriodicLoop, PhaseLock
+from common.clock import MONOTONIC, Clock, LoopCounts, PeriodicLoop, PhaseLock
 from common.codec import encode_measured
 from common.keys import Sender
 from common.latency import LatencyWindow, RingBuffer, SequenceLoss, order_statistics
@@ -234,7 +234,7 @@ def _refused_resets(resets_in) -> tuple:
     return tuple((note, False, None, None, None, sender) for note, sender in resets_in)
 
 
-class FollowerNode:
+class FollowerNode(LoopCounts):
     def __init__(
         self, core: FollowerCore, backend: Backend, rate_hz: float, robot_id: str = "sher21", clock: Clock = MONOTONIC
     ) -> None:
@@ -292,14 +292,6 @@ class FollowerNode:
                 self.loop.run(self.cycle, stop, duration_s, slack=collect, clock=self.clock)
             finally:
                 self.shutdown()
-
-    @property
-    def cycles(self) -> int:
-        return self.loop.cycles
-
-    @property
-    def misses(self) -> int:
-        return self.loop.misses
 
     def cycle(self, now: float) -> CycleOutput | None:
         """One cycle at node time ``now`` (s). An exception in it faults the follower (zero

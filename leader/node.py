@@ -16,7 +16,7 @@ from typing import Protocol, TypeVar
 import numpy as np
 import pinocchio as pin
 
-from common.clock import MONOTONIC, Clock, PeriodicLoop
+from common.clock import MONOTONIC, Clock, LoopCounts, PeriodicLoop
 from common.codec import encode_leader_measured, encode_servo
 from common.latency import SequenceLoss
 from common.messages import FollowerMeasured
@@ -54,7 +54,7 @@ class Link(Protocol):
     def close(self) -> None: ...
 
 
-class LeaderNode:
+class LeaderNode(LoopCounts):
     def __init__(
         self, core: LeaderCore, device: InputDevice, rate_hz: float, robot_id: str = "sher21", clock: Clock = MONOTONIC
     ) -> None:
@@ -87,14 +87,6 @@ class LeaderNode:
             self.loop.run(self.cycle, stop, duration_s, clock=self.clock)
         finally:
             self.shutdown()
-
-    @property
-    def cycles(self) -> int:
-        return self.loop.cycles
-
-    @property
-    def misses(self) -> int:
-        return self.loop.misses
 
     def cycle(self, now: float) -> LeaderOutput:
         link, core = self.link, self.core

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.hardware_config import GalilConfig
-from sim.emulators.loop import EmulatorLoop
+from sim.emulators.loop import EmulatorLoop, accept
 from sim.robot import SimRobot
 
 log = logging.getLogger("sher.emulator.galil")
@@ -235,16 +235,13 @@ class EmulatedGalil:
         return next((c for c in LETTERS if c not in self.handles), None)
 
     def _accept(self) -> None:
-        try:
-            conn, _ = self.tcp.accept()
-        except BlockingIOError:
+        conn = accept(self.tcp)
+        if conn is None:
             return
         letter = self._free_letter()
         if letter is None:
             conn.close()
             return
-        conn.setblocking(False)
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         handle = Handle(letter, tcp=conn)
         self.handles[letter] = handle
         self.loop.add_socket(conn, lambda: self._tcp_readable(handle))

@@ -34,7 +34,7 @@ import numpy as np
 
 from common.fbg_model import FbgCalibration, FbgInverse, example_calibration, load_calibration
 from common.hardware_config import HyperionConfig
-from sim.emulators.loop import EmulatorLoop
+from sim.emulators.loop import EmulatorLoop, accept
 from sim.world import SimWorld
 
 HEADER = struct.Struct("<BBHI")
@@ -112,12 +112,9 @@ class EmulatedHyperion:
 
     # ------------------------------------------------------------ commands
     def _accept_command(self, server: socket.socket) -> None:
-        try:
-            conn, _ = server.accept()
-        except BlockingIOError:
+        conn = accept(server)
+        if conn is None:
             return
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn.setblocking(False)
         self.command_accepts += 1
         client = _Client(conn)
         self.clients.append(client)
@@ -201,12 +198,9 @@ class EmulatedHyperion:
 
     # ------------------------------------------------------------ peaks
     def _accept_stream(self, server: socket.socket) -> None:
-        try:
-            conn, _ = server.accept()
-        except BlockingIOError:
+        conn = accept(server)
+        if conn is None:
             return
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn.setblocking(False)
         self.streams.append([conn, bytearray()])
 
     def wavelengths(self) -> np.ndarray:

@@ -14,6 +14,7 @@ import gc
 import logging
 import os
 import selectors
+import socket
 import threading
 import time
 from collections import deque
@@ -22,6 +23,18 @@ from collections.abc import Callable
 log = logging.getLogger("sher.emulator")
 
 MAX_CATCH_UP_S = 0.1  # after a longer stall of this process the world jumps: it catches up this much at most
+
+
+def accept(server: socket.socket) -> socket.socket | None:
+    """A connection waiting on a listening socket, as the emulators serve it (non-blocking, no
+    Nagle delay, as a controller's own stack answers), or None if the loop woke for nothing."""
+    try:
+        conn, _ = server.accept()
+    except BlockingIOError:
+        return None
+    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    conn.setblocking(False)
+    return conn
 
 
 class EmulatorLoop:
