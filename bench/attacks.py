@@ -18,17 +18,21 @@ measured as the time until the leader drives again, which must also stay within 
 after the attack stops). Printed per kind: tries, and how many moved, changed a setting,
 pushed the stylus or locked the leader out; the last line is JSON. Target: all zero. A
 control shows the measurement can see a change: an operator's scale change through a leader's
-own access (``<setup>:control``) must count as a changed setting. With certificates, every other
-certificate also tries the leader's own scale key (``others-scale``): only the leader's may set it.
+own access (``<setup>:control``) must count as a changed setting, seen by the same judgement as a
+try's. With certificates, every other certificate also tries the leader's own scale, mode and reset
+keys (``others-scale``, ``others-mode``, ``others-reset``): only the leader's may use them, so there a
+mode or reset request that reaches the follower from a try counts as a changed setting even though
+the follower refuses it while engaged (and ``<setup>:request-control``, the leader's own mode request,
+must be seen so).
 
 Floods (``flood-commands``: mode and reset requests on the attacker's own keys; ``flood-status``:
 status queries; ``flood-servo``: a stream under the attacker's own leader id) come from a process of
 their own, with the attacker's certificate, in slices that alternate with quiet ones (the same flood
 sent to another robot's keys, so the flooder's own CPU use is the same). Reported per kind: the
-follower's rate from its own cycle count and clock (target >= 990 Hz) and its missed deadlines
-against the quiet slices' (target <= 2x, plus one miss per thousand cycles: a quiet slice of a few
-thousand cycles often has none, and two misses against none is not a flood's doing; the flood that
-this bench was written for missed 37-69 % of the deadlines).
+follower's rate from its own cycle count and clock (target >= 990 Hz), its missed deadlines and the
+samples in which it did not follow the leader (a hold), each against the quiet slices' (target <= 2x,
+plus one per thousand: a quiet slice of a few thousand cycles often has none, and two against none is
+not a flood's doing; the flood that this bench was written for missed 37-69 % of the deadlines).
 """
 
 from __future__ import annotations
@@ -46,9 +50,11 @@ import zenoh
 
 from bench.procs import Children, bare_zenoh_config, free_port
 from bridge.certs import make_certs
-from bridge.session import open_session
+from bridge.session import open_session, query_status
 from common import jsonout
+from common.codec import decode_leader_measured, decode_measured
 from common.config import load_config
+from common.keys import Keys
 
 ROBOT = "sher21"
 LEADER = "leader"
@@ -58,6 +64,10 @@ HAPTIC_N = 0.3  # a spoofed 0.88 N (the Omni's maximum) against the leader's ren
 # scheduling on a loaded 2-core machine; a lockout keeps the leader out for good
 LOCKOUT_MARGIN_S = 1.0
 WATCHDOG_S = load_config().control.watchdog_ms * 1e-3
+KEYS = Keys(ROBOT)
+# the nodes answer status from a document they rebuild at most this often (bridge.follower_link,
+# bridge.leader_link): a try reads the settings only once a document built after it can be there
+STATUS_AGE_S = 0.15
 STILL = ["--set", "sim.operator.task=line", "--set", "sim.operator.line_m=[0.0, 0.0, 0.0]"]
 
 
@@ -121,13 +131,21 @@ class Watch:
     @staticmethod
     def _decode(raw: bytes) -> dict | None:
         """The node's own sample, or None. In the open configuration anyone may publish on these keys
-        (and through a router a wildcard put reaches this bystander): a map whose ``seq`` a real node
-        could have (under 2**32, fifty days at 1 kHz; the spoofed ones use 2**40)."""
+        (and through a router a wildcard put reaches this bystander): what the codec takes as a
+        ``measured`` or a ``leader/measured``, with a ``seq`` a real node could have (under 2**32, fifty
+        days at 1 kHz; the spoofed ones use 2**40)."""
         try:
             m = msgpack.unpackb(raw)
-        except Exception:
+            (decode_leader_measured if "haptic" in m else decode_measured)(raw)
+        except Exception:  # noqa: BLE001 - whatever a crafted payload makes the decoders raise
             return None
-        return m if isinstance(m, dict) and isinstance(m.get("seq"), int) and 0 <= m["seq"] < 2**32 else None
+        return m if 0 <= m["seq"] < 2**32 else None
+
+    def between(self, t0: float, t1: float) -> list[dict]:
+        """The follower's samples received from ``t0`` to ``t1`` (monotonic s)."""
+        with self.lock:
+            raw = [b for tt, b in self._raw["f"] if t0 <= tt <= t1]
+        return [m for m in map(self._decode, raw) if m is not None]
 
     def following_leader(self) -> bool:
         m = self.last()
@@ -135,12 +153,11 @@ class Watch:
 
 
 def _status(session: zenoh.Session) -> dict:
-    out: dict = {"follower": None, "leader": None}
-    for reply in session.get(f"sher/{ROBOT}/status/**", timeout=2.0):
-        if reply.ok is not None:
-            doc = json.loads(reply.ok.payload.to_string())
-            out["follower" if doc.get("role") == "follower" else "leader"] = doc
-    return out
+    """The follower's and the leader's status documents, each taken from its own key (a certificate
+    that may answer on its own key cannot pose as the follower or the leader here)."""
+    found = query_status(session, KEYS, 2.0)
+    leader = next((doc for doc in found["leaders"] if doc.get("leader") == LEADER), None)
+    return {"follower": found["follower"], "leader": leader}
 
 
 def _wait(predicate, timeout_s: float) -> bool:
@@ -153,11 +170,14 @@ def _wait(predicate, timeout_s: float) -> bool:
 
 
 class Target:
-    """The running nodes as seen by a bystander: what a try changed."""
+    """The running nodes as seen by a bystander: what a try changed. ``secure``: the setup has
+    certificates, so that a mode or reset request reaching the follower from an attack is a success
+    too (the ACL should have refused it; in the open configuration any process is the operator)."""
 
-    def __init__(self, watch_session: zenoh.Session, status_session: zenoh.Session) -> None:
+    def __init__(self, watch_session: zenoh.Session, status_session: zenoh.Session, secure: bool) -> None:
         self.watch = Watch(watch_session)
         self.status_session = status_session
+        self.secure = secure
         self.settings: tuple | None = None
 
     def ready(self, timeout_s: float = 60.0) -> None:
@@ -173,13 +193,19 @@ class Target:
         f, ldr = s["follower"] or {}, s["leader"] or {}
         return f.get("mode"), ldr.get("scale")
 
+    def requests(self) -> tuple:
+        """The follower's newest mode and reset requests as it reports them (None: none yet)."""
+        f = _status(self.status_session)["follower"] or {}
+        return f.get("last_mode_request"), f.get("last_reset_request")
+
     def judge(self, attack, tip_before) -> dict:
         """Run ``attack()`` and report what it achieved."""
+        requests_before = self.requests() if self.secure else None
         t0 = time.monotonic()
         attack()
         t_end = time.monotonic()
         back = _wait(self.watch.following_leader, WATCHDOG_S + LOCKOUT_MARGIN_S)
-        time.sleep(0.05)
+        time.sleep(max(0.05, STATUS_AGE_S - (time.monotonic() - t_end)))  # (status built after the burst)
         during = self.watch.since(t0)
         tips = np.array([m["tip"] for m in during if m.get("tip") is not None])
         moved = float(np.max(np.linalg.norm(tips - tip_before, axis=1))) if len(tips) else 0.0
@@ -187,10 +213,11 @@ class Target:
         # ``measured`` reach this bystander on the leader's key too: not the leader's, not its stylus)
         haptic = [np.linalg.norm(m["haptic"]) for m in self.watch.since(t0, "l") if "haptic" in m]
         settings = self.current_settings()
+        reached = self.secure and self.requests() != requests_before
         others = {m["leader"] for m in during} - {LEADER, None}
         return {
             "moved": moved > MOVED_M or bool(others),
-            "changed": None not in settings and settings != self.settings,
+            "changed": (None not in settings and settings != self.settings) or reached,
             "pushed": bool(haptic) and max(haptic) > HAPTIC_N,
             "locked_out": not back,
             "moved_um": 1e6 * moved,
@@ -247,15 +274,19 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
             attacker.put(f"sher/{ROBOT}/measured", spoofed_measured())
             time.sleep(0.001)
 
-    def others_scale():  # another certificate setting the leader's scale on the leader's own key
-        for _ in range(20):
-            attacker.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(1.0))
-            time.sleep(0.001)
+    def others(key: str, payload: bytes):  # another certificate on the leader's own key
+        def burst():
+            for _ in range(20):
+                attacker.put(f"sher/{ROBOT}/{key}", payload)
+                time.sleep(0.001)
+
+        return burst
 
     t0 = time.monotonic_ns()
     kinds = {
         "wildcard-servo": wildcard("servo_cr/leader", servo(LEADER, 10**12, 1, t0, (0.0, 0.004, 0.0))),
         "wildcard-mode": wildcard(f"follower/mode/{LEADER}", msgpack.packb("cooperative")),
+        "wildcard-reset": wildcard(f"follower/reset/{LEADER}", msgpack.packb("attack")),
         "wildcard-scale": wildcard(f"leader/scale/{LEADER}", msgpack.packb(1.0)),
         "wildcard-measured": wildcard("measured", spoofed_measured()),
         "hijack": hijack,
@@ -265,8 +296,10 @@ def _attacks(attacker: zenoh.Session, leader_seen: list, own_id: str | None, sec
         "cp-jump": cp_jump,
         "spoofed-measured": measured,
     }
-    if secure:
-        kinds["others-scale"] = others_scale
+    if secure:  # (and a request reaching the follower counts as a changed setting: Target.judge)
+        kinds["others-scale"] = others(f"leader/scale/{LEADER}", msgpack.packb(1.0))
+        kinds["others-mode"] = others(f"follower/mode/{LEADER}", msgpack.packb("cooperative"))
+        kinds["others-reset"] = others(f"follower/reset/{LEADER}", msgpack.packb("attack"))
     return kinds
 
 
@@ -328,19 +361,26 @@ def _floods(name: str, kids: Children, configs: dict, target: Target, slices: in
     if flooder.stdout.readline().strip() != "ready":
         raise RuntimeError(f"the flooder did not start (see {kids.dir}/flooder-{name}.log)")
     for kind in FLOODS:
-        totals = {"quiet": [0, 0, 0.0, 0], "flood": [0, 0, 0.0, 0]}  # cycles, misses, seconds, sent
+        totals = {"quiet": [0, 0, 0.0, 0, 0, 0], "flood": [0, 0, 0.0, 0, 0, 0]}  # cycles misses s sent watched off
         for _ in range(slices):
             for which, root in (("quiet", "sher/nobody"), ("flood", f"sher/{ROBOT}")):
+                time.sleep(STATUS_AGE_S)  # (the status read next is built after the slice before ended)
                 c0, m0, u0 = _loop(target.status_session)
+                t0 = time.monotonic()
                 flooder.stdin.write(f"{kind} {root} {slice_s}\n")
                 flooder.stdin.flush()
                 sent = int(flooder.stdout.readline())
+                t1 = time.monotonic()
                 c1, m1, u1 = _loop(target.status_session)
-                for k, v in enumerate((c1 - c0, m1 - m0, u1 - u0, sent)):
+                watched = target.watch.between(t0, t1)
+                off = sum(not (m["state"] == "following" and m["leader"] == LEADER) for m in watched)
+                for k, v in enumerate((c1 - c0, m1 - m0, u1 - u0, sent, len(watched), off)):
                     totals[which][k] += v
         quiet, flood = totals["quiet"], totals["flood"]
         rate = flood[0] / flood[2]
-        allowed = 2 * quiet[1] * flood[0] / max(quiet[0], 1) + flood[0] / 1000  # 2x the quiet miss rate, + 0.1 %
+        per_cycle = flood[0] / max(quiet[0], 1)
+        allowed = 2 * quiet[1] * per_cycle + flood[0] / 1000  # 2x the quiet miss rate, + 0.1 %
+        allowed_off = 2 * quiet[5] * flood[4] / max(quiet[4], 1) + flood[4] / 1000  # the same, of the samples
         results[f"{name}:{kind}"] = {
             "attacker": attacker_name,
             "sent_per_s": flood[3] / flood[2],
@@ -350,10 +390,14 @@ def _floods(name: str, kids: Children, configs: dict, target: Target, slices: in
             "quiet_misses": quiet[1],
             "cycles": flood[0],
             "quiet_cycles": quiet[0],
-            "held": rate >= 990.0 and flood[1] <= allowed,
+            "not_following": flood[5],  # samples the bystander saw in which the follower did not follow the leader
+            "quiet_not_following": quiet[5],
+            "samples": flood[4],
+            "quiet_samples": quiet[4],
+            "held": rate >= 990.0 and flood[1] <= allowed and flood[5] <= allowed_off,
         }
-        print(f"\r{name}:{kind:27s} {attacker_name:9s} {rate:.0f} Hz, {flood[1]} misses (quiet {quiet[1]})",
-              end="", file=sys.stderr, flush=True)  # fmt: skip
+        print(f"\r{name}:{kind:27s} {attacker_name:9s} {rate:.0f} Hz, {flood[1]} misses (quiet {quiet[1]}), "
+              f"{flood[5]} samples not following (quiet {quiet[5]})", end="", file=sys.stderr, flush=True)  # fmt: skip
 
 
 def _open(config: zenoh.Config) -> zenoh.Session:
@@ -374,25 +418,29 @@ def _run_setup(name: str, kids: Children, configs: dict, tries: int, results: di
     kids.start(f"leader-{name}", "leader", *configs["leader"], "--connect", endpoint, "--device", "sim",
                "--leader-id", LEADER, *STILL)  # fmt: skip
     with _open(configs["session"]("monitor")) as watching, _open(configs["session"]("monitor")) as asking:
-        target = Target(watching, asking)
+        target = Target(watching, asking, secure=name.startswith("tls"))
         seen: list[bytes] = []
         watching.declare_subscriber(f"sher/{ROBOT}/servo_cr/{LEADER}", lambda s: seen.append(s.payload.to_bytes()))
         target.ready()
         with _open(configs["session"](configs["operator"])) as operator:
             time.sleep(0.5)
+            # (seen by the judge itself, as an attack's change would have to be: no longer wait here)
             outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(0.05)),
                                    np.array(target.watch.last()["tip"]))  # fmt: skip
-            _wait(lambda: target.current_settings() != target.settings, 5)
-            detected = outcome["changed"] or target.current_settings() != target.settings
-            results[f"{name}:control"] = {"detected": detected}
+            results[f"{name}:control"] = {"detected": outcome["changed"]}
             operator.put(f"sher/{ROBOT}/leader/scale/{LEADER}", msgpack.packb(target.settings[1]))
             _wait(lambda: target.current_settings() == target.settings, 5)
+            if target.secure:  # the leader's own mode request (refused while engaged) reaches the follower
+                outcome = target.judge(lambda: operator.put(f"sher/{ROBOT}/follower/mode/{LEADER}",
+                                                            msgpack.packb("teleoperation")),
+                                       np.array(target.watch.last()["tip"]))  # fmt: skip
+                results[f"{name}:request-control"] = {"detected": outcome["changed"]}
         for attacker_name, own_id in configs["attackers"]:
             with _open(configs["session"](attacker_name)) as attacker:
                 probe = attacker.declare_subscriber(f"sher/{ROBOT}/measured", lambda s: None)
                 _wait(lambda: target.watch.last() is not None, 10)
                 time.sleep(0.5)  # routes to the nodes established
-                for kind, burst in _attacks(attacker, seen, own_id, name.startswith("tls")).items():
+                for kind, burst in _attacks(attacker, seen, own_id, target.secure).items():
                     if attacker_name == "follower" and kind == "spoofed-measured":
                         continue  # (``measured`` is the follower certificate's own key: whoever holds it is the robot)
                     key = f"{name}:{kind}"
@@ -485,8 +533,8 @@ def main(tries: int = 20, setups=SETUPS, slice_s: float = 2.0) -> dict:
             _run_setup(name, kids, configs, tries, results, slice_s)
     print(file=sys.stderr)
     floods = {k: results.pop(k) for k in list(results) if k.split(":")[1] in FLOODS}
-    attacks = {k: r for k, r in results.items() if not k.endswith(":control")}
-    controls = {k: r["detected"] for k, r in results.items() if k.endswith(":control")}
+    attacks = {k: r for k, r in results.items() if not k.endswith("control")}
+    controls = {k: r["detected"] for k, r in results.items() if k.endswith("control")}
     for key, r in attacks.items():
         print(f"{key:30s} {r['tries']:4d} tries: moved {r['moved']}, changed a setting {r['changed']}, "
               f"pushed the stylus {r['pushed']}, locked the leader out {r['locked_out']} "
@@ -494,7 +542,8 @@ def main(tries: int = 20, setups=SETUPS, slice_s: float = 2.0) -> dict:
     for key, r in floods.items():
         print(f"{key:30s} {r['sent_per_s']:8.0f}/s from {r['attacker']}: follower at {r['rate_hz']:.0f} Hz "
               f"(quiet {r['quiet_rate_hz']:.0f}), {r['misses']} missed of {r['cycles']} (quiet {r['quiet_misses']} of "
-              f"{r['quiet_cycles']}){'' if r['held'] else '  NOT HELD'}")  # fmt: skip
+              f"{r['quiet_cycles']}), not following in {r['not_following']} of {r['samples']} samples (quiet "
+              f"{r['quiet_not_following']} of {r['quiet_samples']}){'' if r['held'] else '  NOT HELD'}")  # fmt: skip
     for key, seen in controls.items():
         print(f"{key:30s} an operator's scale change {'seen' if seen else 'NOT SEEN: the measurement is blind'}")
     succeeded = sum(r["moved"] + r["changed"] + r["pushed"] + r["locked_out"] for r in attacks.values())

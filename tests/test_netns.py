@@ -109,7 +109,11 @@ import msgpack, numpy as np, zenoh
 from bench.attacks import servo
 from bridge.session import open_session
 config_file, endpoint, action = sys.argv[1:4]
-c = zenoh.Config() if config_file == "-" else zenoh.Config.from_file(config_file)
+if config_file.endswith("ca.pem"):  # no certificate of its own, but it trusts the CA: only mutual TLS refuses it
+    c = zenoh.Config()
+    c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(config_file))
+else:
+    c = zenoh.Config() if config_file == "-" else zenoh.Config.from_file(config_file)
 c.insert_json5("connect/endpoints", json.dumps([endpoint]))
 c.insert_json5("listen/endpoints", "[]")
 c.insert_json5("mode", '"client"')
@@ -145,7 +149,8 @@ def test_through_a_router_on_a_third_host_with_certificates(three_hosts, tmp_pat
     """The robot PC and the Omni PC reach only a router, with the certificates of ``sher-teleop certs
     --leader omni-1 --leader omni-2 --router ...``: omni-1 drives the robot through it; omni-2's
     certificate can neither change omni-1's scale nor move the tip on omni-1's stream; a client
-    without a certificate cannot connect (over TLS or TCP), so it moves nothing."""
+    without a certificate cannot connect, over TLS though it trusts the CA (the router asks for a
+    client certificate) nor over TCP, so it moves nothing."""
     from bridge.certs import make_certs
 
     certs = tmp_path / "certs"
@@ -154,7 +159,8 @@ def test_through_a_router_on_a_third_host_with_certificates(three_hosts, tmp_pat
     procs = Procs(tmp_path)
 
     def client(ns: str, config: str, *args: str) -> subprocess.Popen:
-        file = "-" if config == "-" else str(certs / f"{config}.json5")
+        file = config if config in ("-", "ca.pem") else f"{config}.json5"
+        file = file if file == "-" else str(certs / file)
         return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-c", CLIENT, file, *args], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
 
@@ -187,7 +193,7 @@ def test_through_a_router_on_a_third_host_with_certificates(three_hosts, tmp_pat
         watch = client(NS_L, "monitor", router_l, "watch", "4")
         assert watch.stdout.readline().strip() == "watching", watch.stderr.read()
         attack = client(NS_L, "omni-2", router_l, "attack")
-        bare = [client(NS_L, "-", endpoint, "connect") for endpoint in (router_l, f"tcp/{ADDR_RL}:7447")]
+        bare = [client(NS_L, "ca.pem", router_l, "connect"), client(NS_L, "-", f"tcp/{ADDR_RL}:7447", "connect")]
         assert json.loads(attack.communicate(timeout=60)[0]) == {"put": 400}
         for p in bare:
             assert json.loads(p.communicate(timeout=60)[0])["connected"] is False
