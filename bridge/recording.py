@@ -26,113 +26,40 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SherTeleopError
-from common.messages import FollowerMeasured, LeaderMeasured, ServoCr
-
-AXES3 = ("x", "y", "z")
-JOINTS = (("x", "m"), ("y", "m"), ("z", "m"), ("rot", "rad"), ("tilt", "rad"))
-WRENCH = (("fx", "N"), ("fy", "N"), ("fz", "N"), ("tx", "Nm"), ("ty", "Nm"), ("tz", "Nm"))
-
-COLUMNS: tuple[str, ...] = (
-    "t_s",  # follower monotonic clock
-    "seq",
-    "trial",
-    "mode",
-    "state",
-    *(f"q_{j}_{u}" for j, u in JOINTS),
-    *(f"qdot_{j}_{u}_s" for j, u in JOINTS),
-    *(f"qdot_applied_{j}_{u}_s" for j, u in JOINTS),
-    *(f"tip_{a}_m" for a in AXES3),
-    *(f"rot_{a}_rad" for a in AXES3),
-    "fs_x_N",
-    "fs_y_N",
-    "fs_norm_N",
-    "ftip_N",
-    "depth_m",
-    *(f"handle_{c}_{u}" for c, u in WRENCH),
-    "adaptive_x",
-    "adaptive_y",
-    "fdes_x_N",
-    "fdes_y_N",
-    "alpha_x_m_per_N",
-    "alpha_y_m_per_N",
-    "rejected",
-    "servo_lost",
-    "cycle_time_s",
-    "deadline_misses",
-    "fault",
-    # the newest servo_cr taken before this follower sample
-    "leader_id",
-    "leader_epoch",
-    "leader_seq",
-    "leader_t_s",
-    "leader_engaged",
-    "scale",
-    *(f"dp_{a}_m" for a in AXES3),
-    *(f"cp_{a}_m" for a in AXES3),
-    *(f"cr_{a}_rad" for a in AXES3),
-    # the newest leader/measured
-    "clutch",
-    *(f"haptic_{a}_N" for a in AXES3),
-    "rtt_p50_s",
-    "one_way_p50_s",
+from common.messages import (  # noqa: F401 - AXES3, JOINTS, WRENCH: the columns' parts, from here as before
+    AXES3,
+    JOINTS,
+    LEADER_MEASURED,
+    MEASURED,
+    SERVO_CR,
+    WRENCH,
+    FollowerMeasured,
+    LeaderMeasured,
+    ServoCr,
 )
-# What each message's fields the recording leaves out, and why (tests/test_message_fields.py: a
-# field is in the row or here)
-UNRECORDED: dict[type, dict[str, str]] = {
-    FollowerMeasured: {
-        "echo": "the latency it gives is the leader's rtt_p50_s and one_way_p50_s",
-        "leader": "the leader_id of the servo_cr taken is",
-        "rejects": "by kind, carried at 10 Hz; the total is rejected",
-        "active": "names of the QP's active limits: the joint rates that follow from them are recorded",
-    },
-    ServoCr: {
-        "t0": "the epoch's engage time: leader_epoch and leader_t_s place the sample",
-        "dr": "the rotation is recorded cumulative (cr_*)",
-    },
-    LeaderMeasured: {
-        "seq": "the follower's seq orders the row", "t": "the follower's t_s stamps the row",
-        "leader": "leader_id", "engaged": "leader_engaged", "scale": "scale (of the servo_cr taken)",
-        "epoch": "leader_epoch", "p_device": "the follower's tip and the servo_cr's cp are the motion",
-        "rot_device": "cr", "buttons": "clutch and leader_engaged",
-        "latency.rtt_p99": "p50s only", "latency.rtt_max": "p50s only", "latency.offset": "p50s only",
-        "latency.loss_pct": "servo_lost is the follower's count",
-    },
-}  # fmt: skip
-TEXT_COLUMNS = frozenset({"trial", "mode", "state", "fault", "leader_id"})
-N_FOLLOWER = COLUMNS.index("leader_id")
-N_SERVO = COLUMNS.index("clutch") - N_FOLLOWER
 
-
-def _ms_to_s(x: float) -> float | str:
-    return x / 1e3 if math.isfinite(x) else ""
-
-
-def _cells(value, n: int):
-    """A reading's field, or ``n`` empty cells when it was null (refused that cycle)."""
-    if value is None:
-        return ("",) * n
-    return value if isinstance(value, tuple) else (value,)
+# The columns are the messages' own (common.messages declares each field's columns and cells, or why it
+# has none): the follower's sample, then the newest servo_cr taken before it, then the newest leader/measured.
+COLUMNS: tuple[str, ...] = ("trial", *MEASURED.columns, *SERVO_CR.columns, *LEADER_MEASURED.columns)
+TEXT_COLUMNS = frozenset({"trial"} | MEASURED.text_columns | SERVO_CR.text_columns | LEADER_MEASURED.text_columns)
+N_FOLLOWER = 1 + len(MEASURED.columns)
+N_SERVO = len(SERVO_CR.columns)
+_follower_cells, _servo_cells, _leader_cells = MEASURED.cells, SERVO_CR.cells, LEADER_MEASURED.cells
+UNRECORDED = {FollowerMeasured: MEASURED.unrecorded(), ServoCr: SERVO_CR.unrecorded(),
+              LeaderMeasured: LEADER_MEASURED.unrecorded()}  # fmt: skip
+_NO_SERVO, _NO_LEADER = [""] * N_SERVO, [""] * len(LEADER_MEASURED.columns)
 
 
 def follower_cells(m: FollowerMeasured, trial: str) -> list:
-    return [
-        m.t / 1e9, m.seq, trial, m.mode, m.state, *_cells(m.q, 5), *m.q_dot, *_cells(m.q_dot_applied, 5),
-        *_cells(m.tip, 3), *_cells(m.rot, 3), *_cells(m.fs, 2), *_cells(m.fs_norm, 1), *_cells(m.ftip, 1),
-        *_cells(m.depth, 1), *_cells(m.wrench, 6), int(m.adaptive[0]), int(m.adaptive[1]), *m.f_des, *m.alpha,
-        m.rejected, m.lost, m.cycle_us / 1e6, m.misses, m.fault or "",
-    ]  # fmt: skip
+    return [trial, *_follower_cells(m)]
 
 
 def servo_cells(s: ServoCr | None) -> list:
-    if s is None:
-        return [""] * N_SERVO
-    return [s.leader, s.epoch, s.seq, s.t / 1e9, int(s.engaged), s.scale, *s.dp, *s.cp, *s.cr]
+    return list(_NO_SERVO) if s is None else _servo_cells(s)
 
 
 def leader_cells(lm: LeaderMeasured | None) -> list:
-    if lm is None:
-        return [""] * (len(COLUMNS) - COLUMNS.index("clutch"))
-    return [int(lm.clutch), *lm.haptic, _ms_to_s(lm.latency.rtt_p50), _ms_to_s(lm.latency.one_way_p50)]
+    return list(_NO_LEADER) if lm is None else _leader_cells(lm)
 
 
 def row(m: FollowerMeasured, servo: ServoCr | None, lm: LeaderMeasured | None, trial: str = "") -> list:

@@ -9,11 +9,39 @@ Units are SI (m, rad, s); times are sender monotonic nanoseconds.
 from __future__ import annotations
 
 import math
-import reprlib
 from dataclasses import dataclass
 
 from common.errors import InvalidInput
-from common.keys import ID_PATTERN
+from common.fields import (  # noqa: F401 - the checks, importable from here as before
+    MAX_ID_LENGTH,
+    MAX_INT,
+    MAX_TIME_NS,
+    Layout,
+    Wire,
+    check_bool,
+    check_float,
+    check_id,
+    check_int,
+    check_vector,
+    choice,
+    columns,
+    counts,
+    flag,
+    flags,
+    floats_ok,
+    id_ok,
+    ident,
+    integer,
+    names,
+    nested,
+    number,
+    shown,
+    statistic,
+    text,
+    vector,
+    wire,
+)
+from common.modes import MODE_NAMES
 
 SCHEMA_VERSION = 3  # 3: each leader's scale, mode and reset requests on the sender's own key (docs/protocol.md);
 # 2: measured carries null for a reading refused this cycle (no NaN on the wire); servo_cr, leader/measured
@@ -22,25 +50,13 @@ SCALE_MIN, SCALE_MAX = 0.01, 1.0
 MAX_INCREMENT_M = 0.01  # one sample never carries more than 10 mm of motion
 MAX_CUMULATIVE_M = 0.5  # far beyond the robot's workspace
 MAX_ROTATION_RAD = math.pi + 1e-6  # rotation vectors from a logarithm have norm <= pi
-MAX_INT = 2**63 - 1
 MAX_EPOCH = 2**53  # epochs count from a millisecond wall clock: one reaches 2^53 in 285,000 years
-MAX_TIME_NS = 2**62  # a monotonic clock in ns reaches 2^62 after 146 years of uptime
-MAX_ID_LENGTH = 64
 MAX_FAULT_CHARS = 512  # a fault's text in measured (a longer one is cut to this: see ``bounded_fault``)
-
-
-_SHOWN = reprlib.Repr()  # (keyword arguments from Python 3.12 only)
-_SHOWN.maxlevel, _SHOWN.maxstring, _SHOWN.maxother = 2, 40, 40
-_SHOWN.maxlist = _SHOWN.maxdict = _SHOWN.maxtuple = 4
-
-
-def shown(value: object, limit: int = 40) -> str:
-    """An untrusted value as a refusal may quote it: bounded in depth and length, never raising
-    (``repr`` of a list nested 1000 deep, 1001 bytes of msgpack, raised RecursionError)."""
-    try:
-        return _SHOWN.repr(value)[:limit]
-    except Exception:  # noqa: BLE001 - whatever a crafted object's repr does
-        return f"<{type(value).__name__}>"
+STATES = ("idle", "following", "hold", "fault")
+BIG = 1e6  # generous bound for monitored quantities (they are checked for finiteness)
+AXES3 = ("x", "y", "z")
+JOINTS = (("x", "m"), ("y", "m"), ("z", "m"), ("rot", "rad"), ("tilt", "rad"))  # (name, unit)
+WRENCH = (("fx", "N"), ("fy", "N"), ("fz", "N"), ("tx", "Nm"), ("ty", "Nm"), ("tz", "Nm"))
 
 
 def bounded_fault(text: str | None) -> str | None:
@@ -51,83 +67,7 @@ def bounded_fault(text: str | None) -> str | None:
     return text[: MAX_FAULT_CHARS - 3] + "..."
 
 
-def check_vector(kind: str, name: str, value: object, n: int, bound: float) -> tuple[float, ...]:
-    """A tuple of ``n`` finite floats whose Euclidean norm is at most ``bound``."""
-    if floats_ok(value, n, bound):  # fast path (every decoded sample, every sample the leader core builds)
-        return value
-    if not isinstance(value, (tuple, list)) or len(value) != n:
-        raise InvalidInput(kind, f"'{name}' must be a list of {n} numbers, got {shown(value, 80)}.")
-    out = []
-    for x in value:
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise InvalidInput(kind, f"'{name}' must hold numbers, got {shown(x, 40)}.")
-        x = float(x)
-        if not math.isfinite(x):
-            raise InvalidInput(kind, f"'{name}' holds a non-finite value ({x}).")
-        out.append(x)
-    norm = math.hypot(*out)  # as the fast path: no overflow of the squares' sum for large values
-    if norm > bound:
-        raise InvalidInput(kind, f"'{name}' has norm {norm:.6g}, above the bound {bound:.6g}.")
-    return tuple(out)
-
-
-def floats_ok(value: object, n: int, bound: float) -> bool:
-    """``check_vector``'s test for a value that needs no conversion (a tuple of ``n`` floats), without
-    its messages: True when ``check_vector`` would return it unchanged. The fast paths of the
-    decoders and of the messages' own checks use it; anything else takes the checks that explain."""
-    if value.__class__ is not tuple or len(value) != n:
-        return False
-    for x in value:  # (a loop: twice as fast as counting the types for these 2-6 elements)
-        if x.__class__ is not float:
-            return False
-    norm = math.hypot(*value)  # a NaN or inf makes it NaN or inf (hypot(nan, inf) is inf): refused here
-    return norm <= bound and norm < math.inf
-
-
-_VALID_IDS: set[str] = set()  # ids that passed check_id (bounded: a flood of new ids is checked each time)
-
-
-def id_ok(value: object) -> bool:
-    """``check_id``'s test, remembered for the first 1024 valid ids."""
-    if value.__class__ is not str:
-        return False
-    if value in _VALID_IDS:
-        return True
-    if ID_PATTERN.fullmatch(value) is None:
-        return False
-    if len(_VALID_IDS) < 1024:
-        _VALID_IDS.add(value)
-    return True
-
-
-def check_int(kind: str, name: str, value: object, low: int = 0, high: int = MAX_INT) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InvalidInput(kind, f"'{name}' must be an integer, got {shown(value, 40)}.")
-    if not low <= value <= high:
-        raise InvalidInput(kind, f"'{name}' = {value} is outside [{low}, {high}].")
-    return value
-
-
-def check_float(kind: str, name: str, value: object, low: float, high: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InvalidInput(kind, f"'{name}' must be a number, got {shown(value, 40)}.")
-    value = float(value)
-    if not (math.isfinite(value) and low <= value <= high):
-        raise InvalidInput(kind, f"'{name}' = {value} is outside [{low}, {high}].")
-    return value
-
-
-def check_bool(kind: str, name: str, value: object) -> bool:
-    if not isinstance(value, bool):
-        raise InvalidInput(kind, f"'{name}' must be true or false, got {shown(value, 40)}.")
-    return value
-
-
-def check_id(kind: str, name: str, value: object) -> str:
-    """A leader id as docs/protocol.md has it (the keys' alphabet: no space, '/', wildcard or look-alike)."""
-    if value.__class__ is not str or not ID_PATTERN.fullmatch(value):
-        raise InvalidInput(kind, f"'{name}' must be 1-{MAX_ID_LENGTH} letters, digits, '-' or '_'.")
-    return value
+JOINT_RATES = tuple((j, f"{u}_s") for j, u in JOINTS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,17 +81,62 @@ class ServoCr:
     the sender time at which this epoch was engaged.
     """
 
-    leader: str
-    epoch: int
-    seq: int
-    t: int  # ns, sender monotonic clock
-    t0: int  # ns, sender time of the engage that began this epoch
-    engaged: bool
-    scale: float
-    dp: tuple[float, float, float]
-    dr: tuple[float, float, float]
-    cp: tuple[float, float, float]
-    cr: tuple[float, float, float]
+    leader: str = wire(
+        ident(),
+        "the sender's leader id, equal to the key's last segment (else the sample is dropped, `wire:leader_mismatch`)",
+        columns=("leader_id",),
+    )
+    epoch: int = wire(
+        integer(MAX_EPOCH),
+        "engage epoch: a new, larger number on every engage and clutch release, "
+        "at most 2^53 (start from the wall clock in ms)",
+        columns=("leader_epoch",),
+    )
+    seq: int = wire(integer(), "sequence number, +1 per sample (over the sender's whole run)", columns=("leader_seq",))
+    t: int = wire(
+        integer(MAX_TIME_NS),
+        "sender monotonic time at which the sample was sent (at most 2^62)",
+        "ns",
+        columns=("leader_t_s",),
+        cell="{x} / 1e9",
+    )
+    t0: int = wire(
+        integer(MAX_TIME_NS),
+        "sender time at which this epoch began (at most `t`)",
+        "ns",
+        unrecorded="the epoch's engage time: leader_epoch and leader_t_s place the sample",
+    )
+    engaged: bool = wire(
+        flag(),
+        "operator present and not clutched: motion is to be followed",
+        columns=("leader_engaged",),
+        cell="int({x})",
+    )
+    scale: float = wire(number(SCALE_MIN, SCALE_MAX), "motion scale in effect, [0.01, 1]", columns=("scale",))
+    dp: tuple[float, float, float] = wire(
+        vector(3, MAX_INCREMENT_M),
+        "translation of this sample, in `{S}` (norm at most 0.01)",
+        "m",
+        columns=columns("dp_{}_m", AXES3),
+    )
+    dr: tuple[float, float, float] = wire(
+        vector(3, MAX_ROTATION_RAD),
+        "rotation vector of this sample, in `{S}`",
+        "rad",
+        unrecorded="the rotation is recorded cumulative (cr_*)",
+    )
+    cp: tuple[float, float, float] = wire(
+        vector(3, MAX_CUMULATIVE_M),
+        "cumulative translation since the epoch began, in `{S}` (norm at most 0.5)",
+        "m",
+        columns=columns("cp_{}_m", AXES3),
+    )
+    cr: tuple[float, float, float] = wire(
+        vector(3, MAX_ROTATION_RAD),
+        "rotation vector of the cumulative rotation since the epoch began, in `{S}` (norm at most π)",
+        "rad",
+        columns=columns("cr_{}_rad", AXES3),
+    )
     v: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
@@ -161,40 +146,23 @@ class ServoCr:
     def plainly_valid(self) -> bool:
         """Every valid sample, decoded or built by the leader, in one test without conversion or message:
         True only where ``check`` would pass and change nothing (tests/test_messages.py tries it)."""
-        t = self.t
-        return (
-            self.v == SCHEMA_VERSION and id_ok(self.leader)
-            and self.epoch.__class__ is int and 0 <= self.epoch <= MAX_EPOCH
-            and self.seq.__class__ is int and 0 <= self.seq <= MAX_INT
-            and t.__class__ is int and 0 <= t <= MAX_TIME_NS and self.t0.__class__ is int and 0 <= self.t0 <= t
-            and self.engaged.__class__ is bool
-            and self.scale.__class__ is float and SCALE_MIN <= self.scale <= SCALE_MAX
-            and ServoCr.motion_ok(self.dp, self.dr, self.cp, self.cr)
-        )  # fmt: skip
+        return self.v == SCHEMA_VERSION and _servo_fields_ok(self) and self.t0 <= self.t
 
     @staticmethod
     def motion_ok(dp: object, dr: object, cp: object, cr: object) -> bool:
         """The increments and the cumulative motion are tuples of 3 floats within what one sample
         may carry (``check``'s bounds; the leader's core tests its motion with it before sending)."""
-        return (floats_ok(dp, 3, MAX_INCREMENT_M) and floats_ok(dr, 3, MAX_ROTATION_RAD)
-                and floats_ok(cp, 3, MAX_CUMULATIVE_M) and floats_ok(cr, 3, MAX_ROTATION_RAD))  # fmt: skip
+        return _servo_motion_ok(dp, dr, cp, cr)
 
     def check(self) -> None:
         """Every field's check, with the reason of a refusal; numbers given as ints or lists are converted."""
         k = "servo_cr"
         if self.v != SCHEMA_VERSION:
             raise InvalidInput(k, f"schema version {shown(self.v)} is not the supported {SCHEMA_VERSION}.")
-        check_id(k, "leader", self.leader)
-        check_int(k, "epoch", self.epoch, high=MAX_EPOCH)
-        check_int(k, "seq", self.seq)
-        check_int(k, "t", self.t, high=MAX_TIME_NS)
-        check_int(k, "t0", self.t0, high=self.t if isinstance(self.t, int) else MAX_TIME_NS)
-        check_bool(k, "engaged", self.engaged)
-        object.__setattr__(self, "scale", check_float(k, "scale", self.scale, SCALE_MIN, SCALE_MAX))
-        object.__setattr__(self, "dp", check_vector(k, "dp", self.dp, 3, MAX_INCREMENT_M))
-        object.__setattr__(self, "dr", check_vector(k, "dr", self.dr, 3, MAX_ROTATION_RAD))
-        object.__setattr__(self, "cp", check_vector(k, "cp", self.cp, 3, MAX_CUMULATIVE_M))
-        object.__setattr__(self, "cr", check_vector(k, "cr", self.cr, 3, MAX_ROTATION_RAD))
+        for e in SERVO_CR.own:
+            object.__setattr__(self, e.name, e.spec.kind.check(k, e.key, getattr(self, e.name)))
+        if self.t0 > self.t:
+            raise InvalidInput(k, f"'t0' = {self.t0} is outside [0, {self.t}].")
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,12 +188,14 @@ class Echo:
     the receiver's receive time and the send time of the message carrying the echo, on the
     receiver's clock (all monotonic ns). With the time ``t_back`` at which the echo comes
     back: rtt = (t_back - t_origin) - (t_tx - t_rx), offset = ((t_rx - t_origin) + (t_tx - t_back)) / 2.
+    On the wire ``t_origin`` is named for the clock it is on (``t_follower`` in ``servo_cr``,
+    ``t_leader`` in ``measured``).
     """
 
-    seq: int
-    t_origin: int
-    t_rx: int
-    t_tx: int
+    seq: int = wire(integer(), "the echoed sample's seq")
+    t_origin: int = wire(integer(MAX_TIME_NS), "the echoed sample's t (sender clock)", "ns")
+    t_rx: int = wire(integer(MAX_TIME_NS), "when the receiver took it (receiver clock)", "ns")
+    t_tx: int = wire(integer(MAX_TIME_NS), "when the message carrying the echo was sent (receiver clock)", "ns")
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,59 +207,229 @@ class FollowerMeasured:
     (FBG), ``wrench`` (handle sensor). Nothing on the wire is ever NaN.
     """
 
-    seq: int
-    t: int  # ns, follower monotonic clock
-    mode: str
-    state: str
-    q: tuple[float, ...] | None  # 5 joint positions (m, m, m, rad, rad)
-    q_dot: tuple[float, ...]  # 5 commanded joint rates
-    tip: tuple[float, float, float] | None  # m, tip position in {S}
-    rot: tuple[float, float, float] | None  # rad, rotation vector of R_spatial_body
-    fs: tuple[float, float] | None  # N, sclera force x, y in {B}
-    fs_norm: float | None  # N
-    ftip: float | None  # N
-    depth: float | None  # m
-    wrench: tuple[float, ...] | None  # 6: handle force (N) and torque (Nm) in {B}
-    adaptive: tuple[bool, bool]
-    f_des: tuple[float, float]  # N, desired sclera force of the adaptive controller
-    alpha: tuple[float, float]  # m/N, compliance estimate
-    echo: Echo | None  # of the newest leader sample taken
-    leader: str | None  # leader holding the engagement
-    rejected: int  # all rejected inputs since start
-    rejects: dict[str, int] | None  # by kind; None: not carried by this sample (unchanged since the last that was)
-    lost: int  # servo_cr samples lost on the way (sequence gaps)
-    cycle_us: float  # compute time of the last cycle
-    misses: int  # deadline misses of the loop since start
-    active: tuple[str, ...]  # QP limits active in the last cycle
-    fault: str | None
-    q_dot_applied: tuple[float, ...] | None = None  # 5 joint rates the backend applied (its clipping); None: none sent
+    seq: int = wire(integer(), "sequence number, +1 per cycle", columns=("seq",))
+    t: int = wire(integer(), "follower monotonic time of the readings", "ns", columns=("t_s",), cell="{x} / 1e9")
+    mode: str = wire(choice(MODE_NAMES), "control mode (the four names above)", columns=("mode",))
+    state: str = wire(choice(STATES), "`idle`, `following`, `hold` or `fault`", columns=("state",))
+    q: tuple[float, ...] | None = wire(
+        vector(5, BIG),
+        "joint positions: stages x, y, z, rotation, tilt",
+        "m, m, m, rad, rad",
+        nullable=True,
+        columns=tuple(f"q_{j}_{u}" for j, u in JOINTS),
+    )
+    q_dot: tuple[float, ...] = wire(
+        vector(5, BIG),
+        "joint velocity command of this cycle",
+        "m/s, rad/s",
+        columns=tuple(f"qdot_{j}_{u}" for j, u in JOINT_RATES),
+    )
+    tip: tuple[float, float, float] | None = wire(
+        vector(3, BIG), "tip position in `{S}`", "m", nullable=True, columns=columns("tip_{}_m", AXES3)
+    )
+    rot: tuple[float, float, float] | None = wire(
+        vector(3, 4.0),
+        "rotation vector of the tool orientation (`{B}` and `{T}`) in `{S}`",
+        "rad",
+        nullable=True,
+        columns=columns("rot_{}_rad", AXES3),
+    )
+    fs: tuple[float, float] | None = wire(
+        vector(2, BIG),
+        "sclera force x, y in `{B}` (force the tool applies to the sclera)",
+        "N",
+        nullable=True,
+        columns=("fs_x_N", "fs_y_N"),
+    )
+    fs_norm: float | None = wire(number(0.0, BIG), "norm of `fs`", "N", nullable=True, columns=("fs_norm_N",))
+    ftip: float | None = wire(number(-BIG, BIG), "tip force (FBG)", "N", nullable=True, columns=("ftip_N",))
+    depth: float | None = wire(
+        number(-BIG, BIG), "insertion depth (shaft length inside the eye)", "m", nullable=True, columns=("depth_m",)
+    )
+    wrench: tuple[float, ...] | None = wire(
+        vector(6, BIG),
+        "handle force and torque at and in `{B}`",
+        "N, N·m",
+        nullable=True,
+        columns=tuple(f"handle_{c}_{u}" for c, u in WRENCH),
+    )
+    adaptive: tuple[bool, bool] = wire(
+        flags(2), "adaptive sclera force control active on x, y", columns=("adaptive_x", "adaptive_y"), cell="int({x})"
+    )
+    f_des: tuple[float, float] = wire(
+        vector(2, BIG),
+        "desired sclera force of the adaptive controller (0 where "
+        'inactive; with `control.adaptive.activation = "norm"`, f_d times the force\'s '
+        "direction)",
+        "N",
+        columns=("fdes_x_N", "fdes_y_N"),
+    )
+    alpha: tuple[float, float] = wire(
+        vector(2, BIG), "tissue compliance estimate, x and y", "m/N", columns=("alpha_x_m_per_N", "alpha_y_m_per_N")
+    )
+    echo: Echo | None = wire(
+        nested(Layout(Echo, "measured", keys={"t_origin": "t_leader"})),
+        "echo of the newest sample of the engaged (else last heard) leader: `seq`, `t_leader` "
+        "(its `t`), `t_rx` (follower receive time), `t_tx` (follower send time), follower clock, "
+        "ns (each at most 2^62)",
+        nullable=True,
+        unrecorded="the latency it gives is the leader's rtt_p50_s and one_way_p50_s",
+    )
+    leader: str | None = wire(
+        ident(), "leader holding the engagement", nullable=True, unrecorded="the leader_id of the servo_cr taken is"
+    )
+    rejected: int = wire(integer(), "inputs rejected since start, all kinds", columns=("rejected",))
+    rejects: dict[str, int] | None = wire(
+        counts(),
+        "rejections by kind, carried when the table changed since the last sample that carried it, at least "
+        "every 100 ms, and by a stopping follower's last sample; absent otherwise (the last table carried holds: its "
+        "total is this sample's `rejected` whenever the sample that carried a change arrived) (`joints`, `fbg`, "
+        "`handle`, `joints_stale`, `fbg_stale`, `fbg_frozen`, `handle_saturated`, `foreign_leader`, `stale_engage`, "
+        "`old_epoch`, `stale_seq`, `wire:servo_cr`, `wire:follower/mode`, ...)",
+        default=None,
+        omit_none=True,
+        unrecorded="by kind, carried at 10 Hz; the total is rejected",
+    )
+    lost: int = wire(
+        integer(), "`servo_cr` samples of the engaged leader lost on the way (sequence gaps)", columns=("servo_lost",)
+    )
+    cycle_us: float = wire(
+        number(0.0, BIG), "compute time of this cycle", "µs", columns=("cycle_time_s",), cell="{x} / 1e6"
+    )
+    misses: int = wire(
+        integer(),
+        "deadline misses of the loop since start (a cycle starting more than one period late)",
+        columns=("deadline_misses",),
+    )
+    active: tuple[str, ...] = wire(
+        names(),
+        "limits active in the QP this cycle: `<joint>.upper.position` / `<joint>.lower.position` (a joint "
+        "position limit: that part of the motion is dropped), `<joint>.velocity` and `tip_speed` (the motion is "
+        "shortened along its own direction), `acceleration` (shortened while the joints catch up, or, where a joint "
+        "braking at its own limit would bend the motion into the eye, moved towards the straight line from the "
+        "measured joint velocities to the answer), `insertion` (with a joint at a position limit, the answer held back "
+        "so as not to go further into the eye than the asked motion)",
+        unrecorded="names of the QP's active limits: the joint rates that follow from them are recorded",
+    )
+    fault: str | None = wire(
+        text(MAX_FAULT_CHARS),
+        "why the follower is in fault: `<kind>: <sentence>` (kinds below; "
+        "a device's own fault starts with its name, e.g. `galil: joint z (axis C) at its forward "
+        "limit (switch or FL)`)",
+        nullable=True,
+        columns=("fault",),
+    )
+    q_dot_applied: tuple[float, ...] | None = wire(
+        vector(5, BIG),
+        "what the robot backend applied of it (its own clipping, zero when its drives are off or "
+        "faulted); nil when no command was sent this cycle (a stalled cycle the loop guard stopped)",
+        "m/s, rad/s",
+        nullable=True,
+        default=None,
+        optional=True,
+        columns=tuple(f"qdot_applied_{j}_{u}" for j, u in JOINT_RATES),
+    )
 
 
 @dataclass(frozen=True, slots=True)
 class LeaderLatency:
     """Sliding-window latency figures of one node, ms (NaN before any sample)."""
 
-    rtt_p50: float
-    rtt_p99: float
-    rtt_max: float
-    one_way_p50: float
-    offset: float  # remote clock minus local clock
-    loss_pct: float  # of the other side's samples, in the window
+    rtt_p50: float = wire(
+        statistic(), "round trip, median", "ms", name="rtt_p50_ms", columns=("rtt_p50_s",), cell="ms_to_s({x})"
+    )
+    rtt_p99: float = wire(statistic(), "round trip, 99th percentile", "ms", name="rtt_p99_ms", unrecorded="p50s only")
+    rtt_max: float = wire(statistic(), "round trip, largest", "ms", name="rtt_max_ms", unrecorded="p50s only")
+    one_way_p50: float = wire(
+        statistic(), "one way, median", "ms", name="one_way_p50_ms", columns=("one_way_p50_s",), cell="ms_to_s({x})"
+    )
+    offset: float = wire(statistic(), "remote clock minus local clock", "ms", name="offset_ms", unrecorded="p50s only")
+    loss_pct: float = wire(
+        statistic(),
+        "of the other side's samples, in the window",
+        "%",
+        name="loss_pct",
+        unrecorded="servo_lost is the follower's count",
+    )
 
 
 @dataclass(frozen=True, slots=True)
 class LeaderMeasured:
     """``sher/<robot>/leader/measured``: the leader's device and link state (about 100 Hz)."""
 
-    seq: int
-    t: int  # ns, leader monotonic clock
-    leader: str
-    engaged: bool
-    clutch: bool
-    scale: float
-    p_device: tuple[float, float, float]  # m, stylus position in the device frame
-    rot_device: tuple[float, float, float]  # rad, stylus rotation vector in the device frame
-    buttons: tuple[bool, bool]
-    haptic: tuple[float, float, float]  # N, force sent to the device, device frame
-    latency: LeaderLatency
-    epoch: int
+    seq: int = wire(integer(), "sequence number", unrecorded="the follower's seq orders the row")
+    t: int = wire(integer(), "leader monotonic time", "ns", unrecorded="the follower's t_s stamps the row")
+    leader: str = wire(ident(), "leader id", unrecorded="leader_id")
+    engaged: bool = wire(flag(), "operator-present button held", unrecorded="leader_engaged")
+    clutch: bool = wire(flag(), "clutch button held", columns=("clutch",), cell="int({x})")
+    scale: float = wire(
+        number(SCALE_MIN, SCALE_MAX), "motion scale in effect", unrecorded="scale (of the servo_cr taken)"
+    )
+    p_device: tuple[float, float, float] = wire(
+        vector(3, BIG),
+        "stylus position, device frame",
+        "m",
+        unrecorded="the follower's tip and the servo_cr's cp are the motion",
+    )
+    rot_device: tuple[float, float, float] = wire(
+        vector(3, 4.0), "stylus rotation vector, device frame", "rad", unrecorded="cr"
+    )
+    buttons: tuple[bool, bool] = wire(
+        flags(2), "Omni buttons 1 (operator present) and 2 (clutch)", unrecorded="clutch and leader_engaged"
+    )
+    haptic: tuple[float, float, float] = wire(
+        vector(3, BIG), "force rendered on the stylus, device frame", "N", columns=columns("haptic_{}_N", AXES3)
+    )
+    latency: LeaderLatency = wire(
+        nested(Layout(LeaderLatency, "leader/measured")),
+        "`rtt_p50_ms`, `rtt_p99_ms`, "
+        "`rtt_max_ms`, `one_way_p50_ms`, `offset_ms`, `loss_pct` (NaN before the first "
+        "echo; recomputed at most every 100 ms)",
+        "ms, %",
+    )
+    epoch: int = wire(integer(), "current epoch", unrecorded="leader_epoch")
+
+
+SERVO_ECHO = Layout(Echo, "servo_cr", keys={"t_origin": "t_follower"})
+SERVO_CR = Layout(ServoCr, "servo_cr", SCHEMA_VERSION, args=("t", "t0"), extra={
+    "echo": Wire(nested(SERVO_ECHO), "echo of the newest `measured` taken: `seq`, `t_follower` (its `t`), `t_rx`, "
+                 "`t_tx` (leader clock, ns; each time at most 2^62)", nullable=True, default=None,
+                 unrecorded="the leader's round trip from it is rtt_p50_s")})  # fmt: skip
+MEASURED = Layout(FollowerMeasured, "measured", SCHEMA_VERSION, args=("echo",))
+LEADER_MEASURED = Layout(LeaderMeasured, "leader/measured", SCHEMA_VERSION)
+_servo_fields_ok = SERVO_CR.object_test(())
+_servo_motion_ok = SERVO_CR.object_test(("dp", "dr", "cp", "cr"))
+
+LAYOUTS = {  # each message's table in docs/protocol.md, under the heading of its key
+    "sher/<robot>/servo_cr/<leader-id>": SERVO_CR,
+    "sher/<robot>/measured": MEASURED,
+    "sher/<robot>/leader/measured/<leader-id>": LEADER_MEASURED,
+}
+
+
+def field_table(doc: str, key: str) -> tuple[int, int, list[str]]:
+    """Where the field table under ``### `key``` sits in ``doc`` (start and end offsets) and its rows."""
+    start = doc.index(f"### `{key}`")
+    header = doc.index("\n| field |", start) + 1
+    first = doc.index("\n", doc.index("\n", header) + 1) + 1  # (after the header and the separator)
+    end = first
+    while doc.startswith("|", end):
+        end = doc.index("\n", end) + 1
+    return first, end, doc[first:end].splitlines()
+
+
+def write_tables(path: str = "docs/protocol.md") -> bool:
+    """Rewrites the messages' field tables in docs/protocol.md from their declarations; True if changed."""
+    with open(path, encoding="utf-8") as f:
+        doc = before = f.read()
+    for key, layout in LAYOUTS.items():
+        first, end, _ = field_table(doc, key)
+        doc = doc[:first] + "\n".join(layout.doc_rows()) + "\n" + doc[end:]
+    if doc != before:
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(doc)
+    return doc != before
+
+
+if __name__ == "__main__":  # python -m common.messages: the protocol's tables from the declarations
+    print("docs/protocol.md " + ("rewritten" if write_tables() else "already matches the declarations"))

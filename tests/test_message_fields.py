@@ -21,7 +21,9 @@ from common.codec import (
     encode_measured,
     encode_servo,
 )
-from common.messages import Echo, FollowerMeasured, LeaderMeasured, ServoCr
+from common.errors import InvalidInput
+from common.fields import Layout, integer, wire
+from common.messages import LAYOUTS, Echo, FollowerMeasured, LeaderMeasured, ServoCr, field_table
 from tests.test_codec import LEADER, MEASURED, SERVO
 from tests.test_protocol_doc import DOC, table
 
@@ -121,5 +123,38 @@ def test_the_wire_keys_are_the_fields_and_the_protocol_tables_rows(kind):
 def test_unrecorded_names_only_fields_there_are():
     for cls, fields in UNRECORDED.items():
         base = next(spec[0] for spec in MESSAGES.values() if type(spec[0]) is cls)
-        assert set(fields) <= {name.split("=")[0] for name, _ in variants(base)}, cls
+        extra = {"echo"} if cls is ServoCr else set()  # (carried beside the sample)
+        assert set(fields) <= {name.split("=")[0] for name, _ in variants(base)} | extra, cls
     assert set(UNRECORDED) == {ServoCr, FollowerMeasured, LeaderMeasured}
+
+
+@pytest.mark.parametrize("kind", MESSAGES)
+def test_the_protocol_tables_are_the_declarations(kind):
+    """docs/protocol.md's table of each message is, row for row, what its declaration says (regenerate
+    it with ``python -m common.messages``)."""
+    key = MESSAGES[kind][4]
+    assert LAYOUTS[key].cls is type(MESSAGES[kind][0])
+    assert field_table(DOC, key)[2] == LAYOUTS[key].doc_rows(), (
+        f"{kind}: docs/protocol.md's table is not its declaration's: run python -m common.messages"
+    )
+
+
+def _declared(**extra):
+    """A message with a declared ``seq`` and the ``extra`` fields (int) as given."""
+    fields = [("seq", int, wire(integer(), "sequence number", columns=("seq",)))]
+    return dataclasses.make_dataclass("Sample", fields + [(k, int, f) for k, f in extra.items()], frozen=True)
+
+
+def test_a_field_declared_nowhere_or_half_is_refused_at_import():
+    assert Layout(_declared(), "sample", 3).columns == ("seq",)
+    with pytest.raises(TypeError, match="not declared for the wire"):
+        Layout(_declared(extra_count=dataclasses.field(default=0)), "sample", 3)
+    with pytest.raises(TypeError, match="neither recording columns nor a reason"):
+        Layout(_declared(extra_count=wire(integer(), "a count")), "sample", 3)
+    added = Layout(_declared(extra_count=wire(integer(), "a count", columns=("extra_count",))), "sample", 3)
+    assert added.columns == ("seq", "extra_count") and "| `extra_count` | int | | yes | a count |" in added.doc_rows()
+    sample = added.cls(1, 7)
+    assert added.to_wire(sample) == {"v": 3, "seq": 1, "extra_count": 7} and added.cells(sample) == [1, 7]
+    assert added.fast({"v": 3, "seq": 1, "extra_count": 7}) == sample
+    with pytest.raises(InvalidInput, match="field 'extra_count' is missing"):
+        added.from_wire({"v": 3, "seq": 1})

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -301,3 +302,10 @@ def test_record_on_a_full_disk_names_the_file_and_the_error_reports_the_rows_kep
         assert out.read_text().endswith("\n")
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_the_protocol_doc_lists_the_columns_in_order():
+    """docs/protocol.md's header block is the file's first line (wrapped after commas)."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    block = doc.split("one line in the file, wrapped here after commas):", 1)[1].split("```", 2)[1]
+    assert "".join(line.strip() for line in block.splitlines()) == ",".join(COLUMNS)
