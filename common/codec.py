@@ -72,7 +72,7 @@ def _pack(data: dict) -> bytes:
 _servo_map, _servo_build, _servo_checked, _servo_echo = (SERVO_CR.to_wire, SERVO_CR.build, SERVO_CR.from_wire,
                                                          SERVO_ECHO.from_wire)  # fmt: skip
 _measured_map, _measured_fast, measured_checked = MEASURED.to_wire, MEASURED.fast, MEASURED.from_wire
-_leader_map, _leader_fast, _leader_checked = LEADER_MEASURED.to_wire, LEADER_MEASURED.fast, LEADER_MEASURED.from_wire
+_leader_map = LEADER_MEASURED.to_wire
 
 
 def encode_servo(s: ServoCr, echo: Echo | None = None, t_send: int | None = None) -> bytes:
@@ -102,20 +102,26 @@ def encode_measured(m: FollowerMeasured, t_send: int | None = None) -> bytes:
     return _pack(_measured_map(m, echo))
 
 
-def decode_measured(payload: bytes) -> FollowerMeasured:
-    d = _map(payload, "measured")
-    fast = _measured_fast(d)
-    return fast if fast is not None else measured_checked(d)
-
-
 def encode_leader_measured(m: LeaderMeasured) -> bytes:
     return _pack(_leader_map(m))
 
 
-def decode_leader_measured(payload: bytes) -> LeaderMeasured:
-    d = _map(payload, "leader/measured")
-    fast = _leader_fast(d)
-    return fast if fast is not None else _leader_checked(d)
+def _decoder(layout, name: str):
+    """The decoder of a stream's payload: the generated fast path, else the checks that convert or explain."""
+    kind, fast, checked = layout.kind, layout.fast, layout.from_wire
+
+    def decode(payload: bytes):
+        d = _map(payload, kind)
+        m = fast(d)
+        return m if m is not None else checked(d)
+
+    decode.__name__ = decode.__qualname__ = name
+    decode.__doc__ = f"A validated ``{layout.cls.__name__}`` from a ``{kind}`` payload (else ``InvalidInput``)."
+    return decode
+
+
+decode_measured = _decoder(MEASURED, "decode_measured")
+decode_leader_measured = _decoder(LEADER_MEASURED, "decode_leader_measured")
 
 
 # ----------------------------------------------------------------------------- commands

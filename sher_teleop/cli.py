@@ -475,8 +475,9 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
     "Run a Zenoh router; the nodes connect to it. With --zenoh DIR/router.json5 (sher-teleop certs "
     "--router HOST) and --listen tls/0.0.0.0:7447 it takes mutual-TLS links only and enforces every "
     "role's rules; without certificates it stays on loopback (default listen tcp/127.0.0.1:7447) "
-    "unless --insecure.",
-    duration(), *NETWORK, *INSECURE, *COMMON,
+    "unless --insecure. Its threads run at SCHED_FIFO one below --realtime, as the nodes' Zenoh threads "
+    "do: every sample between the nodes passes through it.",
+    duration(), *NETWORK, *INSECURE, REALTIME, *COMMON,
     quick=True, network=True,
 )  # fmt: skip
 def _cmd_router(args: argparse.Namespace, config: Config) -> int:

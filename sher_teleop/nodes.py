@@ -6,7 +6,6 @@ import logging
 import os
 import re
 import socket
-import sys
 import time
 
 from bridge.follower_link import ZenohFollowerLink
@@ -20,41 +19,9 @@ from follower.core import FollowerCore
 from follower.node import FollowerNode
 from leader.core import make_leader_core
 from leader.node import LeaderNode
-from sher_teleop.process import session_for, stop_on_signals
+from sher_teleop.process import raise_loop_priority, session_for, setup_realtime, stop_on_signals
 
 log = logging.getLogger("sher")
-
-
-def setup_realtime(priority: int | None) -> None:
-    """A node process: let Zenoh's receive threads take the GIL within 0.2 ms (default 5 ms)
-    so that a sample is not held back by the control loop's computation; with ``priority``,
-    ask for SCHED_FIFO at one below it before any thread exists: Zenoh's threads inherit that,
-    so they are served before every ordinary process but never delay the control loop (a flood
-    of samples keeps them busy), which ``raise_loop_priority`` then lifts to ``priority`` with
-    the devices' reader threads it starts. The loops sleep between cycles, so a real-time policy
-    cannot starve the machine. What each choice does to the round trip: docs/performance.md."""
-    sys.setswitchinterval(2e-4)
-    if priority is None:
-        return
-    rest = max(1, priority - 1)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rest))
-        log.info("real-time scheduling: SCHED_FIFO priority %d for the control loop, %d for the rest", priority, rest)
-    except (AttributeError, PermissionError, OSError) as exc:
-        log.warning(
-            "could not get real-time scheduling (%s); running with the normal scheduler. On Linux, give "
-            "the user an rtprio limit (/etc/security/limits.conf) or run with CAP_SYS_NICE.",
-            exc,
-        )
-
-
-def raise_loop_priority(priority: int | None) -> None:
-    """The calling thread (the control loop), and the threads it starts from then on (the loop
-    guard, the devices' readers), to SCHED_FIFO ``priority``, if ``setup_realtime`` got
-    real-time scheduling."""
-    if priority is None or os.sched_getscheduler(0) != os.SCHED_FIFO:
-        return
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def default_leader_id() -> str:

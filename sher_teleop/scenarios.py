@@ -47,7 +47,9 @@ def _mode(name: str, key: str, adaptive: bool) -> Mode:
     return mode
 
 
-def _true_axis_velocities(rig: InProcessRig, qd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, object]:
+def _true_axis_velocities(
+    rig: InProcessRig, qd: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, object]:
     """(true tip velocity in {S}, true tool axis, lateral velocity of the shaft point at the trocar in
     {S}, the true contact) for joint rates ``qd`` (default: the robot's true joint velocity) on the
     true robot."""

@@ -18,7 +18,7 @@ from common.errors import InvalidInput, SherTeleopError
 from common.keys import LEADER, OPERATOR, Keys, Sender
 from common.messages import SCALE_MAX, SCALE_MIN
 from common.modes import Mode
-from sher_teleop.process import session_for, stop_on_signals
+from sher_teleop.process import session_for, setup_realtime, stop_on_signals
 
 log = logging.getLogger("sher")
 
@@ -313,6 +313,7 @@ def run_router(args) -> int:
     certificates it refuses a network endpoint unless ``--insecure``, as the nodes do."""
     from bridge.session import build_config
 
+    setup_realtime(args.realtime, loop=False)  # before the session's threads exist: they inherit it
     if not args.listen:  # the router's default port, on loopback: over TLS when the file allows only TLS
         tls_only = build_config(args.config).get_json("transport/link/protocols") == '["tls"]'
         args.listen = [f"{'tls' if tls_only else 'tcp'}/127.0.0.1:{ROUTER_PORT}"]

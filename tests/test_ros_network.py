@@ -9,6 +9,7 @@ import re
 import struct
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ import xxhash
 import zenoh
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from bridge.ros_messages import RowMessages
 from tests.processes import Procs, Watcher, free_port, wait_until, zenoh_config
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -26,20 +28,18 @@ STORE.register(
         "std_msgs/Header header\nstring state\nbool is_homed\nbool is_busy\n", "crtk_msgs/msg/OperatingState"
     )
 )
-VIEW_TOPICS = {  # docs/ros2.md
-    "measured_js": "sensor_msgs/msg/JointState",
-    "setpoint_js": "sensor_msgs/msg/JointState",
-    "measured_cp": "geometry_msgs/msg/PoseStamped",
-    "measured_cv": "geometry_msgs/msg/TwistStamped",
-    "sclera/measured_cf": "geometry_msgs/msg/WrenchStamped",
-    "sclera/desired_cf": "geometry_msgs/msg/WrenchStamped",
-    "sclera/compliance": "geometry_msgs/msg/Vector3Stamped",
-    "tip/measured_cf": "geometry_msgs/msg/WrenchStamped",
-    "handle/measured_cf": "geometry_msgs/msg/WrenchStamped",
-    "operating_state": "crtk_msgs/msg/OperatingState",
-    "servo_cr": "geometry_msgs/msg/TransformStamped",
-    "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
+def _doc_topics() -> dict[str, str]:
+    """The view's topics and types as docs/ros2.md's table has them (what a ROS 2 user reads)."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "ros2.md").read_text()
+    rows = re.findall(r"^\| `([a-z_/]+)` \| ([a-z_]+/msg/[A-Za-z0-9]+) \|", doc, flags=re.M)
+    return {topic: ros_type for topic, ros_type in rows if not topic.startswith("/")}
+
+
+VIEW_TOPICS = _doc_topics()
+
+
+def test_the_doc_lists_the_topics_the_view_publishes():
+    assert VIEW_TOPICS == RowMessages.topics()
 
 
 def dds(ros_type: str) -> str:
