@@ -475,9 +475,13 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
     "Run a Zenoh router; the nodes connect to it. With --zenoh DIR/router.json5 (sher-teleop certs "
     "--router HOST) and --listen tls/0.0.0.0:7447 it takes mutual-TLS links only and enforces every "
     "role's rules; without certificates it stays on loopback (default listen tcp/127.0.0.1:7447) "
-    "unless --insecure. Its threads run at SCHED_FIFO one below --realtime, as the nodes' Zenoh threads "
-    "do: every sample between the nodes passes through it.",
-    duration(), *NETWORK, *INSECURE, REALTIME, *COMMON,
+    "unless --insecure.",
+    duration(), *NETWORK, *INSECURE,
+    arg("--realtime", type=int, default=None, metavar="PRIO",
+        help="run the router's threads at SCHED_FIFO PRIO-1, as the nodes' Zenoh threads (for a router on a PC "
+        "of its own; on the robot PC it adds to the real-time load whose throttling stalls the control loop; "
+        "default: the normal scheduler)"),
+    *COMMON,
     quick=True, network=True,
 )  # fmt: skip
 def _cmd_router(args: argparse.Namespace, config: Config) -> int:

@@ -36,6 +36,8 @@ def test_no_attack_moves_the_robot_changes_a_setting_pushes_the_stylus_or_locks_
         # re-engage, about 0.4 s, can fall in either slice on a loaded machine; the flood this was written for
         # held the follower for good)
         assert 0 < r["samples"] and r["not_following"] <= r["quiet_not_following"] + 0.5 * r["samples"], (key, r)
+        # and it was following when quiet: a follower in fault would show nothing of a flood (and once did)
+        assert r["quiet_not_following"] <= 0.5 * r["quiet_samples"], (key, r)
     weak = {k: round(r["sent_per_s"]) for k, r in floods.items() if r["sent_per_s"] < (100 if "status" in k else 4000)}
     if weak:  # (the claims above are asserted all the same; a CI machine once gave a flooder a fifteenth of a core)
         pytest.skip(f"this machine was too loaded to flood ({weak} a second): the claims are not shown")

@@ -48,13 +48,15 @@ def test_the_loop_runs_one_fifo_priority_above_zenohs_threads(tmp_path):
         procs.cleanup()
 
 
-def test_the_routers_threads_run_at_the_priority_of_the_nodes_zenoh_threads(tmp_path):
+def test_a_router_on_a_pc_of_its_own_may_run_its_threads_as_the_nodes_zenoh_threads(tmp_path):
     """Through a router every sample between the nodes passes a third process: at the normal priority,
-    one stall of it past the watchdog held the robot (docs/performance.md, bench attacks)."""
+    a stall of it past the watchdog holds the robot (docs/performance.md, bench attacks). On the
+    robot PC it stays on the normal scheduler by default: there its real-time threads made Linux's
+    real-time throttling stall the follower's loop into a fault."""
     procs = Procs(tmp_path)
     try:
         router = procs.start("router", "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-multicast",
-                             "--duration", "20", name="router")  # fmt: skip
+                             "--realtime", "20", "--duration", "20", name="router")  # fmt: skip
         log = wait_until(lambda: (text := procs.log(router)) and "router up" in text and text, 30, "the router up")
         if "could not get real-time scheduling" in log:
             pytest.skip("this process may not use SCHED_FIFO here (no rtprio limit or CAP_SYS_NICE)")
@@ -62,7 +64,7 @@ def test_the_routers_threads_run_at_the_priority_of_the_nodes_zenoh_threads(tmp_
         zenoh_threads = [v for v in seen.values() if ZENOH_THREAD.fullmatch(v[0])]
         assert zenoh_threads, seen
         assert all(policy == os.SCHED_FIFO and prio == 19 for _, policy, prio in seen.values()), seen
-        plain = procs.start("router", "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-multicast", "--no-realtime",
+        plain = procs.start("router", "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-multicast",
                             "--duration", "20", name="plain-router")  # fmt: skip
         wait_until(lambda: "router up" in procs.log(plain), 30, "the plain router up")
         assert all(policy == os.SCHED_OTHER for _, policy, _ in threads(plain.pid).values())
