@@ -322,11 +322,15 @@ class Layout:
     ``kind`` names it in refusals; ``version``: the map carries ``v`` (the schema version);
     ``extra``: fields carried beside the dataclass (servo_cr's echo), given to ``to_wire``;
     ``args``: fields ``to_wire`` takes as arguments instead of from the object (a send time);
-    ``keys``: wire keys that differ in this message from the declaration's (an echo's origin time).
+    ``keys``: wire keys that differ in this message from the declaration's (an echo's origin time);
+    ``checks_itself``: the class checks its fields on construction (``ServoCr``, with rules across
+    fields), so the decoder ``build``s it and there is no ``fast`` test (it would not have those
+    rules); otherwise there is no ``build`` (it would construct without a check).
     """
 
     def __init__(self, cls: type, kind: str, version: int | None = None, extra: dict[str, Wire] | None = None,
-                 args: tuple[str, ...] = (), keys: dict[str, str] | None = None) -> None:  # fmt: skip
+                 args: tuple[str, ...] = (), keys: dict[str, str] | None = None,
+                 checks_itself: bool = False) -> None:  # fmt: skip
         self.cls, self.kind, self.version = cls, kind, version
         self.entries = [Entry(e.name, (keys or {}).get(e.name, e.key), e.spec) for e in _entries(cls, extra or {})]
         self.own = [e for e in self.entries if e.name not in (extra or {})]
@@ -339,8 +343,8 @@ class Layout:
                 self.namespace[f"_from_{e.name}"] = e.spec.kind.layout.from_wire
                 self.namespace[f"_cells_{e.name}"] = e.spec.kind.layout.cells
         self.to_wire = self._compile("to_wire", self._to_wire_source())
-        self.build = self._compile("build", self._build_source())
-        self.fast = self._compile("fast", self._fast_source())
+        self.build = self._compile("build", self._build_source()) if checks_itself else None
+        self.fast = None if checks_itself else self._compile("fast", self._fast_source())
         self.cells = self._compile("cells", self._cells_source())
         self.columns = tuple(c for e in self.entries for c in self._columns(e))
         self.text_columns = frozenset(c for e in self.entries if e.spec.kind.text for c in self._columns(e))

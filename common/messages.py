@@ -391,7 +391,7 @@ class LeaderMeasured:
 
 
 SERVO_ECHO = Layout(Echo, "servo_cr", keys={"t_origin": "t_follower"})
-SERVO_CR = Layout(ServoCr, "servo_cr", SCHEMA_VERSION, args=("t", "t0"), extra={
+SERVO_CR = Layout(ServoCr, "servo_cr", SCHEMA_VERSION, args=("t", "t0"), checks_itself=True, extra={
     "echo": Wire(nested(SERVO_ECHO), "echo of the newest `measured` taken: `seq`, `t_follower` (its `t`), `t_rx`, "
                  "`t_tx` (leader clock, ns; each time at most 2^62)", nullable=True, default=None,
                  unrecorded="the leader's round trip from it is rtt_p50_s")})  # fmt: skip
