@@ -58,6 +58,7 @@ MAX_COMMON_NAME = 64  # X.509's upper bound on a common name
 DEFAULT_LEADER = "leader"
 MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
 BATCH_BYTES = 8192  # a larger message is fragmented, and only fragmented ones are held to MAX_MESSAGE_BYTES
+COMMAND_RATE_HZ = 20.0  # a sender's mode, reset and scale puts a hub forwards (the rest dropped where they came in)
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # as zenoh.json5's
 ALL_MESSAGES = [
     "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -192,6 +193,20 @@ def access_control(leaders: list[str], robot: str = "sher21", operators: list[st
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+def command_downsampling(leaders: list[str], robot: str = "sher21", operators: list[str] = ()) -> list[dict]:
+    """Zenoh's downsampling at a hub, on each sender's own command keys: at most ``COMMAND_RATE_HZ``
+    of a sender's mode, reset and scale puts go on, the rest are dropped where they came in, before
+    they are routed (through a router, a flood of them from one certificate delayed the 1 kHz streams
+    it also carries past the follower's watchdog). One rule per key: a sender's flood never takes the
+    rate of another's requests."""
+    k = Keys(robot)
+    senders = [Sender(LEADER, n) for n in leaders] + [Sender(OPERATOR, n) for n in operators]
+    keys = [key for s in senders for key in (k.follower_mode_of(s), k.follower_reset_of(s))]
+    keys += [k.leader_scale_of(n) for n in leaders]
+    return [{"id": "commands", "flows": ["ingress"], "messages": ["put"],
+             "rules": [{"key_expr": key, "freq": COMMAND_RATE_HZ} for key in keys]}]  # fmt: skip
+
+
 def trust_the_hubs() -> dict:
     """The access control of a client (a leader, an operator, the monitor): it has links to the follower
     or a router only, which check every message against the per-role rules where it came in (a router
@@ -237,6 +252,7 @@ def zenoh_config(
             "shared_memory": {"enabled": False},  # a local process's payloads would skip the size bound
         },
         "access_control": access_control(leaders, robot, operators, hub=name) if hub else trust_the_hubs(),
+        **({"downsampling": command_downsampling(leaders, robot, operators)} if hub else {}),
     }
 
 

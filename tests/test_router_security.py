@@ -7,6 +7,7 @@ client with no certificate changed the scale, answered status and moved the tip 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import msgpack
@@ -127,3 +128,42 @@ def test_a_client_node_waits_for_its_hub_no_longer_than_it_was_asked_to_run():
     assert 0.5 <= time.monotonic() - t0 < 10
     assert main(["record", "--client", "--connect", f"tcp/127.0.0.1:{free_port()}", "--out", "/dev/null",
                  "--duration", "0.6"]) == 2  # fmt: skip
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("hub", ["router", "follower"])
+def test_a_flood_of_one_senders_commands_is_dropped_where_it_comes_in_and_takes_no_others_rate(certs, hub):
+    """Through a router, a flood of mode requests from the second leader's certificate (60,000 a
+    second, its own key, which the rules allow) delayed the 1 kHz streams it carries past the
+    follower's watchdog (a hold). Every hub now forwards at most ``COMMAND_RATE_HZ`` of each
+    sender's command puts, per sender: the real leader's requests still pass during the flood."""
+    from bridge.certs import COMMAND_RATE_HZ
+
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    got = {"L2": 0, "leader": 0}
+    lock = threading.Lock()
+
+    def count(sample):
+        with lock:
+            got[str(sample.key_expr).rsplit("/", 1)[1]] += 1
+
+    with session_with(certs / f"{hub}.json5", listen=[endpoint]) as served:
+        # (the follower's certificate subscribes to the command keys, here through the hub or as it)
+        watcher = served if hub == "follower" else session_with(certs / "follower.json5", connect=[endpoint])
+        watcher.declare_subscriber(f"sher/{ROBOT}/follower/mode/*", count)
+        with session_with(certs / "L2.json5", connect=[endpoint]) as flood, \
+                session_with(certs / "leader.json5", connect=[endpoint]) as real:  # fmt: skip
+            time.sleep(0.5)  # routes established
+            t0, sent = time.monotonic(), 0
+            while time.monotonic() - t0 < 1.0:
+                flood.put(f"sher/{ROBOT}/follower/mode/L2", msgpack.packb("cooperative"))
+                sent += 1
+                if sent % 500 == 0:
+                    real.put(f"sher/{ROBOT}/follower/mode/leader", msgpack.packb("teleoperation"))
+            elapsed = time.monotonic() - t0
+            time.sleep(0.3)
+        if watcher is not served:
+            watcher.close()
+    assert sent > 20 * COMMAND_RATE_HZ, sent  # (a flood: else nothing is shown)
+    assert 1 <= got["L2"] <= COMMAND_RATE_HZ * elapsed + 3, (got, sent)
+    assert got["leader"] >= min(sent // 500, COMMAND_RATE_HZ * elapsed) * 0.5, (got, sent)
