@@ -32,11 +32,12 @@ import zenoh
 from common.codec import decode_leader_measured, decode_measured, decode_mode, decode_scale
 from common.errors import InvalidInput
 from common.keys import Keys
-from common.kinematics import JOINT_NAMES, SherModel
+from common.kinematics import SherModel
 from common.lru import LruDict
-from common.messages import FollowerMeasured, LeaderMeasured, ServoCr
+from common.messages import MEASURED, FollowerMeasured, LeaderMeasured, ServoCr
 from common.phantom import EyeGeometry
 
+SERIES = MEASURED.series()  # (field, element, entity path, scale to the plotted unit)
 ACTIVATION_mN = 100.0  # adaptive control activation threshold (paper)
 SAFETY_mN = 120.0  # safety threshold (paper)
 ARROW_M_PER_N = 0.02  # sclera force arrow: 100 mN is drawn 2 mm long
@@ -231,27 +232,16 @@ class MonitorLogger:
             rotations.clear()
 
     def _series(self, m: FollowerMeasured, t: float) -> None:
+        """The plotted fields, as their declarations name them (``MEASURED.series``); a null reading
+        (refused that cycle) is a gap."""
         ft = m.t / 1e9
         put = self._put
-        if m.fs is not None:  # null: the FBG reading was refused this cycle (the gap shows)
-            fx, fy = m.fs
-            put("forces/sclera_mN/x", 1e3 * fx, t, ft)
-            put("forces/sclera_mN/y", 1e3 * fy, t, ft)
-            put("forces/sclera_mN/norm", 1e3 * m.fs_norm, t, ft)
-            put("forces/tip_mN", 1e3 * m.ftip, t, ft)
-            put("depth_mm", 1e3 * m.depth, t, ft)
+        for name, i, path, scale in SERIES:
+            value = getattr(m, name)
+            if value is not None:
+                put(path, scale * (value if i is None else value[i]), t, ft)
         put("forces/sclera_mN/activation_100mN", ACTIVATION_mN, t, ft)
         put("forces/sclera_mN/safety_120mN", SAFETY_mN, t, ft)
-        put("adaptive/f_des_x_mN", 1e3 * m.f_des[0], t, ft)
-        put("adaptive/f_des_y_mN", 1e3 * m.f_des[1], t, ft)
-        put("adaptive/alpha_x_mm_per_N", 1e3 * m.alpha[0], t, ft)
-        put("adaptive/alpha_y_mm_per_N", 1e3 * m.alpha[1], t, ft)
-        put("follower/cycle_us", m.cycle_us, t, ft)
-        put("follower/deadline_misses", float(m.misses), t, ft)
-        put("follower/servo_lost", float(m.lost), t, ft)
-        put("follower/rejected", float(m.rejected), t, ft)
-        for name, value in zip(JOINT_NAMES, m.q or ()):
-            put(f"joints/{name}", value, t, ft)
 
     def _scene(self, m: FollowerMeasured, t: float) -> None:
         """Link transforms are buffered and sent as columns; the strips and the arrow are logged."""

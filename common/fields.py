@@ -2,7 +2,7 @@
 
 Each field of a message dataclass (``common.messages``) carries, as ``dataclasses.field``
 metadata, a ``Wire``: its kind on the wire (type, bounds, shape), whether it may be null or
-absent, its unit, one line of meaning and its recording columns. ``Layout`` reads those
+absent, its unit, one line of meaning, its recording columns and the monitor's series of it. ``Layout`` reads those
 declarations and generates, once at import, the code the codec, the messages' own checks and the
 recorder run: the map an encoder writes, the decoder's one-pass test of a value that needs no
 conversion, its checks with the reason of a refusal, the recording's columns and cells, and the
@@ -279,6 +279,8 @@ class Wire:
     columns: tuple[str, ...] = ()  # its recording columns (one per element)
     cell: str = "{x}"  # source over ``{x}`` of one element's cell
     unrecorded: str = ""  # why it has no columns
+    plot: tuple[str, ...] = ()  # the monitor's series of it (rerun entity paths, one per element)
+    plot_scale: float = 1.0  # from its unit to the series' (e.g. 1e3: N to mN)
 
 
 def wire(kind: Kind, meaning: str, unit: str = "", optional: bool = False, **options: Any) -> Any:
@@ -350,6 +352,11 @@ class Layout:
         self.text_columns = frozenset(c for e in self.entries if e.spec.kind.text for c in self._columns(e))
         if version is not None:
             self.unrecorded()  # (every field recorded or said why not)
+
+    def series(self) -> tuple[tuple[str, int | None, str, float], ...]:
+        """The monitor's series: (field, element or None for a scalar, entity path, scale)."""
+        return tuple((e.name, i if e.spec.kind.n else None, path, e.spec.plot_scale)
+                     for e in self.own for i, path in enumerate(e.spec.plot))  # fmt: skip
 
     def unrecorded(self) -> dict[str, str]:
         """Each field without recording columns (a nested one's as ``outer.inner``) and why not; a

@@ -16,9 +16,9 @@ import numpy as np
 import pinocchio as pin
 
 from common.errors import ModelError
+from common.messages import JOINT_NAMES
 
 URDF_PATH = Path(__file__).resolve().parent / "urdf" / "sher21.urdf"
-JOINT_NAMES = ("x", "y", "z", "rotation", "tilt")
 HANDLE_FRAME = "handle"
 TIP_FRAME = "tool_tip"
 N_JOINTS = 5

@@ -55,7 +55,8 @@ MAX_FAULT_CHARS = 512  # a fault's text in measured (a longer one is cut to this
 STATES = ("idle", "following", "hold", "fault")
 BIG = 1e6  # generous bound for monitored quantities (they are checked for finiteness)
 AXES3 = ("x", "y", "z")
-JOINTS = (("x", "m"), ("y", "m"), ("z", "m"), ("rot", "rad"), ("tilt", "rad"))  # (name, unit)
+JOINT_NAMES = ("x", "y", "z", "rotation", "tilt")  # the robot model's joints (common.kinematics checks the URDF)
+JOINTS = (("x", "m"), ("y", "m"), ("z", "m"), ("rot", "rad"), ("tilt", "rad"))  # (recording name, unit)
 WRENCH = (("fx", "N"), ("fy", "N"), ("fz", "N"), ("tx", "Nm"), ("ty", "Nm"), ("tz", "Nm"))
 
 
@@ -217,6 +218,7 @@ class FollowerMeasured:
         "m, m, m, rad, rad",
         nullable=True,
         columns=tuple(f"q_{j}_{u}" for j, u in JOINTS),
+        plot=tuple(f"joints/{n}" for n in JOINT_NAMES),
     )
     q_dot: tuple[float, ...] = wire(
         vector(5, BIG),
@@ -240,11 +242,35 @@ class FollowerMeasured:
         "N",
         nullable=True,
         columns=("fs_x_N", "fs_y_N"),
+        plot=("forces/sclera_mN/x", "forces/sclera_mN/y"),
+        plot_scale=1e3,
     )
-    fs_norm: float | None = wire(number(0.0, BIG), "norm of `fs`", "N", nullable=True, columns=("fs_norm_N",))
-    ftip: float | None = wire(number(-BIG, BIG), "tip force (FBG)", "N", nullable=True, columns=("ftip_N",))
+    fs_norm: float | None = wire(
+        number(0.0, BIG),
+        "norm of `fs`",
+        "N",
+        nullable=True,
+        columns=("fs_norm_N",),
+        plot=("forces/sclera_mN/norm",),
+        plot_scale=1e3,
+    )
+    ftip: float | None = wire(
+        number(-BIG, BIG),
+        "tip force (FBG)",
+        "N",
+        nullable=True,
+        columns=("ftip_N",),
+        plot=("forces/tip_mN",),
+        plot_scale=1e3,
+    )
     depth: float | None = wire(
-        number(-BIG, BIG), "insertion depth (shaft length inside the eye)", "m", nullable=True, columns=("depth_m",)
+        number(-BIG, BIG),
+        "insertion depth (shaft length inside the eye)",
+        "m",
+        nullable=True,
+        columns=("depth_m",),
+        plot=("depth_mm",),
+        plot_scale=1e3,
     )
     wrench: tuple[float, ...] | None = wire(
         vector(6, BIG),
@@ -263,9 +289,16 @@ class FollowerMeasured:
         "direction)",
         "N",
         columns=("fdes_x_N", "fdes_y_N"),
+        plot=("adaptive/f_des_x_mN", "adaptive/f_des_y_mN"),
+        plot_scale=1e3,
     )
     alpha: tuple[float, float] = wire(
-        vector(2, BIG), "tissue compliance estimate, x and y", "m/N", columns=("alpha_x_m_per_N", "alpha_y_m_per_N")
+        vector(2, BIG),
+        "tissue compliance estimate, x and y",
+        "m/N",
+        columns=("alpha_x_m_per_N", "alpha_y_m_per_N"),
+        plot=("adaptive/alpha_x_mm_per_N", "adaptive/alpha_y_mm_per_N"),
+        plot_scale=1e3,
     )
     echo: Echo | None = wire(
         nested(Layout(Echo, "measured", keys={"t_origin": "t_leader"})),
@@ -278,7 +311,9 @@ class FollowerMeasured:
     leader: str | None = wire(
         ident(), "leader holding the engagement", nullable=True, unrecorded="the leader_id of the servo_cr taken is"
     )
-    rejected: int = wire(integer(), "inputs rejected since start, all kinds", columns=("rejected",))
+    rejected: int = wire(
+        integer(), "inputs rejected since start, all kinds", columns=("rejected",), plot=("follower/rejected",)
+    )
     rejects: dict[str, int] | None = wire(
         counts(),
         "rejections by kind, carried when the table changed since the last sample that carried it, at least "
@@ -291,15 +326,24 @@ class FollowerMeasured:
         unrecorded="by kind, carried at 10 Hz; the total is rejected",
     )
     lost: int = wire(
-        integer(), "`servo_cr` samples of the engaged leader lost on the way (sequence gaps)", columns=("servo_lost",)
+        integer(),
+        "`servo_cr` samples of the engaged leader lost on the way (sequence gaps)",
+        columns=("servo_lost",),
+        plot=("follower/servo_lost",),
     )
     cycle_us: float = wire(
-        number(0.0, BIG), "compute time of this cycle", "µs", columns=("cycle_time_s",), cell="{x} / 1e6"
+        number(0.0, BIG),
+        "compute time of this cycle",
+        "µs",
+        columns=("cycle_time_s",),
+        cell="{x} / 1e6",
+        plot=("follower/cycle_us",),
     )
     misses: int = wire(
         integer(),
         "deadline misses of the loop since start (a cycle starting more than one period late)",
         columns=("deadline_misses",),
+        plot=("follower/deadline_misses",),
     )
     active: tuple[str, ...] = wire(
         names(),
