@@ -2,17 +2,18 @@
 
 Each field of a message dataclass (``common.messages``) carries, as ``dataclasses.field``
 metadata, a ``Wire``: its kind on the wire (type, bounds, shape), whether it may be null or
-absent, its unit, one line of meaning, its recording columns and the monitor's series of it. ``Layout`` reads those
-declarations and generates, once at import, the code the codec, the messages' own checks and the
-recorder run: the map an encoder writes, the decoder's one-pass test of a value that needs no
-conversion, its checks with the reason of a refusal, the recording's columns and cells, and the
-rows of the message's table in docs/protocol.md (tests/test_message_fields.py holds the doc to them).
+absent, its unit, one line of meaning, its recording columns and the monitor's series of it.
+``Layout`` reads those declarations and generates, once at import, the code the codec, the
+messages' own checks and the recorder run: the map an encoder writes, the decoder's one-pass
+test of a value that needs no conversion, its checks with the reason of a refusal, the
+recording's columns and cells, the monitor's series, and the rows of the message's table in
+docs/protocol.md (tests/test_message_fields.py holds the doc to them).
 
 The generated functions are Python source compiled with ``exec``, as ``dataclasses`` builds
 ``__init__``: a 1 kHz decoder then costs what the hand-written one did (``bench codec``), and a
 field added to the declaration reaches the wire, the checks, the recording and the doc alike.
-No library does this for us at that cost: msgspec's Struct validates types but not our bounds and
-norms and would be a second declaration (docs/configuration.md, docs/protocol.md).
+Written here because no library fits at that cost: msgspec's Struct checks types but not our
+bounds and norms, and would be a second declaration (docs/performance.md, "The codec").
 """
 
 from __future__ import annotations
