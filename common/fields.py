@@ -343,7 +343,6 @@ class Layout:
         for e in self.entries:
             if e.spec.kind.layout is not None:
                 self.namespace[f"_to_{e.name}"] = e.spec.kind.layout.to_wire
-                self.namespace[f"_from_{e.name}"] = e.spec.kind.layout.from_wire
                 self.namespace[f"_cells_{e.name}"] = e.spec.kind.layout.cells
         self.to_wire = self._compile("to_wire", self._to_wire_source())
         self.build = self._compile("build", self._build_source()) if checks_itself else None
@@ -416,7 +415,7 @@ class Layout:
 
     def _fast_source(self) -> str:
         """``fast(d)``: the object of a map whose fields all pass their tests, else None (the checks
-        then convert or explain); for a layout without version, ``fast(o)`` tests an object's fields."""
+        then convert or explain). A nested map's field is decoded by its own layout, inside."""
         own = self.own
         lines = ["def fast(d):", "    try:"]
         for e in own:
