@@ -394,9 +394,11 @@ def _floods(name: str, kids: Children, configs: dict, target: Target, slices: in
             "quiet_not_following": quiet[5],
             "samples": flood[4],
             "quiet_samples": quiet[4],
-            # (a robot that was not following in the quiet slices, in hold or fault, shows nothing of a flood)
-            "measurable": quiet[4] > 0 and quiet[5] <= 0.1 * quiet[4],
-            "held": rate >= 990.0 and flood[1] <= allowed and flood[5] <= allowed_off and quiet[5] <= 0.1 * quiet[4],
+            # (a robot that was not following in the quiet slices, in hold or fault, shows nothing of a flood;
+            # nor does a flood not sent, or one in which the bystander saw half the samples it saw when quiet)
+            "measurable": (measurable := quiet[4] > 0 and quiet[5] <= 0.1 * quiet[4] and flood[3] > 0
+                           and flood[4] >= 0.5 * quiet[4]),  # fmt: skip
+            "held": measurable and rate >= 990.0 and flood[1] <= allowed and flood[5] <= allowed_off,
         }
         print(f"\r{name}:{kind:27s} {attacker_name:9s} {rate:.0f} Hz, {flood[1]} misses (quiet {quiet[1]}), "
               f"{flood[5]} samples not following (quiet {quiet[5]})", end="", file=sys.stderr, flush=True)  # fmt: skip
@@ -542,7 +544,8 @@ def main(tries: int = 20, setups=SETUPS, slice_s: float = 2.0) -> dict:
               f"pushed the stylus {r['pushed']}, locked the leader out {r['locked_out']} "
               f"(largest tip motion {r['max_moved_um']:.0f} um)")  # fmt: skip
     for key, r in floods.items():
-        verdict = "" if r["held"] else "  NOT HELD" if r["measurable"] else "  NOT MEASURED: not following when quiet"
+        verdict = "" if r["held"] else "  NOT HELD" if r["measurable"] or r["not_following"] > r["quiet_not_following"] \
+            else "  NOT MEASURED: not following when quiet, or the flood unseen"
         print(f"{key:30s} {r['sent_per_s']:8.0f}/s from {r['attacker']}: follower at {r['rate_hz']:.0f} Hz "
               f"(quiet {r['quiet_rate_hz']:.0f}), {r['misses']} missed of {r['cycles']} (quiet {r['quiet_misses']} of "
               f"{r['quiet_cycles']}), not following in {r['not_following']} of {r['samples']} samples (quiet "

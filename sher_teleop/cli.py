@@ -140,6 +140,19 @@ INSECURE = (
 )  # fmt: skip
 
 
+def realtime_priority(text: str) -> int:
+    """A SCHED_FIFO priority for ``--realtime``: 2-99 (the node's other threads run one below; Linux
+    takes 1-99)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 2 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{value} is outside 2-99 (SCHED_FIFO priorities are 1-99, and the "
+                                         "node's other threads run one below it)")  # fmt: skip
+    return value
+
+
 class _Realtime(Arg):
     """``--realtime PRIO`` and ``--no-realtime``, one excluding the other."""
 
@@ -147,7 +160,7 @@ class _Realtime(Arg):
         group = parser.add_mutually_exclusive_group()
         group.add_argument(
             "--realtime",
-            type=int,
+            type=realtime_priority,
             default=REALTIME_PRIORITY,
             metavar="PRIO",
             help="SCHED_FIFO priority of the node's threads (default %(default)s; falls back to the normal "
@@ -477,7 +490,7 @@ def _cmd_analyze(args: argparse.Namespace, config: Config) -> int:
     "role's rules; without certificates it stays on loopback (default listen tcp/127.0.0.1:7447) "
     "unless --insecure.",
     duration(), *NETWORK, *INSECURE,
-    arg("--realtime", type=int, default=None, metavar="PRIO",
+    arg("--realtime", type=realtime_priority, default=None, metavar="PRIO",
         help="run the router's threads at SCHED_FIFO PRIO-1, as the nodes' Zenoh threads (for a router on a PC "
         "of its own; on the robot PC it adds to the real-time load whose throttling stalls the control loop; "
         "default: the normal scheduler)"),

@@ -203,3 +203,15 @@ def test_the_table_declares_each_command_once_and_the_attack_setups_are_the_benc
         cli.command("status", "again", "again")(lambda args, config: 0)
     assert cli.ATTACK_SETUPS == attacks.SETUPS
     assert set(cli.QUICK) == {"scale", "mode", "reset", "status", "router", "certs", "config"}
+
+
+@pytest.mark.parametrize("command", ["follower", "leader", "router"])
+@pytest.mark.parametrize("value", ["0", "-5", "1", "100", "high"])
+def test_a_realtime_priority_outside_what_linux_takes_is_refused_in_one_line(command, value, capsys):
+    """(Before: 0 and -5 ran every thread at FIFO 1 silently, 100 crashed the follower with a traceback
+    after its Zenoh threads had been set to FIFO 99, and a router at 100 would have run above the loop.)"""
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--realtime", value, "--duration", "0.1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --realtime" in err and "Traceback" not in err
