@@ -544,8 +544,8 @@ def main(tries: int = 20, setups=SETUPS, slice_s: float = 2.0) -> dict:
               f"pushed the stylus {r['pushed']}, locked the leader out {r['locked_out']} "
               f"(largest tip motion {r['max_moved_um']:.0f} um)")  # fmt: skip
     for key, r in floods.items():
-        verdict = "" if r["held"] else "  NOT HELD" if r["measurable"] or r["not_following"] > r["quiet_not_following"] \
-            else "  NOT MEASURED: not following when quiet, or the flood unseen"
+        worse = r["measurable"] or r["not_following"] > r["quiet_not_following"]
+        verdict = "" if r["held"] else "  NOT HELD" if worse else "  NOT MEASURED: not following when quiet, or unseen"
         print(f"{key:30s} {r['sent_per_s']:8.0f}/s from {r['attacker']}: follower at {r['rate_hz']:.0f} Hz "
               f"(quiet {r['quiet_rate_hz']:.0f}), {r['misses']} missed of {r['cycles']} (quiet {r['quiet_misses']} of "
               f"{r['quiet_cycles']}), not following in {r['not_following']} of {r['samples']} samples (quiet "
