@@ -59,6 +59,7 @@ DEFAULT_LEADER = "leader"
 MAX_MESSAGE_BYTES = 17408  # the protocol's largest payload (16 KiB, common.codec.MAX_PAYLOAD_BYTES) + key and headers
 BATCH_BYTES = 8192  # a larger message is fragmented, and only fragmented ones are held to MAX_MESSAGE_BYTES
 COMMAND_RATE_HZ = 20.0  # a sender's mode, reset and scale puts a hub forwards (the rest dropped where they came in)
+STREAM_CEILING_HZ = {"servo_cr": 4000.0, "leader/measured": 1000.0}  # 4x and 10x what a leader sends
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # as zenoh.json5's
 ALL_MESSAGES = [
     "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -203,8 +204,16 @@ def command_downsampling(leaders: list[str], robot: str = "sher21", operators: l
     senders = [Sender(LEADER, n) for n in leaders] + [Sender(OPERATOR, n) for n in operators]
     keys = [key for s in senders for key in (k.follower_mode_of(s), k.follower_reset_of(s))]
     keys += [k.leader_scale_of(n) for n in leaders]
-    return [{"id": "commands", "flows": ["ingress"], "messages": ["put"],
-             "rules": [{"key_expr": key, "freq": COMMAND_RATE_HZ} for key in keys]}]  # fmt: skip
+    streams = [(k.servo_cr_of(n), STREAM_CEILING_HZ["servo_cr"]) for n in leaders]
+    streams += [(k.leader_measured_of(n), STREAM_CEILING_HZ["leader/measured"]) for n in leaders]
+    return [
+        {"id": "commands", "flows": ["ingress"], "messages": ["put"],
+         "rules": [{"key_expr": key, "freq": COMMAND_RATE_HZ} for key in keys]},
+        # a leader's own streams, far above their rates: through a router, 300,000 puts a second on a
+        # leader certificate's own servo_cr key delayed the engaged leader's samples past the watchdog
+        {"id": "streams", "flows": ["ingress"], "messages": ["put"],
+         "rules": [{"key_expr": key, "freq": hz} for key, hz in streams]},
+    ]  # fmt: skip
 
 
 def trust_the_hubs() -> dict:

@@ -167,3 +167,28 @@ def test_a_flood_of_one_senders_commands_is_dropped_where_it_comes_in_and_takes_
     assert sent > 20 * COMMAND_RATE_HZ, sent  # (a flood: else nothing is shown)
     assert 1 <= got["L2"] <= COMMAND_RATE_HZ * elapsed + 3, (got, sent)
     assert got["leader"] >= min(sent // 500, COMMAND_RATE_HZ * elapsed) * 0.5, (got, sent)
+
+
+@pytest.mark.network
+def test_a_flood_on_a_leaders_own_stream_key_is_cut_to_a_ceiling_far_above_its_rate(certs):
+    """Through a router, 300,000-430,000 puts a second on the second leader's own ``servo_cr`` key
+    (which the rules allow) delayed the engaged leader's samples 160-190 ms (a hold): the hubs now
+    forward at most ``STREAM_CEILING_HZ`` of each leader's stream (4x the 1 kHz a leader sends)."""
+    from bridge.certs import STREAM_CEILING_HZ
+
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    got = [0]
+    with session_with(certs / "router.json5", listen=[endpoint]):
+        with session_with(certs / "follower.json5", connect=[endpoint]) as watcher:
+            watcher.declare_subscriber(f"sher/{ROBOT}/servo_cr/L2", lambda s: got.__setitem__(0, got[0] + 1))
+            with session_with(certs / "L2.json5", connect=[endpoint]) as flood:
+                pub = flood.declare_publisher(f"sher/{ROBOT}/servo_cr/L2")
+                time.sleep(0.5)
+                t0, sent = time.monotonic(), 0
+                while time.monotonic() - t0 < 1.0:
+                    pub.put(b"\x00" * 100)
+                    sent += 1
+                elapsed = time.monotonic() - t0
+                time.sleep(0.3)
+    assert sent > 4 * STREAM_CEILING_HZ["servo_cr"], sent  # (a flood: else nothing is shown)
+    assert 1 <= got[0] <= STREAM_CEILING_HZ["servo_cr"] * elapsed * 1.1 + 10, (got, sent)
